@@ -1,0 +1,67 @@
+//! CSV logs with B-Pref's column names. A row is a list of optional numbers; a missing value (a loss before
+//! the first update) is written as an empty field, which pandas reads as NaN rather than a fake 0.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+/// Columns of `train.csv`, one row per finished training episode (B-Pref's `train` format for SAC).
+pub const TRAIN_COLUMNS: &[&str] = &[
+    "episode",
+    "step",
+    "duration",
+    "episode_reward",
+    "true_episode_reward",
+    "total_feedback",
+    "labeled_feedback",
+    "noisy_feedback",
+    "batch_reward",
+    "critic_loss",
+    "actor_loss",
+    "alpha_loss",
+    "alpha_value",
+    "actor_entropy",
+];
+
+/// Leading columns of `eval.csv`; the task's `final_<info>` columns follow.
+pub const EVAL_COLUMNS: &[&str] =
+    &["episode", "step", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback"];
+
+pub struct CsvLog {
+    out: BufWriter<File>,
+    columns: Vec<String>,
+}
+
+impl CsvLog {
+    pub fn create(path: &Path, columns: Vec<String>) -> Result<Self> {
+        let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        let mut out = BufWriter::new(file);
+        writeln!(out, "{}", columns.join(","))?;
+        Ok(CsvLog { out, columns })
+    }
+
+    pub fn row(&mut self, values: &[Option<f64>]) -> Result<()> {
+        assert_eq!(values.len(), self.columns.len(), "row width must match the header");
+        let fields: Vec<String> = values
+            .iter()
+            .map(|v| match v {
+                None => String::new(),
+                Some(x) if x.fract() == 0.0 && x.abs() < 1e15 => format!("{}", *x as i64),
+                Some(x) => format!("{x}"),
+            })
+            .collect();
+        writeln!(self.out, "{}", fields.join(","))?;
+        Ok(())
+    }
+
+    pub fn flush(&mut self) -> Result<()> {
+        self.out.flush()?;
+        Ok(())
+    }
+}
+
+pub fn columns(names: &[&str]) -> Vec<String> {
+    names.iter().map(|s| s.to_string()).collect()
+}

@@ -1,0 +1,298 @@
+//! The training loop: one group of runs that share network shapes trains as one batch. This is the one
+//! place that owns the learner, the environments, the replay buffer, the run directories and the logs.
+//!
+//! Per iteration every run's `E` environments take one step; after `run.seed_steps` environment steps
+//! each step is followed by `E × sac.updates_per_step` batched SAC updates. Evaluation runs all of a run's
+//! `run.eval_episodes` deterministic episodes in parallel every `run.eval_every` steps and at the end.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::Rng as _;
+use rand_distr::{Distribution, StandardNormal};
+
+use qpa_core::config::{Config, RunPlan};
+use qpa_core::replay::ReplayBuffer;
+use qpa_core::rng::{Rng, Stream, stream};
+use qpa_env::{BatchEnv, EnvSpec};
+use qpa_learn::sac::{HostMetrics, Sac};
+
+use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
+
+/// One finished evaluation of one run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalResult {
+    pub step: u64,
+    /// Mean ground-truth return over the evaluation episodes.
+    pub true_return: f64,
+    /// Mean over episodes of each info value at the episode's last step (`final_<name>`).
+    pub final_info: Vec<f64>,
+}
+
+/// What a run leaves besides its files.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub dir: PathBuf,
+    pub seed: u64,
+    pub evals: Vec<EvalResult>,
+    /// Per-run losses of every update, when asked for (tests compare runs alone and in a batch).
+    pub loss_trace: Vec<[f32; 2]>,
+}
+
+/// Options of a training call that are not part of the config.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOptions {
+    pub progress: bool,
+    /// Record every update's (critic, actor) loss per run in [`RunSummary::loss_trace`].
+    pub trace_losses: bool,
+}
+
+/// Train runs that share a batch key, each writing into its own directory (which must exist).
+pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
+    assert!(!plans.is_empty() && plans.len() == dirs.len());
+    let key = plans[0].batch_key();
+    assert!(plans.iter().all(|p| p.batch_key() == key), "a group shares its batch key");
+    let cfg: &Config = &plans[0].config;
+    let (runs, e) = (plans.len(), cfg.run.envs_per_run);
+    let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
+
+    let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e as u64).map(move |i| env_seed(s, Stream::Env, i))).collect();
+    let mut env = qpa_env::make(&cfg.run.task, cfg.env.episode_len, &env_seeds)?;
+    let n_eval = cfg.run.eval_episodes;
+    let eval_seeds: Vec<u64> =
+        seeds.iter().flat_map(|&s| (0..n_eval as u64).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
+    let mut eval_env = qpa_env::make(&cfg.run.task, cfg.env.episode_len, &eval_seeds)?;
+    let spec = env.spec().clone();
+    let (o, a) = (spec.obs_dim, spec.act_dim);
+
+    let mut sac = Sac::new(&cfg.sac, o, a, &seeds, device);
+    let mut replay = ReplayBuffer::new(runs, cfg.sac.replay_capacity, o, a);
+    let mut act_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Act, 0)).collect();
+    let mut replay_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect();
+
+    let info_cols: Vec<String> = spec.info_names.iter().map(|n| format!("final_{n}")).collect();
+    let mut train_logs = Vec::with_capacity(runs);
+    let mut eval_logs = Vec::with_capacity(runs);
+    for dir in dirs {
+        train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
+        let mut cols = columns(EVAL_COLUMNS);
+        cols.extend(info_cols.iter().cloned());
+        eval_logs.push(CsvLog::create(&dir.join("eval.csv"), cols)?);
+    }
+
+    let total = cfg.run.total_steps;
+    let bar = progress_bar(opts.progress, total, runs);
+    let mut summaries: Vec<RunSummary> = plans
+        .iter()
+        .zip(dirs)
+        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![] })
+        .collect();
+
+    let mut obs = env.reset();
+    let mut ep_reward = vec![0f64; runs * e];
+    let mut ep_id: Vec<u64> = (0..runs * e).map(|i| (i % e) as u64).collect(); // run-local episode ids
+    let mut next_ep_id = vec![e as u64; runs];
+    let mut episodes = vec![0u64; runs];
+    let mut last_row = vec![Instant::now(); runs];
+    let mut last: Option<HostMetrics> = None;
+    let mut pending = None;
+    let mut steps: u64 = 0;
+    let mut next_eval = cfg.run.eval_every;
+
+    while steps < total {
+        let actions = if steps < cfg.run.seed_steps {
+            uniform_actions(&mut act_rngs, e * a)
+        } else {
+            sac.act(obs.clone(), e, Some(normals(&mut act_rngs, e * a)))
+        };
+        let res = env.step(&actions)?;
+        steps += e as u64;
+        for r in 0..runs {
+            for k in 0..e {
+                let i = r * e + k;
+                let reward = res.reward[i];
+                replay.push(
+                    r,
+                    &obs[i * o..(i + 1) * o],
+                    &actions[i * a..(i + 1) * a],
+                    reward,
+                    reward,
+                    &res.next_obs[i * o..(i + 1) * o],
+                    res.terminated[i],
+                    ep_id[i],
+                );
+                ep_reward[i] += reward as f64;
+                if res.terminated[i] || res.truncated[i] {
+                    episodes[r] += 1;
+                    if pending.is_some() {
+                        last = pending.take().map(|m: qpa_learn::sac::UpdateMetrics| m.to_host());
+                    }
+                    let m = last.as_ref();
+                    let pick = |v: Option<&Vec<f32>>| v.and_then(|v| v.get(r)).map(|x| *x as f64);
+                    let now = Instant::now();
+                    train_logs[r].row(&[
+                        Some(episodes[r] as f64),
+                        Some(steps as f64),
+                        Some(now.duration_since(last_row[r]).as_secs_f64()),
+                        Some(ep_reward[i]),
+                        Some(ep_reward[i]),
+                        Some(0.0),
+                        Some(0.0),
+                        Some(0.0),
+                        pick(m.map(|m| &m.batch_reward)),
+                        pick(m.map(|m| &m.critic_loss)),
+                        pick(m.map(|m| &m.actor_loss)),
+                        pick(m.map(|m| &m.alpha_loss)),
+                        pick(m.map(|m| &m.alpha_value)),
+                        pick(m.map(|m| &m.actor_entropy)),
+                    ])?;
+                    last_row[r] = now;
+                    ep_reward[i] = 0.0;
+                    ep_id[i] = next_ep_id[r];
+                    next_ep_id[r] += 1;
+                }
+            }
+        }
+        obs = res.obs;
+
+        if steps >= cfg.run.seed_steps {
+            for _ in 0..e * cfg.sac.updates_per_step {
+                let batch = replay.sample(cfg.sac.batch_size, &mut replay_rngs);
+                let noise_next = normals(&mut replay_rngs, cfg.sac.batch_size * a);
+                let noise_pi = normals(&mut replay_rngs, cfg.sac.batch_size * a);
+                let metrics = sac.update(&batch, noise_next, noise_pi);
+                if opts.trace_losses {
+                    let h = metrics.to_host();
+                    for r in 0..runs {
+                        let al = h.actor_loss.get(r).copied().unwrap_or(f32::NAN);
+                        summaries[r].loss_trace.push([h.critic_loss[r], al]);
+                    }
+                }
+                pending = Some(metrics);
+            }
+        }
+
+        if steps >= next_eval || steps >= total {
+            let results = evaluate(&sac, eval_env.as_mut(), &spec, n_eval, runs)?;
+            for (r, (ret, info)) in results.into_iter().enumerate() {
+                let mut row = vec![Some(episodes[r] as f64), Some(steps as f64), Some(ret), Some(ret), Some(0.0), Some(0.0)];
+                row.extend(info.iter().map(|v| Some(*v)));
+                eval_logs[r].row(&row)?;
+                eval_logs[r].flush()?;
+                train_logs[r].flush()?;
+                summaries[r].evals.push(EvalResult { step: steps, true_return: ret, final_info: info });
+            }
+            while next_eval <= steps {
+                next_eval += cfg.run.eval_every;
+            }
+        }
+        bar.set_position(steps.min(total));
+    }
+    bar.finish_and_clear();
+    for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
+        log.flush()?;
+    }
+    Ok(summaries)
+}
+
+/// Run every run's evaluation episodes in parallel with deterministic actions; returns per run the mean
+/// return and the mean final info values.
+fn evaluate(sac: &Sac, env: &mut dyn BatchEnv, spec: &EnvSpec, n: usize, runs: usize) -> Result<Vec<(f64, Vec<f64>)>> {
+    let k = spec.info_names.len();
+    let mut obs = env.reset();
+    let mut ret = vec![0f64; runs * n];
+    let mut info = vec![0f64; runs * n * k];
+    let mut done = vec![false; runs * n];
+    let mut guard = 0;
+    while !done.iter().all(|d| *d) {
+        let actions = sac.act(obs.clone(), n, None);
+        let res = env.step(&actions)?;
+        for i in 0..runs * n {
+            if done[i] {
+                continue;
+            }
+            ret[i] += res.reward[i] as f64;
+            if res.terminated[i] || res.truncated[i] {
+                done[i] = true;
+                for j in 0..k {
+                    info[i * k + j] = res.info[i * k + j] as f64;
+                }
+            }
+        }
+        obs = res.obs;
+        guard += 1;
+        if guard > spec.episode_len + 1 {
+            bail!("evaluation ran past the episode length ({}) without every episode ending", spec.episode_len);
+        }
+    }
+    Ok((0..runs)
+        .map(|r| {
+            let mean_ret = ret[r * n..(r + 1) * n].iter().sum::<f64>() / n as f64;
+            let mean_info = (0..k).map(|j| (0..n).map(|t| info[(r * n + t) * k + j]).sum::<f64>() / n as f64).collect();
+            (mean_ret, mean_info)
+        })
+        .collect())
+}
+
+fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {
+    stream(seed, s, i).random()
+}
+
+/// `per_run` uniform values in [-1, 1] for each run, run-major.
+fn uniform_actions(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
+    rngs.iter_mut().flat_map(|rng| (0..per_run).map(|_| rng.random_range(-1.0f32..=1.0)).collect::<Vec<_>>()).collect()
+}
+
+/// `per_run` standard-normal values for each run, run-major.
+fn normals(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
+    rngs.iter_mut()
+        .flat_map(|rng| (0..per_run).map(|_| StandardNormal.sample(rng)).collect::<Vec<f32>>())
+        .collect()
+}
+
+fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{elapsed_precise}} [{{bar:40}}] {{pos}}/{{len}} steps x {runs} runs  {{per_sec}}  eta {{eta}}"
+        ))
+        .expect("static template"),
+    );
+    bar
+}
+
+/// Create the run directories of `plans` under `out`, each with its resolved `config.toml`. Checks every
+/// directory first: if any exists, nothing is created and nothing is overwritten.
+pub fn create_run_dirs(out: &Path, plans: &[RunPlan]) -> Result<Vec<PathBuf>> {
+    let dirs: Vec<PathBuf> = plans.iter().map(|p| out.join(p.dir_name())).collect();
+    for d in &dirs {
+        if d.exists() {
+            bail!("run directory {} already exists: choose another --out or move it away (nothing was written)", d.display());
+        }
+    }
+    for (d, p) in dirs.iter().zip(plans) {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+        let text = toml::to_string(&p.config).context("serialising the resolved config")?;
+        std::fs::write(d.join("config.toml"), text).with_context(|| format!("cannot write {}/config.toml", d.display()))?;
+    }
+    Ok(dirs)
+}
+
+/// Split plans into groups that can share one batch, keeping the config's order.
+pub fn group_plans(plans: Vec<RunPlan>) -> Vec<Vec<RunPlan>> {
+    let mut groups: Vec<(String, Vec<RunPlan>)> = Vec::new();
+    for p in plans {
+        let key = p.batch_key();
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, g)) => g.push(p),
+            None => groups.push((key, vec![p])),
+        }
+    }
+    groups.into_iter().map(|(_, g)| g).collect()
+}

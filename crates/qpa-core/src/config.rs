@@ -1,0 +1,536 @@
+//! Typed TOML configs: one serde struct per table, unknown keys rejected, `--set table.key=value`
+//! overrides applied on the TOML tree before typing, and a `[sweep]` table whose lists expand into runs.
+//!
+//! Two stages, as ripgrep separates low and high args: [`Config`] is what was parsed; [`RunPlan`] is one
+//! resolved run with its derived counts, checked by [`Config::validate`] with errors that name the key.
+//! This module does no I/O beyond what the caller hands it as strings.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{CoreError, Result};
+
+/// Which algorithm a run trains. Every method is SAC underneath except PrefPPO (not yet built).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// SAC on the ground-truth reward: the upper bound.
+    Sac,
+    /// PEBBLE: unsupervised pretraining, ensemble reward model, relabelling.
+    Pebble,
+    /// SURF: PEBBLE plus pseudo-labels and temporal crops.
+    Surf,
+    /// QPA: policy-aligned queries, hybrid replay, snippet augmentation, one reward model.
+    Qpa,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Sac => "sac",
+            Method::Pebble => "pebble",
+            Method::Surf => "surf",
+            Method::Qpa => "qpa",
+        }
+    }
+}
+
+/// The whole config file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub run: RunConfig,
+    #[serde(default)]
+    pub env: EnvConfig,
+    #[serde(default)]
+    pub sac: SacConfig,
+    /// Sweep grid: a TOML path (`"sac.actor_lr"`) mapped to a list of values. The cartesian product of all
+    /// lists, times `run.seeds`, gives the runs. Runs whose networks have the same shapes train batched.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub sweep: BTreeMap<String, toml::Value>,
+}
+
+/// `[run]`: what to train and for how long.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Task name: `nav2d` (native). Default: `nav2d`.
+    pub task: String,
+    /// Algorithm. Default: `sac`.
+    pub method: Method,
+    /// Seeds, one run each; all of them train in one batch. Default: `[0]`.
+    pub seeds: Vec<u64>,
+    /// Environment steps per run (each of a run's envs counts). Default: 1_000_000.
+    pub total_steps: u64,
+    /// Steps with uniformly random actions before the first update. Default: 1000 (B-Pref).
+    pub seed_steps: u64,
+    /// Evaluate every this many environment steps. Default: 10_000.
+    pub eval_every: u64,
+    /// Deterministic-policy episodes per evaluation, all run in parallel. Default: 10.
+    pub eval_episodes: usize,
+    /// Parallel environments per run. Default: 1.
+    pub envs_per_run: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            task: "nav2d".into(),
+            method: Method::Sac,
+            seeds: vec![0],
+            total_steps: 1_000_000,
+            seed_steps: 1000,
+            eval_every: 10_000,
+            eval_episodes: 10,
+            envs_per_run: 1,
+        }
+    }
+}
+
+/// `[env]`: task parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvConfig {
+    /// Episode length in control steps; episodes end by time limit only. Default: 1000 (DMC);
+    /// the nav2d presets use 30.
+    pub episode_len: usize,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig { episode_len: 1000 }
+    }
+}
+
+/// `[sac]`: Soft Actor-Critic. Defaults are the seed paper's Table "Hyperparameters of SAC" for
+/// walker/cheetah (learning rates 5e-4; the paper uses 1e-4 on the other tasks).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SacConfig {
+    /// Discount γ. Default: 0.99.
+    pub discount: f64,
+    /// Initial temperature α. Default: 0.1.
+    pub init_temperature: f64,
+    /// Learn α towards the target entropy −|A|. Default: true.
+    pub learnable_temperature: bool,
+    /// Adam learning rate of log α. Default: 1e-4.
+    pub alpha_lr: f64,
+    /// Adam learning rate of the actor. Default: 5e-4.
+    pub actor_lr: f64,
+    /// Adam learning rate of the critics. Default: 5e-4.
+    pub critic_lr: f64,
+    /// Adam β1 for all three optimizers. Default: 0.9.
+    pub adam_beta1: f64,
+    /// Adam β2 for all three optimizers. Default: 0.999.
+    pub adam_beta2: f64,
+    /// Adam ε (PyTorch's default, which the reference uses; burn's own default is 1e-5). Default: 1e-8.
+    pub adam_eps: f64,
+    /// Per-run global gradient-norm clip for actor and critic; 0 disables (the reference does not clip).
+    /// Default: 0.
+    pub grad_clip_norm: f64,
+    /// Polyak rate of the target critics. Default: 0.005.
+    pub critic_tau: f64,
+    /// Update the target critics every this many updates. Default: 2.
+    pub critic_target_update_freq: u64,
+    /// Update actor and α every this many updates. Default: 1.
+    pub actor_update_freq: u64,
+    /// Minibatch size per run. Default: 1024.
+    pub batch_size: usize,
+    /// Hidden width of actor and critics. Default: 1024.
+    pub hidden_dim: usize,
+    /// Hidden layers of actor and critics. Default: 2.
+    pub hidden_layers: usize,
+    /// Lower bound of the actor's log std. Default: -5.
+    pub log_std_min: f64,
+    /// Upper bound of the actor's log std. Default: 2.
+    pub log_std_max: f64,
+    /// Replay capacity per run, in transitions. Default: 1_000_000 (B-Pref).
+    pub replay_capacity: usize,
+    /// Gradient updates per environment step. Default: 1.
+    pub updates_per_step: usize,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            discount: 0.99,
+            init_temperature: 0.1,
+            learnable_temperature: true,
+            alpha_lr: 1e-4,
+            actor_lr: 5e-4,
+            critic_lr: 5e-4,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            grad_clip_norm: 0.0,
+            critic_tau: 0.005,
+            critic_target_update_freq: 2,
+            actor_update_freq: 1,
+            batch_size: 1024,
+            hidden_dim: 1024,
+            hidden_layers: 2,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            replay_capacity: 1_000_000,
+            updates_per_step: 1,
+        }
+    }
+}
+
+/// Tasks this build knows, with their episode-length limits, so a config is checked before any run starts.
+pub const KNOWN_TASKS: &[&str] = &["nav2d"];
+
+/// One resolved run: a config with a single seed and no sweep left, plus what was swept to get it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunPlan {
+    pub config: Config,
+    pub seed: u64,
+    /// The swept keys and the values this run took, in key order (empty without a sweep).
+    pub swept: Vec<(String, String)>,
+}
+
+impl RunPlan {
+    /// `runs/<task>__<method>__<budget>__<seed>` plus `__key=value` for each swept key.
+    pub fn dir_name(&self) -> String {
+        let mut name = format!(
+            "{}__{}__{}__{}",
+            self.config.run.task,
+            self.config.run.method.name(),
+            self.budget(),
+            self.seed
+        );
+        for (k, v) in &self.swept {
+            name.push_str(&format!("__{k}={v}"));
+        }
+        name.replace(['/', ' ', '"'], "_")
+    }
+
+    /// Feedback budget (0 for ground-truth SAC).
+    pub fn budget(&self) -> u64 {
+        0
+    }
+
+    /// Runs with equal keys here can share one batch: everything but the seed must agree.
+    pub fn batch_key(&self) -> String {
+        let mut c = self.config.clone();
+        c.run.seeds.clear();
+        toml::to_string(&c).expect("a config always serialises")
+    }
+}
+
+/// Parse a config from TOML text, apply `--set` overrides, and type it.
+pub fn parse(text: &str, overrides: &[String]) -> Result<Config> {
+    let mut value: toml::Value = toml::from_str(text).map_err(|e| CoreError::Toml(one_line(&e.to_string())))?;
+    for o in overrides {
+        apply_override(&mut value, o)?;
+    }
+    typed(value)
+}
+
+fn typed(value: toml::Value) -> Result<Config> {
+    serde_path_to_error::deserialize::<_, Config>(value).map_err(|e| {
+        let path = e.path().to_string();
+        let msg = one_line(&e.inner().to_string());
+        if path == "." || path.is_empty() {
+            CoreError::Config { key: "<top>".into(), reason: msg }
+        } else {
+            CoreError::Config { key: path, reason: msg }
+        }
+    })
+}
+
+fn one_line(s: &str) -> String {
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// Apply one `table.key=value` override. The value is read as TOML (`0.01`, `true`, `[1, 2]`, `"x"`);
+/// anything that is not valid TOML is taken as a bare string (`run.task=nav2d`).
+pub fn apply_override(root: &mut toml::Value, spec: &str) -> Result<()> {
+    let (path, raw) = spec
+        .split_once('=')
+        .ok_or_else(|| CoreError::Override { spec: spec.into(), reason: "expected table.key=value".into() })?;
+    let path = path.trim();
+    let raw = raw.trim();
+    let parts: Vec<&str> = match path.split_once('.') {
+        // Sweep keys are themselves dotted paths: `sweep.sac.actor_lr=[1e-4, 5e-4]`.
+        Some(("sweep", rest)) => vec!["sweep", rest],
+        _ => path.split('.').collect(),
+    };
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(CoreError::Override { spec: spec.into(), reason: "empty key in path".into() });
+    }
+    let value = parse_scalar(raw);
+    set_path(root, &parts, value).map_err(|reason| CoreError::Override { spec: spec.into(), reason })
+}
+
+fn parse_scalar(raw: &str) -> toml::Value {
+    let doc = format!("v = {raw}");
+    match toml::from_str::<toml::Table>(&doc) {
+        Ok(mut t) => t.remove("v").expect("key v was just written"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+fn set_path(root: &mut toml::Value, parts: &[&str], value: toml::Value) -> std::result::Result<(), String> {
+    let mut cur = root;
+    for (i, p) in parts.iter().enumerate() {
+        let table = cur.as_table_mut().ok_or_else(|| format!("`{}` is not a table", parts[..i].join(".")))?;
+        if i + 1 == parts.len() {
+            table.insert((*p).to_string(), value);
+            return Ok(());
+        }
+        cur = table.entry((*p).to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    }
+    unreachable!("parts is non-empty")
+}
+
+impl Config {
+    /// Expand seeds × sweep grid into runs, each checked. Errors name the key and the reason; nothing is
+    /// returned unless every run is valid, so a bad grid point never leaves half a sweep behind.
+    pub fn expand(&self) -> Result<Vec<RunPlan>> {
+        if self.run.seeds.is_empty() {
+            return Err(CoreError::invalid("run.seeds", "must list at least one seed"));
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for s in &self.run.seeds {
+            if !seen.insert(*s) {
+                return Err(CoreError::invalid("run.seeds", format!("seed {s} is listed twice")));
+            }
+        }
+        // Grid points: each a list of (key, value) assignments.
+        let mut points: Vec<Vec<(String, toml::Value)>> = vec![vec![]];
+        for (key, values) in &self.sweep {
+            let key_name = format!("sweep.\"{key}\"");
+            let list = values
+                .as_array()
+                .ok_or_else(|| CoreError::invalid(&key_name, "must be a list of values"))?;
+            if list.is_empty() {
+                return Err(CoreError::invalid(&key_name, "must list at least one value"));
+            }
+            if key == "run.seeds" || key.starts_with("sweep") {
+                return Err(CoreError::invalid(&key_name, "seeds are listed in run.seeds, not swept"));
+            }
+            let mut next = Vec::with_capacity(points.len() * list.len());
+            for p in &points {
+                for v in list {
+                    let mut q = p.clone();
+                    q.push((key.clone(), v.clone()));
+                    next.push(q);
+                }
+            }
+            points = next;
+        }
+        let mut base = self.clone();
+        base.sweep.clear();
+        let base_value = toml::Value::try_from(&base).expect("a config always serialises");
+        let mut plans = Vec::new();
+        for point in points {
+            let mut value = base_value.clone();
+            let mut swept = Vec::new();
+            for (key, v) in &point {
+                let parts: Vec<&str> = key.split('.').collect();
+                set_path(&mut value, &parts, v.clone())
+                    .map_err(|r| CoreError::invalid(&format!("sweep.\"{key}\""), r))?;
+                swept.push((key.clone(), display_value(v)));
+            }
+            let config = typed(value)?;
+            config.validate()?;
+            for &seed in &self.run.seeds {
+                let mut c = config.clone();
+                c.run.seeds = vec![seed];
+                plans.push(RunPlan { config: c, seed, swept: swept.clone() });
+            }
+        }
+        Ok(plans)
+    }
+
+    /// Check values that typing alone cannot: ranges and relations between keys.
+    pub fn validate(&self) -> Result<()> {
+        let r = &self.run;
+        let s = &self.sac;
+        if !KNOWN_TASKS.contains(&r.task.as_str()) {
+            return Err(CoreError::invalid(
+                "run.task",
+                format!("unknown task `{}` (known: {})", r.task, KNOWN_TASKS.join(", ")),
+            ));
+        }
+        if r.method != Method::Sac {
+            return Err(CoreError::invalid(
+                "run.method",
+                format!("`{}` is not implemented in this build (available: sac)", r.method.name()),
+            ));
+        }
+        positive("run.total_steps", r.total_steps as f64)?;
+        positive("run.eval_every", r.eval_every as f64)?;
+        positive("run.eval_episodes", r.eval_episodes as f64)?;
+        positive("run.envs_per_run", r.envs_per_run as f64)?;
+        if r.seed_steps > r.total_steps {
+            return Err(CoreError::invalid(
+                "run.seed_steps",
+                format!("must be <= run.total_steps ({})", r.total_steps),
+            ));
+        }
+        positive("env.episode_len", self.env.episode_len as f64)?;
+        in_open_unit("sac.discount", s.discount, true)?;
+        positive("sac.init_temperature", s.init_temperature)?;
+        positive("sac.alpha_lr", s.alpha_lr)?;
+        positive("sac.actor_lr", s.actor_lr)?;
+        positive("sac.critic_lr", s.critic_lr)?;
+        in_open_unit("sac.adam_beta1", s.adam_beta1, false)?;
+        in_open_unit("sac.adam_beta2", s.adam_beta2, false)?;
+        positive("sac.adam_eps", s.adam_eps)?;
+        if !(s.grad_clip_norm >= 0.0 && s.grad_clip_norm.is_finite()) {
+            return Err(CoreError::invalid("sac.grad_clip_norm", "must be >= 0 (0 disables clipping)"));
+        }
+        if !(s.critic_tau > 0.0 && s.critic_tau <= 1.0) {
+            return Err(CoreError::invalid("sac.critic_tau", "must be in (0, 1]"));
+        }
+        positive("sac.critic_target_update_freq", s.critic_target_update_freq as f64)?;
+        positive("sac.actor_update_freq", s.actor_update_freq as f64)?;
+        positive("sac.batch_size", s.batch_size as f64)?;
+        positive("sac.hidden_dim", s.hidden_dim as f64)?;
+        positive("sac.hidden_layers", s.hidden_layers as f64)?;
+        positive("sac.updates_per_step", s.updates_per_step as f64)?;
+        if !(s.log_std_min.is_finite() && s.log_std_max.is_finite() && s.log_std_min < s.log_std_max) {
+            return Err(CoreError::invalid("sac.log_std_min", "must be finite and < sac.log_std_max"));
+        }
+        if s.batch_size > s.replay_capacity {
+            return Err(CoreError::invalid(
+                "sac.batch_size",
+                format!("must be <= sac.replay_capacity ({})", s.replay_capacity),
+            ));
+        }
+        // Minibatches are drawn with replacement, as the reference does (1000 seed steps, batch 1024).
+        positive("run.seed_steps", r.seed_steps as f64)?;
+        Ok(())
+    }
+}
+
+fn display_value(v: &toml::Value) -> String {
+    match v {
+        toml::Value::String(s) => s.clone(),
+        other => other.to_string(),
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<()> {
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(CoreError::invalid(key, format!("must be > 0 (got {v})")))
+    }
+}
+
+fn in_open_unit(key: &str, v: f64, allow_one: bool) -> Result<()> {
+    let ok = v > 0.0 && (v < 1.0 || (allow_one && v == 1.0));
+    if ok {
+        Ok(())
+    } else {
+        Err(CoreError::invalid(key, format!("must be in (0, 1{} (got {v})", if allow_one { "]" } else { ")" })))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str, sets: &[&str]) -> String {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        match parse(text, &sets).and_then(|c| c.expand()) {
+            Ok(_) => panic!("expected an error"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    const MIN: &str = "[run]\ntask = \"nav2d\"\ntotal_steps = 5000\n";
+
+    #[test]
+    fn unknown_key_is_named() {
+        let e = err(&format!("{MIN}[sac]\nbatchsize = 3\n"), &[]);
+        assert!(e.contains("sac") && e.contains("batchsize"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_named_with_its_path() {
+        let e = err(&format!("{MIN}[sac]\ndiscount = \"high\"\n"), &[]);
+        assert!(e.starts_with("sac.discount:"), "{e}");
+    }
+
+    #[test]
+    fn negative_steps_are_rejected_by_type() {
+        let e = err(MIN, &["run.total_steps=-5"]);
+        assert!(e.starts_with("run.total_steps:"), "{e}");
+    }
+
+    #[test]
+    fn batch_larger_than_buffer_is_rejected() {
+        let e = err(MIN, &["sac.batch_size=2048", "sac.replay_capacity=1000", "run.seed_steps=2048"]);
+        assert_eq!(e, "sac.batch_size: must be <= sac.replay_capacity (1000)");
+    }
+
+    #[test]
+    fn unknown_task_lists_the_known_ones() {
+        let e = err(MIN, &["run.task=walker"]);
+        assert_eq!(e, "run.task: unknown task `walker` (known: nav2d)");
+    }
+
+    #[test]
+    fn zero_eval_interval_is_rejected() {
+        let e = err(MIN, &["run.eval_every=0"]);
+        assert_eq!(e, "run.eval_every: must be > 0 (got 0)");
+    }
+
+    #[test]
+    fn malformed_override_names_the_spec() {
+        let e = err(MIN, &["sac.tau"]);
+        assert_eq!(e, "--set sac.tau: expected table.key=value");
+    }
+
+    #[test]
+    fn override_sets_typed_values() {
+        let c = parse(MIN, &["sac.critic_tau=0.01".into(), "run.seeds=[3, 4]".into()]).unwrap();
+        assert_eq!(c.sac.critic_tau, 0.01);
+        assert_eq!(c.run.seeds, vec![3, 4]);
+    }
+
+    #[test]
+    fn sweep_expands_to_the_cartesian_product_times_seeds() {
+        let text = format!(
+            "{MIN}seeds = [1, 2]\n[sweep]\n\"sac.actor_lr\" = [1e-4, 5e-4]\n\"sac.critic_tau\" = [0.005, 0.01, 0.02]\n"
+        );
+        let plans = parse(&text, &[]).unwrap().expand().unwrap();
+        assert_eq!(plans.len(), 2 * 3 * 2);
+        let dirs: std::collections::BTreeSet<_> = plans.iter().map(|p| p.dir_name()).collect();
+        assert_eq!(dirs.len(), plans.len(), "run directories must be distinct");
+        assert!(plans.iter().any(|p| p.config.sac.actor_lr == 5e-4 && p.config.sac.critic_tau == 0.02 && p.seed == 2));
+    }
+
+    #[test]
+    fn sweep_over_an_unknown_key_is_named() {
+        let e = err(&format!("{MIN}[sweep]\n\"sac.nope\" = [1, 2]\n"), &[]);
+        assert!(e.starts_with("sac.nope:") || e.contains("nope"), "{e}");
+    }
+
+    #[test]
+    fn runs_differing_only_in_seed_share_a_batch_key() {
+        let text = format!("{MIN}seeds = [1, 2]\n[sweep]\n\"sac.actor_lr\" = [1e-4, 5e-4]\n");
+        let plans = parse(&text, &[]).unwrap().expand().unwrap();
+        let keys: std::collections::BTreeSet<_> = plans.iter().map(|p| p.batch_key()).collect();
+        assert_eq!(keys.len(), 2);
+    }
+
+    #[test]
+    fn duplicate_seed_is_rejected() {
+        let e = err(MIN, &["run.seeds=[1, 1]"]);
+        assert_eq!(e, "run.seeds: seed 1 is listed twice");
+    }
+
+    #[test]
+    fn resolved_config_round_trips_through_toml() {
+        let plans = parse(MIN, &[]).unwrap().expand().unwrap();
+        let text = toml::to_string(&plans[0].config).unwrap();
+        let back = parse(&text, &[]).unwrap();
+        assert_eq!(back, plans[0].config);
+    }
+}

@@ -1,0 +1,239 @@
+//! Replay buffers of many runs in contiguous arrays `[runs, capacity, dim]`, one ring per run.
+//!
+//! Each transition also keeps its ground-truth reward beside the reward the agent trains on, so a learned
+//! reward can relabel the buffer without losing the truth, and the run-local index of the episode it
+//! belongs to, so the last N episodes (QPA's policy-aligned buffer) can be found. Sampling takes the run's
+//! own RNG and draws with replacement, as the reference (pytorch_sac) does.
+
+use rand::Rng as _;
+
+use crate::rng::Rng;
+
+/// A minibatch for all runs, flattened as `[runs, batch, dim]` row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Batch {
+    pub runs: usize,
+    pub batch: usize,
+    /// `[runs, batch, obs_dim]`
+    pub obs: Vec<f32>,
+    /// `[runs, batch, act_dim]`
+    pub act: Vec<f32>,
+    /// `[runs, batch]`
+    pub reward: Vec<f32>,
+    /// `[runs, batch, obs_dim]`
+    pub next_obs: Vec<f32>,
+    /// `[runs, batch]`: 0 where the episode terminated (no bootstrap), 1 otherwise (time limits bootstrap).
+    pub not_done: Vec<f32>,
+}
+
+/// Ring buffers for `runs` runs of `capacity` transitions each.
+#[derive(Debug, Clone)]
+pub struct ReplayBuffer {
+    runs: usize,
+    capacity: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    reward: Vec<f32>,
+    true_reward: Vec<f32>,
+    next_obs: Vec<f32>,
+    not_done: Vec<f32>,
+    episode: Vec<u64>,
+    len: Vec<usize>,
+    head: Vec<usize>,
+}
+
+impl ReplayBuffer {
+    pub fn new(runs: usize, capacity: usize, obs_dim: usize, act_dim: usize) -> Self {
+        assert!(runs > 0 && capacity > 0, "replay buffer needs runs and capacity");
+        ReplayBuffer {
+            runs,
+            capacity,
+            obs_dim,
+            act_dim,
+            obs: vec![0.0; runs * capacity * obs_dim],
+            act: vec![0.0; runs * capacity * act_dim],
+            reward: vec![0.0; runs * capacity],
+            true_reward: vec![0.0; runs * capacity],
+            next_obs: vec![0.0; runs * capacity * obs_dim],
+            not_done: vec![0.0; runs * capacity],
+            episode: vec![0; runs * capacity],
+            len: vec![0; runs],
+            head: vec![0; runs],
+        }
+    }
+
+    pub fn runs(&self) -> usize {
+        self.runs
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Transitions stored for `run`.
+    pub fn len(&self, run: usize) -> usize {
+        self.len[run]
+    }
+
+    pub fn is_empty(&self, run: usize) -> bool {
+        self.len[run] == 0
+    }
+
+    /// Store one transition of `run`. `reward` is what the agent trains on; `true_reward` the task's own.
+    pub fn push(
+        &mut self,
+        run: usize,
+        obs: &[f32],
+        act: &[f32],
+        reward: f32,
+        true_reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        episode: u64,
+    ) {
+        debug_assert_eq!(obs.len(), self.obs_dim);
+        debug_assert_eq!(act.len(), self.act_dim);
+        let slot = run * self.capacity + self.head[run];
+        let (o, a) = (self.obs_dim, self.act_dim);
+        self.obs[slot * o..(slot + 1) * o].copy_from_slice(obs);
+        self.next_obs[slot * o..(slot + 1) * o].copy_from_slice(next_obs);
+        self.act[slot * a..(slot + 1) * a].copy_from_slice(act);
+        self.reward[slot] = reward;
+        self.true_reward[slot] = true_reward;
+        self.not_done[slot] = if terminated { 0.0 } else { 1.0 };
+        self.episode[slot] = episode;
+        self.head[run] = (self.head[run] + 1) % self.capacity;
+        self.len[run] = (self.len[run] + 1).min(self.capacity);
+    }
+
+    /// `n` uniform indices (with replacement) into `run`'s stored transitions.
+    pub fn uniform_indices(&self, run: usize, n: usize, rng: &mut Rng) -> Vec<usize> {
+        let len = self.len[run];
+        assert!(len > 0, "sampling from an empty replay buffer (run {run})");
+        (0..n).map(|_| rng.random_range(0..len)).collect()
+    }
+
+    /// Gather a batch: `indices[r]` are slot indices of run `r`, all of the same length.
+    pub fn gather(&self, indices: &[Vec<usize>]) -> Batch {
+        assert_eq!(indices.len(), self.runs);
+        let batch = indices[0].len();
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut out = Batch {
+            runs: self.runs,
+            batch,
+            obs: Vec::with_capacity(self.runs * batch * o),
+            act: Vec::with_capacity(self.runs * batch * a),
+            reward: Vec::with_capacity(self.runs * batch),
+            next_obs: Vec::with_capacity(self.runs * batch * o),
+            not_done: Vec::with_capacity(self.runs * batch),
+        };
+        for (r, idx) in indices.iter().enumerate() {
+            assert_eq!(idx.len(), batch, "every run draws the same batch size");
+            for &i in idx {
+                assert!(i < self.len[r], "index {i} beyond run {r}'s {} transitions", self.len[r]);
+                let slot = r * self.capacity + i;
+                out.obs.extend_from_slice(&self.obs[slot * o..(slot + 1) * o]);
+                out.next_obs.extend_from_slice(&self.next_obs[slot * o..(slot + 1) * o]);
+                out.act.extend_from_slice(&self.act[slot * a..(slot + 1) * a]);
+                out.reward.push(self.reward[slot]);
+                out.not_done.push(self.not_done[slot]);
+            }
+        }
+        out
+    }
+
+    /// Uniform minibatch of `batch` transitions per run, each run with its own generator.
+    pub fn sample(&self, batch: usize, rngs: &mut [Rng]) -> Batch {
+        let indices: Vec<Vec<usize>> =
+            (0..self.runs).map(|r| self.uniform_indices(r, batch, &mut rngs[r])).collect();
+        self.gather(&indices)
+    }
+
+    /// Ground-truth reward of `run` at slot `i`.
+    pub fn true_reward(&self, run: usize, i: usize) -> f32 {
+        self.true_reward[run * self.capacity + i]
+    }
+
+    /// Episode index of `run`'s transition at slot `i`.
+    pub fn episode_of(&self, run: usize, i: usize) -> u64 {
+        self.episode[run * self.capacity + i]
+    }
+
+    /// `run`'s stored (obs, act) rows `[len, obs_dim + act_dim]`, in slot order, for relabelling.
+    pub fn obs_act(&self, run: usize) -> Vec<f32> {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut out = Vec::with_capacity(self.len[run] * (o + a));
+        for i in 0..self.len[run] {
+            let slot = run * self.capacity + i;
+            out.extend_from_slice(&self.obs[slot * o..(slot + 1) * o]);
+            out.extend_from_slice(&self.act[slot * a..(slot + 1) * a]);
+        }
+        out
+    }
+
+    /// Overwrite `run`'s training rewards (slot order, `len(run)` values), e.g. after a reward update.
+    pub fn relabel(&mut self, run: usize, rewards: &[f32]) {
+        assert_eq!(rewards.len(), self.len[run], "relabel needs one reward per stored transition");
+        let base = run * self.capacity;
+        self.reward[base..base + rewards.len()].copy_from_slice(rewards);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::{Stream, stream};
+
+    fn filled(runs: usize, cap: usize, n: usize) -> ReplayBuffer {
+        let mut b = ReplayBuffer::new(runs, cap, 2, 1);
+        for r in 0..runs {
+            for t in 0..n {
+                let v = (r * 1000 + t) as f32;
+                b.push(r, &[v, -v], &[v], v, 2.0 * v, &[v + 1.0, 0.0], t % 7 == 6, (t / 3) as u64);
+            }
+        }
+        b
+    }
+
+    #[test]
+    fn ring_overwrites_oldest_and_caps_length() {
+        let b = filled(1, 5, 8);
+        assert_eq!(b.len(0), 5);
+        // slots 0..3 hold t = 5, 6, 7; slots 3, 4 hold t = 3, 4
+        assert_eq!(b.true_reward(0, 0), 10.0);
+        assert_eq!(b.true_reward(0, 3), 6.0);
+    }
+
+    #[test]
+    fn gathered_rows_match_what_was_pushed() {
+        let b = filled(2, 16, 10);
+        let batch = b.gather(&[vec![6, 0], vec![2, 2]]);
+        assert_eq!(batch.obs, vec![6.0, -6.0, 0.0, -0.0, 1002.0, -1002.0, 1002.0, -1002.0]);
+        assert_eq!(batch.not_done, vec![0.0, 1.0, 1.0, 1.0]);
+        assert_eq!(batch.next_obs[0], 7.0);
+    }
+
+    #[test]
+    fn each_run_samples_only_its_own_transitions() {
+        let b = filled(3, 64, 20);
+        let mut rngs: Vec<_> = (0..3).map(|r| stream(r, Stream::Replay, 0)).collect();
+        let batch = b.sample(50, &mut rngs);
+        for r in 0..3 {
+            for i in 0..50 {
+                let v = batch.reward[r * 50 + i];
+                assert!(v >= (r * 1000) as f32 && v < (r * 1000 + 20) as f32);
+            }
+        }
+    }
+
+    #[test]
+    fn relabel_keeps_the_true_reward() {
+        let mut b = filled(1, 8, 4);
+        b.relabel(0, &[9.0, 9.0, 9.0, 9.0]);
+        let batch = b.gather(&[vec![1]]);
+        assert_eq!(batch.reward, vec![9.0]);
+        assert_eq!(b.true_reward(0, 1), 2.0);
+    }
+}

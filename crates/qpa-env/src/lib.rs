@@ -1,0 +1,67 @@
+//! qpa-env: the batched environment interface the trainer drives, and the native tasks.
+//!
+//! One call steps every environment of every run (`R × E` of them, run-major). Environments reset
+//! themselves when an episode ends; the step result keeps the true successor observation apart from the
+//! observation to act on next, and termination apart from truncation, so time limits bootstrap.
+
+pub mod nav2d;
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum EnvError {
+    #[error("action batch has {got} values, expected {expected} ({envs} envs x {act_dim} action dims)")]
+    ActionShape { got: usize, expected: usize, envs: usize, act_dim: usize },
+    #[error("unknown task `{0}`")]
+    UnknownTask(String),
+}
+
+pub type Result<T> = std::result::Result<T, EnvError>;
+
+/// Shapes and names of a task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvSpec {
+    pub name: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Time limit in control steps.
+    pub episode_len: usize,
+    /// Per-step diagnostics the task reports beside the reward (nav2d: `distance`); evaluation logs the
+    /// value at each episode's last step as `final_<name>`.
+    pub info_names: Vec<String>,
+}
+
+/// What one batched step returns; every vector is `[envs, ...]` row-major.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StepResult {
+    /// The successor of each step's state (before any auto-reset): this goes into the replay buffer.
+    pub next_obs: Vec<f32>,
+    /// The observation to act on next: `next_obs`, or the first observation of a new episode.
+    pub obs: Vec<f32>,
+    /// Ground-truth reward.
+    pub reward: Vec<f32>,
+    /// The task ended the episode (no bootstrap).
+    pub terminated: Vec<bool>,
+    /// The time limit ended the episode (bootstrap).
+    pub truncated: Vec<bool>,
+    /// `[envs, info_names.len()]` diagnostics of the successor state.
+    pub info: Vec<f32>,
+}
+
+/// Many environments stepped together. Actions are in `[-1, 1]^act_dim`.
+pub trait BatchEnv {
+    fn spec(&self) -> &EnvSpec;
+    fn num_envs(&self) -> usize;
+    /// Reset every environment; returns `[envs, obs_dim]`.
+    fn reset(&mut self) -> Vec<f32>;
+    /// Step every environment once with `actions` `[envs, act_dim]`, resetting those whose episode ends.
+    fn step(&mut self, actions: &[f32]) -> Result<StepResult>;
+}
+
+/// Build a native task by name. `seeds` has one entry per environment (their reset streams).
+pub fn make(task: &str, episode_len: usize, seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
+    match task {
+        "nav2d" => Ok(Box::new(nav2d::Nav2d::new(seeds.len(), episode_len))),
+        other => Err(EnvError::UnknownTask(other.to_string())),
+    }
+}

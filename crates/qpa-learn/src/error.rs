@@ -1,0 +1,15 @@
+//! The one error type of `qpa-learn`.
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum LearnError {
+    /// The requested device cannot be used.
+    #[error("device: {0}")]
+    Device(String),
+    /// A loss or parameter became non-finite in one run.
+    #[error("run {run}: non-finite {quantity} at update {update}")]
+    NonFinite { run: usize, quantity: String, update: u64 },
+}
+
+pub type Result<T> = std::result::Result<T, LearnError>;

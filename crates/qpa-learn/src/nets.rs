@@ -1,0 +1,181 @@
+//! Networks batched over independent runs: every parameter has a leading run dimension `R`, so one call
+//! evaluates (and one backward differentiates) all runs, while no arithmetic mixes two runs.
+//!
+//! Every parameter is rank 3 (`[R, in, out]` weights, `[R, 1, out]` biases, `[R, 1, 1]` log α), which
+//! keeps the parameter-wide helpers in `params.rs` simple. Initial values come from the host (see
+//! `init.rs`) with each run's own generator.
+
+use burn::module::{Module, Param};
+use burn::tensor::activation::{leaky_relu, relu};
+use burn::tensor::{Device, Tensor, TensorData};
+
+use qpa_core::rng::Rng;
+
+use crate::init;
+
+/// `R` independent affine maps: `[R, B, in] -> [R, B, out]`.
+#[derive(Module, Debug)]
+pub struct BatchedLinear {
+    /// `[R, in, out]`
+    pub weight: Param<Tensor<3>>,
+    /// `[R, 1, out]`
+    pub bias: Param<Tensor<3>>,
+}
+
+/// How a layer's initial values are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Init {
+    /// Orthogonal weight, zero bias (pytorch_sac).
+    Orthogonal,
+    /// PyTorch's `nn.Linear` default.
+    TorchDefault,
+}
+
+impl BatchedLinear {
+    /// One layer for `rngs.len()` runs, each run's values from its own generator.
+    pub fn new(fan_in: usize, fan_out: usize, init: Init, rngs: &mut [Rng], device: &Device) -> Self {
+        let runs = rngs.len();
+        let mut w = Vec::with_capacity(runs * fan_in * fan_out);
+        let mut b = Vec::with_capacity(runs * fan_out);
+        for rng in rngs.iter_mut() {
+            match init {
+                Init::Orthogonal => {
+                    w.extend(init::orthogonal(fan_in, fan_out, rng));
+                    b.extend(std::iter::repeat_n(0.0, fan_out));
+                }
+                Init::TorchDefault => {
+                    let (wr, br) = init::torch_default(fan_in, fan_out, rng);
+                    w.extend(wr);
+                    b.extend(br);
+                }
+            }
+        }
+        BatchedLinear {
+            weight: Param::from_tensor(Tensor::from_data(TensorData::new(w, [runs, fan_in, fan_out]), device)),
+            bias: Param::from_tensor(Tensor::from_data(TensorData::new(b, [runs, 1, fan_out]), device)),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        // [R, B, in] x [R, in, out] + [R, 1, out] -> [R, B, out]
+        x.matmul(self.weight.val()) + self.bias.val()
+    }
+}
+
+/// Hidden-layer activation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    Relu,
+    /// LeakyReLU with PyTorch's slope 0.01 (B-Pref's reward model).
+    LeakyRelu,
+}
+
+/// An MLP `in -> hidden x layers -> out` batched over runs.
+#[derive(Module, Debug)]
+pub struct BatchedMlp {
+    pub layers: Vec<BatchedLinear>,
+    /// LeakyReLU (slope 0.01) between layers instead of ReLU.
+    pub leaky: bool,
+}
+
+impl BatchedMlp {
+    pub fn new(
+        fan_in: usize,
+        hidden: usize,
+        hidden_layers: usize,
+        fan_out: usize,
+        activation: Activation,
+        init: Init,
+        rngs: &mut [Rng],
+        device: &Device,
+    ) -> Self {
+        let mut dims = vec![fan_in];
+        dims.extend(std::iter::repeat_n(hidden, hidden_layers));
+        dims.push(fan_out);
+        let layers = dims.windows(2).map(|d| BatchedLinear::new(d[0], d[1], init, rngs, device)).collect();
+        BatchedMlp { layers, leaky: activation == Activation::LeakyRelu }
+    }
+
+    /// `[R, B, in] -> [R, B, out]`, no activation after the last layer.
+    pub fn forward(&self, mut x: Tensor<3>) -> Tensor<3> {
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(x);
+            if i < last {
+                x = if self.leaky { leaky_relu(x, 0.01) } else { relu(x) };
+            }
+        }
+        x
+    }
+
+    pub fn runs(&self) -> usize {
+        self.layers[0].weight.val().dims()[0]
+    }
+}
+
+/// Diagonal-Gaussian actor head: the trunk outputs `[mean, raw log std]`; the log std is squashed into
+/// `[log_std_min, log_std_max]` with tanh, as pytorch_sac's `DiagGaussianActor`.
+#[derive(Module, Debug)]
+pub struct Actor {
+    pub trunk: BatchedMlp,
+    pub act_dim: usize,
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+}
+
+impl Actor {
+    /// `[R, B, obs] -> (mean [R, B, A], log_std [R, B, A])`.
+    pub fn forward(&self, obs: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let out = self.trunk.forward(obs);
+        let a = self.act_dim;
+        let mean = out.clone().narrow(2, 0, a);
+        let log_std = out.narrow(2, a, a).tanh();
+        let (lo, hi) = (self.log_std_min, self.log_std_max);
+        let log_std = (log_std + 1.0) * (0.5 * (hi - lo)) + lo;
+        (mean, log_std)
+    }
+}
+
+/// Twin Q-networks on `[obs, action]`.
+#[derive(Module, Debug)]
+pub struct Critic {
+    pub q1: BatchedMlp,
+    pub q2: BatchedMlp,
+}
+
+impl Critic {
+    /// `[R, B, obs], [R, B, A] -> (Q1, Q2)`, each `[R, B, 1]`.
+    pub fn forward(&self, obs: Tensor<3>, act: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let x = Tensor::cat(vec![obs, act], 2); // [R, B, obs + A]
+        (self.q1.forward(x.clone()), self.q2.forward(x))
+    }
+}
+
+/// The learnable temperature, `log α` per run: `[R, 1, 1]`.
+#[derive(Module, Debug)]
+pub struct Temperature {
+    pub log_alpha: Param<Tensor<3>>,
+}
+
+impl Temperature {
+    pub fn new(runs: usize, init_alpha: f64, device: &Device) -> Self {
+        let v = vec![init_alpha.ln() as f32; runs];
+        Temperature { log_alpha: Param::from_tensor(Tensor::from_data(TensorData::new(v, [runs, 1, 1]), device)) }
+    }
+
+    /// α = exp(log α), `[R, 1, 1]`.
+    pub fn alpha(&self) -> Tensor<3> {
+        self.log_alpha.val().exp()
+    }
+}
+
+/// Host data to a `[R, B, D]` tensor.
+pub fn tensor3(data: Vec<f32>, shape: [usize; 3], device: &Device) -> Tensor<3> {
+    debug_assert_eq!(data.len(), shape.iter().product::<usize>());
+    Tensor::from_data(TensorData::new(data, shape), device)
+}
+
+/// A tensor back to the host as `f32`s.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data")
+}

@@ -1,0 +1,252 @@
+//! Soft Actor-Critic for `R` independent runs at once: networks, their Adam states and the update step.
+//!
+//! This owns the learnable state and nothing else: minibatches and noise come in from the caller (drawn
+//! with each run's own generator), metrics go out as tensors the caller may read or drop. The update
+//! follows pytorch_sac's `SACAgent.update` (the reference's agent): critic step, then actor and α step on
+//! the updated critic every `actor_update_freq` updates, then Polyak averaging of the target critics every
+//! `critic_target_update_freq` updates.
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+
+use qpa_core::config::SacConfig;
+use qpa_core::replay::Batch;
+use qpa_core::rng::{Rng, Stream, stream};
+
+use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
+use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, tensor3, to_vec};
+use crate::params::{clip_grad_norm_per_run, polyak_update};
+
+/// Per-run diagnostics of one update, still on the device: read them with [`UpdateMetrics::to_host`].
+#[derive(Debug, Clone)]
+pub struct UpdateMetrics {
+    pub critic_loss: Tensor<1>,
+    pub actor_loss: Option<Tensor<1>>,
+    pub alpha_loss: Option<Tensor<1>>,
+    pub alpha_value: Tensor<1>,
+    pub actor_entropy: Option<Tensor<1>>,
+    pub batch_reward: Tensor<1>,
+}
+
+/// [`UpdateMetrics`] on the host, one value per run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HostMetrics {
+    pub critic_loss: Vec<f32>,
+    pub actor_loss: Vec<f32>,
+    pub alpha_loss: Vec<f32>,
+    pub alpha_value: Vec<f32>,
+    pub actor_entropy: Vec<f32>,
+    pub batch_reward: Vec<f32>,
+}
+
+impl UpdateMetrics {
+    pub fn to_host(&self) -> HostMetrics {
+        let opt = |t: &Option<Tensor<1>>| t.as_ref().map(|t| to_vec(t.clone())).unwrap_or_default();
+        HostMetrics {
+            critic_loss: to_vec(self.critic_loss.clone()),
+            actor_loss: opt(&self.actor_loss),
+            alpha_loss: opt(&self.alpha_loss),
+            alpha_value: to_vec(self.alpha_value.clone()),
+            actor_entropy: opt(&self.actor_entropy),
+            batch_reward: to_vec(self.batch_reward.clone()),
+        }
+    }
+}
+
+/// The SAC learner of a batch of runs.
+pub struct Sac {
+    pub actor: Actor,
+    pub critic: Critic,
+    pub critic_target: Critic,
+    pub temperature: Temperature,
+    actor_opt: ModuleOptimizer,
+    critic_opt: ModuleOptimizer,
+    temperature_opt: ModuleOptimizer,
+    cfg: SacConfig,
+    seeds: Vec<u64>,
+    obs_dim: usize,
+    act_dim: usize,
+    device: Device,
+    updates: u64,
+    critic_resets: u64,
+    target_entropy: f64,
+}
+
+impl Sac {
+    /// Networks for one run per seed; `device` must have autodiff enabled.
+    pub fn new(cfg: &SacConfig, obs_dim: usize, act_dim: usize, seeds: &[u64], device: &Device) -> Self {
+        let mut rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Init, 0)).collect();
+        let actor = Actor {
+            trunk: BatchedMlp::new(
+                obs_dim,
+                cfg.hidden_dim,
+                cfg.hidden_layers,
+                2 * act_dim,
+                Activation::Relu,
+                Init::Orthogonal,
+                &mut rngs,
+                device,
+            ),
+            act_dim,
+            log_std_min: cfg.log_std_min,
+            log_std_max: cfg.log_std_max,
+        };
+        let critic = Self::new_critic(cfg, obs_dim, act_dim, &mut rngs, device);
+        let critic_target = critic.clone().no_grad();
+        let mut sac = Sac {
+            actor,
+            critic,
+            critic_target,
+            temperature: Temperature::new(seeds.len(), cfg.init_temperature, device),
+            actor_opt: adam(cfg),
+            critic_opt: adam(cfg),
+            temperature_opt: adam(cfg),
+            cfg: cfg.clone(),
+            seeds: seeds.to_vec(),
+            obs_dim,
+            act_dim,
+            device: device.clone(),
+            updates: 0,
+            critic_resets: 0,
+            target_entropy: -(act_dim as f64),
+        };
+        if !cfg.learnable_temperature {
+            sac.temperature = sac.temperature.no_grad();
+        }
+        sac
+    }
+
+    fn new_critic(cfg: &SacConfig, obs_dim: usize, act_dim: usize, rngs: &mut [Rng], device: &Device) -> Critic {
+        let q = |rngs: &mut [Rng]| {
+            BatchedMlp::new(
+                obs_dim + act_dim,
+                cfg.hidden_dim,
+                cfg.hidden_layers,
+                1,
+                Activation::Relu,
+                Init::Orthogonal,
+                rngs,
+                device,
+            )
+        };
+        let q1 = q(rngs);
+        let q2 = q(rngs);
+        Critic { q1, q2 }
+    }
+
+    pub fn runs(&self) -> usize {
+        self.seeds.len()
+    }
+
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Fresh critics, targets and critic optimizer (PEBBLE resets the critic after pretraining). Each reset
+    /// draws from its own init sub-stream of every run.
+    pub fn reset_critic(&mut self) {
+        self.critic_resets += 1;
+        let mut rngs: Vec<Rng> = self.seeds.iter().map(|&s| stream(s, Stream::Init, self.critic_resets)).collect();
+        self.critic = Self::new_critic(&self.cfg, self.obs_dim, self.act_dim, &mut rngs, &self.device);
+        self.critic_target = self.critic.clone().no_grad();
+        self.critic_opt = adam(&self.cfg);
+    }
+
+    /// Actions for `obs` `[R, n, obs_dim]`: `tanh(μ)` when `noise` is `None` (evaluation), else a sample with
+    /// the given standard-normal noise `[R, n, act_dim]`. Returns `[R, n, act_dim]`.
+    pub fn act(&self, obs: Vec<f32>, n: usize, noise: Option<Vec<f32>>) -> Vec<f32> {
+        let actor = self.actor.valid();
+        let device = actor.trunk.layers[0].weight.val().device();
+        let r = self.runs();
+        let (mean, log_std) = actor.forward(tensor3(obs, [r, n, self.obs_dim], &device));
+        let action = match noise {
+            None => mean.tanh(),
+            Some(eps) => squashed_sample(mean, log_std, tensor3(eps, [r, n, self.act_dim], &device)).action,
+        };
+        to_vec(action)
+    }
+
+    /// One SAC update of every run. `noise_next` and `noise_pi` are standard-normal `[R, batch, act_dim]`
+    /// for the target's next actions and the actor's reparameterised actions.
+    pub fn update(&mut self, batch: &Batch, noise_next: Vec<f32>, noise_pi: Vec<f32>) -> UpdateMetrics {
+        let (r, b) = (batch.runs, batch.batch);
+        assert_eq!(r, self.runs(), "batch has {r} runs, the learner {}", self.runs());
+        let d = &self.device;
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let obs = tensor3(batch.obs.clone(), [r, b, o], d);
+        let act = tensor3(batch.act.clone(), [r, b, a], d);
+        let reward = tensor3(batch.reward.clone(), [r, b, 1], d);
+        let next_obs = tensor3(batch.next_obs.clone(), [r, b, o], d);
+        let not_done = tensor3(batch.not_done.clone(), [r, b, 1], d);
+        let eps_next = tensor3(noise_next, [r, b, a], d);
+        let eps_pi = tensor3(noise_pi, [r, b, a], d);
+
+        // Critic.
+        let alpha = self.temperature.alpha().detach(); // [R, 1, 1]
+        let (mean_n, log_std_n) = self.actor.forward(next_obs.clone());
+        let next = squashed_sample(mean_n, log_std_n, eps_next);
+        let (tq1, tq2) = self.critic_target.forward(next_obs, next.action);
+        let target = soft_td_target(reward.clone(), not_done, self.cfg.discount, tq1, tq2, alpha.clone(), next.log_prob);
+        let (q1, q2) = self.critic.forward(obs.clone(), act);
+        let c_loss = critic_loss(q1, q2, target); // [R]
+        let mut grads = GradientsParams::from_grads(c_loss.clone().sum().backward(), &self.critic);
+        if self.cfg.grad_clip_norm > 0.0 {
+            grads = clip_grad_norm_per_run(&self.critic, grads, r, self.cfg.grad_clip_norm);
+        }
+        self.critic = self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), grads);
+
+        // Actor and temperature, on the updated critic.
+        let mut metrics = UpdateMetrics {
+            critic_loss: c_loss.detach(),
+            actor_loss: None,
+            alpha_loss: None,
+            alpha_value: alpha.flatten(0, 2),
+            actor_entropy: None,
+            batch_reward: reward.mean_dims(&[1, 2]).flatten(0, 2),
+        };
+        if self.updates.is_multiple_of(self.cfg.actor_update_freq) {
+            let (mean, log_std) = self.actor.forward(obs.clone());
+            let pi = squashed_sample(mean, log_std, eps_pi);
+            let (q1, q2) = self.critic.forward(obs, pi.action);
+            let a_loss = actor_loss(self.temperature.alpha(), pi.log_prob.clone(), q1, q2); // [R]
+            let t_loss = alpha_loss(self.temperature.log_alpha.val(), pi.log_prob.clone(), self.target_entropy);
+            let total = if self.cfg.learnable_temperature {
+                a_loss.clone().sum() + t_loss.clone().sum()
+            } else {
+                a_loss.clone().sum()
+            };
+            let mut raw = total.backward();
+            let mut actor_grads = GradientsParams::from_module(&mut raw, &self.actor);
+            if self.cfg.grad_clip_norm > 0.0 {
+                actor_grads = clip_grad_norm_per_run(&self.actor, actor_grads, r, self.cfg.grad_clip_norm);
+            }
+            self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), actor_grads);
+            if self.cfg.learnable_temperature {
+                let t_grads = GradientsParams::from_module(&mut raw, &self.temperature);
+                self.temperature = self.temperature_opt.step(self.cfg.alpha_lr, self.temperature.clone(), t_grads);
+            }
+            metrics.actor_loss = Some(a_loss.detach());
+            metrics.alpha_loss = Some(t_loss.detach());
+            metrics.actor_entropy = Some(pi.log_prob.detach().mean_dims(&[1, 2]).flatten(0, 2).neg());
+        }
+
+        if self.updates.is_multiple_of(self.cfg.critic_target_update_freq) {
+            self.critic_target = polyak_update(self.critic_target.clone(), &self.critic, self.cfg.critic_tau);
+        }
+        self.updates += 1;
+        metrics
+    }
+}
+
+fn adam(cfg: &SacConfig) -> ModuleOptimizer {
+    AdamConfig::new()
+        .with_beta_1(cfg.adam_beta1 as f32)
+        .with_beta_2(cfg.adam_beta2 as f32)
+        .with_epsilon(cfg.adam_eps as f32)
+        .init()
+}
