@@ -158,7 +158,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         }
         obs = res.obs;
 
-        if steps >= cfg.run.seed_steps {
+        // B-Pref updates from the step after the seed steps on: `seed_steps` transitions are stored first.
+        if steps > cfg.run.seed_steps {
             for _ in 0..e * cfg.sac.updates_per_step {
                 let batch = replay.sample(cfg.sac.batch_size, &mut replay_rngs);
                 let noise_next = normals(&mut replay_rngs, cfg.sac.batch_size * a);

@@ -45,6 +45,18 @@ pub struct Config {
     pub env: EnvConfig,
     #[serde(default)]
     pub sac: SacConfig,
+    #[serde(default)]
+    pub query: QueryConfig,
+    #[serde(default)]
+    pub reward: RewardConfig,
+    #[serde(default)]
+    pub teacher: TeacherConfig,
+    #[serde(default)]
+    pub pebble: PebbleConfig,
+    #[serde(default)]
+    pub surf: SurfConfig,
+    #[serde(default)]
+    pub qpa: QpaConfig,
     /// Sweep grid: a TOML path (`"sac.actor_lr"`) mapped to a list of values. The cartesian product of all
     /// lists, times `run.seeds`, gives the runs. Runs whose networks have the same shapes train batched.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
@@ -175,6 +187,217 @@ impl Default for SacConfig {
             replay_capacity: 1_000_000,
             updates_per_step: 1,
         }
+    }
+}
+
+/// How the queries of a session are chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QueryMethod {
+    /// Uniform pairs from the whole query buffer.
+    Uniform,
+    /// Largest ensemble std of P[σ1 ≻ σ0] among `large_batch` × per_session uniform candidates.
+    Disagreement,
+    /// Largest mean entropy of P[σ1 ≻ σ0] among the candidates.
+    Entropy,
+    /// Greedy k-center over the candidates' (obs, act), away from what is already labelled.
+    Kcenter,
+    /// k-center among the more disagreed half of the candidates.
+    KcenterDisagreement,
+    /// k-center among the higher-entropy half of the candidates.
+    KcenterEntropy,
+    /// QPA: uniform pairs from the last `qpa.policy_aligned_episodes` episodes (plus `qpa.explore_fraction`
+    /// of the session from the whole query buffer).
+    PolicyAligned,
+}
+
+impl QueryMethod {
+    pub fn uses_ensemble_scores(self) -> bool {
+        matches!(
+            self,
+            QueryMethod::Disagreement | QueryMethod::Entropy | QueryMethod::KcenterDisagreement | QueryMethod::KcenterEntropy
+        )
+    }
+}
+
+/// `[query]`: when, how many and which segment pairs the teacher labels. Defaults: PEBBLE on walker
+/// (seed Table "Hyperparameters of PEBBLE").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct QueryConfig {
+    /// Selection scheme after the first session (the first is always uniform, as the reference). Default:
+    /// `disagreement`.
+    pub method: QueryMethod,
+    /// Total feedback budget per run (B-Pref's `max_feedback`): queries asked, answered or skipped.
+    /// Default: 100.
+    pub max_feedback: u64,
+    /// Queries per session (B-Pref's `reward_batch`). Default: 10.
+    pub per_session: u64,
+    /// Environment steps between sessions (B-Pref's `num_interact`). Default: 20_000.
+    pub every: u64,
+    /// Segment length in steps. Default: 50.
+    pub segment_len: usize,
+    /// Query buffer: the last this many finished episodes per run (B-Pref's `max_size`). Default: 100.
+    pub buffer_episodes: usize,
+    /// Candidates per query for the scoring methods (B-Pref's `large_batch`). Default: 10.
+    pub large_batch: usize,
+}
+
+impl Default for QueryConfig {
+    fn default() -> Self {
+        QueryConfig {
+            method: QueryMethod::Disagreement,
+            max_feedback: 100,
+            per_session: 10,
+            every: 20_000,
+            segment_len: 50,
+            buffer_episodes: 100,
+            large_batch: 10,
+        }
+    }
+}
+
+/// When reward training stops.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardSchedule {
+    /// PEBBLE: up to `reward.update` passes over the preference buffer, stopping after a pass whose
+    /// accuracy exceeds `reward.early_stop_accuracy`.
+    Epochs,
+    /// QPA/SURF: ceil(`reward.update` × labelled / `reward.batch_size`) minibatches, stopping early once
+    /// the accuracy exceeds `reward.early_stop_accuracy`.
+    Iterations,
+}
+
+/// `[reward]`: the learned reward r̂(s, a) (seed Eq. 2–3): an MLP with tanh output, Bradley–Terry loss.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Ensemble members (PEBBLE/SURF 3, QPA 1). Default: 3.
+    pub ensemble: usize,
+    /// Hidden width. Default: 256.
+    pub hidden_dim: usize,
+    /// Hidden layers (LeakyReLU). Default: 3.
+    pub hidden_layers: usize,
+    /// Adam learning rate. Default: 3e-4.
+    pub lr: f64,
+    /// Pairs per minibatch. Default: 128.
+    pub batch_size: usize,
+    /// Passes (epochs schedule) or passes-worth of minibatches (iterations schedule). Default: 200.
+    pub update: u64,
+    /// Default: `epochs`.
+    pub schedule: RewardSchedule,
+    /// Stop training once the training accuracy exceeds this. Default: 0.97.
+    pub early_stop_accuracy: f64,
+    /// QPA's augmentation: snippet pairs cut from each labelled pair (τ); 0 disables. Default: 0.
+    pub snippets: usize,
+    /// Shortest snippet. Default: 35.
+    pub snippet_min: usize,
+    /// Longest snippet. Default: 45.
+    pub snippet_max: usize,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig {
+            ensemble: 3,
+            hidden_dim: 256,
+            hidden_layers: 3,
+            lr: 3e-4,
+            batch_size: 128,
+            update: 200,
+            schedule: RewardSchedule::Epochs,
+            early_stop_accuracy: 0.97,
+            snippets: 0,
+            snippet_min: 35,
+            snippet_max: 45,
+        }
+    }
+}
+
+/// `[teacher]`: B-Pref's scripted teacher. Defaults: the oracle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TeacherConfig {
+    /// Rationality β: > 0 samples from Bradley–Terry on β·returns; ≤ 0 answers deterministically.
+    /// Default: -1.
+    pub beta: f64,
+    /// Myopia γ: step k of H weighs γ^(H−1−k). Default: 1.
+    pub gamma: f64,
+    /// Probability of flipping an answer. Default: 0.
+    pub eps_mistake: f64,
+    /// Skip a query whose better segment returns at most eps_skip × margin. Default: 0.
+    pub eps_skip: f64,
+    /// Answer ½ when returns differ by less than eps_equal × margin. Default: 0.
+    pub eps_equal: f64,
+    /// Reproduce B-Pref's bug of applying eps_skip/eps_equal twice after the first session. Default: false.
+    pub reference_eps_twice: bool,
+}
+
+impl Default for TeacherConfig {
+    fn default() -> Self {
+        TeacherConfig { beta: -1.0, gamma: 1.0, eps_mistake: 0.0, eps_skip: 0.0, eps_equal: 0.0, reference_eps_twice: false }
+    }
+}
+
+/// `[pebble]`: unsupervised pretraining and the critic reset after it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PebbleConfig {
+    /// Steps after the seed steps trained on the kNN state-entropy reward; the first query follows.
+    /// Default: 9000.
+    pub unsup_steps: u64,
+    /// k of the kNN entropy estimate. Default: 5.
+    pub knn_k: usize,
+    /// Extra SAC updates right after the critic reset (B-Pref's `reset_update`). Default: 100.
+    pub reset_update: u64,
+}
+
+impl Default for PebbleConfig {
+    fn default() -> Self {
+        PebbleConfig { unsup_steps: 9000, knn_k: 5, reset_update: 100 }
+    }
+}
+
+/// `[surf]`: semi-supervised reward learning (seed Table "Additional hyperparameters of SURF").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SurfConfig {
+    /// Stored segment length; the teacher labels its central `query.segment_len` steps. Default: 60.
+    pub stored_len: usize,
+    /// Shortest temporal crop. Default: 45.
+    pub crop_min: usize,
+    /// Longest temporal crop. Default: 55.
+    pub crop_max: usize,
+    /// Confidence above which a prediction becomes a pseudo-label. Default: 0.99.
+    pub threshold_u: f64,
+    /// Unlabelled pairs per labelled pair (μ). Default: 4.
+    pub inv_label_ratio: usize,
+    /// Weight of the pseudo-label loss (λ_u). Default: 1.
+    pub lambda_u: f64,
+}
+
+impl Default for SurfConfig {
+    fn default() -> Self {
+        SurfConfig { stored_len: 60, crop_min: 45, crop_max: 55, threshold_u: 0.99, inv_label_ratio: 4, lambda_u: 1.0 }
+    }
+}
+
+/// `[qpa]`: the parts QPA adds (seed Table "Additional hyperparameters of QPA").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct QpaConfig {
+    /// N: the policy-aligned buffer holds the last N episodes. Default: 10.
+    pub policy_aligned_episodes: usize,
+    /// ω: fraction of each SAC minibatch drawn from the last N episodes' transitions; 0 disables. Default: 0.5.
+    pub hybrid_ratio: f64,
+    /// Fraction of each session's queries drawn from the whole query buffer instead. Default: 0.
+    pub explore_fraction: f64,
+}
+
+impl Default for QpaConfig {
+    fn default() -> Self {
+        QpaConfig { policy_aligned_episodes: 10, hybrid_ratio: 0.5, explore_fraction: 0.0 }
     }
 }
 

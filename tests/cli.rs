@@ -1,0 +1,117 @@
+//! The `qpa` binary: bad input exits non-zero with one line naming the key, and leaves no run directory;
+//! good input leaves B-Pref-shaped CSVs and the resolved config.
+
+use std::process::Command;
+
+use crate::util::{TINY_NAV2D, qpa, write};
+
+/// Run `qpa train` on `text` with `sets`; returns (success, stderr).
+fn train(text: &str, sets: &[&str]) -> (bool, String, tempfile::TempDir) {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write(tmp.path(), "c.toml", text);
+    let mut cmd = Command::new(qpa());
+    cmd.args(["train", "--quiet", "--config"]).arg(&cfg).arg("--out").arg(tmp.path().join("runs"));
+    for s in sets {
+        cmd.args(["--set", s]);
+    }
+    let out = cmd.output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned(), tmp)
+}
+
+fn assert_rejected(text: &str, sets: &[&str], needle: &str) {
+    let (ok, err, tmp) = train(text, sets);
+    assert!(!ok, "expected failure");
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "one line of error, got: {err}");
+    assert!(lines[0].starts_with("error: ") && lines[0].contains(needle), "`{needle}` not in: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!tmp.path().join("runs").exists(), "a rejected config must leave no run directory");
+}
+
+#[test]
+fn missing_config_file_is_named() {
+    let out = Command::new(qpa()).args(["train", "--config", "/nonexistent/x.toml"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("cannot read config /nonexistent/x.toml"), "{err}");
+}
+
+#[test]
+fn unknown_key_is_rejected_with_its_name() {
+    assert_rejected(&format!("{TINY_NAV2D}learning_rate = 3\n"), &[], "learning_rate");
+}
+
+#[test]
+fn wrong_type_is_rejected_with_its_path() {
+    assert_rejected(TINY_NAV2D, &["sac.batch_size=\"big\""], "sac.batch_size:");
+}
+
+#[test]
+fn negative_steps_are_rejected() {
+    assert_rejected(TINY_NAV2D, &["run.total_steps=-1"], "run.total_steps:");
+}
+
+#[test]
+fn batch_larger_than_buffer_is_rejected() {
+    assert_rejected(TINY_NAV2D, &["sac.batch_size=64", "sac.replay_capacity=50"], "sac.batch_size: must be <= sac.replay_capacity (50)");
+}
+
+#[test]
+fn impossible_discount_is_rejected() {
+    assert_rejected(TINY_NAV2D, &["sac.discount=1.5"], "sac.discount: must be in (0, 1] (got 1.5)");
+}
+
+#[test]
+fn unknown_device_is_rejected() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write(tmp.path(), "c.toml", TINY_NAV2D);
+    let out = Command::new(qpa()).args(["train", "--device", "tpu", "--config"]).arg(&cfg).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown device `tpu`"));
+}
+
+#[test]
+fn toml_syntax_error_is_one_line() {
+    assert_rejected("[run\ntask = 1", &[], "TOML syntax");
+}
+
+#[test]
+fn training_writes_bpref_columns_and_the_resolved_config() {
+    let (ok, err, tmp) = train(TINY_NAV2D, &["run.seeds=[5, 6]", "sac.critic_tau=0.01"]);
+    assert!(ok, "{err}");
+    for seed in [5, 6] {
+        let dir = tmp.path().join(format!("runs/nav2d__sac__0__{seed}"));
+        let train = std::fs::read_to_string(dir.join("train.csv")).unwrap();
+        let header: Vec<&str> = train.lines().next().unwrap().split(',').collect();
+        for col in ["episode", "step", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback",
+            "duration", "critic_loss", "actor_loss", "alpha_value"] {
+            assert!(header.contains(&col), "train.csv lacks {col}");
+        }
+        // 300 steps of 30-step episodes: 10 rows, every row as wide as the header.
+        let rows: Vec<&str> = train.lines().skip(1).collect();
+        assert_eq!(rows.len(), 10);
+        assert!(rows.iter().all(|r| r.split(',').count() == header.len()));
+        let eval = std::fs::read_to_string(dir.join("eval.csv")).unwrap();
+        assert_eq!(eval.lines().next().unwrap(),
+            "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,final_distance");
+        assert_eq!(eval.lines().count(), 3, "evaluations at 150 and 300");
+        let resolved = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+        let back = qpa_core::config::parse(&resolved, &[]).unwrap();
+        assert_eq!(back.run.seeds, vec![seed]);
+        assert_eq!(back.sac.critic_tau, 0.01);
+    }
+}
+
+#[test]
+fn existing_run_directory_is_not_overwritten() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write(tmp.path(), "c.toml", TINY_NAV2D);
+    let kept = tmp.path().join("runs/nav2d__sac__0__0");
+    std::fs::create_dir_all(&kept).unwrap();
+    std::fs::write(kept.join("train.csv"), "precious").unwrap();
+    let out = Command::new(qpa()).args(["train", "--quiet", "--config"]).arg(&cfg).arg("--out").arg(tmp.path().join("runs"))
+        .output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"));
+    assert_eq!(std::fs::read_to_string(kept.join("train.csv")).unwrap(), "precious");
+}

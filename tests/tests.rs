@@ -1,0 +1,6 @@
+//! Integration tests of qpa, compiled as one binary. Each module is one behaviour area.
+
+mod batching;
+mod cli;
+mod learning;
+mod util;
