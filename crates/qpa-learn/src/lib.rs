@@ -8,6 +8,7 @@ pub mod init;
 pub mod losses;
 pub mod nets;
 pub mod params;
+pub mod reward;
 pub mod sac;
 
 pub use error::{LearnError, Result};

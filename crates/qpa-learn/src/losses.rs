@@ -65,6 +65,24 @@ pub fn alpha_loss(log_alpha: Tensor<3>, log_prob: Tensor<3>, target_entropy: f64
     (log_alpha.exp() * gap).flatten(0, 2)
 }
 
+/// Per-row Bradley–Terry cross-entropy `[S, B]` (see [`bradley_terry_loss`]).
+pub fn bradley_terry_ce(s0: Tensor<2>, s1: Tensor<2>, y: Tensor<2>) -> Tensor<2> {
+    let z = s1 - s0;
+    softplus(z.clone().neg(), 1.0) * y.clone() + softplus(z, 1.0) * (y.neg() + 1.0)
+}
+
+/// Bradley–Terry cross-entropy of the seed paper (Eq. 2–3), with soft targets: `s0`, `s1` `[S, B]` are
+/// the summed predicted rewards Σ r̂ of σ0 and σ1, `y` `[S, B]` the target P[σ1 ≻ σ0] ∈ {0, ½, 1} and
+/// `w` `[S, B]` row weights (0 for padding). With z = s1 − s0,
+/// `−y log σ(z) − (1 − y) log σ(−z) = y softplus(−z) + (1 − y) softplus(z)`; returns the weighted mean per
+/// slot `[S]` (a slot is one ensemble member of one run).
+pub fn bradley_terry_loss(s0: Tensor<2>, s1: Tensor<2>, y: Tensor<2>, w: Tensor<2>) -> Tensor<1> {
+    let ce = bradley_terry_ce(s0, s1, y);
+    let num = (ce * w.clone()).sum_dim(1); // [S, 1]
+    let den = w.sum_dim(1).clamp_min(1e-12);
+    (num / den).flatten(0, 1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -162,5 +180,25 @@ mod tests {
         let loss = alpha_loss(log_alpha.clone(), tensor3(vec![-1.0], [1, 1, 1], &d), -2.0).sum();
         let g = to_vec(log_alpha.grad(&loss.backward()).unwrap());
         assert!((g[0] - 0.3).abs() < 1e-6, "{g:?}");
+    }
+
+    // Reference: float64, written out independently (the script that produced the numbers):
+    //   import math
+    //   sig = lambda x: 1 / (1 + math.exp(-x))
+    //   rows = [(0.3, 1.1, 1.0), (2.0, -0.5, 0.0), (0.7, 0.7, 0.5), (5.0, -20.0, 1.0)]
+    //   ce = [-(y * math.log(sig(b - a)) + (1 - y) * math.log(sig(a - b))) for a, b, y in rows]
+    //   print(sum(ce[:3]) / 3, ce[3])   # slot 0 averages rows 0-2, slot 1 is row 3 alone
+    // -> 0.38104586026675746 25.000000000013888
+    #[test]
+    fn bradley_terry_loss_matches_float64_reference() {
+        let d = dev();
+        let t2 = |v: Vec<f32>| Tensor::<2>::from_data(burn::tensor::TensorData::new(v, [2, 3]), &d);
+        let l = bradley_terry_loss(
+            t2(vec![0.3, 2.0, 0.7, 5.0, 0.0, 0.0]),
+            t2(vec![1.1, -0.5, 0.7, -20.0, 0.0, 0.0]),
+            t2(vec![1.0, 0.0, 0.5, 1.0, 0.0, 0.0]),
+            t2(vec![1.0, 1.0, 1.0, 1.0, 0.0, 0.0]),
+        );
+        close(&to_vec(l), &[0.38104586026675746, 25.000000000013888], 1e-5);
     }
 }

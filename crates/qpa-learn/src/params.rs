@@ -85,6 +85,95 @@ pub fn clip_grad_norm_per_run<M: Module>(module: &M, mut grads: GradientsParams,
     grads
 }
 
+/// Adam over batched parameters where each slot of the leading dimension (a run, or a run's ensemble
+/// member) steps only while it is active, with its own step count and bias correction. A slot that sits
+/// out keeps its parameters and moments bit for bit, which burn's Adam cannot do (a zero gradient still
+/// moves a parameter through its momentum). Same arithmetic as PyTorch's Adam otherwise.
+pub struct MaskedAdam {
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    /// Slot step counts.
+    steps: Vec<u64>,
+    /// (m, v) per parameter, by id.
+    moments: std::collections::HashMap<ParamId, (Tensor<3>, Tensor<3>)>,
+}
+
+impl MaskedAdam {
+    pub fn new(slots: usize, lr: f64, beta1: f64, beta2: f64, eps: f64) -> Self {
+        MaskedAdam { lr, beta1, beta2, eps, steps: vec![0; slots], moments: Default::default() }
+    }
+
+    /// One step of the slots with `active[s]`; the others are left exactly as they are.
+    pub fn step<M: Module>(&mut self, module: M, mut grads: GradientsParams, active: &[bool]) -> M {
+        assert_eq!(active.len(), self.steps.len());
+        let slots = active.len();
+        let mut lr_t = Vec::with_capacity(slots);
+        let mut eps_t = Vec::with_capacity(slots);
+        let mut mask = Vec::with_capacity(slots);
+        for s in 0..slots {
+            if active[s] {
+                self.steps[s] += 1;
+            }
+            let t = self.steps[s].max(1) as i32;
+            let bc1 = 1.0 - self.beta1.powi(t);
+            let bc2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
+            // p -= lr · m̂ / (√v̂ + ε)  ==  p -= (lr √bc2 / bc1) · m / (√v + ε √bc2)
+            lr_t.push(if active[s] { (self.lr * bc2_sqrt / bc1) as f32 } else { 0.0 });
+            eps_t.push((self.eps * bc2_sqrt) as f32);
+            mask.push(if active[s] { 1.0f32 } else { 0.0 });
+        }
+        let mut mapper = AdamMapper { adam: self, grads: &mut grads, lr_t, eps_t, mask };
+        module.map(&mut mapper)
+    }
+}
+
+struct AdamMapper<'a> {
+    adam: &'a mut MaskedAdam,
+    grads: &'a mut GradientsParams,
+    lr_t: Vec<f32>,
+    eps_t: Vec<f32>,
+    mask: Vec<f32>,
+}
+
+impl ModuleMapper for AdamMapper<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        assert_eq!(D, 3, "batched parameters are rank 3 ([slots, ..])");
+        let id = param.id;
+        let Some(grad) = self.grads.remove::<D>(id) else {
+            return param;
+        };
+        let slots = self.mask.len();
+        let device = grad.device();
+        let col = |v: &[f32]| Tensor::<3>::from_data(burn::tensor::TensorData::new(v.to_vec(), [slots, 1, 1]), &device);
+        let (mask, lr_t, eps_t) = (col(&self.mask), col(&self.lr_t), col(&self.eps_t));
+        let (b1, b2) = (self.adam.beta1, self.adam.beta2);
+        let grad = rank3(grad.detach());
+        let (m, v) = self
+            .adam
+            .moments
+            .remove(&id)
+            .unwrap_or_else(|| (grad.zeros_like(), grad.zeros_like()));
+        // Inactive slots: mask 0 keeps m and v; lr 0 keeps p.
+        let m = m.clone() + (grad.clone() - m) * mask.clone() * (1.0 - b1);
+        let v = v.clone() + (grad.square() - v) * mask * (1.0 - b2);
+        let delta = m.clone() / (v.clone().sqrt() + eps_t) * lr_t;
+        self.adam.moments.insert(id, (m, v));
+        param.map(|p| {
+            let shape = p.shape();
+            (rank3(p) - delta).reshape(shape).detach().require_grad()
+        })
+    }
+}
+
+/// View a rank-3 parameter of generic rank `D` (checked by the caller) as `Tensor<3>`.
+fn rank3<const D: usize>(t: Tensor<D>) -> Tensor<3> {
+    let dims = t.dims();
+    let d = dims.as_slice();
+    t.reshape([d[0], d[1], d[2]])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -123,5 +212,34 @@ mod tests {
         assert!((before[0] - 20001.0).abs() < 1e-2 && (before[1] - 3.0).abs() < 1e-5);
         assert!((after[0].sqrt() - 2.0).abs() < 1e-4, "{after:?}");
         assert!((after[1] - 3.0).abs() < 1e-5, "{after:?}");
+    }
+
+    #[test]
+    fn masked_adam_matches_burn_adam_on_active_slots_and_freezes_the_rest() {
+        use burn::optim::AdamConfig;
+        let d = Device::flex().autodiff();
+        let mk = || {
+            let mut rngs = vec![stream(0, Stream::Init, 0), stream(1, Stream::Init, 0)];
+            BatchedLinear::new(3, 2, Init::TorchDefault, &mut rngs, &d)
+        };
+        let x = tensor3((0..12).map(|i| i as f32 * 0.1 - 0.5).collect(), [2, 2, 3], &d);
+        let loss = |l: &BatchedLinear| l.forward(x.clone()).square().sum();
+        let (mut ours, mut theirs) = (mk(), mk());
+        let w0 = to_vec(ours.weight.val());
+        let mut masked = MaskedAdam::new(2, 0.01, 0.9, 0.999, 1e-8);
+        let mut adam = AdamConfig::new().with_epsilon(1e-8).init();
+        for _ in 0..5 {
+            let g = GradientsParams::from_grads(loss(&ours).backward(), &ours);
+            ours = masked.step(ours, g, &[true, false]);
+            let g = GradientsParams::from_grads(loss(&theirs).backward(), &theirs);
+            theirs = adam.step(0.01, theirs, g);
+        }
+        let (a, b) = (to_vec(ours.weight.val()), to_vec(theirs.weight.val()));
+        // slot 0 (first 6 weights) follows Adam; slot 1 is untouched
+        for i in 0..6 {
+            assert!((a[i] - b[i]).abs() < 1e-6, "{} vs {}", a[i], b[i]);
+            assert_ne!(a[i], w0[i]);
+        }
+        assert_eq!(&a[6..], &w0[6..]);
     }
 }

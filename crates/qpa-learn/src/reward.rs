@@ -1,0 +1,425 @@
+//! The learned reward r̂_ψ(s, a) of every run, as an ensemble: `R` runs × `M` members are `R·M` slots of
+//! one batched MLP (3×256 LeakyReLU, tanh output, B-Pref's `gen_net`), trained with the Bradley–Terry loss
+//! on the run's own preference buffer, so one call trains all runs' ensembles.
+//!
+//! Training follows the references' two schedules (see `RewardSchedule`), in lockstep over runs: each run
+//! walks its own permutations and stops on its own; a stopped slot sits out of [`MaskedAdam`] untouched.
+//! QPA's snippets and SURF's crops are 0/1 windows over the stored segments, drawn afresh for every
+//! member and minibatch; the summed reward is taken over the window only. Minibatches are gathered on the
+//! host from the runs' buffers (the buffers can be larger than a GPU should hold for many runs).
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng as _;
+use rand::seq::SliceRandom;
+
+use qpa_core::config::{RewardConfig, RewardSchedule};
+use qpa_core::preference::PreferenceBuffer;
+use qpa_core::rng::{Rng, Stream, stream};
+use qpa_core::segments::{Window, paired_windows};
+
+use crate::losses::{bradley_terry_ce, bradley_terry_loss};
+use crate::nets::{Activation, BatchedMlp, Init, tensor3, to_vec};
+use crate::params::MaskedAdam;
+
+/// Rows per chunk when predicting over a whole replay buffer.
+const PREDICT_CHUNK: usize = 16_384;
+
+/// Windows over stored segments: `rounds` per pair per minibatch, each pair's two windows sharing a length
+/// in `[min_len, max_len]`. `rounds = 1, min = max = stored` is the whole segment (PEBBLE).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WindowSpec {
+    pub rounds: usize,
+    pub min_len: usize,
+    pub max_len: usize,
+}
+
+/// SURF's pseudo-labelling.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SemiSupervised {
+    /// Confidence needed for a pseudo-label.
+    pub threshold: f64,
+    /// Unlabelled pairs per labelled pair in a minibatch.
+    pub mu: usize,
+    /// Loss weight λ_u.
+    pub lambda: f64,
+    /// The steps the teacher would label (the central 50 of 60): pseudo-labels are predicted there.
+    pub label_window: Window,
+}
+
+/// How one reward update runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainSpec {
+    pub schedule: RewardSchedule,
+    pub update: u64,
+    pub batch_size: usize,
+    /// Epochs: stop after a pass with accuracy above this. Iterations: stop once the running accuracy is at
+    /// least this. Above 1 never stops early (SURF).
+    pub early_stop: f64,
+    pub windows: WindowSpec,
+    pub semi: Option<SemiSupervised>,
+}
+
+/// One run's data for a reward update.
+pub struct RunData<'a> {
+    pub prefs: &'a PreferenceBuffer,
+    /// Labels collected so far (sizes the iterations schedule).
+    pub labeled: u64,
+    /// SURF's unlabelled pairs `[n, 2, len, dim]`.
+    pub unlabeled: Option<&'a [f32]>,
+    /// Whether this run trains now (its session asked something).
+    pub train: bool,
+}
+
+/// Per-run outcome of a reward update.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TrainStats {
+    /// Training accuracy the stopping rule saw last (mean over members).
+    pub accuracy: Vec<f64>,
+    /// Mean loss of the last minibatch (mean over members).
+    pub loss: Vec<f64>,
+    /// Minibatches trained.
+    pub iterations: Vec<u64>,
+}
+
+/// The reward ensembles of a batch of runs.
+pub struct RewardModel {
+    pub mlp: BatchedMlp,
+    runs: usize,
+    members: usize,
+    dim: usize,
+    opt: MaskedAdam,
+}
+
+impl RewardModel {
+    /// Ensembles for one run per seed; `dim` = obs_dim + act_dim. Member m of a run draws its initial
+    /// weights from its own sub-stream of the run's init stream.
+    pub fn new(cfg: &RewardConfig, dim: usize, seeds: &[u64], device: &Device) -> Self {
+        let m = cfg.ensemble;
+        let mut rngs: Vec<Rng> =
+            seeds.iter().flat_map(|&s| (0..m as u64).map(move |k| stream(s, Stream::Init, 1000 + k))).collect();
+        let mlp = BatchedMlp::new(
+            dim,
+            cfg.hidden_dim,
+            cfg.hidden_layers,
+            1,
+            Activation::LeakyRelu,
+            Init::TorchDefault,
+            &mut rngs,
+            device,
+        );
+        RewardModel { mlp, runs: seeds.len(), members: m, dim, opt: MaskedAdam::new(seeds.len() * m, cfg.lr, 0.9, 0.999, 1e-8) }
+    }
+
+    pub fn members(&self) -> usize {
+        self.members
+    }
+
+    /// Per-step rewards of every slot: `[R·M, N, dim] -> [R·M, N, 1]`.
+    fn step_rewards(mlp: &BatchedMlp, x: Tensor<3>) -> Tensor<3> {
+        mlp.forward(x).tanh()
+    }
+
+    /// `[R, N, dim]` host rows to `[R·M, N, dim]` on `device`, each run's rows repeated for its members.
+    fn per_slot(&self, rows: Vec<f32>, n: usize, device: &Device) -> Tensor<3> {
+        let (r, m, d) = (self.runs, self.members, self.dim);
+        let t: Tensor<4> = Tensor::from_data(TensorData::new(rows, [r, 1, n, d]), device);
+        t.expand([r, m, n, d]).reshape([r * m, n, d])
+    }
+
+    /// r̂ averaged over each run's members for `rows[r]` (`[n_r, dim]`, lengths may differ).
+    pub fn predict(&self, rows: &[&[f32]]) -> Vec<Vec<f32>> {
+        assert_eq!(rows.len(), self.runs);
+        let mlp = self.mlp.valid();
+        let device = mlp.layers[0].weight.val().device();
+        let (r, m, d) = (self.runs, self.members, self.dim);
+        let lens: Vec<usize> = rows.iter().map(|x| x.len() / d).collect();
+        let longest = lens.iter().copied().max().unwrap_or(0);
+        let mut out: Vec<Vec<f32>> = lens.iter().map(|&n| Vec::with_capacity(n)).collect();
+        let mut at = 0;
+        while at < longest {
+            let c = PREDICT_CHUNK.min(longest - at);
+            let mut host = vec![0f32; r * c * d];
+            for (k, x) in rows.iter().enumerate() {
+                let hi = lens[k].min(at + c);
+                if hi > at {
+                    host[k * c * d..k * c * d + (hi - at) * d].copy_from_slice(&x[at * d..hi * d]);
+                }
+            }
+            let rew = Self::step_rewards(&mlp, self.per_slot(host, c, &device)); // [R·M, c, 1]
+            let mean = to_vec(rew.reshape([r, m, c]).mean_dim(1)); // [R, 1, c]
+            for k in 0..r {
+                let hi = lens[k].min(at + c);
+                if hi > at {
+                    out[k].extend_from_slice(&mean[k * c..k * c + (hi - at)]);
+                }
+            }
+            at += c;
+        }
+        out
+    }
+
+    /// P_m[σ1 ≻ σ0] of every member for each run's `n` candidate pairs `pairs[r]` (`[n, 2, len, dim]`):
+    /// returns per run `[M, n]`.
+    pub fn preference_probs(&self, pairs: &[Vec<f32>], n: usize, len: usize) -> Vec<Vec<f32>> {
+        let mlp = self.mlp.valid();
+        let device = mlp.layers[0].weight.val().device();
+        let (r, m) = (self.runs, self.members);
+        let host: Vec<f32> = pairs.iter().flat_map(|p| p.iter().copied()).collect();
+        let rew = Self::step_rewards(&mlp, self.per_slot(host, n * 2 * len, &device)); // [R·M, n·2·len, 1]
+        let sums: Tensor<3> = rew.reshape([r * m, n * 2, len]).sum_dim(2).reshape([r * m, n, 2]);
+        let z = sums.clone().narrow(2, 1, 1) - sums.narrow(2, 0, 1); // [R·M, n, 1]
+        let p = to_vec(burn::tensor::activation::sigmoid(z));
+        p.chunks(m * n).map(|c| c.to_vec()).collect()
+    }
+
+    /// One reward update of every run with `data[r].train`. `rngs[r]` is run r's feedback stream.
+    pub fn train(&mut self, data: &[RunData], spec: &TrainSpec, rngs: &mut [Rng]) -> TrainStats {
+        let (r_n, m_n, d) = (self.runs, self.members, self.dim);
+        assert_eq!(data.len(), r_n);
+        let slots = r_n * m_n;
+        let len = data.iter().map(|x| x.prefs.segment_len()).max().unwrap_or(0);
+        let device = self.mlp.layers[0].weight.val().device();
+        let n: Vec<usize> = data.iter().map(|x| x.prefs.len()).collect();
+        let b = spec.batch_size;
+
+        // Per-run plans and per-slot permutations.
+        let mut active: Vec<bool> = (0..r_n).map(|r| data[r].train && n[r] > 0).collect();
+        let planned: Vec<u64> = (0..r_n)
+            .map(|r| match spec.schedule {
+                RewardSchedule::Epochs => spec.update * n[r].div_ceil(b) as u64,
+                RewardSchedule::Iterations => (spec.update * data[r].labeled).div_ceil(b as u64),
+            })
+            .collect();
+        let mut perm: Vec<Vec<usize>> = (0..slots).map(|s| shuffled(n[s / m_n], &mut rngs[s / m_n])).collect();
+        let mut pos = vec![0usize; slots];
+        let mut correct = vec![0f64; slots];
+        let mut seen = vec![0f64; slots];
+        let mut stats = TrainStats { accuracy: vec![0.0; r_n], loss: vec![0.0; r_n], iterations: vec![0; r_n] };
+
+        while active.iter().any(|a| *a) {
+            // This minibatch's rows per slot.
+            let mut rows: Vec<Vec<usize>> = vec![vec![]; slots];
+            for s in 0..slots {
+                let r = s / m_n;
+                if !active[r] {
+                    continue;
+                }
+                let take = match spec.schedule {
+                    RewardSchedule::Epochs => b.min(n[r] - pos[s]),
+                    RewardSchedule::Iterations => {
+                        if pos[s] + b.min(n[r]) > n[r] {
+                            perm[s] = shuffled(n[r], &mut rngs[r]);
+                            pos[s] = 0;
+                        }
+                        b.min(n[r])
+                    }
+                };
+                rows[s] = perm[s][pos[s]..pos[s] + take].to_vec();
+                pos[s] += take;
+            }
+            let bmax = rows.iter().map(|x| x.len()).max().unwrap();
+            let batch = self.gather_labeled(data, &rows, bmax, len, spec.windows, rngs, m_n);
+            let tau = spec.windows.rounds;
+            let rew = Self::step_rewards(&self.mlp, tensor3(batch.sa, [slots, bmax * 2 * len, d], &device));
+            let (s0, s1) = windowed_sums(rew, batch.mask, slots, tau * bmax, len, &device);
+            let y = t2(batch.y, [slots, tau * bmax], &device);
+            let w = t2(batch.w, [slots, tau * bmax], &device);
+            let mut loss = bradley_terry_loss(s0.clone(), s1.clone(), y.clone(), w.clone()); // [S]
+            if let Some(semi) = spec.semi {
+                loss = loss + self.pseudo_label_loss(data, &rows, bmax, len, spec.windows, semi, rngs, &device);
+            }
+            // accuracy: predicted σ1 ≻ σ0 against y > ½ (a ½ label counts as σ0, as B-Pref's soft training)
+            let hit = s1.greater(s0).float().equal(y.greater_elem(0.5).float()).float() * w.clone();
+            let hits = to_vec(hit.sum_dim(1));
+            let counts = to_vec(w.sum_dim(1));
+            let grads = GradientsParams::from_grads(loss.clone().sum().backward(), &self.mlp);
+            let slot_active: Vec<bool> = (0..slots).map(|s| active[s / m_n]).collect();
+            self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
+            let losses = to_vec(loss);
+
+            for r in 0..r_n {
+                if !active[r] {
+                    continue;
+                }
+                stats.iterations[r] += 1;
+                stats.loss[r] = (0..m_n).map(|m| losses[r * m_n + m] as f64).sum::<f64>() / m_n as f64;
+                for m in 0..m_n {
+                    correct[r * m_n + m] += hits[r * m_n + m] as f64;
+                    seen[r * m_n + m] += counts[r * m_n + m] as f64;
+                }
+                let acc = |c: &[f64], s: &[f64]| (0..m_n).map(|m| c[r * m_n + m] / s[r * m_n + m].max(1.0)).sum::<f64>() / m_n as f64;
+                match spec.schedule {
+                    RewardSchedule::Epochs => {
+                        if pos[r * m_n] >= n[r] {
+                            // a pass ended: B-Pref's `total_acc > 0.97` check, then fresh permutations
+                            let a = acc(&correct, &seen);
+                            stats.accuracy[r] = a;
+                            for m in 0..m_n {
+                                let s = r * m_n + m;
+                                correct[s] = 0.0;
+                                seen[s] = 0.0;
+                                pos[s] = 0;
+                                perm[s] = shuffled(n[r], &mut rngs[r]);
+                            }
+                            if a > spec.early_stop || stats.iterations[r] >= planned[r] {
+                                active[r] = false;
+                            }
+                        }
+                    }
+                    RewardSchedule::Iterations => {
+                        let a = acc(&correct, &seen);
+                        stats.accuracy[r] = a;
+                        if a >= spec.early_stop || stats.iterations[r] >= planned[r] {
+                            active[r] = false;
+                        }
+                    }
+                }
+            }
+        }
+        stats
+    }
+
+    /// Host minibatch of labelled pairs with their windows.
+    fn gather_labeled(
+        &self,
+        data: &[RunData],
+        rows: &[Vec<usize>],
+        bmax: usize,
+        len: usize,
+        windows: WindowSpec,
+        rngs: &mut [Rng],
+        m_n: usize,
+    ) -> HostBatch {
+        let d = self.dim;
+        let pair_w = 2 * len * d;
+        let mut out = HostBatch::with_capacity(rows.len(), windows.rounds, bmax, len, d);
+        for (s, idx) in rows.iter().enumerate() {
+            let prefs = data[s / m_n].prefs;
+            for k in 0..bmax {
+                match idx.get(k) {
+                    Some(&i) => out.sa.extend_from_slice(&prefs.pairs()[i * pair_w..(i + 1) * pair_w]),
+                    None => out.sa.extend(std::iter::repeat_n(0.0, pair_w)),
+                }
+            }
+            for _ in 0..windows.rounds {
+                for k in 0..bmax {
+                    let (w0, w1) = paired_windows(len, windows.min_len, windows.max_len, &mut rngs[s / m_n]);
+                    w0.mask_into(len, &mut out.mask);
+                    w1.mask_into(len, &mut out.mask);
+                    match idx.get(k) {
+                        Some(&i) => {
+                            out.y.push(prefs.labels()[i]);
+                            out.w.push(1.0);
+                        }
+                        None => {
+                            out.y.push(0.0);
+                            out.w.push(0.0);
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// SURF's unlabelled term: pseudo-labels predicted (no gradient) on the label window, the loss taken
+    /// on cropped windows, `λ_u · mean(CE · confident)` over all unlabelled rows of each slot: `[S]`.
+    fn pseudo_label_loss(
+        &self,
+        data: &[RunData],
+        rows: &[Vec<usize>],
+        bmax: usize,
+        len: usize,
+        windows: WindowSpec,
+        semi: SemiSupervised,
+        rngs: &mut [Rng],
+        device: &Device,
+    ) -> Tensor<1> {
+        let (d, m_n) = (self.dim, self.members);
+        let slots = rows.len();
+        let bu = bmax * semi.mu;
+        let pair_w = 2 * len * d;
+        let mut sa = Vec::with_capacity(slots * bu * pair_w);
+        let mut crop = Vec::with_capacity(slots * bu * 2 * len);
+        let mut label_mask = Vec::with_capacity(slots * bu * 2 * len);
+        let mut w = Vec::with_capacity(slots * bu);
+        for (s, idx) in rows.iter().enumerate() {
+            let r = s / m_n;
+            let pool = data[r].unlabeled.unwrap_or(&[]);
+            let nu = pool.len() / pair_w;
+            let live = !idx.is_empty() && nu > 0;
+            for _ in 0..bu {
+                if live {
+                    let i = rngs[r].random_range(0..nu);
+                    sa.extend_from_slice(&pool[i * pair_w..(i + 1) * pair_w]);
+                } else {
+                    sa.extend(std::iter::repeat_n(0.0, pair_w));
+                }
+                let (w0, w1) = paired_windows(len, windows.min_len, windows.max_len, &mut rngs[r]);
+                w0.mask_into(len, &mut crop);
+                w1.mask_into(len, &mut crop);
+                semi.label_window.mask_into(len, &mut label_mask);
+                semi.label_window.mask_into(len, &mut label_mask);
+                w.push(if live { 1.0 } else { 0.0 });
+            }
+        }
+        let rew = Self::step_rewards(&self.mlp, tensor3(sa, [slots, bu * 2 * len, d], device));
+        let (c0, c1) = windowed_sums(rew.clone().detach(), label_mask, slots, bu, len, device);
+        let p1 = burn::tensor::activation::sigmoid(c1 - c0); // [S, bu]
+        let pseudo = p1.clone().greater_elem(0.5).float();
+        let confident = p1.clone().max_pair(p1.neg() + 1.0).greater_equal_elem(semi.threshold).float();
+        let (u0, u1) = windowed_sums(rew, crop, slots, bu, len, device);
+        let w = t2(w, [slots, bu], device);
+        // mean over every unlabelled row (unconfident ones count in the denominator: SURF's `mean(ce * mask)`)
+        let ce = bradley_terry_ce(u0, u1, pseudo) * confident * w.clone();
+        (ce.sum_dim(1) / w.sum_dim(1).clamp_min(1.0)).flatten(0, 1) * semi.lambda
+    }
+}
+
+/// Host arrays of one labelled minibatch.
+struct HostBatch {
+    /// `[S, B, 2, len, dim]`
+    sa: Vec<f32>,
+    /// `[S, rounds, B, 2, len]`
+    mask: Vec<f32>,
+    /// `[S, rounds, B]`
+    y: Vec<f32>,
+    /// `[S, rounds, B]`
+    w: Vec<f32>,
+}
+
+impl HostBatch {
+    fn with_capacity(slots: usize, rounds: usize, b: usize, len: usize, d: usize) -> Self {
+        HostBatch {
+            sa: Vec::with_capacity(slots * b * 2 * len * d),
+            mask: Vec::with_capacity(slots * rounds * b * 2 * len),
+            y: Vec::with_capacity(slots * rounds * b),
+            w: Vec::with_capacity(slots * rounds * b),
+        }
+    }
+}
+
+/// Sum per-step rewards `[S, B·2·len, 1]` over windows given as masks `[S, K, B, 2, len]` (K windows per
+/// pair): returns (Σ σ0, Σ σ1), each `[S, K·B]`. `kb` = K·B.
+fn windowed_sums(rew: Tensor<3>, mask: Vec<f32>, slots: usize, kb: usize, len: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
+    let b = rew.dims()[1] / (2 * len);
+    let k = kb / b;
+    let rew: Tensor<4> = rew.reshape([slots, 1, b * 2, len]); // [S, 1, B·2, len]
+    let mask: Tensor<4> = Tensor::from_data(TensorData::new(mask, [slots, k, b * 2, len]), device);
+    let sums: Tensor<3> = (rew * mask).sum_dim(3).reshape([slots, kb, 2]); // [S, K·B, 2]
+    let s0 = sums.clone().narrow(2, 0, 1).reshape([slots, kb]);
+    let s1 = sums.narrow(2, 1, 1).reshape([slots, kb]);
+    (s0, s1)
+}
+
+fn t2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
+    let mut p: Vec<usize> = (0..n).collect();
+    p.shuffle(rng);
+    p
+}
