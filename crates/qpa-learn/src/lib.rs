@@ -3,6 +3,7 @@
 //! binary, through [`device::select`].
 
 pub mod device;
+pub mod entropy;
 pub mod error;
 pub mod init;
 pub mod losses;
