@@ -2,6 +2,7 @@
 //! flags and prints errors.
 
 pub mod csvlog;
+pub mod pref;
 pub mod train;
 
 use std::path::{Path, PathBuf};
@@ -17,36 +18,72 @@ pub fn load_plans(path: &Path, sets: &[String]) -> Result<Vec<RunPlan>> {
     Ok(cfg.expand().with_context(|| format!("invalid config {}", path.display()))?)
 }
 
-/// `qpa train`: every run of the config, grouped into batches, under `out`. Prints one summary line per run.
-pub fn run_train(config: &Path, sets: &[String], out: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
-    let plans = load_plans(config, sets)?;
+/// `qpa train`: every run of every config, grouped into batches, under `out`. Prints one line per run and,
+/// per configuration (config file and swept values), the mean over seeds of the last evaluation.
+pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
+    // Everything is parsed and checked before anything is written.
+    let mut labelled: Vec<(String, RunPlan)> = Vec::new();
+    for c in configs {
+        let name = c.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        labelled.extend(load_plans(c, sets)?.into_iter().map(|p| (name.clone(), p)));
+    }
     let device = qpa_learn::device::select(device, false)?;
-    let groups = train::group_plans(plans);
-    // Every directory is checked before any is created, across all groups.
-    let all: Vec<RunPlan> = groups.iter().flatten().cloned().collect();
+    let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     let dirs = train::create_run_dirs(out, &all)?;
-    let mut by_name: std::collections::HashMap<String, PathBuf> =
-        all.iter().zip(dirs).map(|(p, d)| (p.dir_name(), d)).collect();
+    let mut by_name: std::collections::HashMap<String, PathBuf> = all.iter().zip(dirs).map(|(p, d)| (p.dir_name(), d)).collect();
+    let groups = train::group_plans(all);
     let mut summaries = Vec::new();
     for (g, group) in groups.iter().enumerate() {
         let dirs: Vec<PathBuf> = group.iter().map(|p| by_name.remove(&p.dir_name()).expect("dir made above")).collect();
-        eprintln!("group {}/{}: {} runs batched ({})", g + 1, groups.len(), group.len(), group[0].config.run.task);
+        eprintln!(
+            "group {}/{}: {} runs batched ({} {})",
+            g + 1,
+            groups.len(),
+            group.len(),
+            group[0].config.run.task,
+            group[0].config.run.method.name()
+        );
         let opts = train::TrainOptions { progress, trace_losses: false };
         let s = train::train_group(group, &dirs, &device, &opts)?;
         for r in &s {
             if let Some(e) = r.evals.last() {
-                let info: Vec<String> = group[0]
-                    .config
-                    .run
-                    .task
-                    .eq("nav2d")
-                    .then(|| format!("final_distance {:.3}", e.final_info[0]))
-                    .into_iter()
-                    .collect();
-                println!("{}  step {}  eval return {:.2}  {}", r.dir.display(), e.step, e.true_return, info.join(" "));
+                println!("{}  step {}  eval return {:.2}  {}", r.dir.display(), e.step, e.true_return, final_info(group, e));
             }
         }
-        summaries.extend(s);
+        summaries.extend(s.into_iter().zip(group.iter().cloned()));
     }
-    Ok(summaries)
+    print_means(&labelled, &summaries);
+    Ok(summaries.into_iter().map(|(s, _)| s).collect())
+}
+
+fn final_info(group: &[RunPlan], e: &train::EvalResult) -> String {
+    let spec_names = match group[0].config.run.task.as_str() {
+        "nav2d" => vec!["final_distance"],
+        _ => vec![],
+    };
+    spec_names.iter().zip(&e.final_info).map(|(n, v)| format!("{n} {v:.3}")).collect::<Vec<_>>().join(" ")
+}
+
+/// Mean ± std over seeds of the last evaluation's return, per (config, method, swept values).
+fn print_means(labelled: &[(String, RunPlan)], done: &[(train::RunSummary, RunPlan)]) {
+    let mut rows: Vec<(String, Vec<f64>)> = Vec::new();
+    for (name, plan) in labelled {
+        let label = std::iter::once(format!("{name} ({})", plan.config.run.method.name()))
+            .chain(plan.swept.iter().map(|(k, v)| format!("{k}={v}")))
+            .collect::<Vec<_>>()
+            .join(" ");
+        let Some((s, _)) = done.iter().find(|(_, p)| p.dir_name() == plan.dir_name()) else { continue };
+        let Some(e) = s.evals.last() else { continue };
+        match rows.iter_mut().find(|(l, _)| *l == label) {
+            Some((_, v)) => v.push(e.true_return),
+            None => rows.push((label, vec![e.true_return])),
+        }
+    }
+    println!("\nmean final eval return over seeds:");
+    for (label, v) in rows {
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+        println!("  {label:<60} {mean:>9.2} ± {sd:.2}  ({} seeds)", v.len());
+    }
 }

@@ -17,9 +17,9 @@ struct Cli {
 enum Command {
     /// Train every run of a config (seeds x sweep grid), batching runs with equal network shapes.
     Train {
-        /// The TOML config.
-        #[arg(long)]
-        config: PathBuf,
+        /// The TOML config (repeatable: every config's runs train, batched where shapes agree).
+        #[arg(long, required = true)]
+        config: Vec<PathBuf>,
         /// Override a key by its TOML path: `--set sac.critic_tau=0.01` (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,

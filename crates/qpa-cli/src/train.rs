@@ -20,7 +20,10 @@ use qpa_core::rng::{Rng, Stream, stream};
 use qpa_env::{BatchEnv, EnvSpec};
 use qpa_learn::sac::{HostMetrics, Sac};
 
+use qpa_learn::entropy::{RunningStd, knn_distance};
+
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
+use crate::pref::{Prefs, uses_preferences};
 
 /// One finished evaluation of one run.
 #[derive(Debug, Clone, PartialEq)]
@@ -91,8 +94,17 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![] })
         .collect();
 
+    let mut prefs = if uses_preferences(cfg) { Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?) } else { None };
+    // PEBBLE's schedule: seed steps, then unsupervised steps, then the first session; sessions follow
+    // every `query.every` steps while budget is left.
+    let pref_start = cfg.run.seed_steps + if prefs.is_some() { cfg.pebble.unsup_steps } else { 0 };
+    let mut first_done = false;
+    let mut last_session = 0u64;
+    let mut ent_std = RunningStd::new(runs);
+
     let mut obs = env.reset();
     let mut ep_reward = vec![0f64; runs * e];
+    let mut ep_true = vec![0f64; runs * e];
     let mut ep_id: Vec<u64> = (0..runs * e).map(|i| (i % e) as u64).collect(); // run-local episode ids
     let mut next_ep_id = vec![e as u64; runs];
     let mut episodes = vec![0u64; runs];
@@ -110,22 +122,30 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         };
         let res = env.step(&actions)?;
         steps += e as u64;
+        // The agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat).
+        let learned = prefs.as_ref().map(|p| p.predict_step(&obs, &actions));
         for r in 0..runs {
             for k in 0..e {
                 let i = r * e + k;
-                let reward = res.reward[i];
+                let truth = res.reward[i];
+                let reward = learned.as_ref().map_or(truth, |l| l[i]);
+                let done = res.terminated[i] || res.truncated[i];
                 replay.push(
                     r,
                     &obs[i * o..(i + 1) * o],
                     &actions[i * a..(i + 1) * a],
                     reward,
-                    reward,
+                    truth,
                     &res.next_obs[i * o..(i + 1) * o],
                     res.terminated[i],
                     ep_id[i],
                 );
+                if let Some(p) = prefs.as_mut() {
+                    p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, next_ep_id[r]);
+                }
                 ep_reward[i] += reward as f64;
-                if res.terminated[i] || res.truncated[i] {
+                ep_true[i] += truth as f64;
+                if done {
                     episodes[r] += 1;
                     if pending.is_some() {
                         last = pending.take().map(|m: qpa_learn::sac::UpdateMetrics| m.to_host());
@@ -133,15 +153,16 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     let m = last.as_ref();
                     let pick = |v: Option<&Vec<f32>>| v.and_then(|v| v.get(r)).map(|x| *x as f64);
                     let now = Instant::now();
+                    let fb = prefs.as_ref().map(|p| p.budgets[r]).unwrap_or_default();
                     train_logs[r].row(&[
                         Some(episodes[r] as f64),
                         Some(steps as f64),
                         Some(now.duration_since(last_row[r]).as_secs_f64()),
                         Some(ep_reward[i]),
-                        Some(ep_reward[i]),
-                        Some(0.0),
-                        Some(0.0),
-                        Some(0.0),
+                        Some(ep_true[i]),
+                        Some(fb.total as f64),
+                        Some(fb.labeled as f64),
+                        Some(fb.noisy as f64),
                         pick(m.map(|m| &m.batch_reward)),
                         pick(m.map(|m| &m.critic_loss)),
                         pick(m.map(|m| &m.actor_loss)),
@@ -151,6 +172,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     ])?;
                     last_row[r] = now;
                     ep_reward[i] = 0.0;
+                    ep_true[i] = 0.0;
                     ep_id[i] = next_ep_id[r];
                     next_ep_id[r] += 1;
                 }
@@ -160,26 +182,65 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
         // B-Pref updates from the step after the seed steps on: `seed_steps` transitions are stored first.
         if steps > cfg.run.seed_steps {
-            for _ in 0..e * cfg.sac.updates_per_step {
-                let batch = replay.sample(cfg.sac.batch_size, &mut replay_rngs);
-                let noise_next = normals(&mut replay_rngs, cfg.sac.batch_size * a);
-                let noise_pi = normals(&mut replay_rngs, cfg.sac.batch_size * a);
-                let metrics = sac.update(&batch, noise_next, noise_pi);
-                if opts.trace_losses {
-                    let h = metrics.to_host();
-                    for r in 0..runs {
-                        let al = h.actor_loss.get(r).copied().unwrap_or(f32::NAN);
-                        summaries[r].loss_trace.push([h.critic_loss[r], al]);
+            let b = cfg.sac.batch_size;
+            let mut updates = e * cfg.sac.updates_per_step;
+            let mut hybrid = None;
+            if let Some(p) = prefs.as_mut() {
+                if steps <= pref_start {
+                    // Unsupervised pretraining on the kNN state-entropy reward.
+                    for _ in 0..updates {
+                        let mut batch = replay.sample(b, &mut replay_rngs);
+                        let full: Vec<&[f32]> = (0..runs).map(|r| replay.observations(r)).collect();
+                        let dist = knn_distance(&batch.obs, &full, runs, b, o, cfg.pebble.knn_k, device);
+                        for r in 0..runs {
+                            ent_std.update(r, &dist[r * b..(r + 1) * b]);
+                            let sd = ent_std.std(r).max(1e-8);
+                            for j in 0..b {
+                                batch.reward[r * b + j] = (dist[r * b + j] as f64 / sd) as f32;
+                            }
+                        }
+                        pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
                     }
+                    updates = 0;
+                } else if !first_done {
+                    // First session, relabel, reset the critic, `reset_update` uniform updates (B-Pref's
+                    // `update_after_reset`); no regular update at this step.
+                    p.session(steps, true, &sac, &mut replay)?;
+                    first_done = true;
+                    last_session = steps;
+                    sac.reset_critic();
+                    for _ in 0..cfg.pebble.reset_update {
+                        let batch = replay.sample(b, &mut replay_rngs);
+                        pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
+                    }
+                    updates = 0;
+                } else if p.any_budget_left() && steps - last_session >= cfg.query.every {
+                    p.session(steps, false, &sac, &mut replay)?;
+                    last_session = steps;
                 }
-                pending = Some(metrics);
+                hybrid = Some(p.hybrid());
+            }
+            for _ in 0..updates {
+                let batch = match &hybrid {
+                    Some((ratio, windows)) => replay.sample_hybrid(b, ratio, windows, &mut replay_rngs),
+                    None => replay.sample(b, &mut replay_rngs),
+                };
+                pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
             }
         }
 
         if steps >= next_eval || steps >= total {
             let results = evaluate(&sac, eval_env.as_mut(), &spec, n_eval, runs)?;
             for (r, (ret, info)) in results.into_iter().enumerate() {
-                let mut row = vec![Some(episodes[r] as f64), Some(steps as f64), Some(ret), Some(ret), Some(0.0), Some(0.0)];
+                let fb = prefs.as_ref().map(|p| p.budgets[r]).unwrap_or_default();
+                let mut row = vec![
+                    Some(episodes[r] as f64),
+                    Some(steps as f64),
+                    Some(ret),
+                    Some(ret),
+                    Some(fb.total as f64),
+                    Some(fb.labeled as f64),
+                ];
                 row.extend(info.iter().map(|v| Some(*v)));
                 eval_logs[r].row(&row)?;
                 eval_logs[r].flush()?;
@@ -197,6 +258,28 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         log.flush()?;
     }
     Ok(summaries)
+}
+
+/// One SAC update with fresh policy noise from the runs' replay streams; records losses when tracing.
+fn sac_update(
+    sac: &mut Sac,
+    batch: &qpa_core::replay::Batch,
+    rngs: &mut [Rng],
+    act_dim: usize,
+    opts: &TrainOptions,
+    summaries: &mut [RunSummary],
+) -> qpa_learn::sac::UpdateMetrics {
+    let noise_next = normals(rngs, batch.batch * act_dim);
+    let noise_pi = normals(rngs, batch.batch * act_dim);
+    let metrics = sac.update(batch, noise_next, noise_pi);
+    if opts.trace_losses {
+        let h = metrics.to_host();
+        for (r, s) in summaries.iter_mut().enumerate() {
+            let al = h.actor_loss.get(r).copied().unwrap_or(f32::NAN);
+            s.loss_trace.push([h.critic_loss[r], al]);
+        }
+    }
+    metrics
 }
 
 /// Run every run's evaluation episodes in parallel with deterministic actions; returns per run the mean

@@ -431,13 +431,19 @@ impl RunPlan {
 
     /// Feedback budget (0 for ground-truth SAC).
     pub fn budget(&self) -> u64 {
-        0
+        if self.config.run.method == Method::Sac { 0 } else { self.config.query.max_feedback }
     }
 
-    /// Runs with equal keys here can share one batch: everything but the seed must agree.
+    /// Runs with equal keys here can share one batch. What may differ inside a batch is what each run
+    /// keeps to itself on the host: its seed, feedback budget, teacher, query scheme and QPA's
+    /// explore fraction. Everything that shapes tensors or the shared schedule must agree.
     pub fn batch_key(&self) -> String {
         let mut c = self.config.clone();
         c.run.seeds.clear();
+        c.query.max_feedback = 0;
+        c.query.method = QueryMethod::Uniform;
+        c.teacher = TeacherConfig::default();
+        c.qpa.explore_fraction = 0.0;
         toml::to_string(&c).expect("a config always serialises")
     }
 }
@@ -578,12 +584,6 @@ impl Config {
                 format!("unknown task `{}` (known: {})", r.task, KNOWN_TASKS.join(", ")),
             ));
         }
-        if r.method != Method::Sac {
-            return Err(CoreError::invalid(
-                "run.method",
-                format!("`{}` is not implemented in this build (available: sac)", r.method.name()),
-            ));
-        }
         positive("run.total_steps", r.total_steps as f64)?;
         positive("run.eval_every", r.eval_every as f64)?;
         positive("run.eval_episodes", r.eval_episodes as f64)?;
@@ -626,6 +626,87 @@ impl Config {
         }
         // Minibatches are drawn with replacement, as the reference does (1000 seed steps, batch 1024).
         positive("run.seed_steps", r.seed_steps as f64)?;
+        if r.method != Method::Sac {
+            self.validate_preferences()?;
+        }
+        Ok(())
+    }
+}
+
+impl Config {
+    fn validate_preferences(&self) -> Result<()> {
+        let (q, w, t, p, s, a) = (&self.query, &self.reward, &self.teacher, &self.pebble, &self.surf, &self.qpa);
+        let ep = self.env.episode_len;
+        positive("query.max_feedback", q.max_feedback as f64)?;
+        positive("query.per_session", q.per_session as f64)?;
+        positive("query.every", q.every as f64)?;
+        positive("query.segment_len", q.segment_len as f64)?;
+        positive("query.buffer_episodes", q.buffer_episodes as f64)?;
+        positive("query.large_batch", q.large_batch as f64)?;
+        if q.segment_len > ep {
+            return Err(CoreError::invalid("query.segment_len", format!("must be <= episode length ({ep})")));
+        }
+        positive("reward.ensemble", w.ensemble as f64)?;
+        positive("reward.hidden_dim", w.hidden_dim as f64)?;
+        positive("reward.hidden_layers", w.hidden_layers as f64)?;
+        positive("reward.lr", w.lr)?;
+        positive("reward.batch_size", w.batch_size as f64)?;
+        positive("reward.update", w.update as f64)?;
+        positive("reward.early_stop_accuracy", w.early_stop_accuracy)?;
+        if q.method.uses_ensemble_scores() && w.ensemble < 2 {
+            return Err(CoreError::invalid(
+                "query.method",
+                format!("`{:?}` scores by the ensemble and needs reward.ensemble >= 2 (got {})", q.method, w.ensemble),
+            ));
+        }
+        if w.snippets > 0 && !(w.snippet_min >= 1 && w.snippet_min <= w.snippet_max && w.snippet_max <= q.segment_len) {
+            return Err(CoreError::invalid(
+                "reward.snippet_max",
+                format!(
+                    "snippets need 1 <= reward.snippet_min ({}) <= reward.snippet_max ({}) <= query.segment_len ({})",
+                    w.snippet_min, w.snippet_max, q.segment_len
+                ),
+            ));
+        }
+        if !(t.gamma > 0.0 && t.gamma <= 1.0) {
+            return Err(CoreError::invalid("teacher.gamma", format!("must be in (0, 1] (got {})", t.gamma)));
+        }
+        for (key, v) in [("teacher.eps_mistake", t.eps_mistake), ("teacher.eps_skip", t.eps_skip), ("teacher.eps_equal", t.eps_equal)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(CoreError::invalid(key, format!("must be in [0, 1] (got {v})")));
+            }
+        }
+        positive("pebble.knn_k", p.knn_k as f64)?;
+        if self.run.method == Method::Surf {
+            if s.stored_len < q.segment_len || s.stored_len > ep {
+                return Err(CoreError::invalid(
+                    "surf.stored_len",
+                    format!("must be in [query.segment_len ({}), episode length ({ep})]", q.segment_len),
+                ));
+            }
+            if !(s.crop_min >= 1 && s.crop_min <= s.crop_max && s.crop_max <= s.stored_len) {
+                return Err(CoreError::invalid("surf.crop_max", format!("crops need 1 <= surf.crop_min <= surf.crop_max <= surf.stored_len ({})", s.stored_len)));
+            }
+            if !(s.threshold_u > 0.5 && s.threshold_u <= 1.0) {
+                return Err(CoreError::invalid("surf.threshold_u", format!("must be in (0.5, 1] (got {})", s.threshold_u)));
+            }
+            positive("surf.inv_label_ratio", s.inv_label_ratio as f64)?;
+        }
+        if !(0.0..=1.0).contains(&a.hybrid_ratio) {
+            return Err(CoreError::invalid("qpa.hybrid_ratio", format!("must be in [0, 1] (got {})", a.hybrid_ratio)));
+        }
+        if !(0.0..=1.0).contains(&a.explore_fraction) {
+            return Err(CoreError::invalid("qpa.explore_fraction", format!("must be in [0, 1] (got {})", a.explore_fraction)));
+        }
+        if q.method == QueryMethod::PolicyAligned {
+            positive("qpa.policy_aligned_episodes", a.policy_aligned_episodes as f64)?;
+            if q.buffer_episodes < a.policy_aligned_episodes {
+                return Err(CoreError::invalid(
+                    "query.buffer_episodes",
+                    format!("must be >= qpa.policy_aligned_episodes ({})", a.policy_aligned_episodes),
+                ));
+            }
+        }
         Ok(())
     }
 }
@@ -741,6 +822,35 @@ mod tests {
         let plans = parse(&text, &[]).unwrap().expand().unwrap();
         let keys: std::collections::BTreeSet<_> = plans.iter().map(|p| p.batch_key()).collect();
         assert_eq!(keys.len(), 2);
+    }
+
+    #[test]
+    fn budgets_and_teachers_batch_together_but_ensembles_do_not() {
+        let text = format!("{MIN}method = \"pebble\"\n[sweep]\n\"query.max_feedback\" = [50, 100]\n\"teacher.eps_mistake\" = [0.0, 0.1]\n");
+        let plans = parse(&text, &[]).unwrap().expand().unwrap();
+        let keys: std::collections::BTreeSet<_> = plans.iter().map(|p| p.batch_key()).collect();
+        assert_eq!((plans.len(), keys.len()), (4, 1));
+        assert!(plans.iter().any(|p| p.dir_name().starts_with("nav2d__pebble__50__0")));
+        let other = parse(&text, &["reward.ensemble=1".into(), "query.method=\"uniform\"".into()]).unwrap().expand().unwrap();
+        assert_ne!(other[0].batch_key(), plans[0].batch_key());
+    }
+
+    #[test]
+    fn disagreement_with_one_member_is_rejected() {
+        let e = err(MIN, &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"disagreement\""]);
+        assert_eq!(e, "query.method: `Disagreement` scores by the ensemble and needs reward.ensemble >= 2 (got 1)");
+    }
+
+    #[test]
+    fn segment_longer_than_an_episode_is_rejected() {
+        let e = err(MIN, &["run.method=\"pebble\"", "env.episode_len=30", "query.segment_len=50"]);
+        assert_eq!(e, "query.segment_len: must be <= episode length (30)");
+    }
+
+    #[test]
+    fn snippets_longer_than_the_segment_are_rejected() {
+        let e = err(MIN, &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "reward.snippets=20", "query.segment_len=30"]);
+        assert!(e.starts_with("reward.snippet_max: snippets need"), "{e}");
     }
 
     #[test]

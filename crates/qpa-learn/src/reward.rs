@@ -423,3 +423,115 @@ fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
     p.shuffle(rng);
     p
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qpa_core::config::RewardConfig;
+
+    /// Pairs of random segments labelled by a known reward r(x) = x₀ − x₁ (perfectly rational teacher).
+    fn synthetic(n: usize, len: usize, dim: usize, seed: u64) -> PreferenceBuffer {
+        let mut rng = stream(seed, Stream::Feedback, 9);
+        let mut b = PreferenceBuffer::new(len, dim);
+        for _ in 0..n {
+            let s0: Vec<f32> = (0..len * dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let s1: Vec<f32> = (0..len * dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let ret = |s: &[f32]| s.chunks(dim).map(|x| x[0] - x[1]).sum::<f32>();
+            b.push(&s0, &s1, if ret(&s0) < ret(&s1) { 1.0 } else { 0.0 });
+        }
+        b
+    }
+
+    fn cfg(ensemble: usize) -> RewardConfig {
+        RewardConfig { ensemble, hidden_dim: 32, batch_size: 16, ..Default::default() }
+    }
+
+    fn spec(schedule: RewardSchedule, update: u64, early_stop: f64, windows: WindowSpec) -> TrainSpec {
+        TrainSpec { schedule, update, batch_size: 16, early_stop, windows, semi: None }
+    }
+
+    #[test]
+    fn bradley_terry_training_recovers_a_linear_reward() {
+        let device = Device::flex().autodiff();
+        let prefs = synthetic(64, 5, 3, 0);
+        let mut model = RewardModel::new(&cfg(2), 3, &[0], &device);
+        let spec = spec(RewardSchedule::Epochs, 200, 0.99, WindowSpec { rounds: 1, min_len: 5, max_len: 5 });
+        let data = [RunData { prefs: &prefs, labeled: 64, unlabeled: None, train: true }];
+        let stats = model.train(&data, &spec, &mut [stream(0, Stream::Feedback, 0)]);
+        assert!(stats.accuracy[0] > 0.9, "{stats:?}");
+        // Held-out pairs are ranked right too.
+        let test = synthetic(50, 5, 3, 1);
+        let p = model.preference_probs(&[test.pairs().to_vec()], 50, 5);
+        let right = (0..50).filter(|&i| (p[0][i] > 0.5) == (test.labels()[i] > 0.5)).count();
+        assert!(right >= 40, "{right}/50 held-out pairs ranked right");
+    }
+
+    #[test]
+    fn a_run_trained_alone_equals_the_same_run_in_a_batch_and_idle_runs_stay_put() {
+        let device = Device::flex().autodiff();
+        let (a, b) = (synthetic(20, 4, 2, 2), synthetic(40, 4, 2, 3));
+        let spec = spec(RewardSchedule::Iterations, 30, 0.98, WindowSpec { rounds: 3, min_len: 2, max_len: 3 });
+        let mut alone = RewardModel::new(&cfg(2), 2, &[5], &device);
+        let sa = alone.train(&[RunData { prefs: &a, labeled: 20, unlabeled: None, train: true }], &spec, &mut [stream(5, Stream::Feedback, 0)]);
+
+        let mut batch = RewardModel::new(&cfg(2), 2, &[7, 5, 8], &device);
+        let idle_before = to_vec(batch.mlp.layers[0].weight.val());
+        let data = [
+            RunData { prefs: &b, labeled: 40, unlabeled: None, train: true },
+            RunData { prefs: &a, labeled: 20, unlabeled: None, train: true },
+            RunData { prefs: &b, labeled: 40, unlabeled: None, train: false },
+        ];
+        let mut rngs = vec![stream(7, Stream::Feedback, 0), stream(5, Stream::Feedback, 0), stream(8, Stream::Feedback, 0)];
+        let sb = batch.train(&data, &spec, &mut rngs);
+        assert_eq!(sa.iterations[0], sb.iterations[1]);
+        assert!((sa.accuracy[0] - sb.accuracy[1]).abs() < 1e-9 && (sa.loss[0] - sb.loss[1]).abs() < 1e-5 * sa.loss[0].abs().max(1e-3));
+        let (wa, wb) = (to_vec(alone.mlp.layers[0].weight.val()), to_vec(batch.mlp.layers[0].weight.val()));
+        let per_slot = wa.len() / 2;
+        for i in 0..wa.len() {
+            assert!((wa[i] - wb[2 * per_slot + i]).abs() <= 1e-5 * wa[i].abs().max(1e-3), "weight {i}");
+        }
+        // run 2 did not train: its two member slots are exactly as initialised
+        assert_eq!(&wb[4 * per_slot..], &idle_before[4 * per_slot..]);
+        assert_eq!(sb.iterations[2], 0);
+    }
+
+    #[test]
+    fn iterations_schedule_runs_ceil_update_times_labels_over_batch() {
+        let device = Device::flex().autodiff();
+        let prefs = synthetic(10, 4, 2, 4);
+        let mut model = RewardModel::new(&cfg(1), 2, &[0], &device);
+        // never stops early: ceil(7 · 10 / 16) = 5 minibatches
+        let spec = spec(RewardSchedule::Iterations, 7, 1.01, WindowSpec { rounds: 1, min_len: 4, max_len: 4 });
+        let stats = model.train(&[RunData { prefs: &prefs, labeled: 10, unlabeled: None, train: true }], &spec, &mut [stream(0, Stream::Feedback, 0)]);
+        assert_eq!(stats.iterations, vec![5]);
+    }
+
+    #[test]
+    fn epochs_schedule_runs_whole_passes() {
+        let device = Device::flex().autodiff();
+        let prefs = synthetic(40, 4, 2, 4);
+        let mut model = RewardModel::new(&cfg(1), 2, &[0], &device);
+        // 3 passes of ceil(40 / 16) = 3 minibatches, no early stop
+        let spec = spec(RewardSchedule::Epochs, 3, 1.01, WindowSpec { rounds: 1, min_len: 4, max_len: 4 });
+        let stats = model.train(&[RunData { prefs: &prefs, labeled: 40, unlabeled: None, train: true }], &spec, &mut [stream(0, Stream::Feedback, 0)]);
+        assert_eq!(stats.iterations, vec![9]);
+    }
+
+    #[test]
+    fn predict_averages_members_and_handles_ragged_runs() {
+        let device = Device::flex().autodiff();
+        let model = RewardModel::new(&cfg(3), 2, &[0, 1], &device);
+        let x0 = vec![0.1f32, 0.2, 0.3, 0.4, 0.5, 0.6];
+        let x1 = vec![0.7f32, 0.8];
+        let out = model.predict(&[&x0, &x1]);
+        assert_eq!((out[0].len(), out[1].len()), (3, 1));
+        // the first row of run 0 equals the members' mean computed one by one
+        let mlp = model.mlp.valid();
+        let d = mlp.layers[0].weight.val().device();
+        let x = Tensor::<3>::from_data(TensorData::new([0.1f32, 0.2].repeat(6), [6, 1, 2]), &d);
+        let each = to_vec(RewardModel::step_rewards(&mlp, x)); // slots (run, member)
+        let mean0 = (each[0] + each[1] + each[2]) / 3.0;
+        assert!((out[0][0] - mean0).abs() < 1e-6);
+        assert!(out.iter().flatten().all(|r| r.abs() <= 1.0), "tanh output");
+    }
+}

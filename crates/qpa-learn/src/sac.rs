@@ -171,6 +171,20 @@ impl Sac {
         to_vec(action)
     }
 
+    /// log π(a | s) of given actions under the current policy (the seed's Appendix diagnostic of query
+    /// alignment): `obs` `[R, n, obs_dim]`, `act` `[R, n, act_dim]` in (-1, 1); returns `[R, n]`.
+    pub fn log_prob(&self, obs: Vec<f32>, act: Vec<f32>, n: usize) -> Vec<f32> {
+        let actor = self.actor.valid();
+        let device = actor.trunk.layers[0].weight.val().device();
+        let r = self.runs();
+        let (mean, log_std) = actor.forward(tensor3(obs, [r, n, self.obs_dim], &device));
+        let a = tensor3(act, [r, n, self.act_dim], &device).clamp(-1.0 + 1e-6, 1.0 - 1e-6);
+        // u = atanh(a); ε = (u − μ) / σ; then the same density as the sampler
+        let u = ((a.clone() + 1.0) / (a.neg() + 1.0)).log() * 0.5;
+        let eps = (u - mean.clone()) / log_std.clone().exp();
+        to_vec(squashed_sample(mean, log_std, eps).log_prob)
+    }
+
     /// One SAC update of every run. `noise_next` and `noise_pi` are standard-normal `[R, batch, act_dim]`
     /// for the target's next actions and the actor's reparameterised actions.
     pub fn update(&mut self, batch: &Batch, noise_next: Vec<f32>, noise_pi: Vec<f32>) -> UpdateMetrics {

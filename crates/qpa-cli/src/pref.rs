@@ -1,0 +1,413 @@
+//! Preference learning inside the training loop: per-run query buffers, teachers, budgets, preference
+//! buffers and the batched reward ensembles, and what a feedback session does (select, label, train,
+//! relabel). The schedule (when a session happens) stays in `train.rs`.
+
+use std::collections::VecDeque;
+
+use anyhow::Result;
+use burn::tensor::Device;
+
+use qpa_core::config::{Config, Method, QueryMethod, RunPlan};
+use qpa_core::preference::PreferenceBuffer;
+use qpa_core::query::{Budget, disagreement, entropy, kcenter_greedy, top_k};
+use qpa_core::replay::ReplayBuffer;
+use qpa_core::rng::{Rng, Stream, stream};
+use qpa_core::segments::{EpisodeFifo, EpisodeRecorder, SegRef, Segments, Window};
+use qpa_core::teacher::{Answer, Teacher};
+use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, WindowSpec};
+use qpa_learn::sac::Sac;
+
+use crate::csvlog::{CsvLog, columns};
+
+/// Columns of `sessions.csv`, one row per feedback session of a run.
+pub const SESSION_COLUMNS: &[&str] = &[
+    "session",
+    "step",
+    "total_feedback",
+    "labeled_feedback",
+    "noisy_feedback",
+    "reward_accuracy",
+    "reward_loss",
+    "reward_iterations",
+    "query_log_likelihood",
+];
+
+/// SURF keeps at most this many unlabelled pairs per run (its ring buffer holds 5e5).
+const UNLABELED_CAP: usize = 500_000;
+
+/// The preference-learning state of a group of runs.
+pub struct Prefs {
+    pub reward: RewardModel,
+    methods: Vec<Method>,
+    query_methods: Vec<QueryMethod>,
+    explore: Vec<f64>,
+    teachers: Vec<Teacher>,
+    oracle: Teacher,
+    pub budgets: Vec<Budget>,
+    fifos: Vec<EpisodeFifo>,
+    recorder: EpisodeRecorder,
+    prefs: Vec<PreferenceBuffer>,
+    unlabeled: Vec<Vec<f32>>,
+    rngs: Vec<Rng>,
+    recent_returns: Vec<VecDeque<f64>>,
+    open_returns: Vec<f64>,
+    logs: Vec<CsvLog>,
+    cfg: Config,
+    stored_len: usize,
+    label_window: Window,
+    obs_dim: usize,
+    act_dim: usize,
+    envs_per_run: usize,
+    episode_len: usize,
+}
+
+impl Prefs {
+    pub fn new(plans: &[RunPlan], dirs: &[std::path::PathBuf], obs_dim: usize, act_dim: usize, episode_len: usize, device: &Device) -> Result<Self> {
+        let cfg = plans[0].config.clone();
+        let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
+        let dim = obs_dim + act_dim;
+        let surf = cfg.run.method == Method::Surf;
+        let seg = cfg.query.segment_len;
+        let stored_len = if surf { cfg.surf.stored_len } else { seg };
+        let e = cfg.run.envs_per_run;
+        let first_ids: Vec<u64> = (0..plans.len() * e).map(|i| (i % e) as u64).collect();
+        let mut logs = Vec::new();
+        for d in dirs {
+            logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
+        }
+        Ok(Prefs {
+            reward: RewardModel::new(&cfg.reward, dim, &seeds, device),
+            methods: plans.iter().map(|p| p.config.run.method).collect(),
+            query_methods: plans.iter().map(|p| p.config.query.method).collect(),
+            explore: plans.iter().map(|p| p.config.qpa.explore_fraction).collect(),
+            teachers: plans.iter().map(|p| Teacher::new(&p.config.teacher)).collect(),
+            oracle: Teacher::new(&Default::default()),
+            budgets: plans.iter().map(|p| Budget::new(p.config.query.max_feedback, p.config.query.per_session)).collect(),
+            fifos: (0..plans.len()).map(|_| EpisodeFifo::new(cfg.query.buffer_episodes, dim)).collect(),
+            recorder: EpisodeRecorder::new(plans.len() * e, dim, &first_ids),
+            prefs: (0..plans.len()).map(|_| PreferenceBuffer::new(stored_len, dim)).collect(),
+            unlabeled: vec![Vec::new(); plans.len()],
+            rngs: seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect(),
+            recent_returns: vec![VecDeque::with_capacity(10); plans.len()],
+            open_returns: vec![0.0; plans.len() * e],
+            logs,
+            label_window: Window { start: (stored_len - seg) / 2, len: seg },
+            stored_len,
+            cfg,
+            obs_dim,
+            act_dim,
+            envs_per_run: e,
+            episode_len,
+        })
+    }
+
+    /// r̂ of every environment's (obs, act): `obs` `[R·E, o]`, `act` `[R·E, a]` -> `[R·E]`.
+    pub fn predict_step(&self, obs: &[f32], act: &[f32]) -> Vec<f32> {
+        let (o, a, e) = (self.obs_dim, self.act_dim, self.envs_per_run);
+        let runs = self.budgets.len();
+        let rows: Vec<Vec<f32>> = (0..runs)
+            .map(|r| {
+                (0..e)
+                    .flat_map(|k| {
+                        let i = r * e + k;
+                        obs[i * o..(i + 1) * o].iter().chain(&act[i * a..(i + 1) * a]).copied().collect::<Vec<_>>()
+                    })
+                    .collect()
+            })
+            .collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+        self.reward.predict(&refs).concat()
+    }
+
+    /// Record env `i` (run-major) stepping; finished episodes enter the run's query buffer.
+    pub fn record(&mut self, i: usize, obs: &[f32], act: &[f32], true_reward: f32, done: bool, next_id: u64) {
+        let r = i / self.envs_per_run;
+        self.open_returns[i] += true_reward as f64;
+        if let Some(ep) = self.recorder.step(i, obs, act, true_reward, done, next_id) {
+            self.fifos[r].push(ep);
+            let q = &mut self.recent_returns[r];
+            if q.len() == 10 {
+                q.pop_front();
+            }
+            q.push_back(self.open_returns[i]);
+            self.open_returns[i] = 0.0;
+        }
+    }
+
+    /// Whether any run still has feedback to ask for.
+    pub fn any_budget_left(&self) -> bool {
+        self.budgets.iter().any(|b| !b.spent())
+    }
+
+    /// QPA's hybrid replay per run: (ratio, window in transitions); (0, 0) where it is off.
+    pub fn hybrid(&self) -> (Vec<f64>, Vec<usize>) {
+        (0..self.budgets.len())
+            .map(|r| {
+                if self.methods[r] == Method::Qpa && self.cfg.qpa.hybrid_ratio > 0.0 && !self.budgets[r].spent() {
+                    let n = self.cfg.qpa.policy_aligned_episodes.min(self.fifos[r].len()).max(1);
+                    (self.cfg.qpa.hybrid_ratio, n * self.episode_len)
+                } else {
+                    (0.0, 0)
+                }
+            })
+            .unzip()
+    }
+
+    /// One feedback session of every run with budget left: select, label, train the reward models, relabel
+    /// the replay buffers. `first` is PEBBLE's first session (uniform queries, thresholds with ε once).
+    pub fn session(&mut self, step: u64, first: bool, sac: &Sac, replay: &mut ReplayBuffer) -> Result<()> {
+        let runs = self.budgets.len();
+        let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
+        let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
+        let methods: Vec<QueryMethod> =
+            self.query_methods.iter().map(|&m| if first { QueryMethod::Uniform } else { m }).collect();
+        let selected = self.select(&sizes, &methods);
+
+        // Label.
+        let mut trained = vec![false; runs];
+        let mut loglik = vec![None; runs];
+        for r in 0..runs {
+            let Some((s0, s1)) = &selected[r] else { continue };
+            let seg = self.cfg.query.segment_len;
+            let margin = match self.recent_returns[r].len() {
+                0 => 0.0,
+                k => self.recent_returns[r].iter().sum::<f64>() / k as f64 * seg as f64 / self.episode_len as f64,
+            };
+            self.teachers[r].set_margin(margin, first);
+            let (w0, w1) = (self.window_rewards(s0), self.window_rewards(s1));
+            let answers = self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]);
+            let rational = self.oracle.answer(&w0, &w1, seg, &mut self.rngs[r]);
+            let (mut answered, mut noisy) = (0, 0);
+            for (q, (a, o)) in answers.iter().zip(&rational).enumerate() {
+                if let Answer::Label(y) = a {
+                    self.prefs[r].push(&s0.sa[q * l * d..(q + 1) * l * d], &s1.sa[q * l * d..(q + 1) * l * d], *y);
+                    answered += 1;
+                    noisy += (Answer::Label(*y) != *o) as u64;
+                }
+            }
+            self.budgets[r].record(s0.n as u64, answered, noisy);
+            trained[r] = !self.prefs[r].is_empty();
+            loglik[r] = Some(self.log_likelihood(sac, r, s0, s1));
+            if self.methods[r] == Method::Surf {
+                self.add_unlabeled(r, sizes[r] * self.cfg.surf.inv_label_ratio);
+            }
+        }
+        if !trained.iter().any(|t| *t) {
+            return Ok(());
+        }
+
+        // Train every run's ensemble that has labels and asked something now, in one batch.
+        let spec = self.train_spec();
+        let stats = {
+            let data: Vec<RunData> = (0..runs)
+                .map(|r| RunData {
+                    prefs: &self.prefs[r],
+                    labeled: self.budgets[r].labeled,
+                    unlabeled: Some(self.unlabeled[r].as_slice()),
+                    train: trained[r],
+                })
+                .collect();
+            self.reward.train(&data, &spec, &mut self.rngs)
+        };
+
+        // Relabel every run's whole replay buffer with its ensemble's mean.
+        let rows: Vec<Vec<f32>> = (0..runs).map(|r| replay.obs_act(r)).collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+        for (r, rewards) in self.reward.predict(&refs).into_iter().enumerate() {
+            replay.relabel(r, &rewards);
+        }
+
+        for r in 0..runs {
+            if selected[r].is_none() {
+                continue;
+            }
+            let b = &self.budgets[r];
+            self.logs[r].row(&[
+                Some(b.sessions as f64),
+                Some(step as f64),
+                Some(b.total as f64),
+                Some(b.labeled as f64),
+                Some(b.noisy as f64),
+                trained[r].then_some(stats.accuracy[r]),
+                trained[r].then_some(stats.loss[r]),
+                Some(stats.iterations[r] as f64),
+                loglik[r],
+            ])?;
+            self.logs[r].flush()?;
+        }
+        Ok(())
+    }
+
+    fn train_spec(&self) -> TrainSpec {
+        let c = &self.cfg;
+        let l = self.stored_len;
+        let windows = match c.run.method {
+            Method::Surf => WindowSpec { rounds: 1, min_len: c.surf.crop_min, max_len: c.surf.crop_max },
+            _ if c.reward.snippets > 0 => {
+                WindowSpec { rounds: c.reward.snippets, min_len: c.reward.snippet_min, max_len: c.reward.snippet_max }
+            }
+            _ => WindowSpec { rounds: 1, min_len: l, max_len: l },
+        };
+        let semi = (c.run.method == Method::Surf).then_some(SemiSupervised {
+            threshold: c.surf.threshold_u,
+            mu: c.surf.inv_label_ratio,
+            lambda: c.surf.lambda_u,
+            label_window: self.label_window,
+        });
+        TrainSpec {
+            schedule: c.reward.schedule,
+            update: c.reward.update,
+            batch_size: c.reward.batch_size,
+            early_stop: c.reward.early_stop_accuracy,
+            windows,
+            semi,
+        }
+    }
+
+    /// The teacher's view of segments: rewards of the label window, `[n, seg]`.
+    fn window_rewards(&self, s: &Segments) -> Vec<f32> {
+        let w = self.label_window;
+        (0..s.n).flat_map(|q| s.reward[q * s.len + w.start..q * s.len + w.start + w.len].iter().copied()).collect()
+    }
+
+    /// Mean log π(a|s) over every step of the queried segments.
+    fn log_likelihood(&self, sac: &Sac, r: usize, s0: &Segments, s1: &Segments) -> f64 {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let d = o + a;
+        let runs = self.budgets.len();
+        let steps = 2 * s0.n * s0.len;
+        let (mut obs, mut act) = (Vec::with_capacity(steps * o), Vec::with_capacity(steps * a));
+        for row in s0.sa.chunks(d).chain(s1.sa.chunks(d)) {
+            obs.extend_from_slice(&row[..o]);
+            act.extend_from_slice(&row[o..]);
+        }
+        // The learner evaluates every run at once: other runs get the same rows, ignored.
+        let lp = sac.log_prob(obs.repeat(runs), act.repeat(runs), steps);
+        lp[r * steps..(r + 1) * steps].iter().map(|&x| x as f64).sum::<f64>() / steps as f64
+    }
+
+    fn add_unlabeled(&mut self, r: usize, n: usize) {
+        let l = self.stored_len;
+        let Some(a) = self.fifos[r].sample(n, l, None, &mut self.rngs[r]) else { return };
+        let Some(b) = self.fifos[r].sample(n, l, None, &mut self.rngs[r]) else { return };
+        let (s0, s1) = (self.fifos[r].gather(&a, l), self.fifos[r].gather(&b, l));
+        let w = l * s0.dim;
+        let pool = &mut self.unlabeled[r];
+        for q in 0..n {
+            pool.extend_from_slice(&s0.sa[q * w..(q + 1) * w]);
+            pool.extend_from_slice(&s1.sa[q * w..(q + 1) * w]);
+        }
+        let cap = UNLABELED_CAP * 2 * w;
+        if pool.len() > cap {
+            pool.drain(..pool.len() - cap);
+        }
+    }
+
+    /// Each run's queries for this session: (σ0 segments, σ1 segments), or `None` where the run asks nothing.
+    fn select(&mut self, sizes: &[usize], methods: &[QueryMethod]) -> Vec<Option<(Segments, Segments)>> {
+        let runs = sizes.len();
+        let l = self.stored_len;
+        let n_pa = self.cfg.qpa.policy_aligned_episodes;
+        let large = self.cfg.query.large_batch;
+        // Candidates: for scoring methods `large_batch` per query, else exactly the queries.
+        let mut cands: Vec<Option<(Vec<SegRef>, Vec<SegRef>)>> = Vec::with_capacity(runs);
+        for r in 0..runs {
+            let n = sizes[r];
+            if n == 0 {
+                cands.push(None);
+                continue;
+            }
+            let fifo = &self.fifos[r];
+            let rng = &mut self.rngs[r];
+            let pair = |n: usize, window: Option<usize>, rng: &mut Rng| -> Option<(Vec<SegRef>, Vec<SegRef>)> {
+                Some((fifo.sample(n, l, window, rng)?, fifo.sample(n, l, window, rng)?))
+            };
+            let c = match methods[r] {
+                QueryMethod::Uniform => pair(n, None, rng),
+                QueryMethod::PolicyAligned => {
+                    let explore = (n as f64 * self.explore[r]) as usize;
+                    match (pair(explore, None, rng), pair(n - explore, Some(n_pa), rng)) {
+                        (Some((mut a0, mut a1)), Some((b0, b1))) => {
+                            a0.extend(b0);
+                            a1.extend(b1);
+                            Some((a0, a1))
+                        }
+                        _ => None,
+                    }
+                }
+                _ => pair(n * large, None, rng),
+            };
+            cands.push(c);
+        }
+        // One batched ensemble call scores every run that needs scores.
+        let needs_scores = (0..runs).any(|r| cands[r].is_some() && methods[r].uses_ensemble_scores());
+        let probs = needs_scores.then(|| {
+            let n_c = sizes.iter().map(|&n| n * large).max().unwrap_or(0);
+            let pairs: Vec<Vec<f32>> = (0..runs)
+                .map(|r| match &cands[r] {
+                    Some((a, b)) if methods[r].uses_ensemble_scores() => interleave(&self.fifos[r].gather(a, l), &self.fifos[r].gather(b, l), n_c),
+                    _ => vec![0.0; n_c * 2 * l * (self.obs_dim + self.act_dim)],
+                })
+                .collect();
+            (self.reward.preference_probs(&pairs, n_c, l), n_c)
+        });
+        let m = self.reward.members();
+        (0..runs)
+            .map(|r| {
+                let (c0, c1) = cands[r].take()?;
+                let n = sizes[r];
+                let scores = |f: fn(&[f32], usize) -> Vec<f32>| {
+                    let (p, n_c) = probs.as_ref().expect("scored above");
+                    let k = c0.len();
+                    // this run's candidates are the first k of its n_c rows, per member
+                    let mine: Vec<f32> = (0..m).flat_map(|j| p[r][j * n_c..j * n_c + k].iter().copied()).collect();
+                    f(&mine, m)
+                };
+                let keep: Vec<usize> = match methods[r] {
+                    QueryMethod::Uniform | QueryMethod::PolicyAligned => (0..c0.len()).collect(),
+                    QueryMethod::Disagreement => top_k(&scores(disagreement), n),
+                    QueryMethod::Entropy => top_k(&scores(entropy), n),
+                    QueryMethod::Kcenter => self.kcenter(r, &c0, &c1, (0..c0.len()).collect(), n),
+                    QueryMethod::KcenterDisagreement => {
+                        let half = top_k(&scores(disagreement), c0.len() / 2);
+                        self.kcenter(r, &c0, &c1, half, n)
+                    }
+                    QueryMethod::KcenterEntropy => {
+                        let half = top_k(&scores(entropy), c0.len() / 2);
+                        self.kcenter(r, &c0, &c1, half, n)
+                    }
+                };
+                let pick = |c: &[SegRef]| keep.iter().map(|&i| c[i]).collect::<Vec<_>>();
+                Some((self.fifos[r].gather(&pick(&c0), l), self.fifos[r].gather(&pick(&c1), l)))
+            })
+            .collect()
+    }
+
+    /// k-center among `pool` (indices into the candidates), away from the run's labelled pairs.
+    fn kcenter(&mut self, r: usize, c0: &[SegRef], c1: &[SegRef], pool: Vec<usize>, n: usize) -> Vec<usize> {
+        let l = self.stored_len;
+        let p0: Vec<SegRef> = pool.iter().map(|&i| c0[i]).collect();
+        let p1: Vec<SegRef> = pool.iter().map(|&i| c1[i]).collect();
+        let feats = interleave(&self.fifos[r].gather(&p0, l), &self.fifos[r].gather(&p1, l), pool.len());
+        let f = 2 * l * (self.obs_dim + self.act_dim);
+        let picked = kcenter_greedy(&feats, self.prefs[r].pairs(), f, n, &mut self.rngs[r]);
+        picked.into_iter().map(|i| pool[i]).collect()
+    }
+}
+
+/// Pairs `[n, 2, len, dim]` from σ0 and σ1 segments, zero-padded to `rows` pairs.
+fn interleave(s0: &Segments, s1: &Segments, rows: usize) -> Vec<f32> {
+    let w = s0.len * s0.dim;
+    let mut out = Vec::with_capacity(rows * 2 * w);
+    for q in 0..s0.n {
+        out.extend_from_slice(&s0.sa[q * w..(q + 1) * w]);
+        out.extend_from_slice(&s1.sa[q * w..(q + 1) * w]);
+    }
+    out.resize(rows * 2 * w, 0.0);
+    out
+}
+
+/// Whether a config's method learns from preferences.
+pub fn uses_preferences(c: &Config) -> bool {
+    c.run.method != Method::Sac
+}
