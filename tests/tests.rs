@@ -3,4 +3,5 @@
 mod batching;
 mod cli;
 mod learning;
+mod preferences;
 mod util;
