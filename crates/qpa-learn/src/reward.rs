@@ -495,26 +495,25 @@ mod tests {
         assert_eq!(sb.iterations[2], 0);
     }
 
+    /// Minibatches one member trains on `n` synthetic labelled pairs (4 steps, dim 2) without early stop.
+    fn iterations_trained(schedule: RewardSchedule, update: u64, n: usize) -> Vec<u64> {
+        let prefs = synthetic(n, 4, 2, 4);
+        let mut model = RewardModel::new(&cfg(1), 2, &[0], &Device::flex().autodiff());
+        let spec = spec(schedule, update, 1.01, WindowSpec { rounds: 1, min_len: 4, max_len: 4 });
+        let data = [RunData { prefs: &prefs, labeled: n as u64, unlabeled: None, train: true }];
+        model.train(&data, &spec, &mut [stream(0, Stream::Feedback, 0)]).iterations
+    }
+
     #[test]
     fn iterations_schedule_runs_ceil_update_times_labels_over_batch() {
-        let device = Device::flex().autodiff();
-        let prefs = synthetic(10, 4, 2, 4);
-        let mut model = RewardModel::new(&cfg(1), 2, &[0], &device);
-        // never stops early: ceil(7 · 10 / 16) = 5 minibatches
-        let spec = spec(RewardSchedule::Iterations, 7, 1.01, WindowSpec { rounds: 1, min_len: 4, max_len: 4 });
-        let stats = model.train(&[RunData { prefs: &prefs, labeled: 10, unlabeled: None, train: true }], &spec, &mut [stream(0, Stream::Feedback, 0)]);
-        assert_eq!(stats.iterations, vec![5]);
+        // ceil(7 · 10 / 16) = 5 minibatches
+        assert_eq!(iterations_trained(RewardSchedule::Iterations, 7, 10), vec![5]);
     }
 
     #[test]
     fn epochs_schedule_runs_whole_passes() {
-        let device = Device::flex().autodiff();
-        let prefs = synthetic(40, 4, 2, 4);
-        let mut model = RewardModel::new(&cfg(1), 2, &[0], &device);
-        // 3 passes of ceil(40 / 16) = 3 minibatches, no early stop
-        let spec = spec(RewardSchedule::Epochs, 3, 1.01, WindowSpec { rounds: 1, min_len: 4, max_len: 4 });
-        let stats = model.train(&[RunData { prefs: &prefs, labeled: 40, unlabeled: None, train: true }], &spec, &mut [stream(0, Stream::Feedback, 0)]);
-        assert_eq!(stats.iterations, vec![9]);
+        // 3 passes of ceil(40 / 16) = 3 minibatches
+        assert_eq!(iterations_trained(RewardSchedule::Epochs, 3, 40), vec![9]);
     }
 
     #[test]
