@@ -115,3 +115,13 @@ fn existing_run_directory_is_not_overwritten() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"));
     assert_eq!(std::fs::read_to_string(kept.join("train.csv")).unwrap(), "precious");
 }
+
+#[test]
+fn several_envs_per_run_share_the_run_and_its_step_count() {
+    let (ok, err, tmp) = train(TINY_NAV2D, &["run.envs_per_run=3", "run.total_steps=180", "run.eval_every=180"]);
+    assert!(ok, "{err}");
+    let train = std::fs::read_to_string(tmp.path().join("runs/nav2d__sac__0__0/train.csv")).unwrap();
+    // 180 steps of one run over 3 envs: 60 steps each, 2 episodes each, logged at steps 90 and 180
+    let steps: Vec<&str> = train.lines().skip(1).map(|l| l.split(',').nth(1).unwrap()).collect();
+    assert_eq!(steps, vec!["90", "90", "90", "180", "180", "180"]);
+}

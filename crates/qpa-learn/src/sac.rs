@@ -264,3 +264,55 @@ fn adam(cfg: &SacConfig) -> ModuleOptimizer {
         .with_epsilon(cfg.adam_eps as f32)
         .init()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::to_vec;
+
+    fn tiny() -> (SacConfig, Batch) {
+        let cfg = SacConfig { hidden_dim: 8, batch_size: 4, ..Default::default() };
+        let batch = Batch {
+            runs: 2,
+            batch: 4,
+            obs: (0..16).map(|i| (i as f32 * 0.3).sin()).collect(),
+            act: (0..8).map(|i| (i as f32 * 0.7).cos() * 0.9).collect(),
+            reward: vec![1.0; 8],
+            next_obs: (0..16).map(|i| (i as f32 * 0.2).cos()).collect(),
+            not_done: vec![1.0; 8],
+        };
+        (cfg, batch)
+    }
+
+    #[test]
+    fn first_temperature_step_moves_log_alpha_by_the_learning_rate_against_its_gradient() {
+        // Adam's first step is lr · g / (|g| + ε) ≈ lr · sign(g). At init the policy's entropy (≈ 1 nat per
+        // dim for σ ≈ e^-1.5 .. e^0) is far above the target −|A| = −1, so J(α) grows with α: log α falls.
+        let (cfg, batch) = tiny();
+        let device = Device::flex().autodiff();
+        let mut sac = Sac::new(&cfg, 2, 1, &[0, 1], &device);
+        let before = to_vec(sac.temperature.log_alpha.val());
+        let m = sac.update(&batch, vec![0.1; 8], vec![-0.2; 8]).to_host();
+        let after = to_vec(sac.temperature.log_alpha.val());
+        for r in 0..2 {
+            assert!(m.actor_entropy[r] > -1.0, "entropy {} above target", m.actor_entropy[r]);
+            assert!((before[r] - after[r] - cfg.alpha_lr as f32).abs() < 1e-6, "{} -> {}", before[r], after[r]);
+        }
+    }
+
+    #[test]
+    fn target_critic_follows_every_second_update() {
+        let (cfg, batch) = tiny();
+        let device = Device::flex().autodiff();
+        let mut sac = Sac::new(&cfg, 2, 1, &[0, 1], &device);
+        let w = |c: &Critic| to_vec(c.q1.layers[0].weight.val());
+        let t0 = w(&sac.critic_target);
+        sac.update(&batch, vec![0.0; 8], vec![0.0; 8]); // update 0: target moves
+        let (t1, c1) = (w(&sac.critic_target), w(&sac.critic));
+        for i in 0..t0.len() {
+            assert!((t1[i] - (0.995 * t0[i] + 0.005 * c1[i])).abs() < 1e-6);
+        }
+        sac.update(&batch, vec![0.0; 8], vec![0.0; 8]); // update 1: target stays
+        assert_eq!(w(&sac.critic_target), t1);
+    }
+}
