@@ -1,0 +1,191 @@
+"""Shared pieces of the MJX tasks: the state pytree, model loading from dm_control's assets, solver
+settings, and dm_control's reward shaping (``tolerance``) written for jax.numpy.
+
+What this module does not do: batching, auto-reset and time limits (``wrappers.py``), host transfer
+(``batch.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class State:
+    """One environment's state after a control step."""
+
+    data: mjx.Data
+    obs: jax.Array
+    reward: jax.Array
+    #: 1.0 where the task ended the episode (never for these DMC tasks; time limits truncate).
+    done: jax.Array
+    #: control steps since the last reset.
+    t: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Solver:
+    """Constraint-solver settings of an MJX model: they set MJX's cost."""
+
+    iterations: int
+    ls_iterations: int
+
+
+def load_model(xml: str, assets: dict[str, bytes], solver: Solver | None) -> mujoco.MjModel:
+    """Compile a dm_control XML; ``solver`` overrides its iteration counts (``None`` keeps dm_control's)."""
+    model = mujoco.MjModel.from_xml_string(xml, assets)
+    if solver is not None:
+        model.opt.iterations = solver.iterations
+        model.opt.ls_iterations = solver.ls_iterations
+    return model
+
+
+def dm_control_asset(domain: str) -> tuple[str, dict[str, bytes]]:
+    """The XML of ``domain`` from the installed dm_control suite, with its common assets."""
+    from dm_control.suite import common
+
+    return common.read_model(f"{domain}.xml"), common.ASSETS
+
+
+def _sigmoid(x: jax.Array, value_at_1: float, kind: str) -> jax.Array:
+    """dm_control's ``rewards._sigmoids``: 1 at x = 0, ``value_at_1`` at |x| = 1."""
+    if kind == "gaussian":
+        scale = jnp.sqrt(-2.0 * jnp.log(value_at_1))
+        return jnp.exp(-0.5 * (x * scale) ** 2)
+    if kind == "linear":
+        scaled = x * (1.0 - value_at_1)
+        return jnp.where(jnp.abs(scaled) < 1.0, 1.0 - scaled, 0.0)
+    if kind == "quadratic":
+        scaled = x * jnp.sqrt(1.0 - value_at_1)
+        return jnp.where(jnp.abs(scaled) < 1.0, 1.0 - scaled**2, 0.0)
+    raise ValueError(f"sigmoid {kind!r} is not ported (gaussian, linear, quadratic are)")
+
+
+def tolerance(
+    x: jax.Array,
+    bounds: tuple[float, float] = (0.0, 0.0),
+    margin: float = 0.0,
+    sigmoid: str = "gaussian",
+    value_at_margin: float = 0.1,
+) -> jax.Array:
+    """dm_control's ``rewards.tolerance``: 1 inside ``bounds``, decaying with distance/``margin`` outside."""
+    lower, upper = bounds
+    inside = (lower <= x) & (x <= upper)
+    if margin == 0:
+        return jnp.where(inside, 1.0, 0.0)
+    d = jnp.where(x < lower, lower - x, x - upper) / margin
+    return jnp.where(inside, 1.0, _sigmoid(d, value_at_margin, sigmoid))
+
+
+def body_id(model: mujoco.MjModel, name: str) -> int:
+    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+
+
+def sensor_slice(model: mujoco.MjModel, name: str) -> slice:
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
+    adr, dim = int(model.sensor_adr[i]), int(model.sensor_dim[i])
+    return slice(adr, adr + dim)
+
+
+def randomize_joints(model: mujoco.MjModel, qpos: jax.Array, key: jax.Array) -> jax.Array:
+    """dm_control's ``randomize_limited_and_rotational_joints`` for hinge, slide and free joints: limited
+    ones uniform in range, unlimited hinges uniform in [-π, π], free-joint quaternions from ``rand(4)``
+    normalised (dm_control's draw, not a uniform rotation); positions of free joints are kept."""
+    keys = jax.random.split(key, model.njnt)
+    for j in range(model.njnt):
+        adr = int(model.jnt_qposadr[j])
+        kind = int(model.jnt_type[j])
+        lo, hi = (float(v) for v in model.jnt_range[j])
+        if kind in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            if model.jnt_limited[j]:
+                qpos = qpos.at[adr].set(jax.random.uniform(keys[j], (), minval=lo, maxval=hi))
+            elif kind == mujoco.mjtJoint.mjJNT_HINGE:
+                qpos = qpos.at[adr].set(jax.random.uniform(keys[j], (), minval=-jnp.pi, maxval=jnp.pi))
+        elif kind == mujoco.mjtJoint.mjJNT_FREE and not model.jnt_limited[j]:
+            quat = jax.random.uniform(keys[j], (4,))
+            qpos = qpos.at[adr + 3 : adr + 7].set(quat / jnp.linalg.norm(quat))
+        elif kind == mujoco.mjtJoint.mjJNT_BALL:
+            raise NotImplementedError("ball joints are not used by the ported tasks")
+    return qpos
+
+
+def physics_step(mx: mjx.Model, data: mjx.Data, action: jax.Array, n_substeps: int) -> mjx.Data:
+    """Apply ``action`` as controls (clipped to the control range, as MuJoCo does) for ``n_substeps``."""
+    data = data.replace(ctrl=action)
+
+    def body(d, _):
+        return mjx.step(mx, d), None
+
+    data, _ = jax.lax.scan(body, data, None, length=n_substeps)
+    return data
+
+
+def make_data(mx: mjx.Model, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
+    """Data at (qpos, qvel) with kinematics and sensors computed; ``time`` strongly typed (mujoco#2306:
+    a weak-typed time makes the second call of a jitted step recompile)."""
+    data = mjx.make_data(mx)
+    data = data.replace(qpos=qpos, time=jnp.zeros((), dtype=data.qpos.dtype))
+    if qvel is not None:
+        data = data.replace(qvel=qvel)
+    return mjx.forward(mx, data)
+
+
+
+class MjxTask:
+    """A dm_control task on MJX. Subclasses set ``domain``, ``n_substeps``, ``fast_solver`` and implement
+    ``init`` (the reset distribution), ``observe`` and ``reward``; this class supplies the pure
+    ``reset(key) -> State`` and ``step(state, action) -> State``."""
+
+    domain: str
+    n_substeps: int
+    fast_solver: Solver
+    episode_len: int = 1000
+
+    def __init__(self, solver: str = "fast"):
+        xml, assets = dm_control_asset(self.domain)
+        xml = self.edit_xml(xml)
+        if solver not in ("fast", "dm_control"):
+            raise ValueError(f"solver must be 'fast' or 'dm_control', got {solver!r}")
+        self.mj_model = load_model(xml, assets, self.fast_solver if solver == "fast" else None)
+        self.mx = mjx.put_model(self.mj_model)
+        self.setup()
+        self.obs_dim = int(self.observe(make_data(self.mx, jnp.asarray(self.mj_model.qpos0))).shape[0])
+        self.act_dim = int(self.mj_model.nu)
+
+    def setup(self) -> None:
+        """Look up body, joint and sensor ids once the model exists."""
+
+    def edit_xml(self, xml: str) -> str:
+        """Model surgery before compiling (quadruped removes terrain, rangefinders, walls, ball)."""
+        return xml
+
+    def init(self, key: jax.Array) -> mjx.Data:
+        raise NotImplementedError
+
+    def observe(self, data: mjx.Data) -> jax.Array:
+        raise NotImplementedError
+
+    def reward(self, data: mjx.Data) -> jax.Array:
+        raise NotImplementedError
+
+    def reset(self, key: jax.Array) -> State:
+        data = self.init(key)
+        zero = jnp.zeros((), dtype=jnp.float32)
+        return State(data=data, obs=self.observe(data), reward=zero, done=zero, t=jnp.zeros((), dtype=jnp.int32))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        data = physics_step(self.mx, state.data, action, self.n_substeps)
+        return State(
+            data=data,
+            obs=self.observe(data),
+            reward=self.reward(data).astype(jnp.float32),
+            done=jnp.zeros((), dtype=jnp.float32),
+            t=state.t + 1,
+        )

@@ -1,0 +1,91 @@
+"""Cross-checks against dm_control (code nobody here wrote): for the same physics state, our MJX
+observation and reward equal ``dm_control.suite``'s; a short rollout from the same state and actions stays
+close. MJX runs with dm_control's solver settings here (the 'fast' settings change dynamics, not the
+observation or reward of a given state; their drift is measured in ``test_fast_solver_drift``)."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from jax_env.base import make_data
+from jax_env.registry import DM_CONTROL_NAMES, make_task
+
+N_STATES = 16
+TOL = 1e-4
+
+
+def _dm_env(name, seed=0):
+    from dm_control import suite
+
+    domain, task = DM_CONTROL_NAMES[name]
+    return suite.load(domain, task, task_kwargs={"random": seed})
+
+
+def _flat(obs):
+    return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in obs.values()])
+
+
+def _random_states(env, n, seed):
+    """Reset-distribution states of dm_control itself, with random velocities added."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        env.reset()
+        qpos = env.physics.data.qpos.copy()
+        qvel = rng.normal(0.0, 1.0, size=env.physics.model.nv)
+        out.append((qpos, qvel))
+    return out
+
+
+def _dm_obs_reward(env, qpos, qvel):
+    p = env.physics
+    with p.reset_context():
+        p.data.qpos[:] = qpos
+        p.data.qvel[:] = qvel
+    return _flat(env.task.get_observation(p)), float(env.task.get_reward(p))
+
+
+@pytest.mark.parametrize("name", sorted(DM_CONTROL_NAMES))
+def test_observation_and_reward_match_dm_control(name):
+    task = make_task(name, solver="dm_control")
+    env = _dm_env(name)
+
+    @jax.jit
+    def ours(qpos, qvel):
+        d = make_data(task.mx, qpos, qvel)
+        return task.observe(d), task.reward(d)
+
+    for qpos, qvel in _random_states(env, N_STATES, seed=1):
+        want_obs, want_r = _dm_obs_reward(env, qpos, qvel)
+        obs, r = ours(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
+        np.testing.assert_allclose(np.asarray(obs), want_obs, atol=TOL, rtol=TOL)
+        assert abs(float(r) - want_r) <= TOL, (float(r), want_r)
+
+
+@pytest.mark.parametrize("name", ["walker_walk", "cheetah_run"])
+def test_short_rollout_stays_close_to_dm_control(name):
+    """Same start, same actions, 10 control steps; float32 MJX against float64 MuJoCo."""
+    task = make_task(name, solver="dm_control")
+    env = _dm_env(name)
+    step = jax.jit(task.step)
+    (qpos, qvel), = _random_states(env, 1, seed=2)
+    _dm_obs_reward(env, qpos, qvel)
+    state = task.reset(jax.random.PRNGKey(0))
+    state = state.__class__(
+        data=make_data(task.mx, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)),
+        obs=state.obs, reward=state.reward, done=state.done, t=state.t,
+    )
+    rng = np.random.default_rng(3)
+    drift = []
+    for _ in range(10):
+        a = rng.uniform(-1, 1, size=task.act_dim)
+        ts = env.step(a)
+        state = step(state, jnp.asarray(a, jnp.float32))
+        want = _flat(ts.observation)
+        # relative to the observation's scale: velocities reach several units right after a random reset
+        drift.append(np.max(np.abs(np.asarray(state.obs) - want)) / (1.0 + np.max(np.abs(want))))
+        assert abs(float(state.reward) - ts.reward) < 5e-2
+    print(f"{name}: max relative |obs drift| per step {np.round(drift, 5).tolist()}")
+    assert max(drift) < 2e-2, drift
