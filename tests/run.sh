@@ -1,11 +1,23 @@
 #!/usr/bin/env bash
 # The test command of qpa (README, "Tests"): sets up what the tests need and runs all of them on the CPU.
-# Safe on a fresh machine: cargo fetches the crates; the cargo target dir is cached outside the clone.
+# Safe on a fresh machine: cargo fetches the crates and pip the Python packages; the cargo target dir and
+# the Python venv are cached outside the clone (QPA_VENV, default ~/.cache/qpa-venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/qpa-target}"
+venv="${QPA_VENV:-$HOME/.cache/qpa-venv}"
 if ! command -v cargo >/dev/null; then
   echo "cargo not found: install Rust >= 1.95 (rustup, or your distribution's rustc/cargo)" >&2
   exit 1
 fi
+# Python side: jax_env and the interpreter the qpa binary embeds.
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+fi
+"$venv/bin/python" -m pip install -q --disable-pip-version-check -r jax_env/requirements.txt
+site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+export PYO3_PYTHON="$venv/bin/python"
+export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
+export MUJOCO_GL=disable
+"$venv/bin/python" -m pytest jax_env/tests
 cargo test --workspace --locked "$@"

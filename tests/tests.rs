@@ -1,6 +1,7 @@
 //! Integration tests of qpa, compiled as one binary. Each module is one behaviour area.
 
 mod batching;
+mod bridge;
 mod cli;
 mod learning;
 mod preferences;

@@ -47,7 +47,8 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
         let s = train::train_group(group, &dirs, &device, &opts)?;
         for r in &s {
             if let Some(e) = r.evals.last() {
-                println!("{}  step {}  eval return {:.2}  {}", r.dir.display(), e.step, e.true_return, final_info(group, e));
+                let nan = if r.nan_resets > 0 { format!("  env/nan_resets {}", r.nan_resets) } else { String::new() };
+                println!("{}  step {}  eval return {:.2}  {}{nan}", r.dir.display(), e.step, e.true_return, final_info(group, e));
             }
         }
         summaries.extend(s.into_iter().zip(group.iter().cloned()));

@@ -134,6 +134,12 @@ impl Prefs {
         }
     }
 
+    /// Drop env `i`'s unfinished episode (its state diverged) and open `next_id`.
+    pub fn discard_open_episode(&mut self, i: usize, next_id: u64) {
+        self.recorder.discard(i, next_id);
+        self.open_returns[i] = 0.0;
+    }
+
     /// Whether any run still has feedback to ask for.
     pub fn any_budget_left(&self) -> bool {
         self.budgets.iter().any(|b| !b.spent())

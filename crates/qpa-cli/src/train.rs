@@ -43,6 +43,8 @@ pub struct RunSummary {
     pub evals: Vec<EvalResult>,
     /// Per-run losses of every update, when asked for (tests compare runs alone and in a batch).
     pub loss_trace: Vec<[f32; 2]>,
+    /// Environments reset because their state went non-finite (`env/nan_resets`).
+    pub nan_resets: u64,
 }
 
 /// Options of a training call that are not part of the config.
@@ -63,11 +65,19 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
 
     let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e as u64).map(move |i| env_seed(s, Stream::Env, i))).collect();
-    let mut env = qpa_env::make(&cfg.run.task, cfg.env.episode_len, &env_seeds)?;
+    let python_path = python_path();
+    let env_opts = qpa_env::EnvOptions {
+        task: &cfg.run.task,
+        backend: cfg.env.resolved_backend(&cfg.run.task).name(),
+        solver: cfg.env.solver.name(),
+        episode_len: cfg.env.episode_len,
+        python_path: &python_path,
+    };
+    let mut env = qpa_env::make(&env_opts, &env_seeds)?;
     let n_eval = cfg.run.eval_episodes;
     let eval_seeds: Vec<u64> =
         seeds.iter().flat_map(|&s| (0..n_eval as u64).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
-    let mut eval_env = qpa_env::make(&cfg.run.task, cfg.env.episode_len, &eval_seeds)?;
+    let mut eval_env = qpa_env::make(&env_opts, &eval_seeds)?;
     let spec = env.spec().clone();
     let (o, a) = (spec.obs_dim, spec.act_dim);
 
@@ -91,7 +101,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
-        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![] })
+        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0 })
         .collect();
 
     let mut prefs = if uses_preferences(cfg) { Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?) } else { None };
@@ -129,7 +139,20 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 let i = r * e + k;
                 let truth = res.reward[i];
                 let reward = learned.as_ref().map_or(truth, |l| l[i]);
-                let done = res.terminated[i] || res.truncated[i];
+                let done = res.terminated[i] || res.truncated[i] || res.diverged(i);
+                if res.diverged(i) {
+                    // A non-finite state never enters a buffer; the environment has reset itself, and the
+                    // episode it was in is dropped from the query buffer too.
+                    summaries[r].nan_resets += 1;
+                    if let Some(p) = prefs.as_mut() {
+                        p.discard_open_episode(i, next_ep_id[r]);
+                    }
+                    ep_reward[i] = 0.0;
+                    ep_true[i] = 0.0;
+                    ep_id[i] = next_ep_id[r];
+                    next_ep_id[r] += 1;
+                    continue;
+                }
                 replay.push(
                     r,
                     &obs[i * o..(i + 1) * o],
@@ -319,6 +342,11 @@ fn evaluate(sac: &Sac, env: &mut dyn BatchEnv, spec: &EnvSpec, n: usize, runs: u
             (mean_ret, mean_info)
         })
         .collect())
+}
+
+/// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.
+fn python_path() -> String {
+    std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
 }
 
 fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {

@@ -100,6 +100,39 @@ impl Default for RunConfig {
     }
 }
 
+/// Where a task's physics runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// `native` for nav2d, `mjx` for the DMC tasks.
+    Auto,
+    /// In-process Rust (nav2d).
+    Native,
+    /// `jax_env` on MuJoCo MJX (GPU, or CPU JAX).
+    Mjx,
+    /// dm_control's own suite stepped one environment after another (the reference, CPU only).
+    Cpu,
+}
+
+/// MJX constraint-solver settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolverChoice {
+    /// MuJoCo Playground-like iteration counts (2/5 walker, 4/8 cheetah and humanoid): fast.
+    Fast,
+    /// dm_control's Newton 100/50: the reference, ~12x slower in MJX.
+    DmControl,
+}
+
+impl SolverChoice {
+    pub fn name(self) -> &'static str {
+        match self {
+            SolverChoice::Fast => "fast",
+            SolverChoice::DmControl => "dm_control",
+        }
+    }
+}
+
 /// `[env]`: task parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -107,11 +140,37 @@ pub struct EnvConfig {
     /// Episode length in control steps; episodes end by time limit only. Default: 1000 (DMC);
     /// the nav2d presets use 30.
     pub episode_len: usize,
+    /// Physics backend. Default: `auto`.
+    pub backend: Backend,
+    /// MJX solver settings. Default: `fast`.
+    pub solver: SolverChoice,
 }
 
 impl Default for EnvConfig {
     fn default() -> Self {
-        EnvConfig { episode_len: 1000 }
+        EnvConfig { episode_len: 1000, backend: Backend::Auto, solver: SolverChoice::Fast }
+    }
+}
+
+impl EnvConfig {
+    /// The backend `auto` stands for on `task`.
+    pub fn resolved_backend(&self, task: &str) -> Backend {
+        match (self.backend, task) {
+            (Backend::Auto, "nav2d") => Backend::Native,
+            (Backend::Auto, _) => Backend::Mjx,
+            (b, _) => b,
+        }
+    }
+}
+
+impl Backend {
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Auto => "auto",
+            Backend::Native => "native",
+            Backend::Mjx => "mjx",
+            Backend::Cpu => "cpu",
+        }
     }
 }
 
@@ -401,8 +460,9 @@ impl Default for QpaConfig {
     }
 }
 
-/// Tasks this build knows, with their episode-length limits, so a config is checked before any run starts.
-pub const KNOWN_TASKS: &[&str] = &["nav2d"];
+/// Tasks this build knows, so a config is checked before any run starts. All but nav2d run in `jax_env`.
+pub const KNOWN_TASKS: &[&str] =
+    &["nav2d", "walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
 
 /// One resolved run: a config with a single seed and no sweep left, plus what was swept to get it.
 #[derive(Debug, Clone, PartialEq)]
@@ -595,6 +655,14 @@ impl Config {
             ));
         }
         positive("env.episode_len", self.env.episode_len as f64)?;
+        let backend = self.env.resolved_backend(&r.task);
+        let native = r.task == "nav2d";
+        if native != (backend == Backend::Native) {
+            return Err(CoreError::invalid(
+                "env.backend",
+                format!("`{}` cannot run {} (nav2d is native; the DMC tasks run on mjx or cpu)", backend.name(), r.task),
+            ));
+        }
         in_open_unit("sac.discount", s.discount, true)?;
         positive("sac.init_temperature", s.init_temperature)?;
         positive("sac.alpha_lr", s.alpha_lr)?;
@@ -776,7 +844,15 @@ mod tests {
     #[test]
     fn unknown_task_lists_the_known_ones() {
         let e = err(MIN, &["run.task=walker"]);
-        assert_eq!(e, "run.task: unknown task `walker` (known: nav2d)");
+        assert!(e.starts_with("run.task: unknown task `walker` (known: nav2d, walker_walk,"), "{e}");
+    }
+
+    #[test]
+    fn a_backend_that_cannot_run_the_task_is_rejected() {
+        let e = err(MIN, &["env.backend=\"mjx\""]);
+        assert_eq!(e, "env.backend: `mjx` cannot run nav2d (nav2d is native; the DMC tasks run on mjx or cpu)");
+        let e = err(MIN, &["run.task=\"walker_walk\"", "env.backend=\"native\""]);
+        assert!(e.starts_with("env.backend: `native` cannot run walker_walk"), "{e}");
     }
 
     #[test]

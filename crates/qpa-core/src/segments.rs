@@ -153,6 +153,13 @@ impl EpisodeRecorder {
     }
 }
 
+impl EpisodeRecorder {
+    /// Throw away env `i`'s open episode and open `next_id`.
+    pub fn discard(&mut self, i: usize, next_id: u64) {
+        self.open[i] = Episode { sa: vec![], reward: vec![], id: next_id };
+    }
+}
+
 /// A temporal window inside a stored segment: the steps `start .. start + len` count.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Window {

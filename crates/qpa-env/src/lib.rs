@@ -5,6 +5,8 @@
 //! observation to act on next, and termination apart from truncation, so time limits bootstrap.
 
 pub mod nav2d;
+#[cfg(feature = "python")]
+pub mod python;
 
 use thiserror::Error;
 
@@ -14,6 +16,12 @@ pub enum EnvError {
     ActionShape { got: usize, expected: usize, envs: usize, act_dim: usize },
     #[error("unknown task `{0}`")]
     UnknownTask(String),
+    /// An exception raised in `jax_env` (Python).
+    #[error("jax_env: {0}")]
+    Python(String),
+    /// The task needs a backend this build does not have.
+    #[error("task `{task}` needs env.backend = mjx or cpu, which needs a build with the `python` feature")]
+    NoPython { task: String },
 }
 
 pub type Result<T> = std::result::Result<T, EnvError>;
@@ -46,6 +54,16 @@ pub struct StepResult {
     pub truncated: Vec<bool>,
     /// `[envs, info_names.len()]` diagnostics of the successor state.
     pub info: Vec<f32>,
+    /// Environments reset because their state went non-finite: their transition is not to be stored.
+    /// Empty means none.
+    pub nan_reset: Vec<bool>,
+}
+
+impl StepResult {
+    /// Whether env `i`'s transition is unusable (non-finite state, reset by the environment).
+    pub fn diverged(&self, i: usize) -> bool {
+        self.nan_reset.get(i).copied().unwrap_or(false)
+    }
 }
 
 /// Many environments stepped together. Actions are in `[-1, 1]^act_dim`.
@@ -58,10 +76,36 @@ pub trait BatchEnv {
     fn step(&mut self, actions: &[f32]) -> Result<StepResult>;
 }
 
-/// Build a native task by name. `seeds` has one entry per environment (their reset streams).
-pub fn make(task: &str, episode_len: usize, seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
-    match task {
-        "nav2d" => Ok(Box::new(nav2d::Nav2d::new(seeds.len(), episode_len))),
+/// The DMC tasks that run through `jax_env` (Python).
+pub const PYTHON_TASKS: &[&str] =
+    &["walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
+
+/// How to build environments: `backend` is `native` (nav2d), `mjx` or `cpu` (dm_control's suite).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvOptions<'a> {
+    pub task: &'a str,
+    pub backend: &'a str,
+    pub solver: &'a str,
+    pub episode_len: usize,
+    /// Where `jax_env/` is importable from (prepended to Python's `sys.path`).
+    pub python_path: &'a str,
+}
+
+/// Build `seeds.len()` environments (one seed per environment: its reset stream).
+pub fn make(opts: &EnvOptions, seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
+    match opts.task {
+        "nav2d" => Ok(Box::new(nav2d::Nav2d::new(seeds.len(), opts.episode_len))),
+        t if PYTHON_TASKS.contains(&t) => make_python(opts, seeds),
         other => Err(EnvError::UnknownTask(other.to_string())),
     }
+}
+
+#[cfg(feature = "python")]
+fn make_python(opts: &EnvOptions, seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
+    Ok(Box::new(python::PyBatchEnv::new(opts.task, opts.backend, opts.solver, seeds, opts.episode_len, opts.python_path)?))
+}
+
+#[cfg(not(feature = "python"))]
+fn make_python(opts: &EnvOptions, _seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
+    Err(EnvError::NoPython { task: opts.task.to_string() })
 }

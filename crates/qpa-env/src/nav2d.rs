@@ -74,6 +74,7 @@ impl BatchEnv for Nav2d {
             terminated: vec![false; n],
             truncated: Vec::with_capacity(n),
             info: Vec::with_capacity(n),
+            nan_reset: vec![],
         };
         for i in 0..n {
             let a = [actions[2 * i].clamp(-1.0, 1.0), actions[2 * i + 1].clamp(-1.0, 1.0)];

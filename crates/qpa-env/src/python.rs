@@ -1,0 +1,117 @@
+//! The bridge to `jax_env/` (Python): MJX or dm_control environments behind [`BatchEnv`]. One Python call
+//! per control step steps all `R × E` environments; arrays cross as numpy (copied once each way).
+//!
+//! Python exceptions become [`EnvError::Python`] in exactly one place ([`py_err`]).
+
+use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::prelude::*;
+use pyo3::types::PyTuple;
+
+use crate::{BatchEnv, EnvError, EnvSpec, Result, StepResult};
+
+fn py_err(e: PyErr) -> EnvError {
+    Python::attach(|py| {
+        let tb = e.traceback(py).and_then(|t| t.format().ok()).unwrap_or_default();
+        let last = tb.lines().filter(|l| !l.trim().is_empty()).last().unwrap_or("").trim().to_string();
+        EnvError::Python(if last.is_empty() { e.to_string() } else { format!("{e} (at {last})") })
+    })
+}
+
+/// Physics state of the last step's successors: `qpos` `[envs, nq]`, `qvel` `[envs, nv]`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PhysicsState {
+    pub qpos: Vec<f32>,
+    pub qvel: Vec<f32>,
+}
+
+/// `jax_env.batch.BatchEnv` seen from Rust.
+pub struct PyBatchEnv {
+    obj: Py<PyAny>,
+    spec: EnvSpec,
+    n: usize,
+    /// qpos/qvel of the last step, kept for the query buffer.
+    pub physics: PhysicsState,
+    /// Environments reset because their state went non-finite, so far (`env/nan_resets`).
+    pub nan_resets: u64,
+}
+
+impl PyBatchEnv {
+    /// `task` on `backend` (`mjx` or `cpu`), one environment per seed. `python_path` is prepended to
+    /// `sys.path` (the repository root, where `jax_env/` lives).
+    pub fn new(task: &str, backend: &str, solver: &str, seeds: &[u64], episode_len: usize, python_path: &str) -> Result<Self> {
+        Python::attach(|py| -> PyResult<Self> {
+            let sys = py.import("sys")?;
+            sys.getattr("path")?.call_method1("insert", (0, python_path))?;
+            let module = py.import("jax_env.batch")?;
+            let seeds: Vec<u32> = seeds.iter().map(|&s| (s & 0xffff_ffff) as u32).collect();
+            let obj = module.getattr("BatchEnv")?.call1((task, seeds.clone(), backend, solver, episode_len))?;
+            let get = |k: &str| -> PyResult<usize> { obj.getattr(k)?.extract() };
+            let spec = EnvSpec {
+                name: task.to_string(),
+                obs_dim: get("obs_dim")?,
+                act_dim: get("act_dim")?,
+                episode_len,
+                info_names: vec![],
+            };
+            Ok(PyBatchEnv { n: seeds.len(), spec, obj: obj.unbind(), physics: PhysicsState::default(), nan_resets: 0 })
+        })
+        .map_err(py_err)
+    }
+}
+
+fn f32s(item: Bound<'_, PyAny>) -> PyResult<Vec<f32>> {
+    if let Ok(a) = item.extract::<PyReadonlyArray2<f32>>() {
+        return Ok(a.as_array().iter().copied().collect());
+    }
+    let a = item.extract::<PyReadonlyArray1<f32>>()?;
+    Ok(a.as_array().iter().copied().collect())
+}
+
+fn bools(item: Bound<'_, PyAny>) -> PyResult<Vec<bool>> {
+    let a = item.extract::<PyReadonlyArray1<bool>>()?;
+    Ok(a.as_array().iter().copied().collect())
+}
+
+impl BatchEnv for PyBatchEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn num_envs(&self) -> usize {
+        self.n
+    }
+
+    fn reset(&mut self) -> Vec<f32> {
+        Python::attach(|py| -> PyResult<Vec<f32>> { f32s(self.obj.bind(py).call_method0("reset")?) })
+            .map_err(py_err)
+            .expect("jax_env reset failed; the environment was created, so this is a bug in jax_env")
+    }
+
+    fn step(&mut self, actions: &[f32]) -> Result<StepResult> {
+        let expected = self.n * self.spec.act_dim;
+        if actions.len() != expected {
+            return Err(EnvError::ActionShape { got: actions.len(), expected, envs: self.n, act_dim: self.spec.act_dim });
+        }
+        let (out, nan, physics) = Python::attach(|py| -> PyResult<(StepResult, Vec<bool>, PhysicsState)> {
+            let a = PyArray1::from_slice(py, actions);
+            let t = self.obj.bind(py).call_method1("step", (a,))?;
+            let t = t.cast::<PyTuple>()?;
+            let out = StepResult {
+                next_obs: f32s(t.get_item(0)?)?,
+                obs: f32s(t.get_item(1)?)?,
+                reward: f32s(t.get_item(2)?)?,
+                terminated: bools(t.get_item(3)?)?,
+                truncated: bools(t.get_item(4)?)?,
+                info: vec![],
+                nan_reset: vec![],
+            };
+            let nan = bools(t.get_item(5)?)?;
+            let physics = PhysicsState { qpos: f32s(t.get_item(6)?)?, qvel: f32s(t.get_item(7)?)? };
+            Ok((out, nan, physics))
+        })
+        .map_err(py_err)?;
+        self.nan_resets += nan.iter().filter(|x| **x).count() as u64;
+        self.physics = physics;
+        Ok(StepResult { nan_reset: nan, ..out })
+    }
+}

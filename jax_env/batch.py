@@ -1,0 +1,146 @@
+"""The environment batch the Rust trainer drives: ``R × E`` environments stepped by one call.
+
+Backends:
+- ``mjx``: the ported tasks, ``jax.vmap``-ed and jitted once per task and batch size (GPU, or CPU JAX).
+- ``cpu``: dm_control's own suite, one environment after another (the reference and the CPU fallback).
+
+Every step returns host numpy arrays: the true successor observation, the observation to act on next
+(after auto-reset), reward, termination/truncation flags, a flag for environments reset because their
+state went non-finite (their transition must not enter any buffer), and each successor's physics state
+(qpos, qvel) for rendering queried segments later.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jax_env.registry import DM_CONTROL_NAMES
+
+EPISODE_LEN = 1000
+
+
+class StepOut(tuple):
+    """(next_obs, obs, reward, terminated, truncated, nan_reset, qpos, qvel) as float32 / bool arrays."""
+
+
+def _flat(obs) -> np.ndarray:
+    return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in obs.values()])
+
+
+class BatchEnv:
+    """``len(seeds)`` environments of ``task``; environment i draws its resets from ``seeds[i]``."""
+
+    def __init__(self, task: str, seeds, backend: str = "mjx", solver: str = "fast", episode_len: int = EPISODE_LEN):
+        if task not in DM_CONTROL_NAMES:
+            raise ValueError(f"unknown task {task!r} (known: {', '.join(sorted(DM_CONTROL_NAMES))})")
+        if backend not in ("mjx", "cpu"):
+            raise ValueError(f"env.backend must be 'mjx' or 'cpu' for {task}, got {backend!r}")
+        self.task_name = task
+        self.n = len(seeds)
+        self.episode_len = int(episode_len)
+        self.backend = backend
+        self._impl = _Mjx(task, seeds, solver, self.episode_len) if backend == "mjx" else _DmControl(task, seeds, self.episode_len)
+        self.obs_dim, self.act_dim, self.nq, self.nv = self._impl.dims()
+
+    def reset(self) -> np.ndarray:
+        return self._impl.reset()
+
+    def step(self, actions: np.ndarray) -> tuple:
+        actions = np.asarray(actions, dtype=np.float32).reshape(self.n, self.act_dim)
+        return self._impl.step(actions)
+
+
+class _DmControl:
+    def __init__(self, task, seeds, episode_len):
+        from dm_control import suite
+
+        domain, name = DM_CONTROL_NAMES[task]
+        self.envs = [suite.load(domain, name, task_kwargs={"random": int(s)}) for s in seeds]
+        self.episode_len = episode_len
+        self.t = np.zeros(len(seeds), dtype=np.int64)
+
+    def dims(self):
+        e = self.envs[0]
+        obs = _flat(e.reset().observation)
+        return obs.shape[0], e.action_spec().shape[0], e.physics.model.nq, e.physics.model.nv
+
+    def reset(self):
+        self.t[:] = 0
+        return np.stack([_flat(e.reset().observation) for e in self.envs])
+
+    def step(self, actions):
+        n = len(self.envs)
+        next_obs, obs, reward = [], [], np.zeros(n, np.float32)
+        trunc, nan = np.zeros(n, bool), np.zeros(n, bool)
+        qpos, qvel = [], []
+        for i, e in enumerate(self.envs):
+            ts = e.step(actions[i])
+            self.t[i] += 1
+            o = _flat(ts.observation)
+            next_obs.append(o)
+            reward[i] = ts.reward if ts.reward is not None else 0.0
+            qpos.append(e.physics.data.qpos.astype(np.float32))
+            qvel.append(e.physics.data.qvel.astype(np.float32))
+            nan[i] = not (np.isfinite(o).all() and np.isfinite(reward[i]))
+            trunc[i] = ts.last() or self.t[i] >= self.episode_len
+            if trunc[i] or nan[i]:
+                o = _flat(e.reset().observation)
+                self.t[i] = 0
+            obs.append(o)
+        return (np.stack(next_obs), np.stack(obs), reward, np.zeros(n, bool), trunc, nan, np.stack(qpos), np.stack(qvel))
+
+
+class _Mjx:
+    def __init__(self, task, seeds, solver, episode_len):
+        import jax
+
+        from jax_env.registry import make_task
+
+        self.jax = jax
+        self.task = make_task(task, solver)
+        self.episode_len = episode_len
+        self.keys = jax.vmap(jax.random.PRNGKey)(np.asarray(seeds, dtype=np.uint32))
+        self._reset = jax.jit(jax.vmap(self.task.reset))
+        self._step = jax.jit(jax.vmap(self.task.step))
+        self._where = jax.jit(lambda m, a, b: jax.tree_util.tree_map(lambda x, y: _select(m, x, y), a, b))
+        self.state = None
+        self.t = np.zeros(len(seeds), dtype=np.int64)
+
+    def dims(self):
+        m = self.task.mj_model
+        return self.task.obs_dim, self.task.act_dim, m.nq, m.nv
+
+    def _fresh(self):
+        split = self.jax.vmap(lambda k: self.jax.random.split(k, 2))(self.keys)
+        self.keys = split[:, 0]
+        return self._reset(split[:, 1])
+
+    def reset(self):
+        self.state = self._fresh()
+        self.t[:] = 0
+        return np.asarray(self.state.obs)
+
+    def step(self, actions):
+        jax = self.jax
+        self.state = self._step(self.state, jax.numpy.asarray(actions))
+        next_obs, reward, qpos, qvel = jax.device_get((self.state.obs, self.state.reward, self.state.data.qpos, self.state.data.qvel))
+        next_obs, reward = np.asarray(next_obs), np.asarray(reward)
+        self.t += 1
+        nan = ~(np.isfinite(next_obs).all(axis=1) & np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1) & np.isfinite(reward))
+        trunc = self.t >= self.episode_len
+        obs = next_obs
+        done = trunc | nan
+        if done.any():
+            fresh = self._fresh()
+            self.state = self._where(jax.numpy.asarray(done), fresh, self.state)
+            obs = np.asarray(self.state.obs)
+            self.t[done] = 0
+        n = len(self.t)
+        return (next_obs, obs, reward, np.zeros(n, bool), trunc & ~nan, nan, np.asarray(qpos), np.asarray(qvel))
+
+
+def _select(mask, x, y):
+    import jax.numpy as jnp
+
+    m = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+    return jnp.where(m, x, y)

@@ -1,0 +1,55 @@
+//! The Rust–Python bridge: dm_control environments stepped from Rust through `jax_env`, and a short SAC
+//! run on walker_walk through it. Needs the Python environment `tests/run.sh` sets up.
+
+use burn::tensor::Device;
+use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
+use qpa_env::EnvOptions;
+
+use crate::util::plans;
+
+fn opts(task: &str) -> EnvOptions<'_> {
+    EnvOptions { task, backend: "cpu", solver: "fast", episode_len: 4, python_path: concat!(env!("CARGO_MANIFEST_DIR"), "/../..") }
+}
+
+#[test]
+fn dm_control_walker_steps_through_the_bridge_with_auto_reset() {
+    let mut env = qpa_env::make(&opts("walker_walk"), &[1, 2, 3]).unwrap();
+    assert_eq!((env.spec().obs_dim, env.spec().act_dim, env.num_envs()), (24, 6, 3));
+    let obs = env.reset();
+    assert_eq!(obs.len(), 3 * 24);
+    let mut last = None;
+    for _ in 0..4 {
+        last = Some(env.step(&[0.1; 18]).unwrap());
+    }
+    let r = last.unwrap();
+    assert_eq!(r.truncated, vec![true; 3]);
+    assert_eq!(r.terminated, vec![false; 3]);
+    assert!(r.reward.iter().all(|x| (0.0..=1.0).contains(x)));
+    assert_ne!(r.next_obs, r.obs, "the next observation after a time limit is a fresh episode's");
+    assert!(!(0..3).any(|i| r.diverged(i)));
+}
+
+#[test]
+fn a_wrong_action_batch_is_an_error_not_a_crash() {
+    let mut env = qpa_env::make(&opts("cheetah_run"), &[0]).unwrap();
+    env.reset();
+    let e = env.step(&[0.0; 5]).unwrap_err().to_string();
+    assert!(e.contains("expected 6"), "{e}");
+}
+
+#[test]
+fn sac_trains_on_walker_through_the_cpu_backend() {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
+    let p = plans(&text, &[
+        "run.seeds=[0]", "env.backend=\"cpu\"", "env.episode_len=50", "run.total_steps=300", "run.seed_steps=100",
+        "run.eval_every=300", "run.eval_episodes=1", "sac.hidden_dim=16", "sac.batch_size=16", "sac.replay_capacity=1000",
+    ]);
+    let tmp = tempfile::tempdir().unwrap();
+    let dirs = create_run_dirs(tmp.path(), &p).unwrap();
+    let out = train_group(&p, &dirs, &Device::flex().autodiff(), &TrainOptions::default()).unwrap();
+    let e = out[0].evals.last().unwrap();
+    assert_eq!(e.step, 300);
+    assert!(e.true_return.is_finite() && e.true_return >= 0.0);
+    let train = std::fs::read_to_string(dirs[0].join("train.csv")).unwrap();
+    assert_eq!(train.lines().count(), 1 + 6, "six 50-step episodes");
+}
