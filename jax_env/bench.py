@@ -1,0 +1,128 @@
+"""Environment throughput: our batched control step (jitted, with the copy of every output to host numpy,
+as the Rust trainer receives it) beside raw ``mjx.step`` on the same batch, compile times, and dm_control's
+own CPU stepping (one environment, one thread).
+
+    python -m jax_env.bench --tasks walker_walk cheetah_run --batches 64 1024 8192 --out results.json
+
+Prints a markdown table. Timings are wall-clock over ``--steps`` calls after two warm-up calls (the second
+call of a jitted MJX step used to recompile: mujoco#2306).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def _time(fn, steps):
+    fn()
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        fn()
+    return (time.perf_counter() - t0) / steps
+
+
+def bench_task(name, batches, steps, solver):
+    import jax
+    from mujoco import mjx
+
+    from jax_env.batch import BatchEnv
+    from jax_env.registry import make_task
+
+    rows = []
+    task = make_task(name, solver)
+    for b in batches:
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(-1, 1, size=(b, task.act_dim)).astype(np.float32)
+        t0 = time.perf_counter()
+        env = BatchEnv(name, list(range(b)), backend="mjx", solver=solver)
+        env.reset()
+        env.step(actions)
+        compile_s = time.perf_counter() - t0
+        ours = _time(lambda: env.step(actions), steps)
+
+        # raw mjx.step: one physics step on the same batch, outputs left on the device
+        data = env._impl.state.data
+        raw_step = jax.jit(jax.vmap(lambda d: mjx.step(task.mx, d)))
+        t0 = time.perf_counter()
+        jax.block_until_ready(raw_step(data))
+        raw_compile = time.perf_counter() - t0
+
+        def raw():
+            jax.block_until_ready(raw_step(data))
+
+        raw_s = _time(raw, steps)
+        control = b / ours
+        physics_raw = b / raw_s
+        rows.append(
+            dict(
+                task=name,
+                batch=b,
+                solver=solver,
+                n_substeps=task.n_substeps,
+                control_steps_per_s=control,
+                physics_steps_per_s_ours=control * task.n_substeps,
+                raw_mjx_physics_steps_per_s=physics_raw,
+                ours_over_raw=control * task.n_substeps / physics_raw,
+                compile_s=compile_s,
+                raw_compile_s=raw_compile,
+            )
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def bench_dm_control(name, steps):
+    from dm_control import suite
+
+    from jax_env.registry import DM_CONTROL_NAMES
+
+    domain, task = DM_CONTROL_NAMES[name]
+    env = suite.load(domain, task, task_kwargs={"random": 0})
+    env.reset()
+    a = np.zeros(env.action_spec().shape)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        ts = env.step(a)
+        if ts.last():
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--tasks", nargs="+", default=["walker_walk", "cheetah_run"])
+    ap.add_argument("--batches", nargs="+", type=int, default=[64, 1024, 8192])
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--solver", default="fast")
+    ap.add_argument("--dm-steps", type=int, default=2000)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    import jax
+
+    device = str(jax.devices()[0])
+    rows, dm = [], {}
+    for name in args.tasks:
+        rows += bench_task(name, args.batches, args.steps, args.solver)
+        dm[name] = bench_dm_control(name, args.dm_steps)
+        print(json.dumps(dict(task=name, dm_control_cpu_control_steps_per_s=dm[name])), flush=True)
+    print(f"\ndevice: {device}\n")
+    print("| task | B | control steps/s (ours, to host) | physics steps/s (ours) | raw mjx.step physics steps/s | ours/raw | compile s (ours / raw) | dm_control CPU control steps/s |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(
+            f"| {r['task']} | {r['batch']} | {r['control_steps_per_s']:,.0f} | {r['physics_steps_per_s_ours']:,.0f} | "
+            f"{r['raw_mjx_physics_steps_per_s']:,.0f} | {r['ours_over_raw']:.2f} | {r['compile_s']:.1f} / {r['raw_compile_s']:.1f} | "
+            f"{dm[r['task']]:,.0f} |"
+        )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(dict(device=device, rows=rows, dm_control=dm), f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
