@@ -20,4 +20,5 @@ export PYO3_PYTHON="$venv/bin/python"
 export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 export MUJOCO_GL=disable
 "$venv/bin/python" -m pytest jax_env/tests
-cargo test --workspace --locked "$@"
+# default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
+cargo test --locked "$@"

@@ -1,6 +1,8 @@
 //! The `qpa` command's library half: configs in, run directories and CSV logs out. `main.rs` only parses
 //! flags and prints errors.
 
+pub mod bench;
+pub mod cli;
 pub mod csvlog;
 pub mod pref;
 pub mod train;

@@ -1,0 +1,5 @@
+import sys
+
+from qpa._qpa import main
+
+sys.exit(main(["qpa", *sys.argv[1:]]))

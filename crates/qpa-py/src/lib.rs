@@ -1,0 +1,16 @@
+//! `qpa._qpa`: the `qpa` command line inside a Python process. An abi3 extension links no libpython, so
+//! one build loads under any CPython >= 3.9 (the GPU box's 3.12); the environments of `jax_env` are then
+//! stepped in the same process. Training releases the GIL; the bridge takes it back for each env step.
+
+use pyo3::prelude::*;
+
+/// Run `qpa` with `argv` (program name first); returns the exit code.
+#[pyfunction]
+fn main(py: Python<'_>, argv: Vec<String>) -> i32 {
+    py.detach(|| qpa_cli::cli::run(argv))
+}
+
+#[pymodule]
+fn _qpa(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(main, m)?)
+}
