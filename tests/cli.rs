@@ -125,3 +125,18 @@ fn several_envs_per_run_share_the_run_and_its_step_count() {
     let steps: Vec<&str> = train.lines().skip(1).map(|l| l.split(',').nth(1).unwrap()).collect();
     assert_eq!(steps, vec!["90", "90", "90", "180", "180", "180"]);
 }
+
+#[test]
+fn every_preset_config_is_valid() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs");
+    let mut n = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let plans = qpa_cli::load_plans(&path, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            assert!(!plans.is_empty());
+            n += 1;
+        }
+    }
+    assert_eq!(n, 4 + 24, "nav2d sac/pebble/surf/qpa and 6 DMC tasks x 4 methods");
+}
