@@ -220,7 +220,7 @@ impl RewardModel {
                 pos[s] += take;
             }
             let bmax = rows.iter().map(|x| x.len()).max().unwrap();
-            let batch = self.gather_labeled(data, &rows, bmax, len, spec.windows, rngs, m_n);
+            let batch = self.gather_labeled(data, &rows, bmax, len, spec.windows, rngs);
             let tau = spec.windows.rounds;
             let rew = Self::step_rewards(&self.mlp, tensor3(batch.sa, [slots, bmax * 2 * len, d], &device));
             let (s0, s1) = windowed_sums(rew, batch.mask, slots, tau * bmax, len, &device);
@@ -290,9 +290,8 @@ impl RewardModel {
         len: usize,
         windows: WindowSpec,
         rngs: &mut [Rng],
-        m_n: usize,
     ) -> HostBatch {
-        let d = self.dim;
+        let (d, m_n) = (self.dim, self.members);
         let pair_w = 2 * len * d;
         let mut out = HostBatch::with_capacity(rows.len(), windows.rounds, bmax, len, d);
         for (s, idx) in rows.iter().enumerate() {
