@@ -84,6 +84,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     let peak = 2.0 * (n as f64).powi(3) / t / 1e12;
     writeln!(md, "fp32 matmul {n}x{n}: {:.3} ms, **{peak:.2} TFLOP/s** (the peak below)\n", t * 1e3)?;
     eprintln!("matmul peak {peak:.1} TFLOP/s");
+    save(out, &md)?;
 
     // SAC updates.
     writeln!(md, "| workload | R | ms per call | run-updates/s | achieved TFLOP/s | % of peak |")?;
@@ -119,6 +120,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             100.0 * tflops / peak
         )?;
         eprintln!("sac R={r}: {:.2} ms", t * 1e3);
+        save(out, &md)?;
     }
 
     // Reward model: one minibatch (128 pairs of 50 steps, QPA's 20 snippets) and a whole-buffer relabel.
@@ -154,10 +156,16 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         let t = t0.elapsed().as_secs_f64();
         writeln!(md, "| relabel {} transitions per run | {r} | {:.1} | {:.2} M transitions/s | | |", out[0].len(), t * 1e3, (r * out[0].len()) as f64 / t / 1e6)?;
         eprintln!("reward R={r} done");
+        save(out, &md)?;
     }
     println!("{md}");
+    save(out, &md)
+}
+
+/// Write the table so far: a bench cut short keeps the rows it measured.
+fn save(out: Option<&Path>, md: &str) -> Result<()> {
     if let Some(p) = out {
-        std::fs::write(p, &md).with_context(|| format!("cannot write {}", p.display()))?;
+        std::fs::write(p, md).with_context(|| format!("cannot write {}", p.display()))?;
     }
     Ok(())
 }
