@@ -152,9 +152,9 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         let rows = random(spec.relabel.min(2_000_000) * d, 9);
         let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
         let t0 = Instant::now();
-        let out = model.predict(&refs);
+        let relabelled = model.predict(&refs)[0].len();
         let t = t0.elapsed().as_secs_f64();
-        writeln!(md, "| relabel {} transitions per run | {r} | {:.1} | {:.2} M transitions/s | | |", out[0].len(), t * 1e3, (r * out[0].len()) as f64 / t / 1e6)?;
+        writeln!(md, "| relabel {relabelled} transitions per run | {r} | {:.1} | {:.2} M transitions/s | | |", t * 1e3, (r * relabelled) as f64 / t / 1e6)?;
         eprintln!("reward R={r} done");
         save(out, &md)?;
     }
