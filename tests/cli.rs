@@ -140,3 +140,20 @@ fn every_preset_config_is_valid() {
     }
     assert_eq!(n, 4 + 24, "nav2d sac/pebble/surf/qpa and 6 DMC tasks x 4 methods");
 }
+
+#[test]
+fn bench_writes_a_table_with_every_workload() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("bench.md");
+    let status = Command::new(qpa())
+        .args(["bench", "--runs", "1,2", "--hidden", "8", "--batch", "8", "--iters", "1", "--relabel", "10", "--matmul", "16", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let md = std::fs::read_to_string(&out).unwrap();
+    assert!(md.contains("fp32 matmul 16x16"));
+    assert_eq!(md.matches("| SAC update").count(), 2);
+    assert_eq!(md.matches("| reward minibatch").count(), 2);
+    assert_eq!(md.matches("| relabel 10 transitions per run").count(), 2);
+}
