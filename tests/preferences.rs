@@ -115,3 +115,30 @@ fn qpa_hybrid_replay_stops_once_the_budget_is_spent() {
     let (ratio, window) = prefs.hybrid();
     assert_eq!((ratio[0], window[0]), (0.0, 0));
 }
+
+/// Every CSV column but `duration` (wall-clock seconds between episodes).
+fn without_duration(csv: &str) -> String {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let skip = header.iter().position(|c| *c == "duration");
+    std::iter::once(header.clone())
+        .chain(lines.map(|l| l.split(',').collect()))
+        .map(|row: Vec<&str>| row.iter().enumerate().filter(|(i, _)| Some(*i) != skip).map(|(_, v)| *v).collect::<Vec<_>>().join(","))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+#[test]
+fn same_config_and_seed_give_identical_logs_on_the_cpu() {
+    let sets = ["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "reward.snippets=2", "reward.snippet_min=2", "reward.snippet_max=3"];
+    let (a, b) = (run(&sets), run(&sets));
+    for file in ["train.csv", "eval.csv", "sessions.csv"] {
+        let read = |d: &std::path::Path| std::fs::read_to_string(d.join(file)).unwrap();
+        let (x, y) = (read(&a[0]), read(&b[0]));
+        if file == "train.csv" {
+            assert_eq!(without_duration(&x), without_duration(&y), "{file}");
+        } else {
+            assert_eq!(x, y, "{file} must be byte-identical");
+        }
+    }
+}
