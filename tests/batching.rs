@@ -12,7 +12,7 @@ fn rel_close(a: f64, b: f64, tol: f64) -> bool {
 #[test]
 fn run_alone_equals_run_in_a_batch_of_eight() {
     let device = Device::flex().autodiff();
-    let opts = TrainOptions { progress: false, trace_losses: true };
+    let opts = TrainOptions { progress: false, trace_losses: true, poison: None };
     let tmp = tempfile::tempdir().unwrap();
 
     let alone = plans(TINY_NAV2D, &["run.seeds=[3]"]);
@@ -38,4 +38,29 @@ fn run_alone_equals_run_in_a_batch_of_eight() {
     // Different seeds really are different runs.
     let other = batch.iter().find(|s| s.seed == 4).unwrap();
     assert_ne!(other.loss_trace[10], inside.loss_trace[10]);
+}
+
+#[test]
+fn a_diverging_run_stops_alone_and_leaves_its_batch_untouched() {
+    let device = Device::flex().autodiff();
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = plans(TINY_NAV2D, &["run.seeds=[0, 1, 2]"]);
+    let clean_dirs = create_run_dirs(&tmp.path().join("clean"), &runs).unwrap();
+    let clean = train_group(&runs, &clean_dirs, &device, &TrainOptions { trace_losses: true, ..Default::default() }).unwrap();
+    let dirs = create_run_dirs(&tmp.path().join("poisoned"), &runs).unwrap();
+    let opts = TrainOptions { trace_losses: true, poison: Some((1, 200)), ..Default::default() };
+    let hit = train_group(&runs, &dirs, &device, &opts).unwrap();
+
+    let err = hit[1].error.as_deref().expect("run 1 stops");
+    assert!(err.contains("seed 1") && err.contains("non-finite critic_loss") && err.contains("by step 210"), "{err}");
+    assert_eq!(std::fs::read_to_string(dirs[1].join("error.txt")).unwrap().trim(), err);
+    // its logs end where it stopped: episodes up to step 180 and the evaluation at 150
+    let train = std::fs::read_to_string(dirs[1].join("train.csv")).unwrap();
+    assert_eq!(train.lines().last().unwrap().split(',').nth(1), Some("180"));
+    assert_eq!(hit[1].evals.len(), 1);
+    for r in [0, 2] {
+        assert!(hit[r].error.is_none());
+        assert_eq!(hit[r].loss_trace, clean[r].loss_trace, "run {r}'s updates are bit-identical to a clean batch");
+        assert_eq!(hit[r].evals, clean[r].evals);
+    }
 }

@@ -45,7 +45,7 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
             group[0].config.run.task,
             group[0].config.run.method.name()
         );
-        let opts = train::TrainOptions { progress, trace_losses: false };
+        let opts = train::TrainOptions { progress, trace_losses: false, poison: None };
         let s = train::train_group(group, &dirs, &device, &opts)?;
         for r in &s {
             if let Some(e) = r.evals.last() {
@@ -56,6 +56,10 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
         summaries.extend(s.into_iter().zip(group.iter().cloned()));
     }
     print_means(&labelled, &summaries);
+    let failed: Vec<&str> = summaries.iter().filter_map(|(s, _)| s.error.as_deref()).collect();
+    if !failed.is_empty() {
+        anyhow::bail!("{} of {} runs stopped early: {}", failed.len(), summaries.len(), failed.join("; "));
+    }
     Ok(summaries.into_iter().map(|(s, _)| s).collect())
 }
 
@@ -76,6 +80,9 @@ fn print_means(labelled: &[(String, RunPlan)], done: &[(train::RunSummary, RunPl
             .collect::<Vec<_>>()
             .join(" ");
         let Some((s, _)) = done.iter().find(|(_, p)| p.dir_name() == plan.dir_name()) else { continue };
+        if s.error.is_some() {
+            continue; // stopped early: reported on its own
+        }
         let Some(e) = s.evals.last() else { continue };
         match rows.iter_mut().find(|(l, _)| *l == label) {
             Some((_, v)) => v.push(e.true_return),

@@ -45,6 +45,8 @@ pub struct RunSummary {
     pub loss_trace: Vec<[f32; 2]>,
     /// Environments reset because their state went non-finite (`env/nan_resets`).
     pub nan_resets: u64,
+    /// Why the run stopped early (a non-finite loss or parameter), if it did; also in `error.txt`.
+    pub error: Option<String>,
 }
 
 /// Options of a training call that are not part of the config.
@@ -53,6 +55,8 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Record every update's (critic, actor) loss per run in [`RunSummary::loss_trace`].
     pub trace_losses: bool,
+    /// Fault injection for tests: at environment step `.1`, overwrite run `.0`'s replay rewards with NaN.
+    pub poison: Option<(usize, u64)>,
 }
 
 /// Train runs that share a batch key, each writing into its own directory (which must exist).
@@ -101,7 +105,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
-        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0 })
+        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None })
         .collect();
 
     let mut prefs = if uses_preferences(cfg) { Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?) } else { None };
@@ -172,6 +176,17 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     episodes[r] += 1;
                     if pending.is_some() {
                         last = pending.take().map(|m: qpa_learn::sac::UpdateMetrics| m.to_host());
+                        if let Some(h) = &last {
+                            stop_diverged_runs(h, steps, &mut summaries)?;
+                        }
+                    }
+                    if summaries[r].error.is_some() {
+                        // a stopped run logs nothing more; its slot keeps computing, contained to itself
+                        ep_reward[i] = 0.0;
+                        ep_true[i] = 0.0;
+                        ep_id[i] = next_ep_id[r];
+                        next_ep_id[r] += 1;
+                        continue;
                     }
                     let m = last.as_ref();
                     let pick = |v: Option<&Vec<f32>>| v.and_then(|v| v.get(r)).map(|x| *x as f64);
@@ -255,6 +270,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         if steps >= next_eval || steps >= total {
             let results = evaluate(&sac, eval_env.as_mut(), &spec, n_eval, runs)?;
             for (r, (ret, info)) in results.into_iter().enumerate() {
+                if summaries[r].error.is_some() {
+                    continue;
+                }
                 let fb = prefs.as_ref().map(|p| p.budgets[r]).unwrap_or_default();
                 let mut row = vec![
                     Some(episodes[r] as f64),
@@ -274,6 +292,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 next_eval += cfg.run.eval_every;
             }
         }
+        if let Some((r, at)) = opts.poison {
+            if steps == at {
+                let n = replay.len(r);
+                replay.relabel(r, &vec![f32::NAN; n]);
+            }
+        }
         bar.set_position(steps.min(total));
     }
     bar.finish_and_clear();
@@ -281,6 +305,24 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         log.flush()?;
     }
     Ok(summaries)
+}
+
+/// Stop every run whose latest update produced a non-finite loss or temperature: record why in its
+/// summary and `error.txt`. Runs share no arithmetic, so the others go on unaffected.
+fn stop_diverged_runs(m: &HostMetrics, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
+    for (r, s) in summaries.iter_mut().enumerate() {
+        if s.error.is_some() {
+            continue;
+        }
+        let checks = [("critic_loss", &m.critic_loss), ("actor_loss", &m.actor_loss), ("alpha_value", &m.alpha_value)];
+        if let Some((name, v)) = checks.iter().find(|(_, v)| v.get(r).is_some_and(|x| !x.is_finite())) {
+            let msg = format!("run {} (seed {}): non-finite {name} ({}) by step {step}; run stopped", s.dir.display(), s.seed, v[r]);
+            std::fs::write(s.dir.join("error.txt"), format!("{msg}\n")).with_context(|| format!("cannot write {}/error.txt", s.dir.display()))?;
+            eprintln!("error: {msg}");
+            s.error = Some(msg);
+        }
+    }
+    Ok(())
 }
 
 /// One SAC update with fresh policy noise from the runs' replay streams; records losses when tracing.
