@@ -522,7 +522,7 @@ fn typed(value: toml::Value) -> Result<Config> {
         let path = e.path().to_string();
         let msg = one_line(&e.inner().to_string());
         if path == "." || path.is_empty() {
-            CoreError::Config { key: "<top>".into(), reason: msg }
+            CoreError::Config { key: "config".into(), reason: msg }
         } else {
             CoreError::Config { key: path, reason: msg }
         }
@@ -596,6 +596,9 @@ impl Config {
                 .ok_or_else(|| CoreError::invalid(&key_name, "must be a list of values"))?;
             if list.is_empty() {
                 return Err(CoreError::invalid(&key_name, "must list at least one value"));
+            }
+            if key.split('.').any(|p| p.trim().is_empty()) {
+                return Err(CoreError::invalid(&key_name, "is not a config key path (table.key)"));
             }
             if key == "run.seeds" || key.starts_with("sweep") {
                 return Err(CoreError::invalid(&key_name, "seeds are listed in run.seeds, not swept"));
@@ -930,6 +933,12 @@ mod tests {
     }
 
     #[test]
+    fn a_sweep_key_with_an_empty_part_is_rejected_by_name() {
+        let e = err(MIN, &["sweep..=[1, 2]"]);
+        assert_eq!(e, "sweep.\".\": is not a config key path (table.key)");
+    }
+
+    #[test]
     fn duplicate_seed_is_rejected() {
         let e = err(MIN, &["run.seeds=[1, 1]"]);
         assert_eq!(e, "run.seeds: seed 1 is listed twice");
@@ -941,5 +950,69 @@ mod tests {
         let text = toml::to_string(&plans[0].config).unwrap();
         let back = parse(&text, &[]).unwrap();
         assert_eq!(back, plans[0].config);
+    }
+
+    /// Leaf paths of a config's TOML tree.
+    fn leaf_paths(v: &toml::Value, prefix: &str, out: &mut Vec<String>) {
+        match v.as_table() {
+            Some(t) => {
+                for (k, v) in t {
+                    let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                    leaf_paths(v, &p, out);
+                }
+            }
+            None => out.push(prefix.to_string()),
+        }
+    }
+
+    /// Property test over the parser and resolver: random `--set` overrides (known and unknown keys,
+    /// values of every TOML type, broken syntax, extreme numbers) and random sweeps never panic, and every
+    /// rejection is one line that names a key, a `--set` spec or the TOML syntax.
+    #[test]
+    fn random_overrides_never_panic_and_every_rejection_names_a_key() {
+        use rand::{Rng as _, SeedableRng};
+        let base = format!("{MIN}method = \"qpa\"\n[reward]\nensemble = 1\n[query]\nmethod = \"policy_aligned\"\n");
+        let mut paths = vec![];
+        leaf_paths(&toml::Value::try_from(parse(&base, &[]).unwrap()).unwrap(), "", &mut paths);
+        paths.extend(["sac.nope".into(), "nope.x".into(), "run".into(), "run.seeds.x".into(), "sweep".into(), ".".into()]);
+        let values = [
+            "0", "-1", "1", "3", "0.5", "1.5", "-0.0", "1e308", "-1e308", "nan", "inf", "-inf", "18446744073709551615",
+            "99999999999999999999", "true", "\"x\"", "\"\"", "[]", "[1, 2]", "[\"uniform\", \"disagreement\"]", "{ a = 1 }",
+            "[[1]]", "\"qpa\"", "\"surf\"", "\"pebble\"", "\"cpu\"", "\"mjx\"", "\"walker_walk\"", "1979-05-27", "[", "\"",
+            "= =", "0x10", "1_000", "50", "60", "45", "55",
+        ];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (mut accepted, mut rejected) = (0, 0);
+        for _ in 0..3000 {
+            let n = rng.random_range(1..4);
+            let sets: Vec<String> = (0..n)
+                .map(|_| {
+                    let p = &paths[rng.random_range(0..paths.len())];
+                    let v = values[rng.random_range(0..values.len())];
+                    match rng.random_range(0..10) {
+                        0 => format!("sweep.{p}=[{v}, {v}]"),
+                        1 => p.clone(), // no '='
+                        _ => format!("{p}={v}"),
+                    }
+                })
+                .collect();
+            let result = std::panic::catch_unwind(|| parse(&base, &sets).and_then(|c| c.expand().map(|p| p.len())));
+            let result = result.unwrap_or_else(|_| panic!("panicked on --set {sets:?}"));
+            match result {
+                Ok(_) => accepted += 1,
+                Err(e) => {
+                    rejected += 1;
+                    let msg = e.to_string();
+                    assert!(!msg.contains('\n'), "one line: {msg:?} for {sets:?}");
+                    assert!(!msg.contains("unknown field ``"), "an empty key is no name: {msg:?} for {sets:?}");
+                    let head = msg.split(": ").next().unwrap_or("");
+                    assert!(
+                        msg.starts_with("--set ") || msg.starts_with("TOML syntax") || (!head.is_empty() && msg.len() > head.len() + 2),
+                        "names no key: {msg:?} for {sets:?}"
+                    );
+                }
+            }
+        }
+        assert!(accepted > 50 && rejected > 50, "the generator exercises both paths ({accepted} accepted, {rejected} rejected)");
     }
 }
