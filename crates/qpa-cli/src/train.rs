@@ -117,10 +117,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut ent_std = RunningStd::new(runs);
 
     let mut obs = env.reset();
-    let mut ep_reward = vec![0f64; runs * e];
-    let mut ep_true = vec![0f64; runs * e];
-    let mut ep_id: Vec<u64> = (0..runs * e).map(|i| (i % e) as u64).collect(); // run-local episode ids
-    let mut next_ep_id = vec![e as u64; runs];
+    let mut open = OpenEpisodes::new(runs, e);
     let mut episodes = vec![0u64; runs];
     let mut last_row = vec![Instant::now(); runs];
     let mut last: Option<HostMetrics> = None;
@@ -149,12 +146,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     // episode it was in is dropped from the query buffer too.
                     summaries[r].nan_resets += 1;
                     if let Some(p) = prefs.as_mut() {
-                        p.discard_open_episode(i, next_ep_id[r]);
+                        p.discard_open_episode(i, open.next_id[r]);
                     }
-                    ep_reward[i] = 0.0;
-                    ep_true[i] = 0.0;
-                    ep_id[i] = next_ep_id[r];
-                    next_ep_id[r] += 1;
+                    open.restart(i, r);
                     continue;
                 }
                 replay.push(
@@ -165,13 +159,13 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     truth,
                     &res.next_obs[i * o..(i + 1) * o],
                     res.terminated[i],
-                    ep_id[i],
+                    open.id[i],
                 );
                 if let Some(p) = prefs.as_mut() {
-                    p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, next_ep_id[r]);
+                    p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, open.next_id[r]);
                 }
-                ep_reward[i] += reward as f64;
-                ep_true[i] += truth as f64;
+                open.reward[i] += reward as f64;
+                open.truth[i] += truth as f64;
                 if done {
                     episodes[r] += 1;
                     if pending.is_some() {
@@ -182,10 +176,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     }
                     if summaries[r].error.is_some() {
                         // a stopped run logs nothing more; its slot keeps computing, contained to itself
-                        ep_reward[i] = 0.0;
-                        ep_true[i] = 0.0;
-                        ep_id[i] = next_ep_id[r];
-                        next_ep_id[r] += 1;
+                        open.restart(i, r);
                         continue;
                     }
                     let m = last.as_ref();
@@ -196,8 +187,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                         Some(episodes[r] as f64),
                         Some(steps as f64),
                         Some(now.duration_since(last_row[r]).as_secs_f64()),
-                        Some(ep_reward[i]),
-                        Some(ep_true[i]),
+                        Some(open.reward[i]),
+                        Some(open.truth[i]),
                         Some(fb.total as f64),
                         Some(fb.labeled as f64),
                         Some(fb.noisy as f64),
@@ -209,10 +200,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                         pick(m.map(|m| &m.actor_entropy)),
                     ])?;
                     last_row[r] = now;
-                    ep_reward[i] = 0.0;
-                    ep_true[i] = 0.0;
-                    ep_id[i] = next_ep_id[r];
-                    next_ep_id[r] += 1;
+                    open.restart(i, r);
                 }
             }
         }
@@ -305,6 +293,38 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         log.flush()?;
     }
     Ok(summaries)
+}
+
+/// The episode each environment is in: running returns and run-local episode ids.
+struct OpenEpisodes {
+    /// `[R·E]` return under the agent's reward so far.
+    reward: Vec<f64>,
+    /// `[R·E]` ground-truth return so far.
+    truth: Vec<f64>,
+    /// `[R·E]` run-local id of the episode.
+    id: Vec<u64>,
+    /// `[R]` the id the run's next episode gets.
+    next_id: Vec<u64>,
+}
+
+impl OpenEpisodes {
+    fn new(runs: usize, envs_per_run: usize) -> Self {
+        let n = runs * envs_per_run;
+        OpenEpisodes {
+            reward: vec![0.0; n],
+            truth: vec![0.0; n],
+            id: (0..n).map(|i| (i % envs_per_run) as u64).collect(),
+            next_id: vec![envs_per_run as u64; runs],
+        }
+    }
+
+    /// Env `i` (of run `r`) starts a new episode.
+    fn restart(&mut self, i: usize, r: usize) {
+        self.reward[i] = 0.0;
+        self.truth[i] = 0.0;
+        self.id[i] = self.next_id[r];
+        self.next_id[r] += 1;
+    }
 }
 
 /// Stop every run whose latest update produced a non-finite loss or temperature: record why in its
