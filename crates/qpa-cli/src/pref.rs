@@ -171,7 +171,7 @@ impl Prefs {
 
         // Label.
         let mut trained = vec![false; runs];
-        let mut loglik = vec![None; runs];
+        let loglik = self.log_likelihood(sac, &selected);
         for r in 0..runs {
             let Some((s0, s1)) = &selected[r] else { continue };
             let seg = self.cfg.query.segment_len;
@@ -193,7 +193,6 @@ impl Prefs {
             }
             self.budgets[r].record(s0.n as u64, answered, noisy);
             trained[r] = !self.prefs[r].is_empty();
-            loglik[r] = Some(self.log_likelihood(sac, r, s0, s1));
             if self.methods[r] == Method::Surf {
                 self.add_unlabeled(r, sizes[r] * self.cfg.surf.inv_label_ratio);
             }
@@ -276,20 +275,34 @@ impl Prefs {
         (0..s.n).flat_map(|q| s.reward[q * s.len + w.start..q * s.len + w.start + w.len].iter().copied()).collect()
     }
 
-    /// Mean log π(a|s) over every step of the queried segments.
-    fn log_likelihood(&self, sac: &Sac, r: usize, s0: &Segments, s1: &Segments) -> f64 {
+    /// Per run, the mean log π(a|s) over every step of its queried segments (`None` where it asked
+    /// nothing), under each run's own current policy: one batched call for all runs, rows zero-padded
+    /// to the longest session.
+    fn log_likelihood(&self, sac: &Sac, selected: &[Option<(Segments, Segments)>]) -> Vec<Option<f64>> {
         let (o, a) = (self.obs_dim, self.act_dim);
         let d = o + a;
-        let runs = self.budgets.len();
-        let steps = 2 * s0.n * s0.len;
-        let (mut obs, mut act) = (Vec::with_capacity(steps * o), Vec::with_capacity(steps * a));
-        for row in s0.sa.chunks(d).chain(s1.sa.chunks(d)) {
-            obs.extend_from_slice(&row[..o]);
-            act.extend_from_slice(&row[o..]);
+        let steps: Vec<usize> = selected.iter().map(|s| s.as_ref().map_or(0, |(s0, _)| 2 * s0.n * s0.len)).collect();
+        let rows = steps.iter().copied().max().unwrap_or(0);
+        if rows == 0 {
+            return vec![None; selected.len()];
         }
-        // The learner evaluates every run at once: other runs get the same rows, ignored.
-        let lp = sac.log_prob(obs.repeat(runs), act.repeat(runs), steps);
-        lp[r * steps..(r + 1) * steps].iter().map(|&x| x as f64).sum::<f64>() / steps as f64
+        let (mut obs, mut act) = (Vec::with_capacity(selected.len() * rows * o), Vec::with_capacity(selected.len() * rows * a));
+        for (sel, &n) in selected.iter().zip(&steps) {
+            if let Some((s0, s1)) = sel {
+                for row in s0.sa.chunks(d).chain(s1.sa.chunks(d)) {
+                    obs.extend_from_slice(&row[..o]);
+                    act.extend_from_slice(&row[o..]);
+                }
+            }
+            obs.resize(obs.len() + (rows - n) * o, 0.0);
+            act.resize(act.len() + (rows - n) * a, 0.0);
+        }
+        let lp = sac.log_prob(obs, act, rows);
+        steps
+            .iter()
+            .enumerate()
+            .map(|(r, &n)| (n > 0).then(|| lp[r * rows..r * rows + n].iter().map(|&x| x as f64).sum::<f64>() / n as f64))
+            .collect()
     }
 
     fn add_unlabeled(&mut self, r: usize, n: usize) {
