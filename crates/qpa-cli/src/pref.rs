@@ -38,7 +38,6 @@ const UNLABELED_CAP: usize = 500_000;
 /// The preference-learning state of a group of runs.
 pub struct Prefs {
     pub reward: RewardModel,
-    methods: Vec<Method>,
     query_methods: Vec<QueryMethod>,
     explore: Vec<f64>,
     teachers: Vec<Teacher>,
@@ -77,7 +76,6 @@ impl Prefs {
         }
         Ok(Prefs {
             reward: RewardModel::new(&cfg.reward, dim, &seeds, device),
-            methods: plans.iter().map(|p| p.config.run.method).collect(),
             query_methods: plans.iter().map(|p| p.config.query.method).collect(),
             explore: plans.iter().map(|p| p.config.qpa.explore_fraction).collect(),
             teachers: plans.iter().map(|p| Teacher::new(&p.config.teacher)).collect(),
@@ -149,7 +147,7 @@ impl Prefs {
     pub fn hybrid(&self) -> (Vec<f64>, Vec<usize>) {
         (0..self.budgets.len())
             .map(|r| {
-                if self.methods[r] == Method::Qpa && self.cfg.qpa.hybrid_ratio > 0.0 && !self.budgets[r].spent() {
+                if self.cfg.run.method == Method::Qpa && self.cfg.qpa.hybrid_ratio > 0.0 && !self.budgets[r].spent() {
                     let n = self.cfg.qpa.policy_aligned_episodes.min(self.fifos[r].len()).max(1);
                     (self.cfg.qpa.hybrid_ratio, n * self.episode_len)
                 } else {
@@ -193,7 +191,7 @@ impl Prefs {
             }
             self.budgets[r].record(s0.n as u64, answered, noisy);
             trained[r] = !self.prefs[r].is_empty();
-            if self.methods[r] == Method::Surf {
+            if self.cfg.run.method == Method::Surf {
                 self.add_unlabeled(r, sizes[r] * self.cfg.surf.inv_label_ratio);
             }
         }
