@@ -4,6 +4,11 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
 use qpa_learn::device::DeviceChoice;
+use qpa_learn::nets::{MatmulPrecision, set_matmul_precision};
+
+fn parse_precision(s: &str) -> Result<MatmulPrecision, String> {
+    MatmulPrecision::parse(s).ok_or_else(|| format!("unknown matmul precision `{s}` (expected f32, bf16 or f16)"))
+}
 
 #[derive(Parser)]
 #[command(name = "qpa", version, about = "Preference-based RL (QPA, PEBBLE, SURF, SAC) batched over runs")]
@@ -31,6 +36,9 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Operand precision of the networks' matmuls: f32, bf16 or f16 (tensor cores on a GPU).
+        #[arg(long, default_value = "f32", value_parser = parse_precision)]
+        matmul_precision: MatmulPrecision,
     },
     /// Time fixed workloads on a device: matmul peak, batched SAC updates at paper sizes, reward-model
     /// training and whole-buffer relabelling. Writes a markdown table.
@@ -59,6 +67,15 @@ enum Command {
         /// Matmul size for the peak row.
         #[arg(long, default_value_t = 8192)]
         matmul: usize,
+        /// Matmul operand precisions to time (peak and SAC rows), comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "f32", value_parser = parse_precision)]
+        precision: Vec<MatmulPrecision>,
+        /// Also run this many updates on the device and on the CPU backend from the same start and compare.
+        #[arg(long, default_value_t = 0)]
+        check_cpu: usize,
+        /// Skip the reward-model and relabel rows.
+        #[arg(long)]
+        no_reward: bool,
         /// Markdown file to write (also printed).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -76,12 +93,27 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
         }
     };
     let result = match cli.command {
-        Command::Train { config, sets, out, device, quiet } => device
-            .parse::<DeviceChoice>()
-            .map_err(anyhow::Error::from)
-            .and_then(|d| crate::run_train(&config, &sets, &out, d, !quiet).map(|_| ())),
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, out } => {
-            let spec = crate::bench::BenchSpec { runs, obs, act, hidden, batch, iters, relabel, matmul };
+        Command::Train { config, sets, out, device, quiet, matmul_precision } => {
+            set_matmul_precision(matmul_precision);
+            device
+                .parse::<DeviceChoice>()
+                .map_err(anyhow::Error::from)
+                .and_then(|d| crate::run_train(&config, &sets, &out, d, !quiet).map(|_| ()))
+        }
+        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, out } => {
+            let spec = crate::bench::BenchSpec {
+                runs,
+                obs,
+                act,
+                hidden,
+                batch,
+                iters,
+                relabel,
+                matmul,
+                precisions: precision,
+                check_cpu,
+                no_reward,
+            };
             device
                 .parse::<DeviceChoice>()
                 .map_err(anyhow::Error::from)

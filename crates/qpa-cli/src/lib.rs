@@ -47,6 +47,9 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
         );
         let opts = train::TrainOptions { progress, trace_losses: false, poison: None };
         let s = train::train_group(group, &dirs, &device, &opts)?;
+        if let Some(first) = s.first() {
+            eprintln!("group {}/{} timing: {}", g + 1, groups.len(), first.timing.line());
+        }
         for r in &s {
             if let Some(e) = r.evals.last() {
                 let nan = if r.nan_resets > 0 { format!("  env/nan_resets {}", r.nan_resets) } else { String::new() };

@@ -47,6 +47,39 @@ pub struct RunSummary {
     pub nan_resets: u64,
     /// Why the run stopped early (a non-finite loss or parameter), if it did; also in `error.txt`.
     pub error: Option<String>,
+    /// Wall-clock seconds of the group's loop by phase (the same for every run of a group).
+    pub timing: Timing,
+}
+
+/// Where a group's wall-clock time went. A GPU computes asynchronously: queued update work is waited
+/// for by the next read-back (usually the next `act`), so `act` absorbs some of `updates` there.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Timing {
+    pub env: f64,
+    pub act: f64,
+    pub updates: f64,
+    pub sessions: f64,
+    pub eval: f64,
+    pub total: f64,
+    /// Environment steps per run.
+    pub steps: u64,
+}
+
+impl Timing {
+    pub fn line(&self) -> String {
+        let pct = |x: f64| 100.0 * x / self.total.max(1e-9);
+        format!(
+            "{} steps per run in {:.1} s ({:.0} steps/s per run): env {:.0}%, act {:.0}%, updates {:.0}%, sessions {:.0}%, eval {:.0}%",
+            self.steps,
+            self.total,
+            self.steps as f64 / self.total.max(1e-9),
+            pct(self.env),
+            pct(self.act),
+            pct(self.updates),
+            pct(self.sessions),
+            pct(self.eval)
+        )
+    }
 }
 
 /// Options of a training call that are not part of the config.
@@ -105,7 +138,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
-        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None })
+        .map(|(p, d)| RunSummary {
+            dir: d.clone(),
+            seed: p.seed,
+            evals: vec![],
+            loss_trace: vec![],
+            nan_resets: 0,
+            error: None,
+            timing: Timing::default(),
+        })
         .collect();
 
     let mut prefs = if uses_preferences(cfg) { Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?) } else { None };
@@ -124,14 +165,20 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut pending = None;
     let mut steps: u64 = 0;
     let mut next_eval = cfg.run.eval_every;
+    let mut timing = Timing::default();
+    let t_start = Instant::now();
 
     while steps < total {
+        let t0 = Instant::now();
         let actions = if steps < cfg.run.seed_steps {
             uniform_actions(&mut act_rngs, e * a)
         } else {
             sac.act(obs.clone(), e, Some(normals(&mut act_rngs, e * a)))
         };
+        let t1 = Instant::now();
+        timing.act += (t1 - t0).as_secs_f64();
         let res = env.step(&actions)?;
+        timing.env += t1.elapsed().as_secs_f64();
         steps += e as u64;
         // The agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat).
         let learned = prefs.as_ref().map(|p| p.predict_step(&obs, &actions));
@@ -207,6 +254,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         obs = res.obs;
 
         // B-Pref updates from the step after the seed steps on: `seed_steps` transitions are stored first.
+        let t_upd = Instant::now();
+        let mut t_sessions = 0.0;
         if steps > cfg.run.seed_steps {
             let b = cfg.sac.batch_size;
             let mut updates = e * cfg.sac.updates_per_step;
@@ -231,7 +280,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 } else if !first_done {
                     // First session, relabel, reset the critic, `reset_update` uniform updates (B-Pref's
                     // `update_after_reset`); no regular update at this step.
+                    let ts = Instant::now();
                     p.session(steps, true, &sac, &mut replay)?;
+                    t_sessions += ts.elapsed().as_secs_f64();
                     first_done = true;
                     last_session = steps;
                     sac.reset_critic();
@@ -241,7 +292,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     }
                     updates = 0;
                 } else if p.any_budget_left() && steps - last_session >= cfg.query.every {
+                    let ts = Instant::now();
                     p.session(steps, false, &sac, &mut replay)?;
+                    t_sessions += ts.elapsed().as_secs_f64();
                     last_session = steps;
                 }
                 hybrid = Some(p.hybrid());
@@ -254,8 +307,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
             }
         }
+        timing.sessions += t_sessions;
+        timing.updates += t_upd.elapsed().as_secs_f64() - t_sessions;
 
         if steps >= next_eval || steps >= total {
+            let t_eval = Instant::now();
             let results = evaluate(&sac, eval_env.as_mut(), &spec, n_eval, runs)?;
             for (r, (ret, info)) in results.into_iter().enumerate() {
                 if summaries[r].error.is_some() {
@@ -279,6 +335,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             while next_eval <= steps {
                 next_eval += cfg.run.eval_every;
             }
+            timing.eval += t_eval.elapsed().as_secs_f64();
         }
         if let Some((r, at)) = opts.poison {
             if steps == at {
@@ -291,6 +348,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     bar.finish_and_clear();
     for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
         log.flush()?;
+    }
+    timing.total = t_start.elapsed().as_secs_f64();
+    timing.steps = steps;
+    for s in summaries.iter_mut() {
+        s.timing = timing.clone();
     }
     Ok(summaries)
 }

@@ -5,9 +5,11 @@
 //! keeps the parameter-wide helpers in `params.rs` simple. Initial values come from the host (see
 //! `init.rs`) with each run's own generator.
 
+use std::sync::atomic::{AtomicU8, Ordering};
+
 use burn::module::{Module, Param};
 use burn::tensor::activation::{leaky_relu, relu};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, FloatDType, Tensor, TensorData};
 
 use qpa_core::rng::Rng;
 
@@ -58,7 +60,73 @@ impl BatchedLinear {
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         // [R, B, in] x [R, in, out] + [R, 1, out] -> [R, B, out]
-        x.matmul(self.weight.val()) + self.bias.val()
+        matmul(x, self.weight.val()) + self.bias.val()
+    }
+}
+
+/// Operand precision of the networks' matrix products (PyTorch's `set_float32_matmul_precision`, as a
+/// process-wide switch). Parameters, activations, losses and optimizer states stay `f32`; only the two
+/// operands of each matmul are rounded, and the product is cast back to `f32`. Half-precision operands
+/// let the GPU use its cooperative-matrix (tensor-core) units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatmulPrecision {
+    F32,
+    Bf16,
+    F16,
+}
+
+impl MatmulPrecision {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "f32" => Some(Self::F32),
+            "bf16" => Some(Self::Bf16),
+            "f16" => Some(Self::F16),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+            Self::F16 => "f16",
+        }
+    }
+
+    fn dtype(self) -> Option<FloatDType> {
+        match self {
+            Self::F32 => None,
+            Self::Bf16 => Some(FloatDType::BF16),
+            Self::F16 => Some(FloatDType::F16),
+        }
+    }
+}
+
+static PRECISION: AtomicU8 = AtomicU8::new(0);
+
+/// Set the operand precision of every later network matmul in this process.
+pub fn set_matmul_precision(p: MatmulPrecision) {
+    PRECISION.store(p as u8, Ordering::Relaxed);
+}
+
+pub fn matmul_precision() -> MatmulPrecision {
+    match PRECISION.load(Ordering::Relaxed) {
+        1 => MatmulPrecision::Bf16,
+        2 => MatmulPrecision::F16,
+        _ => MatmulPrecision::F32,
+    }
+}
+
+/// `a · b` at the process's matmul precision; the result is `f32`.
+pub fn matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
+    matmul_at(a, b, matmul_precision())
+}
+
+/// `a · b` with operands rounded to `p`; the result is `f32`.
+pub fn matmul_at<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) -> Tensor<D> {
+    match p.dtype() {
+        None => a.matmul(b),
+        Some(dt) => a.cast(dt).matmul(b.cast(dt)).cast(FloatDType::F32),
     }
 }
 
@@ -178,4 +246,35 @@ pub fn tensor3(data: Vec<f32>, shape: [usize; 3], device: &Device) -> Tensor<3> 
 /// A tensor back to the host as `f32`s.
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn half_precision_matmul_rounds_operands_and_still_differentiates() {
+        let d = Device::flex().autodiff();
+        let a: Tensor<3> = tensor3((0..24).map(|i| 1.0 + i as f32 / 7.0).collect(), [2, 3, 4], &d).require_grad();
+        let b: Tensor<3> = tensor3((0..16).map(|i| (i as f32 * 0.37).sin()).collect(), [2, 4, 2], &d);
+        let exact = to_vec(matmul_at(a.clone(), b.clone(), MatmulPrecision::F32));
+        for p in [MatmulPrecision::Bf16, MatmulPrecision::F16] {
+            let c = matmul_at(a.clone(), b.clone(), p);
+            let got = to_vec(c.clone());
+            let scale = exact.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let err = got.iter().zip(&exact).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale;
+            // bf16 keeps 8 significant bits (relative rounding 2^-8 per operand), f16 11
+            let bound = if p == MatmulPrecision::Bf16 { 2e-2 } else { 3e-3 };
+            assert!(err > 0.0 && err < bound, "{}: relative error {err}", p.name());
+            let g = c.sum().backward();
+            let ga = to_vec(a.grad(&g).expect("gradient through the casts"));
+            // d sum(a·b)/da_ik = sum_j b_kj, up to operand rounding
+            let want: Vec<f32> = (0..2)
+                .flat_map(|r| (0..3).flat_map(move |_| (0..4).map(move |k| (0..2).map(|j| ((r * 8 + k * 2 + j) as f32 * 0.37).sin()).sum::<f32>())))
+                .collect();
+            for (x, y) in ga.iter().zip(&want) {
+                assert!((x - y).abs() < 2e-2, "{}: grad {x} vs {y}", p.name());
+            }
+        }
+    }
 }
