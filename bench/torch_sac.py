@@ -86,7 +86,10 @@ class BatchedSac:
         return lc
 
 
-def timed(r, iters, obs, act, hidden, batch, device="cuda"):
+def timed(r, iters, obs, act, hidden, batch, device="cuda", bf16=False):
+    if bf16:  # bf16 operands for matmuls (autocast), fp32 parameters and optimizer: qpa's `bf16` rows
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            return timed(r, iters, obs, act, hidden, batch, device)
     sac = BatchedSac(r, obs, act, hidden, device)
     g = lambda *s: torch.randn(*s, device=device)
     data = (g(r, batch, obs), torch.tanh(g(r, batch, act)), g(r, batch, 1), g(r, batch, obs), g(r, batch, act), g(r, batch, act))
@@ -117,11 +120,11 @@ def main():
     a = ap.parse_args()
     rows = []
     name = torch.cuda.get_device_name()
-    for tf32 in (False, True):
+    for tf32, bf16 in ((False, False), (True, False), (False, True)):
         torch.backends.cuda.matmul.allow_tf32 = tf32
         for r in a.runs:
-            t = timed(r, a.iters, a.obs, a.act, a.hidden, a.batch)
-            rows.append(dict(kind="batched", tf32=tf32, runs=r, ms=t * 1e3, run_updates_per_s=r / t))
+            t = timed(r, a.iters, a.obs, a.act, a.hidden, a.batch, bf16=bf16)
+            rows.append(dict(kind="batched", tf32=tf32, bf16=bf16, runs=r, ms=t * 1e3, run_updates_per_s=r / t))
             print(json.dumps(rows[-1]), flush=True)
     ctx = mp.get_context("spawn")
     for p in a.procs:

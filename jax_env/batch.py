@@ -12,6 +12,8 @@ state went non-finite (their transition must not enter any buffer), and each suc
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 
 from jax_env.registry import DM_CONTROL_NAMES
@@ -48,6 +50,18 @@ class BatchEnv:
     def step(self, actions: np.ndarray) -> tuple:
         actions = np.asarray(actions, dtype=np.float32).reshape(self.n, self.act_dim)
         return self._impl.step(actions)
+
+    def get_state(self) -> bytes:
+        """Every environment's state, mid-episode included, and what its later resets draw from."""
+        return pickle.dumps({"task": self.task_name, "backend": self.backend, "n": self.n, "impl": self._impl.get_state()})
+
+    def set_state(self, blob: bytes) -> None:
+        s = pickle.loads(blob)
+        mine = {"task": self.task_name, "backend": self.backend, "n": self.n}
+        theirs = {k: s.get(k) for k in mine}
+        if theirs != mine:
+            raise ValueError(f"environment state is for {theirs}, these environments are {mine}")
+        self._impl.set_state(s["impl"])
 
 
 class _DmControl:
@@ -88,6 +102,22 @@ class _DmControl:
                 self.t[i] = 0
             obs.append(o)
         return (np.stack(next_obs), np.stack(obs), reward, np.zeros(n, bool), trunc, nan, np.stack(qpos), np.stack(qvel))
+
+    def get_state(self):
+        return {
+            "t": self.t.copy(),
+            "physics": [e.physics.get_state().copy() for e in self.envs],
+            "random": [e.task.random.get_state() for e in self.envs],
+            "env_steps": [(e._step_count, e._reset_next_step) for e in self.envs],
+        }
+
+    def set_state(self, s):
+        self.t = s["t"].copy()
+        for e, p, r, (count, reset_next) in zip(self.envs, s["physics"], s["random"], s["env_steps"]):
+            with e.physics.reset_context():
+                e.physics.set_state(p)
+            e.task.random.set_state(r)
+            e._step_count, e._reset_next_step = count, reset_next
 
 
 class _Mjx:
@@ -137,6 +167,22 @@ class _Mjx:
             self.t[done] = 0
         n = len(self.t)
         return (next_obs, obs, reward, np.zeros(n, bool), trunc & ~nan, nan, np.asarray(qpos), np.asarray(qvel))
+
+    def get_state(self):
+        leaves = self.jax.tree_util.tree_leaves(self.state) if self.state is not None else None
+        return {"t": self.t.copy(), "keys": np.asarray(self.keys), "leaves": None if leaves is None else [np.asarray(x) for x in leaves]}
+
+    def set_state(self, s):
+        jnp = self.jax.numpy
+        self.keys = jnp.asarray(s["keys"])
+        self.t = s["t"].copy()
+        if s["leaves"] is None:
+            self.state = None
+            return
+        # the tree's structure comes from a state of these environments; the saved leaves fill it
+        template = self.state if self.state is not None else self._reset(self.keys)
+        treedef = self.jax.tree_util.tree_structure(template)
+        self.state = self.jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in s["leaves"]])
 
 
 def _select(mask, x, y):

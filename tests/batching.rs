@@ -12,7 +12,7 @@ fn rel_close(a: f64, b: f64, tol: f64) -> bool {
 #[test]
 fn run_alone_equals_run_in_a_batch_of_eight() {
     let device = Device::flex().autodiff();
-    let opts = TrainOptions { progress: false, trace_losses: true, poison: None };
+    let opts = TrainOptions { trace_losses: true, ..Default::default() };
     let tmp = tempfile::tempdir().unwrap();
 
     let alone = plans(TINY_NAV2D, &["run.seeds=[3]"]);

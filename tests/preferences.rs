@@ -117,7 +117,7 @@ fn qpa_hybrid_replay_stops_once_the_budget_is_spent() {
 }
 
 /// Every CSV column but `duration` (wall-clock seconds between episodes).
-fn without_duration(csv: &str) -> String {
+pub fn without_duration(csv: &str) -> String {
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let skip = header.iter().position(|c| *c == "duration");

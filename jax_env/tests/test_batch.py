@@ -37,3 +37,35 @@ def test_mjx_backend_steps_a_batch_and_auto_resets():
     assert (reward >= 0).all() and (reward <= 1).all()
     # each env has its own reset stream: fresh starts differ
     assert not np.allclose(obs[0], obs[1])
+
+
+def _replay(env, actions):
+    return [env.step(a) for a in actions]
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("backend", ["cpu", "mjx"])
+def test_a_restored_batch_continues_with_the_same_steps_and_resets(backend):
+    # episodes of 4 steps, so the continuation crosses resets drawn from the saved reset streams
+    env = BatchEnv("walker_walk", [7, 8], backend=backend, episode_len=4)
+    env.reset()
+    rng = np.random.default_rng(2)
+    _run(env, 3, rng)
+    blob = env.get_state()
+    actions = rng.uniform(-1, 1, size=(6, 2, env.act_dim)).astype(np.float32)
+    want = _replay(env, actions)
+    other = BatchEnv("walker_walk", [1, 2], backend=backend, episode_len=4)
+    other.reset()
+    other.set_state(blob)
+    got = _replay(other, actions)
+    for w, g in zip(want, got):
+        for a, b in zip(w, g):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+
+
+def test_a_state_of_other_environments_is_refused_by_name():
+    blob = BatchEnv("walker_walk", [0], backend="cpu").get_state()
+    with pytest.raises(ValueError, match="walker_walk"):
+        BatchEnv("cheetah_run", [0], backend="cpu").set_state(blob)

@@ -40,6 +40,30 @@ enum Command {
         #[arg(long, default_value = "f32", value_parser = parse_precision)]
         matmul_precision: MatmulPrecision,
     },
+    /// `train` that survives being killed: checkpoints every group, and `--resume DIR` finishes a sweep
+    /// (finished runs are skipped, unfinished groups continue from their last checkpoint).
+    Sweep {
+        /// The TOML configs (as `train`); not with --resume, which reads them from the sweep directory.
+        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+        config: Vec<PathBuf>,
+        #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
+        sets: Vec<String>,
+        /// The sweep directory (parent of the run directories).
+        #[arg(long, default_value = "runs")]
+        out: PathBuf,
+        /// Continue the sweep in this directory.
+        #[arg(long, value_name = "DIR")]
+        resume: Option<PathBuf>,
+        /// Environment steps per run between checkpoints.
+        #[arg(long, default_value_t = 10_000, conflicts_with = "resume")]
+        checkpoint_every: u64,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        #[arg(long)]
+        quiet: bool,
+        #[arg(long, default_value = "f32", value_parser = parse_precision)]
+        matmul_precision: MatmulPrecision,
+    },
     /// Time fixed workloads on a device: matmul peak, batched SAC updates at paper sizes, reward-model
     /// training and whole-buffer relabelling. Writes a markdown table.
     Bench {
@@ -99,6 +123,14 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 .parse::<DeviceChoice>()
                 .map_err(anyhow::Error::from)
                 .and_then(|d| crate::run_train(&config, &sets, &out, d, !quiet).map(|_| ()))
+        }
+        Command::Sweep { config, sets, out, resume, checkpoint_every, device, quiet, matmul_precision } => {
+            set_matmul_precision(matmul_precision);
+            device.parse::<DeviceChoice>().map_err(anyhow::Error::from).and_then(|d| match &resume {
+                Some(dir) => crate::resume_sweep(dir, d, !quiet).map(|_| ()),
+                None if checkpoint_every == 0 => Err(anyhow::anyhow!("--checkpoint-every must be at least 1")),
+                None => crate::run_sweep(&config, &sets, &out, d, !quiet, checkpoint_every).map(|_| ()),
+            })
         }
         Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, out } => {
             let spec = crate::bench::BenchSpec {

@@ -60,6 +60,35 @@ impl CsvLog {
         self.out.flush()?;
         Ok(())
     }
+
+    /// Flush and return the file's length: where a resumed run continues writing.
+    pub fn offset(&mut self) -> Result<u64> {
+        self.out.flush()?;
+        Ok(self.out.get_ref().metadata()?.len())
+    }
+
+    /// Reopen a log written by [`CsvLog::create`], dropping everything after byte `offset` (rows written
+    /// after the checkpoint that a resumed run writes again), and continue appending.
+    pub fn resume(path: &Path, columns: Vec<String>, offset: u64) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(path)
+            .with_context(|| format!("cannot reopen {} to resume", path.display()))?;
+        let len = file.metadata()?.len();
+        if len < offset {
+            anyhow::bail!("{} has {len} bytes, fewer than the {offset} its checkpoint recorded: it was changed since", path.display());
+        }
+        let mut head = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(&file), &mut head)?;
+        if head.trim_end() != columns.join(",") {
+            anyhow::bail!("{}: header `{}` is not the one this run writes", path.display(), head.trim_end());
+        }
+        file.set_len(offset)?;
+        let mut file = file;
+        std::io::Seek::seek(&mut file, std::io::SeekFrom::End(0))?;
+        Ok(CsvLog { out: BufWriter::new(file), columns })
+    }
 }
 
 pub fn columns(names: &[&str]) -> Vec<String> {

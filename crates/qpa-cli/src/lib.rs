@@ -2,9 +2,11 @@
 //! flags and prints errors.
 
 pub mod bench;
+pub mod checkpoint;
 pub mod cli;
 pub mod csvlog;
 pub mod pref;
+pub mod sweep;
 pub mod train;
 
 use std::path::{Path, PathBuf};
@@ -23,20 +25,57 @@ pub fn load_plans(path: &Path, sets: &[String]) -> Result<Vec<RunPlan>> {
 /// `qpa train`: every run of every config, grouped into batches, under `out`. Prints one line per run and,
 /// per configuration (config file and swept values), the mean over seeds of the last evaluation.
 pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
-    // Everything is parsed and checked before anything is written.
-    let mut labelled: Vec<(String, RunPlan)> = Vec::new();
-    for c in configs {
-        let name = c.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        labelled.extend(load_plans(c, sets)?.into_iter().map(|p| (name.clone(), p)));
-    }
+    let sources = sweep::read_sources(configs)?;
+    let labelled = sweep::plans(&sources, sets)?;
     let device = qpa_learn::device::select(device, false)?;
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
-    let dirs = train::create_run_dirs(out, &all)?;
-    let mut by_name: std::collections::HashMap<String, PathBuf> = all.iter().zip(dirs).map(|(p, d)| (p.dir_name(), d)).collect();
+    train::create_run_dirs(out, &all)?;
+    train_groups(&labelled, out, &device, progress, None)
+}
+
+/// `qpa sweep`: `qpa train` that can be resumed. The sweep's inputs go to `out/sweep.toml`, every group
+/// checkpoints itself every `checkpoint_every` steps under `out/.checkpoints/`, and a run that completes
+/// gets a `finished` marker.
+pub fn run_sweep(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool, checkpoint_every: u64) -> Result<Vec<train::RunSummary>> {
+    let manifest = sweep::Manifest { configs: sweep::read_sources(configs)?, sets: sets.to_vec(), checkpoint_every };
+    let labelled = sweep::plans(&manifest.configs, &manifest.sets)?;
+    let device = qpa_learn::device::select(device, false)?;
+    let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
+    if out.join(sweep::MANIFEST).exists() {
+        anyhow::bail!("{} already holds a sweep: continue it with `qpa sweep --resume {}`", out.display(), out.display());
+    }
+    train::create_run_dirs(out, &all)?;
+    manifest.save(out)?;
+    train_groups(&labelled, out, &device, progress, Some(checkpoint_every))
+}
+
+/// `qpa sweep --resume DIR`: finish the sweep in `dir`. Finished runs are skipped; an unfinished group
+/// goes on from its last checkpoint (or starts over when it made none), its logs cut back to that point.
+pub fn resume_sweep(dir: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
+    let manifest = sweep::Manifest::load(dir)?;
+    let labelled = sweep::plans(&manifest.configs, &manifest.sets)?;
+    let device = qpa_learn::device::select(device, false)?;
+    train_groups(&labelled, dir, &device, progress, Some(manifest.checkpoint_every))
+}
+
+/// Train the groups of `labelled` (run dirs exist under `out`). With `checkpoints` (a sweep), groups
+/// checkpoint, resume and mark finished runs.
+fn train_groups(
+    labelled: &[(String, RunPlan)],
+    out: &Path,
+    device: &burn::tensor::Device,
+    progress: bool,
+    checkpoints: Option<u64>,
+) -> Result<Vec<train::RunSummary>> {
+    let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     let groups = train::group_plans(all);
     let mut summaries = Vec::new();
     for (g, group) in groups.iter().enumerate() {
-        let dirs: Vec<PathBuf> = group.iter().map(|p| by_name.remove(&p.dir_name()).expect("dir made above")).collect();
+        let dirs: Vec<PathBuf> = group.iter().map(|p| out.join(p.dir_name())).collect();
+        if checkpoints.is_some() && dirs.iter().all(|d| d.join(sweep::FINISHED).exists()) {
+            eprintln!("group {}/{}: finished before, skipped", g + 1, groups.len());
+            continue;
+        }
         eprintln!(
             "group {}/{}: {} runs batched ({} {})",
             g + 1,
@@ -45,8 +84,22 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
             group[0].config.run.task,
             group[0].config.run.method.name()
         );
-        let opts = train::TrainOptions { progress, trace_losses: false, poison: None };
-        let s = train::train_group(group, &dirs, &device, &opts)?;
+        let checkpoint = match checkpoints {
+            Some(every) => {
+                let path = sweep::checkpoint_path(out, group);
+                std::fs::create_dir_all(path.parent().expect("checkpoints live in a folder"))?;
+                Some(checkpoint::CheckpointSpec { path, every })
+            }
+            None => None,
+        };
+        let opts = train::TrainOptions { progress, trace_losses: false, poison: None, checkpoint: checkpoint.clone(), resume: checkpoints.is_some() };
+        let s = train::train_group(group, &dirs, device, &opts)?;
+        if let Some(c) = &checkpoint {
+            for d in &dirs {
+                std::fs::write(d.join(sweep::FINISHED), "")?;
+            }
+            let _ = std::fs::remove_file(&c.path);
+        }
         if let Some(first) = s.first() {
             eprintln!("group {}/{} timing: {}", g + 1, groups.len(), first.timing.line());
         }
@@ -58,7 +111,7 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
         }
         summaries.extend(s.into_iter().zip(group.iter().cloned()));
     }
-    print_means(&labelled, &summaries);
+    print_means(labelled, &summaries);
     let failed: Vec<&str> = summaries.iter().filter_map(|(s, _)| s.error.as_deref()).collect();
     if !failed.is_empty() {
         anyhow::bail!("{} of {} runs stopped early: {}", failed.len(), summaries.len(), failed.join("; "));

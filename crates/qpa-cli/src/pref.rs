@@ -36,6 +36,24 @@ pub const SESSION_COLUMNS: &[&str] = &[
 const UNLABELED_CAP: usize = 500_000;
 
 /// The preference-learning state of a group of runs.
+/// [`Prefs`]' state on the host (checkpoints).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct PrefsState {
+    reward: Vec<qpa_learn::snapshot::HostTensor>,
+    reward_opt: qpa_learn::snapshot::AdamState,
+    teachers: Vec<Teacher>,
+    oracle: Teacher,
+    budgets: Vec<Budget>,
+    fifos: Vec<EpisodeFifo>,
+    recorder: EpisodeRecorder,
+    prefs: Vec<PreferenceBuffer>,
+    unlabeled: Vec<Vec<f32>>,
+    rngs: Vec<Rng>,
+    recent_returns: Vec<VecDeque<f64>>,
+    open_returns: Vec<f64>,
+    log_offsets: Vec<u64>,
+}
+
 pub struct Prefs {
     pub reward: RewardModel,
     query_methods: Vec<QueryMethod>,
@@ -62,6 +80,29 @@ pub struct Prefs {
 
 impl Prefs {
     pub fn new(plans: &[RunPlan], dirs: &[std::path::PathBuf], obs_dim: usize, act_dim: usize, episode_len: usize, device: &Device) -> Result<Self> {
+        let mut logs = Vec::new();
+        for d in dirs {
+            logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
+        }
+        Ok(Self::build(plans, logs, obs_dim, act_dim, episode_len, device))
+    }
+
+    /// The preference state of a checkpoint, its session logs reopened at their saved length.
+    pub fn resumed(
+        plans: &[RunPlan],
+        dirs: &[std::path::PathBuf],
+        obs_dim: usize,
+        act_dim: usize,
+        episode_len: usize,
+        device: &Device,
+        state: PrefsState,
+    ) -> Result<Self> {
+        let mut p = Self::build(plans, vec![], obs_dim, act_dim, episode_len, device);
+        p.restore(state, dirs)?;
+        Ok(p)
+    }
+
+    fn build(plans: &[RunPlan], logs: Vec<CsvLog>, obs_dim: usize, act_dim: usize, episode_len: usize, device: &Device) -> Self {
         let cfg = plans[0].config.clone();
         let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
         let dim = obs_dim + act_dim;
@@ -70,11 +111,7 @@ impl Prefs {
         let stored_len = if surf { cfg.surf.stored_len } else { seg };
         let e = cfg.run.envs_per_run;
         let first_ids: Vec<u64> = (0..plans.len() * e).map(|i| (i % e) as u64).collect();
-        let mut logs = Vec::new();
-        for d in dirs {
-            logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
-        }
-        Ok(Prefs {
+        Prefs {
             reward: RewardModel::new(&cfg.reward, dim, &seeds, device),
             query_methods: plans.iter().map(|p| p.config.query.method).collect(),
             explore: plans.iter().map(|p| p.config.qpa.explore_fraction).collect(),
@@ -96,7 +133,52 @@ impl Prefs {
             act_dim,
             envs_per_run: e,
             episode_len,
+        }
+    }
+
+    /// Everything a session changes, on the host (checkpoints), with the session logs' lengths.
+    pub fn snapshot(&mut self) -> Result<PrefsState> {
+        let (reward, reward_opt) = self.reward.snapshot();
+        Ok(PrefsState {
+            reward,
+            reward_opt,
+            teachers: self.teachers.clone(),
+            oracle: self.oracle.clone(),
+            budgets: self.budgets.clone(),
+            fifos: self.fifos.clone(),
+            recorder: self.recorder.clone(),
+            prefs: self.prefs.clone(),
+            unlabeled: self.unlabeled.clone(),
+            rngs: self.rngs.clone(),
+            recent_returns: self.recent_returns.clone(),
+            open_returns: self.open_returns.clone(),
+            log_offsets: self.logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
         })
+    }
+
+    /// Continue from a [`Prefs::snapshot`]; `dirs` are the runs' directories (their `sessions.csv` is cut
+    /// back to the checkpoint's length).
+    fn restore(&mut self, s: PrefsState, dirs: &[std::path::PathBuf]) -> Result<()> {
+        if s.budgets.len() != self.budgets.len() || s.log_offsets.len() != dirs.len() {
+            anyhow::bail!("checkpoint has preference state for {} runs, the group has {}", s.budgets.len(), self.budgets.len());
+        }
+        self.reward.restore(s.reward, s.reward_opt)?;
+        self.teachers = s.teachers;
+        self.oracle = s.oracle;
+        self.budgets = s.budgets;
+        self.fifos = s.fifos;
+        self.recorder = s.recorder;
+        self.prefs = s.prefs;
+        self.unlabeled = s.unlabeled;
+        self.rngs = s.rngs;
+        self.recent_returns = s.recent_returns;
+        self.open_returns = s.open_returns;
+        self.logs = dirs
+            .iter()
+            .zip(s.log_offsets)
+            .map(|(d, off)| CsvLog::resume(&d.join("sessions.csv"), columns(SESSION_COLUMNS), off))
+            .collect::<Result<_>>()?;
+        Ok(())
     }
 
     /// r̂ of every environment's (obs, act): `obs` `[R·E, o]`, `act` `[R·E, a]` -> `[R·E]`.

@@ -22,11 +22,12 @@ use qpa_learn::sac::{HostMetrics, Sac};
 
 use qpa_learn::entropy::{RunningStd, knn_distance};
 
+use crate::checkpoint::{CheckpointSpec, GroupCheckpoint, LoopState};
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::pref::{Prefs, uses_preferences};
 
 /// One finished evaluation of one run.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EvalResult {
     pub step: u64,
     /// Mean ground-truth return over the evaluation episodes.
@@ -90,6 +91,9 @@ pub struct TrainOptions {
     pub trace_losses: bool,
     /// Fault injection for tests: at environment step `.1`, overwrite run `.0`'s replay rewards with NaN.
     pub poison: Option<(usize, u64)>,
+    /// Save the group every so many steps (and go on from that file when `resume` and it exists).
+    pub checkpoint: Option<CheckpointSpec>,
+    pub resume: bool,
 }
 
 /// Train runs that share a batch key, each writing into its own directory (which must exist).
@@ -124,13 +128,26 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut replay_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect();
 
     let info_cols: Vec<String> = spec.info_names.iter().map(|n| format!("final_{n}")).collect();
+    let mut eval_cols = columns(EVAL_COLUMNS);
+    eval_cols.extend(info_cols.iter().cloned());
+    let run_names: Vec<String> = plans.iter().map(|p| p.dir_name()).collect();
+    let resume_from = match &opts.checkpoint {
+        Some(c) if opts.resume && c.path.exists() => Some(GroupCheckpoint::load(&c.path, &run_names)?),
+        _ => None,
+    };
     let mut train_logs = Vec::with_capacity(runs);
     let mut eval_logs = Vec::with_capacity(runs);
-    for dir in dirs {
-        train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
-        let mut cols = columns(EVAL_COLUMNS);
-        cols.extend(info_cols.iter().cloned());
-        eval_logs.push(CsvLog::create(&dir.join("eval.csv"), cols)?);
+    for (r, dir) in dirs.iter().enumerate() {
+        match &resume_from {
+            Some(ck) => {
+                train_logs.push(CsvLog::resume(&dir.join("train.csv"), columns(TRAIN_COLUMNS), ck.state.train_csv[r])?);
+                eval_logs.push(CsvLog::resume(&dir.join("eval.csv"), eval_cols.clone(), ck.state.eval_csv[r])?);
+            }
+            None => {
+                train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
+                eval_logs.push(CsvLog::create(&dir.join("eval.csv"), eval_cols.clone())?);
+            }
+        }
     }
 
     let total = cfg.run.total_steps;
@@ -149,7 +166,13 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         })
         .collect();
 
-    let mut prefs = if uses_preferences(cfg) { Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?) } else { None };
+    let mut resume_from = resume_from;
+    let mut prefs = match (uses_preferences(cfg), resume_from.as_mut().map(|ck| ck.prefs.take())) {
+        (false, None | Some(None)) => None,
+        (true, None) => Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?),
+        (true, Some(Some(state))) => Some(Prefs::resumed(plans, dirs, o, a, spec.episode_len, device, state)?),
+        _ => bail!("the checkpoint and the config disagree on whether this group learns from preferences"),
+    };
     // PEBBLE's schedule: seed steps, then unsupervised steps, then the first session; sessions follow
     // every `query.every` steps while budget is left.
     let pref_start = cfg.run.seed_steps + if prefs.is_some() { cfg.pebble.unsup_steps } else { 0 };
@@ -167,6 +190,33 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut next_eval = cfg.run.eval_every;
     let mut timing = Timing::default();
     let t_start = Instant::now();
+    if let Some(ck) = resume_from {
+        let s = ck.state;
+        sac.restore(ck.sac)?;
+        replay = ck.replay;
+        env.load_state(&ck.env)?;
+        eval_env.load_state(&ck.eval_env)?;
+        steps = s.steps;
+        next_eval = s.next_eval;
+        first_done = s.first_done;
+        last_session = s.last_session;
+        episodes = s.episodes;
+        obs = s.obs;
+        open = s.open;
+        ent_std = s.ent_std;
+        act_rngs = s.act_rngs;
+        replay_rngs = s.replay_rngs;
+        last = s.last;
+        pending = s.pending.as_ref().map(|h| qpa_learn::sac::UpdateMetrics::from_host(h, device));
+        for (r, sm) in summaries.iter_mut().enumerate() {
+            sm.nan_resets = s.nan_resets[r];
+            sm.error = s.errors[r].clone();
+            sm.evals = s.evals[r].clone();
+        }
+        eprintln!("resumed {} runs at step {steps}", runs);
+    }
+    let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
+    let mut next_ckpt = if every > 0 { (steps / every + 1) * every } else { u64::MAX };
 
     while steps < total {
         let t0 = Instant::now();
@@ -337,6 +387,37 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
             timing.eval += t_eval.elapsed().as_secs_f64();
         }
+        if steps >= next_ckpt && steps < total {
+            let c = opts.checkpoint.as_ref().expect("next_ckpt is set only with a checkpoint spec");
+            let state = LoopState {
+                steps,
+                next_eval,
+                first_done,
+                last_session,
+                episodes: episodes.clone(),
+                obs: obs.clone(),
+                open: open.clone(),
+                ent_std: ent_std.clone(),
+                act_rngs: act_rngs.clone(),
+                replay_rngs: replay_rngs.clone(),
+                last: last.clone(),
+                pending: pending.as_ref().map(|m| m.to_host()),
+                nan_resets: summaries.iter().map(|s| s.nan_resets).collect(),
+                errors: summaries.iter().map(|s| s.error.clone()).collect(),
+                evals: summaries.iter().map(|s| s.evals.clone()).collect(),
+                train_csv: train_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+                eval_csv: eval_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+            };
+            let ps = match prefs.as_mut() {
+                Some(p) => Some(p.snapshot()?),
+                None => None,
+            };
+            let ck = GroupCheckpoint::new(run_names.clone(), state, sac.snapshot(), replay.clone(), env.save_state()?, eval_env.save_state()?, ps);
+            ck.save(&c.path)?;
+            while next_ckpt <= steps {
+                next_ckpt += every;
+            }
+        }
         if let Some((r, at)) = opts.poison {
             if steps == at {
                 let n = replay.len(r);
@@ -358,7 +439,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 }
 
 /// The episode each environment is in: running returns and run-local episode ids.
-struct OpenEpisodes {
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct OpenEpisodes {
     /// `[R·E]` return under the agent's reward so far.
     reward: Vec<f64>,
     /// `[R·E]` ground-truth return so far.

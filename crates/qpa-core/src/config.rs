@@ -542,8 +542,9 @@ pub fn apply_override(root: &mut toml::Value, spec: &str) -> Result<()> {
     let path = path.trim();
     let raw = raw.trim();
     let parts: Vec<&str> = match path.split_once('.') {
-        // Sweep keys are themselves dotted paths: `sweep.sac.actor_lr=[1e-4, 5e-4]`.
-        Some(("sweep", rest)) => vec!["sweep", rest],
+        // Sweep keys are themselves dotted paths: `sweep.sac.actor_lr=[1e-4, 5e-4]` (or TOML's quoted
+        // `sweep."sac.actor_lr"=...`).
+        Some(("sweep", rest)) => vec!["sweep", rest.strip_prefix('"').and_then(|r| r.strip_suffix('"')).unwrap_or(rest)],
         _ => path.split('.').collect(),
     };
     if parts.iter().any(|p| p.is_empty()) {

@@ -3,7 +3,7 @@
 //! SURF's crops are windows drawn afresh at every training minibatch, as the references do.
 
 /// Labelled pairs of one run.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PreferenceBuffer {
     len: usize,
     dim: usize,

@@ -72,7 +72,7 @@ pub fn kcenter_greedy(candidates: &[f32], labelled: &[f32], f: usize, k: usize, 
 /// Feedback accounting of one run (B-Pref's `total_feedback` / `labeled_feedback`): a session asks
 /// `per_session` queries, fewer at the end so that `total` never exceeds `max`. Skipped queries count
 /// towards the budget (they were asked) but not as labelled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Budget {
     pub max: u64,
     pub per_session: u64,

@@ -27,7 +27,7 @@ pub struct Batch {
 }
 
 /// Ring buffers for `runs` runs of `capacity` transitions each.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ReplayBuffer {
     runs: usize,
     capacity: usize,

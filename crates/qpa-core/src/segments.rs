@@ -13,7 +13,7 @@ use rand::Rng as _;
 use crate::rng::Rng;
 
 /// One finished episode of one run.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Episode {
     /// `[len, dim]`: observation then action of every step.
     pub sa: Vec<f32>,
@@ -52,7 +52,7 @@ pub struct Segments {
 }
 
 /// Finished episodes of one run, oldest first, at most `capacity` of them.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeFifo {
     dim: usize,
     capacity: usize,
@@ -126,7 +126,7 @@ impl EpisodeFifo {
 }
 
 /// Collects each environment's steps until its episode ends.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeRecorder {
     dim: usize,
     open: Vec<Episode>,

@@ -27,7 +27,7 @@ pub enum Answer {
 }
 
 /// A scripted teacher with its current thresholds.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Teacher {
     cfg: TeacherConfig,
     thres_skip: f64,

@@ -19,6 +19,12 @@ pub enum EnvError {
     /// An exception raised in `jax_env` (Python).
     #[error("jax_env: {0}")]
     Python(String),
+    /// The backend cannot save or restore its environments (checkpoints).
+    #[error("the `{0}` environments cannot be checkpointed")]
+    NoCheckpoint(String),
+    /// A saved environment state does not fit these environments.
+    #[error("environment state: {0}")]
+    BadState(String),
     /// The task needs a backend this build does not have.
     #[error("task `{task}` needs env.backend = mjx or cpu, which needs a build with the `python` feature")]
     NoPython { task: String },
@@ -74,6 +80,14 @@ pub trait BatchEnv {
     fn reset(&mut self) -> Vec<f32>;
     /// Step every environment once with `actions` `[envs, act_dim]`, resetting those whose episode ends.
     fn step(&mut self, actions: &[f32]) -> Result<StepResult>;
+    /// Every environment's state, mid-episode included, with what its future resets draw from: after
+    /// [`BatchEnv::load_state`] the same actions give the same steps (checkpoints).
+    fn save_state(&mut self) -> Result<Vec<u8>> {
+        Err(EnvError::NoCheckpoint(self.spec().name.clone()))
+    }
+    fn load_state(&mut self, _state: &[u8]) -> Result<()> {
+        Err(EnvError::NoCheckpoint(self.spec().name.clone()))
+    }
 }
 
 /// The DMC tasks that run through `jax_env` (Python).

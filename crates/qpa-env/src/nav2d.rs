@@ -62,6 +62,28 @@ impl BatchEnv for Nav2d {
         self.pos.iter().flat_map(|&p| Self::observe(p)).collect()
     }
 
+    fn save_state(&mut self) -> Result<Vec<u8>> {
+        let mut out = Vec::with_capacity(self.pos.len() * 16);
+        for (p, t) in self.pos.iter().zip(&self.t) {
+            out.extend(p[0].to_le_bytes());
+            out.extend(p[1].to_le_bytes());
+            out.extend((*t as u64).to_le_bytes());
+        }
+        Ok(out)
+    }
+
+    fn load_state(&mut self, state: &[u8]) -> Result<()> {
+        if state.len() != self.pos.len() * 16 {
+            return Err(EnvError::BadState(format!("{} bytes for {} nav2d environments (16 each)", state.len(), self.pos.len())));
+        }
+        for (i, c) in state.chunks_exact(16).enumerate() {
+            let f = |k: usize| f32::from_le_bytes(c[k..k + 4].try_into().expect("4 bytes"));
+            self.pos[i] = [f(0), f(4)];
+            self.t[i] = u64::from_le_bytes(c[8..16].try_into().expect("8 bytes")) as usize;
+        }
+        Ok(())
+    }
+
     fn step(&mut self, actions: &[f32]) -> Result<StepResult> {
         let n = self.pos.len();
         if actions.len() != n * 2 {

@@ -114,4 +114,16 @@ impl BatchEnv for PyBatchEnv {
         self.physics = physics;
         Ok(StepResult { nan_reset: nan, ..out })
     }
+
+    fn save_state(&mut self) -> Result<Vec<u8>> {
+        Python::attach(|py| -> PyResult<Vec<u8>> { self.obj.bind(py).call_method0("get_state")?.extract() }).map_err(py_err)
+    }
+
+    fn load_state(&mut self, state: &[u8]) -> Result<()> {
+        Python::attach(|py| -> PyResult<()> {
+            self.obj.bind(py).call_method1("set_state", (pyo3::types::PyBytes::new(py, state),))?;
+            Ok(())
+        })
+        .map_err(py_err)
+    }
 }

@@ -43,7 +43,7 @@ pub fn knn_distance(obs: &[f32], full: &[&[f32]], runs: usize, b: usize, o: usiz
 }
 
 /// Running standard deviation of a stream of values, one per run (parallel-variance update).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RunningStd {
     mean: Vec<f64>,
     var: Vec<f64>,

@@ -10,6 +10,9 @@ pub enum LearnError {
     /// A loss or parameter became non-finite in one run.
     #[error("run {run}: non-finite {quantity} at update {update}")]
     NonFinite { run: usize, quantity: String, update: u64 },
+    /// A checkpoint does not fit the learner it is loaded into.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
 }
 
 pub type Result<T> = std::result::Result<T, LearnError>;

@@ -11,5 +11,6 @@ pub mod nets;
 pub mod params;
 pub mod reward;
 pub mod sac;
+pub mod snapshot;
 
 pub use error::{LearnError, Result};

@@ -105,6 +105,38 @@ impl MaskedAdam {
         MaskedAdam { lr, beta1, beta2, eps, steps: vec![0; slots], moments: Default::default() }
     }
 
+    /// The state, with moments in `module`'s parameter order (the module this optimizer steps).
+    pub fn state<M: Module>(&self, module: &M) -> crate::snapshot::AdamState {
+        use crate::snapshot::HostTensor;
+        let moments = crate::snapshot::param_ids(module)
+            .into_iter()
+            .map(|id| self.moments.get(&id).map(|(m, v)| (HostTensor::of(m.clone()), HostTensor::of(v.clone()))))
+            .collect();
+        crate::snapshot::AdamState { steps: self.steps.clone(), moments }
+    }
+
+    /// Restore a state taken with [`MaskedAdam::state`] for `module` (same shapes; ids may differ).
+    pub fn load_state<M: Module>(&mut self, module: &M, state: crate::snapshot::AdamState, device: &burn::tensor::Device) -> crate::Result<()> {
+        let ids = crate::snapshot::param_ids(module);
+        if state.steps.len() != self.steps.len() || state.moments.len() != ids.len() {
+            return Err(crate::LearnError::Checkpoint(format!(
+                "optimizer state for {} slots and {} parameters, expected {} and {}",
+                state.steps.len(),
+                state.moments.len(),
+                self.steps.len(),
+                ids.len()
+            )));
+        }
+        self.steps = state.steps;
+        self.moments.clear();
+        for (id, mv) in ids.into_iter().zip(state.moments) {
+            if let Some((m, v)) = mv {
+                self.moments.insert(id, (m.to_device(device), v.to_device(device)));
+            }
+        }
+        Ok(())
+    }
+
     /// One step of the slots with `active[s]`; the others are left exactly as they are.
     pub fn step<M: Module>(&mut self, module: M, mut grads: GradientsParams, active: &[bool]) -> M {
         assert_eq!(active.len(), self.steps.len());
@@ -124,7 +156,8 @@ impl MaskedAdam {
             eps_t.push((self.eps * bc2_sqrt) as f32);
             mask.push(if active[s] { 1.0f32 } else { 0.0 });
         }
-        let mut mapper = AdamMapper { adam: self, grads: &mut grads, lr_t, eps_t, mask };
+        let all_active = active.iter().all(|a| *a);
+        let mut mapper = AdamMapper { adam: self, grads: &mut grads, lr_t, eps_t, mask, all_active, cols: None };
         module.map(&mut mapper)
     }
 }
@@ -135,6 +168,9 @@ struct AdamMapper<'a> {
     lr_t: Vec<f32>,
     eps_t: Vec<f32>,
     mask: Vec<f32>,
+    all_active: bool,
+    /// (mask, lr_t, eps_t) as `[slots, 1, 1]` tensors, uploaded once per step.
+    cols: Option<(Tensor<3>, Tensor<3>, Tensor<3>)>,
 }
 
 impl ModuleMapper for AdamMapper<'_> {
@@ -147,7 +183,7 @@ impl ModuleMapper for AdamMapper<'_> {
         let slots = self.mask.len();
         let device = grad.device();
         let col = |v: &[f32]| Tensor::<3>::from_data(burn::tensor::TensorData::new(v.to_vec(), [slots, 1, 1]), &device);
-        let (mask, lr_t, eps_t) = (col(&self.mask), col(&self.lr_t), col(&self.eps_t));
+        let (mask, lr_t, eps_t) = self.cols.get_or_insert_with(|| (col(&self.mask), col(&self.lr_t), col(&self.eps_t))).clone();
         let (b1, b2) = (self.adam.beta1, self.adam.beta2);
         let grad = rank3(grad.detach());
         let (m, v) = self
@@ -156,8 +192,12 @@ impl ModuleMapper for AdamMapper<'_> {
             .remove(&id)
             .unwrap_or_else(|| (grad.zeros_like(), grad.zeros_like()));
         // Inactive slots: mask 0 keeps m and v; lr 0 keeps p.
-        let m = m.clone() + (grad.clone() - m) * mask.clone() * (1.0 - b1);
-        let v = v.clone() + (grad.square() - v) * mask * (1.0 - b2);
+        let (m, v) = if self.all_active {
+            // (the mask is all ones: the same values without two multiplications)
+            (m.clone() + (grad.clone() - m) * (1.0 - b1), v.clone() + (grad.square() - v) * (1.0 - b2))
+        } else {
+            (m.clone() + (grad.clone() - m) * mask.clone() * (1.0 - b1), v.clone() + (grad.square() - v) * mask * (1.0 - b2))
+        };
         let delta = m.clone() / (v.clone().sqrt() + eps_t) * lr_t;
         self.adam.moments.insert(id, (m, v));
         param.map(|p| {

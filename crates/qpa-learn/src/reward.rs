@@ -116,6 +116,18 @@ impl RewardModel {
         self.members
     }
 
+    /// Parameters and optimizer state on the host (checkpoints).
+    pub fn snapshot(&self) -> (Vec<crate::snapshot::HostTensor>, crate::snapshot::AdamState) {
+        (crate::snapshot::module_to_host(&self.mlp), self.opt.state(&self.mlp))
+    }
+
+    /// Continue from a [`RewardModel::snapshot`] of a model of the same config and runs.
+    pub fn restore(&mut self, params: Vec<crate::snapshot::HostTensor>, opt: crate::snapshot::AdamState) -> crate::Result<()> {
+        let device = self.mlp.layers[0].weight.val().device();
+        self.mlp = crate::snapshot::module_from_host(self.mlp.clone(), params)?;
+        self.opt.load_state(&self.mlp, opt, &device)
+    }
+
     /// Per-step rewards of every slot: `[R·M, N, dim] -> [R·M, N, 1]`.
     fn step_rewards(mlp: &BatchedMlp, x: Tensor<3>) -> Tensor<3> {
         mlp.forward(x).tanh()

@@ -7,8 +7,9 @@
 //! `critic_target_update_freq` updates.
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
 
 use qpa_core::config::SacConfig;
 use qpa_core::replay::Batch;
@@ -16,7 +17,8 @@ use qpa_core::rng::{Rng, Stream, stream};
 
 use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
 use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, tensor3, to_vec};
-use crate::params::{clip_grad_norm_per_run, polyak_update};
+use crate::params::{MaskedAdam, clip_grad_norm_per_run, polyak_update};
+use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
 
 /// Per-run diagnostics of one update, still on the device: read them with [`UpdateMetrics::to_host`].
 #[derive(Debug, Clone)]
@@ -30,7 +32,7 @@ pub struct UpdateMetrics {
 }
 
 /// [`UpdateMetrics`] on the host, one value per run.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct HostMetrics {
     pub critic_loss: Vec<f32>,
     pub actor_loss: Vec<f32>,
@@ -41,6 +43,20 @@ pub struct HostMetrics {
 }
 
 impl UpdateMetrics {
+    /// Back onto `device` (a checkpoint's pending metrics); empty vectors are the absent values.
+    pub fn from_host(h: &HostMetrics, device: &Device) -> Self {
+        let t = |v: &Vec<f32>| Tensor::<1>::from_data(burn::tensor::TensorData::new(v.clone(), [v.len()]), device);
+        let opt = |v: &Vec<f32>| if v.is_empty() { None } else { Some(t(v)) };
+        UpdateMetrics {
+            critic_loss: t(&h.critic_loss),
+            actor_loss: opt(&h.actor_loss),
+            alpha_loss: opt(&h.alpha_loss),
+            alpha_value: t(&h.alpha_value),
+            actor_entropy: opt(&h.actor_entropy),
+            batch_reward: t(&h.batch_reward),
+        }
+    }
+
     pub fn to_host(&self) -> HostMetrics {
         let opt = |t: &Option<Tensor<1>>| t.as_ref().map(|t| to_vec(t.clone())).unwrap_or_default();
         HostMetrics {
@@ -60,9 +76,9 @@ pub struct Sac {
     pub critic: Critic,
     pub critic_target: Critic,
     pub temperature: Temperature,
-    actor_opt: ModuleOptimizer,
-    critic_opt: ModuleOptimizer,
-    temperature_opt: ModuleOptimizer,
+    actor_opt: MaskedAdam,
+    critic_opt: MaskedAdam,
+    temperature_opt: MaskedAdam,
     cfg: SacConfig,
     seeds: Vec<u64>,
     obs_dim: usize,
@@ -99,9 +115,9 @@ impl Sac {
             critic,
             critic_target,
             temperature: Temperature::new(seeds.len(), cfg.init_temperature, device),
-            actor_opt: adam(cfg),
-            critic_opt: adam(cfg),
-            temperature_opt: adam(cfg),
+            actor_opt: adam(cfg, seeds.len(), cfg.actor_lr),
+            critic_opt: adam(cfg, seeds.len(), cfg.critic_lr),
+            temperature_opt: adam(cfg, seeds.len(), cfg.alpha_lr),
             cfg: cfg.clone(),
             seeds: seeds.to_vec(),
             obs_dim,
@@ -154,7 +170,7 @@ impl Sac {
         let mut rngs: Vec<Rng> = self.seeds.iter().map(|&s| stream(s, Stream::Init, self.critic_resets)).collect();
         self.critic = Self::new_critic(&self.cfg, self.obs_dim, self.act_dim, &mut rngs, &self.device);
         self.critic_target = self.critic.clone().no_grad();
-        self.critic_opt = adam(&self.cfg);
+        self.critic_opt = adam(&self.cfg, self.runs(), self.cfg.critic_lr);
     }
 
     /// Actions for `obs` `[R, n, obs_dim]`: `tanh(μ)` when `noise` is `None` (evaluation), else a sample with
@@ -212,7 +228,8 @@ impl Sac {
         if self.cfg.grad_clip_norm > 0.0 {
             grads = clip_grad_norm_per_run(&self.critic, grads, r, self.cfg.grad_clip_norm);
         }
-        self.critic = self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), grads);
+        let all = vec![true; r];
+        self.critic = self.critic_opt.step(self.critic.clone(), grads, &all);
 
         // Actor and temperature, on the updated critic.
         let mut metrics = UpdateMetrics {
@@ -239,10 +256,10 @@ impl Sac {
             if self.cfg.grad_clip_norm > 0.0 {
                 actor_grads = clip_grad_norm_per_run(&self.actor, actor_grads, r, self.cfg.grad_clip_norm);
             }
-            self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), actor_grads);
+            self.actor = self.actor_opt.step(self.actor.clone(), actor_grads, &all);
             if self.cfg.learnable_temperature {
                 let t_grads = GradientsParams::from_module(&mut raw, &self.temperature);
-                self.temperature = self.temperature_opt.step(self.cfg.alpha_lr, self.temperature.clone(), t_grads);
+                self.temperature = self.temperature_opt.step(self.temperature.clone(), t_grads, &all);
             }
             metrics.actor_loss = Some(a_loss.detach());
             metrics.alpha_loss = Some(t_loss.detach());
@@ -257,12 +274,53 @@ impl Sac {
     }
 }
 
-fn adam(cfg: &SacConfig) -> ModuleOptimizer {
-    AdamConfig::new()
-        .with_beta_1(cfg.adam_beta1 as f32)
-        .with_beta_2(cfg.adam_beta2 as f32)
-        .with_epsilon(cfg.adam_eps as f32)
-        .init()
+/// PyTorch's Adam (every run steps at every update; [`MaskedAdam`] so that its state can be saved).
+fn adam(cfg: &SacConfig, runs: usize, lr: f64) -> MaskedAdam {
+    MaskedAdam::new(runs, lr, cfg.adam_beta1, cfg.adam_beta2, cfg.adam_eps)
+}
+
+/// Everything a [`Sac`] learns and counts, on the host (checkpoints).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SacState {
+    pub actor: Vec<HostTensor>,
+    pub critic: Vec<HostTensor>,
+    pub critic_target: Vec<HostTensor>,
+    pub temperature: Vec<HostTensor>,
+    pub actor_opt: AdamState,
+    pub critic_opt: AdamState,
+    pub temperature_opt: AdamState,
+    pub updates: u64,
+    pub critic_resets: u64,
+}
+
+impl Sac {
+    pub fn snapshot(&self) -> SacState {
+        SacState {
+            actor: module_to_host(&self.actor),
+            critic: module_to_host(&self.critic),
+            critic_target: module_to_host(&self.critic_target),
+            temperature: module_to_host(&self.temperature),
+            actor_opt: self.actor_opt.state(&self.actor),
+            critic_opt: self.critic_opt.state(&self.critic),
+            temperature_opt: self.temperature_opt.state(&self.temperature),
+            updates: self.updates,
+            critic_resets: self.critic_resets,
+        }
+    }
+
+    /// Continue from `s` (taken from a learner of the same config and run count).
+    pub fn restore(&mut self, s: SacState) -> crate::Result<()> {
+        self.actor = module_from_host(self.actor.clone(), s.actor)?;
+        self.critic = module_from_host(self.critic.clone(), s.critic)?;
+        self.critic_target = module_from_host(self.critic_target.clone(), s.critic_target)?;
+        self.temperature = module_from_host(self.temperature.clone(), s.temperature)?;
+        self.actor_opt.load_state(&self.actor, s.actor_opt, &self.device)?;
+        self.critic_opt.load_state(&self.critic, s.critic_opt, &self.device)?;
+        self.temperature_opt.load_state(&self.temperature, s.temperature_opt, &self.device)?;
+        self.updates = s.updates;
+        self.critic_resets = s.critic_resets;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -298,6 +356,28 @@ mod tests {
             assert!(m.actor_entropy[r] > -1.0, "entropy {} above target", m.actor_entropy[r]);
             assert!((before[r] - after[r] - cfg.alpha_lr as f32).abs() < 1e-6, "{} -> {}", before[r], after[r]);
         }
+    }
+
+    #[test]
+    fn a_restored_learner_continues_bit_identically() {
+        let (cfg, batch) = tiny();
+        let device = Device::flex().autodiff();
+        let mut a = Sac::new(&cfg, 2, 1, &[0, 1], &device);
+        for _ in 0..3 {
+            a.update(&batch, vec![0.3; 8], vec![-0.1; 8]);
+        }
+        // a fresh learner (different parameter ids, different initial values) takes over a's state
+        let mut b = Sac::new(&cfg, 2, 1, &[5, 6], &device);
+        b.restore(a.snapshot()).unwrap();
+        for _ in 0..3 {
+            let (ma, mb) = (a.update(&batch, vec![0.2; 8], vec![0.4; 8]).to_host(), b.update(&batch, vec![0.2; 8], vec![0.4; 8]).to_host());
+            assert_eq!(ma, mb);
+        }
+        assert_eq!(a.snapshot(), b.snapshot());
+        // a state of other shapes is refused, naming the parameter
+        let mut c = Sac::new(&SacConfig { hidden_dim: 4, ..cfg }, 2, 1, &[0, 1], &device);
+        let err = c.restore(a.snapshot()).unwrap_err().to_string();
+        assert!(err.contains("parameter 0") && err.contains("shape"), "{err}");
     }
 
     #[test]

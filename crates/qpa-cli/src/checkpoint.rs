@@ -1,0 +1,103 @@
+//! Checkpoints of a run group: everything the training loop would need to go on as if never stopped —
+//! networks and optimizer states, replay and preference buffers, random generators, environment states,
+//! teacher and feedback counters, the loop's counters and the byte length of every CSV log. One file per
+//! group, written to a temporary name, synced, then renamed over the previous one, so a process killed at
+//! any moment leaves either the old or the new checkpoint, never a torn one.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+use qpa_core::replay::ReplayBuffer;
+use qpa_core::rng::Rng;
+use qpa_learn::entropy::RunningStd;
+use qpa_learn::sac::{HostMetrics, SacState};
+
+use crate::pref::PrefsState;
+use crate::train::{EvalResult, OpenEpisodes};
+
+/// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.
+const VERSION: u32 = 1;
+
+/// Where and how often a group saves itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckpointSpec {
+    pub path: PathBuf,
+    /// Environment steps per run between checkpoints.
+    pub every: u64,
+}
+
+/// The training loop's own state.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LoopState {
+    pub steps: u64,
+    pub next_eval: u64,
+    pub first_done: bool,
+    pub last_session: u64,
+    pub episodes: Vec<u64>,
+    pub obs: Vec<f32>,
+    pub open: OpenEpisodes,
+    pub ent_std: RunningStd,
+    pub act_rngs: Vec<Rng>,
+    pub replay_rngs: Vec<Rng>,
+    pub last: Option<HostMetrics>,
+    pub pending: Option<HostMetrics>,
+    pub nan_resets: Vec<u64>,
+    pub errors: Vec<Option<String>>,
+    pub evals: Vec<Vec<EvalResult>>,
+    pub train_csv: Vec<u64>,
+    pub eval_csv: Vec<u64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct GroupCheckpoint {
+    pub version: u32,
+    /// The run directories' names, in batch order: a checkpoint only resumes the group it was made by.
+    pub runs: Vec<String>,
+    pub state: LoopState,
+    pub sac: SacState,
+    pub replay: ReplayBuffer,
+    pub env: Vec<u8>,
+    pub eval_env: Vec<u8>,
+    pub prefs: Option<PrefsState>,
+}
+
+impl GroupCheckpoint {
+    pub fn new(runs: Vec<String>, state: LoopState, sac: SacState, replay: ReplayBuffer, env: Vec<u8>, eval_env: Vec<u8>, prefs: Option<PrefsState>) -> Self {
+        GroupCheckpoint { version: VERSION, runs, state, sac, replay, env, eval_env, prefs }
+    }
+
+    /// Write atomically: `path.tmp`, fsync, rename over `path`, fsync the directory.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let tmp = path.with_extension("tmp");
+        let bytes = postcard::to_stdvec(self).context("encoding the checkpoint")?;
+        {
+            let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+            f.write_all(&bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
+            f.sync_all()?;
+        }
+        std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+        if let Some(dir) = path.parent() {
+            if let Ok(d) = std::fs::File::open(dir) {
+                let _ = d.sync_all();
+            }
+        }
+        Ok(())
+    }
+
+    /// Read a checkpoint made by the group whose run directories are `runs`.
+    pub fn load(path: &Path, runs: &[String]) -> Result<Self> {
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+        let ck: GroupCheckpoint =
+            postcard::from_bytes(&bytes).with_context(|| format!("checkpoint {} is damaged or from another qpa version", path.display()))?;
+        if ck.version != VERSION {
+            bail!("checkpoint {} has layout version {}, this qpa reads {VERSION}", path.display(), ck.version);
+        }
+        if ck.runs != runs {
+            bail!("checkpoint {} belongs to runs [{}], not [{}]", path.display(), ck.runs.join(", "), runs.join(", "));
+        }
+        Ok(ck)
+    }
+}

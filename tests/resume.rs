@@ -1,0 +1,139 @@
+//! Checkpoint and resume: a sweep killed with SIGKILL at random moments and resumed each time ends with
+//! the same logs as one that was never interrupted, and runs that had finished are never touched again.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use rand::{Rng as _, SeedableRng};
+
+use crate::util::{qpa, write};
+
+/// QPA (preferences, sessions, hybrid replay) and SAC on nav2d, small networks, two seeds each.
+fn configs(dir: &Path) -> Vec<String> {
+    let common = "--set run.total_steps=4500 --set run.seed_steps=300 --set run.eval_every=900 --set run.seeds=[0,1] \
+                  --set sac.hidden_dim=32 --set sac.batch_size=32 --set sac.replay_capacity=5000 --set pebble.unsup_steps=300 \
+                  --set query.every=900";
+    let sac = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_sac.toml")).unwrap();
+    let qpa_cfg = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_qpa.toml")).unwrap();
+    let a = write(dir, "a_sac.toml", &sac);
+    let b = write(dir, "b_qpa.toml", &qpa_cfg);
+    let mut args = vec!["--config".into(), a.display().to_string(), "--config".into(), b.display().to_string()];
+    args.extend(common.split_whitespace().map(String::from));
+    args
+}
+
+fn spawn(args: &[String]) -> Child {
+    Command::new(qpa()).args(args).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
+}
+
+/// Every CSV of every run, without the wall-clock `duration` column.
+fn logs(dir: &Path) -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    let mut runs: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir() && !p.ends_with(".checkpoints")).collect();
+    runs.sort();
+    for r in runs {
+        for f in ["train.csv", "eval.csv", "sessions.csv"] {
+            let p = r.join(f);
+            if p.exists() {
+                out.push((p.strip_prefix(dir).unwrap().display().to_string(), crate::preferences::without_duration(&std::fs::read_to_string(&p).unwrap())));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
+    let cfg = configs(tmp.path());
+    let sweep = |out: &Path| -> Vec<String> {
+        let mut a = vec!["sweep".to_string(), "--quiet".into(), "--checkpoint-every".into(), "150".into(), "--out".into(), out.display().to_string()];
+        a.extend(cfg.iter().cloned());
+        a
+    };
+    let t0 = Instant::now();
+    let status = spawn(&sweep(&clean)).wait_with_output().unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let clean_secs = t0.elapsed().as_secs_f64();
+
+    let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20);
+    let (mut kills, mut finished_early) = (0, false);
+    // Runs found finished after a kill, with their logs then: later resumes must leave them as they were.
+    let mut finished_seen: Vec<(String, String)> = Vec::new();
+    while kills < 20 {
+        let first = sweep(&killed);
+        let mut child = spawn(if kills == 0 { &first } else { &resume });
+        // kill somewhere in a window that scales with how long the whole sweep takes here
+        let wait = Duration::from_secs_f64(rng.random_range(0.02..0.07) * clean_secs);
+        let deadline = Instant::now() + wait;
+        while Instant::now() < deadline && child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            assert!(st.success(), "a resumed sweep failed: {}", String::from_utf8_lossy(&child.wait_with_output().unwrap().stderr));
+            finished_early = true;
+            break;
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        kills += 1;
+        for (name, text) in logs(&killed) {
+            let run = killed.join(name.split('/').next().unwrap());
+            if run.join("finished").exists() {
+                match finished_seen.iter().find(|(n, _)| *n == name) {
+                    Some((_, before)) => assert_eq!(before, &text, "{name} changed after its run had finished"),
+                    None => finished_seen.push((name, text)),
+                }
+            }
+        }
+    }
+    assert!(!finished_early && kills == 20, "the sweep finished after {kills} kills: make it longer");
+    let last = spawn(&resume).wait_with_output().unwrap();
+    assert!(last.status.success(), "{}", String::from_utf8_lossy(&last.stderr));
+
+    let (want, got) = (logs(&clean), logs(&killed));
+    assert_eq!(want.len(), 10, "2 SAC runs x 2 logs + 2 QPA runs x 3 logs");
+    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    for ((name, a), (_, b)) in want.iter().zip(&got) {
+        assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");
+    }
+    assert!(!finished_seen.is_empty(), "some run had finished before the last kill");
+    eprintln!("20 kills, {} run logs found finished along the way, all unchanged; clean sweep {clean_secs:.1} s", finished_seen.len());
+}
+
+#[test]
+fn a_damaged_checkpoint_is_refused_by_name_and_the_logs_are_kept() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("s");
+    let cfg = write(tmp.path(), "c.toml", crate::util::TINY_NAV2D);
+    let ok = Command::new(qpa())
+        .args(["sweep", "--quiet", "--checkpoint-every", "60", "--out", out.to_str().unwrap(), "--config", cfg.to_str().unwrap()])
+        .args(["--set", "run.total_steps=3000"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // let it write a checkpoint, then stop it and damage the checkpoint
+    let ck_dir = out.join(".checkpoints");
+    let mut child = ok;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(60) && std::fs::read_dir(&ck_dir).map(|d| d.count() == 0).unwrap_or(true) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let ck = std::fs::read_dir(&ck_dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "ckpt")).unwrap();
+    let bytes = std::fs::read(&ck).unwrap();
+    std::fs::write(&ck, &bytes[..bytes.len() / 2]).unwrap();
+    let run = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("train.csv").exists()).unwrap();
+    let before = std::fs::read(run.join("train.csv")).unwrap();
+    let res = Command::new(qpa()).args(["sweep", "--quiet", "--resume", out.to_str().unwrap()]).output().unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("is damaged") && err.contains(&ck.display().to_string()), "{err}");
+    assert_eq!(std::fs::read(run.join("train.csv")).unwrap(), before, "a refused resume changes no log");
+}
