@@ -374,10 +374,33 @@ impl Default for RewardConfig {
     }
 }
 
-/// `[teacher]`: B-Pref's scripted teacher. Defaults: the oracle.
+/// Who answers a run's queries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TeacherKind {
+    /// B-Pref's simulated teacher on the ground-truth rewards (the knobs of `[teacher]`).
+    Scripted,
+    /// A person, on the local labelling page (`qpa-human`); training waits for each session.
+    Human,
+    /// Answers read from the JSON-lines label file `teacher.labels` (a labelled session played back).
+    Replay,
+}
+
+/// `[teacher]`: who labels, and B-Pref's scripted teacher's knobs. Defaults: the scripted oracle.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TeacherConfig {
+    /// `scripted`, `human` (a browser page) or `replay` (the labels in `teacher.labels`). Default: `scripted`.
+    pub kind: TeacherKind,
+    /// JSON-lines label file. human: every answer is appended and flushed to disk before the page is told;
+    /// a pair already in the file is not asked again (restarts pick up there); "" means `labels.jsonl` in
+    /// the run's directory. replay: the file to read answers from (required). Default: "".
+    pub labels: String,
+    /// IP address the labelling page listens on (human). Any address but a loopback one also requires the
+    /// random token printed on the terminal. Default: "127.0.0.1".
+    pub bind: String,
+    /// TCP port of the labelling page (human); 0 takes a free one (printed). Default: 8421.
+    pub port: u16,
     /// Rationality β: > 0 samples from Bradley–Terry on β·returns; ≤ 0 answers deterministically.
     /// Default: -1.
     pub beta: f64,
@@ -395,7 +418,18 @@ pub struct TeacherConfig {
 
 impl Default for TeacherConfig {
     fn default() -> Self {
-        TeacherConfig { beta: -1.0, gamma: 1.0, eps_mistake: 0.0, eps_skip: 0.0, eps_equal: 0.0, reference_eps_twice: false }
+        TeacherConfig {
+            kind: TeacherKind::Scripted,
+            labels: String::new(),
+            bind: "127.0.0.1".into(),
+            port: 8421,
+            beta: -1.0,
+            gamma: 1.0,
+            eps_mistake: 0.0,
+            eps_skip: 0.0,
+            eps_equal: 0.0,
+            reference_eps_twice: false,
+        }
     }
 }
 
@@ -747,6 +781,12 @@ impl Config {
                 return Err(CoreError::invalid(key, format!("must be in [0, 1] (got {v})")));
             }
         }
+        if t.kind == TeacherKind::Replay && t.labels.trim().is_empty() {
+            return Err(CoreError::invalid("teacher.labels", "teacher.kind = \"replay\" needs the JSON-lines label file to play back"));
+        }
+        if t.kind == TeacherKind::Human && t.bind.parse::<std::net::IpAddr>().is_err() {
+            return Err(CoreError::invalid("teacher.bind", format!("`{}` is not an IP address (e.g. 127.0.0.1 or 0.0.0.0)", t.bind)));
+        }
         positive("pebble.knn_k", p.knn_k as f64)?;
         if self.run.method == Method::Surf {
             if s.stored_len < q.segment_len || s.stored_len > ep {
@@ -936,6 +976,20 @@ mod tests {
     fn a_sweep_key_with_an_empty_part_is_rejected_by_name() {
         let e = err(MIN, &["sweep..=[1, 2]"]);
         assert_eq!(e, "sweep.\".\": is not a config key path (table.key)");
+    }
+
+    #[test]
+    fn teacher_kinds_are_checked_by_key() {
+        let e = err(MIN, &["run.method=\"pebble\"", "teacher.kind=\"replay\""]);
+        assert!(e.starts_with("teacher.labels: teacher.kind = \"replay\" needs"), "{e}");
+        let e = err(MIN, &["run.method=\"pebble\"", "teacher.kind=\"human\"", "teacher.bind=\"localhost:80\""]);
+        assert_eq!(e, "teacher.bind: `localhost:80` is not an IP address (e.g. 127.0.0.1 or 0.0.0.0)");
+        let e = err(MIN, &["teacher.kind=\"person\""]);
+        assert!(e.starts_with("teacher.kind:"), "{e}");
+        let e = err(MIN, &["teacher.port=70000"]);
+        assert!(e.starts_with("teacher.port:"), "{e}");
+        let ok = parse(MIN, &["run.method=\"pebble\"".into(), "teacher.kind=\"human\"".into(), "teacher.port=0".into()]).unwrap();
+        assert_eq!((ok.teacher.kind, ok.teacher.port), (TeacherKind::Human, 0));
     }
 
     #[test]
