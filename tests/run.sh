@@ -20,5 +20,19 @@ export PYO3_PYTHON="$venv/bin/python"
 export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 export MUJOCO_GL=disable
 "$venv/bin/python" -m pytest jax_env/tests
+# The labelling page's browser test (tests/human.rs): Debian's chromium and playwright-core from npm
+# (never `playwright install`: it downloads its own browser build).
+if [ ! -x /usr/bin/chromium ] || ! command -v npm >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium nodejs npm >/dev/null
+  else
+    echo "the browser test needs /usr/bin/chromium, node and npm (Debian: apt-get install chromium nodejs npm)" >&2
+    exit 1
+  fi
+fi
+if ! cmp -s tests/browser/package-lock.json tests/browser/node_modules/.qpa-installed-lock; then
+  npm ci --prefix tests/browser --no-audit --no-fund --loglevel=error
+  cp tests/browser/package-lock.json tests/browser/node_modules/.qpa-installed-lock
+fi
 # default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
 cargo test --locked "$@"

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod cli;
 pub mod csvlog;
+pub mod human;
 pub mod pref;
 pub mod train;
 
@@ -31,6 +32,7 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
     }
     let device = qpa_learn::device::select(device, false)?;
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
+    human::check(&all)?;
     let dirs = train::create_run_dirs(out, &all)?;
     let mut by_name: std::collections::HashMap<String, PathBuf> = all.iter().zip(dirs).map(|(p, d)| (p.dir_name(), d)).collect();
     let groups = train::group_plans(all);

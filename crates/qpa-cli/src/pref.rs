@@ -18,6 +18,7 @@ use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, WindowS
 use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
+use crate::human::Labellers;
 
 /// Columns of `sessions.csv`, one row per feedback session of a run.
 pub const SESSION_COLUMNS: &[&str] = &[
@@ -41,6 +42,8 @@ pub struct Prefs {
     query_methods: Vec<QueryMethod>,
     explore: Vec<f64>,
     teachers: Vec<Teacher>,
+    /// Human and replay teachers (`teacher.kind`); scripted runs go to `teachers`.
+    labellers: Labellers,
     oracle: Teacher,
     pub budgets: Vec<Budget>,
     fifos: Vec<EpisodeFifo>,
@@ -79,6 +82,7 @@ impl Prefs {
             query_methods: plans.iter().map(|p| p.config.query.method).collect(),
             explore: plans.iter().map(|p| p.config.qpa.explore_fraction).collect(),
             teachers: plans.iter().map(|p| Teacher::new(&p.config.teacher)).collect(),
+            labellers: Labellers::new(plans, dirs)?,
             oracle: Teacher::new(&Default::default()),
             budgets: plans.iter().map(|p| Budget::new(p.config.query.max_feedback, p.config.query.per_session)).collect(),
             fifos: (0..plans.len()).map(|_| EpisodeFifo::new(cfg.query.buffer_episodes, dim)).collect(),
@@ -97,6 +101,11 @@ impl Prefs {
             envs_per_run: e,
             episode_len,
         })
+    }
+
+    /// y of every pair in run `r`'s preference buffer, in the order they were labelled.
+    pub fn labels(&self, r: usize) -> &[f32] {
+        self.prefs[r].labels()
     }
 
     /// r̂ of every environment's (obs, act): `obs` `[R·E, o]`, `act` `[R·E, a]` -> `[R·E]`.
@@ -170,6 +179,7 @@ impl Prefs {
         // Label.
         let mut trained = vec![false; runs];
         let loglik = self.log_likelihood(sac, &selected);
+        let mut given = self.labellers.answer(&selected, self.label_window, self.obs_dim, step, &self.budgets)?;
         for r in 0..runs {
             let Some((s0, s1)) = &selected[r] else { continue };
             let seg = self.cfg.query.segment_len;
@@ -179,7 +189,10 @@ impl Prefs {
             };
             self.teachers[r].set_margin(margin, first);
             let (w0, w1) = (self.window_rewards(s0), self.window_rewards(s1));
-            let answers = self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]);
+            let answers = match given[r].take() {
+                Some(a) => a,
+                None => self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]),
+            };
             let rational = self.oracle.answer(&w0, &w1, seg, &mut self.rngs[r]);
             let (mut answered, mut noisy) = (0, 0);
             for (q, (a, o)) in answers.iter().zip(&rational).enumerate() {
@@ -189,7 +202,9 @@ impl Prefs {
                     noisy += (Answer::Label(*y) != *o) as u64;
                 }
             }
-            self.budgets[r].record(s0.n as u64, answered, noisy);
+            // a person's can't-tell is not counted against the budget (seed, human experiments)
+            let asked = if self.labellers.scripted(r) { s0.n as u64 } else { answered };
+            self.budgets[r].record(asked, answered, noisy);
             trained[r] = !self.prefs[r].is_empty();
             if self.cfg.run.method == Method::Surf {
                 self.add_unlabeled(r, sizes[r] * self.cfg.surf.inv_label_ratio);

@@ -47,6 +47,8 @@ pub struct RunSummary {
     pub nan_resets: u64,
     /// Why the run stopped early (a non-finite loss or parameter), if it did; also in `error.txt`.
     pub error: Option<String>,
+    /// y of every pair in the run's preference buffer at the end, in labelling order (empty for SAC).
+    pub labels: Vec<f32>,
 }
 
 /// Options of a training call that are not part of the config.
@@ -105,7 +107,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
-        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None })
+        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None, labels: vec![] })
         .collect();
 
     let mut prefs = if uses_preferences(cfg) { Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?) } else { None };
@@ -291,6 +293,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     bar.finish_and_clear();
     for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
         log.flush()?;
+    }
+    if let Some(p) = &prefs {
+        summaries.iter_mut().enumerate().for_each(|(r, s)| s.labels = p.labels(r).to_vec());
     }
     Ok(summaries)
 }

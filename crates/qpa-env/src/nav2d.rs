@@ -42,6 +42,12 @@ impl Nav2d {
         ((p[0] - GOAL[0]).powi(2) + (p[1] - GOAL[1]).powi(2)).sqrt()
     }
 
+    /// Where action `a` (clipped to [-1, 1]²) moves position `p` (clipped to the border).
+    pub fn next_position(p: [f32; 2], a: [f32; 2]) -> [f32; 2] {
+        let a = [a[0].clamp(-1.0, 1.0), a[1].clamp(-1.0, 1.0)];
+        [(p[0] + a[0]).clamp(-BOUND, BOUND), (p[1] + a[1]).clamp(-BOUND, BOUND)]
+    }
+
     fn observe(p: [f32; 2]) -> [f32; 2] {
         [p[0] / BOUND, p[1] / BOUND]
     }
@@ -77,10 +83,8 @@ impl BatchEnv for Nav2d {
             nan_reset: vec![],
         };
         for i in 0..n {
-            let a = [actions[2 * i].clamp(-1.0, 1.0), actions[2 * i + 1].clamp(-1.0, 1.0)];
             let p = &mut self.pos[i];
-            p[0] = (p[0] + a[0]).clamp(-BOUND, BOUND);
-            p[1] = (p[1] + a[1]).clamp(-BOUND, BOUND);
+            *p = Self::next_position(*p, [actions[2 * i], actions[2 * i + 1]]);
             let d = Self::distance(*p);
             out.reward.push(-d);
             out.info.push(d);

@@ -274,11 +274,6 @@ impl Hub {
     pub fn run_dir(&self, run: &str) -> Option<PathBuf> {
         self.lock().run_dirs.get(run).cloned()
     }
-
-    /// Digests of pairs in open sessions (tests and diagnostics).
-    pub fn open_digests(&self) -> Vec<(String, String)> {
-        self.lock().open.iter().flat_map(|o| o.pairs.iter().map(|p| (p.digest.clone(), p.mirror.clone()))).collect()
-    }
 }
 
 /// Answers for `pairs` from the label log at `path` (`teacher.kind = "replay"`); a pair it does not hold
