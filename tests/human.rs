@@ -117,13 +117,21 @@ fn a_person_labels_whole_sessions_in_the_browser_and_the_buffer_holds_exactly_th
 
 /// A `qpa train` child with the page on a free port; returns it and the page's address.
 fn spawn_trainer(cfg: &Path, out: &Path, labels: &Path) -> (Child, SocketAddr) {
-    let mut child = Command::new(qpa())
-        .args(["train", "--quiet", "--config"])
-        .arg(cfg)
-        .arg("--out")
-        .arg(out)
-        .arg("--set")
-        .arg(format!("teacher.labels=\"{}\"", labels.display()))
+    let mut cmd = Command::new(qpa());
+    cmd.arg("--set").arg(format!("teacher.labels=\"{}\"", labels.display()));
+    spawn(cmd, cfg, out)
+}
+
+/// `cmd` (the `qpa` binary with `--set`s and environment) training `cfg` into `out`.
+fn spawn(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketAddr) {
+    let mut full = Command::new(cmd.get_program());
+    full.args(["train", "--quiet", "--config"]).arg(cfg).arg("--out").arg(out).args(cmd.get_args());
+    for (k, v) in cmd.get_envs() {
+        if let Some(v) = v {
+            full.env(k, v);
+        }
+    }
+    let mut child = full
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -134,6 +142,7 @@ fn spawn_trainer(cfg: &Path, out: &Path, labels: &Path) -> (Child, SocketAddr) {
         if let Some(rest) = line.strip_prefix("labelling page: http://") {
             break rest.split('/').next().unwrap().parse().unwrap();
         }
+        assert!(!line.starts_with("error"), "{line}");
     };
     // keep draining stderr so the child never blocks on a full pipe
     std::thread::spawn(move || for _ in lines {});
@@ -236,4 +245,39 @@ fn a_replay_of_a_log_that_lacks_a_pair_is_refused_by_key() {
     let out = run(&labels.display().to_string());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("teacher.labels:") && err.contains("holds no label for pair 0"), "{err}");
+}
+
+#[test]
+fn walker_segments_are_rendered_by_mujoco_and_served_from_the_run_directory() {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_pebble.toml")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write(tmp.path(), "walker.toml", &text);
+    let mut cmd = Command::new(qpa());
+    cmd.env("MUJOCO_GL", "osmesa");
+    for s in [
+        "run.seeds=[0]", "env.backend=\"cpu\"", "env.episode_len=10", "run.total_steps=60", "run.seed_steps=20", "run.eval_every=60",
+        "run.eval_episodes=1", "sac.hidden_dim=16", "sac.batch_size=16", "sac.replay_capacity=1000", "pebble.unsup_steps=20",
+        "pebble.reset_update=2", "query.max_feedback=2", "query.per_session=2", "query.segment_len=4", "reward.ensemble=2",
+        "reward.hidden_dim=16", "reward.batch_size=2", "reward.update=2", "query.method=\"uniform\"", "teacher.kind=\"human\"",
+        "teacher.port=0",
+    ] {
+        cmd.args(["--set", s]);
+    }
+    let (mut child, addr) = spawn(cmd, &cfg, &tmp.path().join("runs"));
+    let v = next_pair(addr);
+    let pair = &v["next"];
+    assert_eq!((pair["left"]["kind"].as_str(), pair["left"]["frames"].as_u64()), (Some("strip"), Some(4)));
+    let id = pair["id"].as_str().unwrap().to_string();
+    let img = request(addr, "GET", &format!("/media/{id}/left"), &[], None).unwrap();
+    assert_eq!(img.status, 200);
+    assert!(img.body.contains("PNG\r\n"), "a PNG comes back");
+    let run = tmp.path().join("runs").join(plans(&text, &["run.seeds=[0]", "query.max_feedback=2"])[0].dir_name());
+    assert!(run.join("media/session-1/pair-0-left.png").is_file() && run.join("media/session-1/pair-1-right.png").is_file());
+    for choice in ["left", "right"] {
+        let v = next_pair(addr);
+        assert_eq!(answer(addr, v["next"]["id"].as_str().unwrap(), choice, None).unwrap().status, 200);
+    }
+    assert!(child.wait().unwrap().success());
+    let s = sessions(&run);
+    assert_eq!((s[0][2].as_str(), s[0][3].as_str()), ("2", "2"));
 }

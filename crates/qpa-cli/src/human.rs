@@ -5,8 +5,9 @@
 //! experiments, do not count against the budget.
 //!
 //! What the page draws: nav2d's positions (the observation × 10) and the position the segment's last
-//! action leads to, on a canvas. The DMC tasks need rendered frames, which this build does not make:
-//! a human teacher on them is refused by name.
+//! action leads to, on a canvas; for the DMC tasks, frames rendered by MuJoCo (`jax_env/render.py`) from
+//! the physics states the query buffer keeps for human runs (each step's frame shows the state its action
+//! led to), written as one PNG strip per segment under `<run dir>/media/`.
 
 use std::collections::HashMap;
 use std::net::IpAddr;
@@ -67,7 +68,14 @@ pub fn check(plans: &[RunPlan]) -> Result<()> {
         let t = &p.config.teacher;
         match t.kind {
             TeacherKind::Human if p.config.run.task != "nav2d" => {
-                bail!("teacher.kind: `human` draws nav2d's segments only; rendering {} for the page is not built yet", p.config.run.task)
+                let task = &p.config.run.task;
+                if !cfg!(feature = "python-bridge") {
+                    bail!("teacher.kind: `human` on {task} renders frames through jax_env, which needs a build with the `python` feature");
+                }
+                let gl = std::env::var("MUJOCO_GL").unwrap_or_default().to_lowercase();
+                if ["disable", "disabled", "off", "false", "0"].contains(&gl.as_str()) {
+                    bail!("teacher.kind: `human` on {task} renders frames with MuJoCo: set MUJOCO_GL=osmesa (CPU, libosmesa6) or egl (GPU), not `{gl}`");
+                }
             }
             TeacherKind::Replay => {
                 LabelStore::read(std::path::Path::new(&t.labels)).map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
@@ -109,10 +117,7 @@ impl Labellers {
             let t = &p.config.teacher;
             let path = labels_path(&t.labels, d);
             match t.kind {
-                TeacherKind::Human if task != "nav2d" => {
-                    bail!("teacher.kind: `human` draws nav2d's segments only; rendering {task} for the page is not built yet")
-                }
-                TeacherKind::Replay if !replays.contains_key(&path) => {
+                    TeacherKind::Replay if !replays.contains_key(&path) => {
                     let store = LabelStore::read(&path).map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
                     replays.insert(path.clone(), store);
                 }
@@ -136,6 +141,11 @@ impl Labellers {
             );
         }
         Ok(out)
+    }
+
+    /// Whether run `r`'s query buffer must keep physics states (a human teacher on a rendered task).
+    pub fn renders_states(&self, r: usize) -> bool {
+        self.kinds[r] == TeacherKind::Human && self.task != "nav2d"
     }
 
     /// Whether run `r` is labelled by the scripted teacher (whose skipped queries count against the budget).
@@ -167,13 +177,16 @@ impl Labellers {
                     out[r] = Some(choices.into_iter().map(to_answer).collect());
                 }
                 TeacherKind::Human => {
-                    let pairs = (0..s0.n)
-                        .map(|q| Pair {
-                            sigma0: segment(s0, q).to_vec(),
-                            sigma1: segment(s1, q).to_vec(),
-                            left: self.clip(s0, q, window, obs_dim),
-                            right: self.clip(s1, q, window, obs_dim),
-                        })
+                    let (left, right) = if self.task == "nav2d" {
+                        ((0..s0.n).map(|q| nav2d_clip(window_rows(s0, q, window), s0.dim, obs_dim)).collect(), (0..s0.n).map(|q| nav2d_clip(window_rows(s1, q, window), s1.dim, obs_dim)).collect())
+                    } else {
+                        self.render(r, session, s0, s1, window)?
+                    };
+                    let pairs = left
+                        .into_iter()
+                        .zip(right)
+                        .enumerate()
+                        .map(|(q, (left, right))| Pair { sigma0: segment(s0, q).to_vec(), sigma1: segment(s1, q).to_vec(), left, right })
                         .collect();
                     asks.push(r);
                     requests.push(SessionRequest {
@@ -200,11 +213,41 @@ impl Labellers {
         Ok(out)
     }
 
-    /// What the page draws for query `q` of `s`: the steps of the label window.
-    fn clip(&self, s: &Segments, q: usize, w: Window, obs_dim: usize) -> Clip {
-        debug_assert_eq!(self.task, "nav2d", "checked in new");
-        nav2d_clip(&segment(s, q)[w.start * s.dim..(w.start + w.len) * s.dim], s.dim, obs_dim)
+    /// Frames of the label window of every query of run `r`'s session, as PNG strips in its directory.
+    #[cfg(feature = "python-bridge")]
+    fn render(&self, r: usize, session: u64, s0: &Segments, s1: &Segments, w: Window) -> Result<(Vec<Clip>, Vec<Clip>)> {
+        let k = s0.state_dim;
+        if k == 0 || s1.state_dim != k {
+            bail!("teacher.kind: the query buffer of {} kept no physics states to render", self.names[r]);
+        }
+        let (mut states, mut files) = (vec![], vec![]);
+        for (s, side) in [(s0, "left"), (s1, "right")] {
+            for q in 0..s.n {
+                let rows = &s.state[(q * s.len + w.start) * k..(q * s.len + w.start + w.len) * k];
+                states.extend_from_slice(rows);
+                files.push(format!("media/session-{session}/pair-{q}-{side}.png"));
+            }
+        }
+        let paths: Vec<String> = files.iter().map(|f| self.dirs[r].join(f).display().to_string()).collect();
+        qpa_env::python::render_strips(&crate::train::python_path(), &self.task, &states, w.len, k, &paths, FRAME_W, FRAME_H)?;
+        let mut clips: Vec<Clip> = files.into_iter().map(|file| Clip::Strip { file, frames: w.len, width: FRAME_W, height: FRAME_H }).collect();
+        let right = clips.split_off(s0.n);
+        Ok((clips, right))
     }
+
+    #[cfg(not(feature = "python-bridge"))]
+    fn render(&self, _r: usize, _session: u64, _s0: &Segments, _s1: &Segments, _w: Window) -> Result<(Vec<Clip>, Vec<Clip>)> {
+        bail!("teacher.kind: `human` on {} needs a build with the `python` feature", self.task)
+    }
+}
+
+/// Size of a rendered frame, in pixels.
+const FRAME_W: u32 = 200;
+const FRAME_H: u32 = 150;
+
+/// The label window's rows of query `q`.
+fn window_rows(s: &Segments, q: usize, w: Window) -> &[f32] {
+    &segment(s, q)[w.start * s.dim..(w.start + w.len) * s.dim]
 }
 
 /// Query `q`'s rows `[len, dim]`.

@@ -126,11 +126,13 @@ impl Prefs {
         self.reward.predict(&refs).concat()
     }
 
-    /// Record env `i` (run-major) stepping; finished episodes enter the run's query buffer.
-    pub fn record(&mut self, i: usize, obs: &[f32], act: &[f32], true_reward: f32, done: bool, next_id: u64) {
+    /// Record env `i` (run-major) stepping, with the physics state it reached (`&[]` if none); finished
+    /// episodes enter the run's query buffer. States are kept only where a human teacher renders them.
+    pub fn record(&mut self, i: usize, obs: &[f32], act: &[f32], true_reward: f32, done: bool, next_id: u64, state: &[f32]) {
         let r = i / self.envs_per_run;
         self.open_returns[i] += true_reward as f64;
-        if let Some(ep) = self.recorder.step(i, obs, act, true_reward, done, next_id) {
+        let state = if self.labellers.renders_states(r) { state } else { &[] };
+        if let Some(ep) = self.recorder.step(i, obs, act, true_reward, done, next_id, state) {
             self.fifos[r].push(ep);
             let q = &mut self.recent_returns[r];
             if q.len() == 10 {

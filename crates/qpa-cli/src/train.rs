@@ -164,7 +164,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     open.id[i],
                 );
                 if let Some(p) = prefs.as_mut() {
-                    p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, open.next_id[r]);
+                    let state = env.states().map_or(&[][..], |(s, k)| &s[i * k..(i + 1) * k]);
+                    p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, open.next_id[r], state);
                 }
                 open.reward[i] += reward as f64;
                 open.truth[i] += truth as f64;
@@ -412,7 +413,7 @@ fn evaluate(sac: &Sac, env: &mut dyn BatchEnv, spec: &EnvSpec, n: usize, runs: u
 }
 
 /// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.
-fn python_path() -> String {
+pub(crate) fn python_path() -> String {
     std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
 }
 

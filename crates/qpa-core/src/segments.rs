@@ -1,7 +1,8 @@
 //! The query buffer: a per-run FIFO of finished episodes (B-Pref's reward-model inputs, PEBBLE's 100
 //! episodes or QPA's policy-aligned N), and segments cut from it.
 //!
-//! Episodes are `[len, obs_dim + act_dim]` rows with their ground-truth rewards. A segment is referred to
+//! Episodes are `[len, obs_dim + act_dim]` rows with their ground-truth rewards, and optionally each step's
+//! physics state (what a human teacher's page renders; empty otherwise). A segment is referred to
 //! by (episode, start) into the FIFO as it stood when the segment was drawn; gathering copies the rows out,
 //! so later FIFO pushes never change a selected query. Only finished episodes are stored (B-Pref also
 //! excludes the unfinished last one from sampling).
@@ -21,6 +22,9 @@ pub struct Episode {
     pub reward: Vec<f32>,
     /// The run-local episode index.
     pub id: u64,
+    /// `[len, state_dim]`: the physics state each step's action led to (qpos then qvel), or empty when
+    /// not recorded.
+    pub state: Vec<f32>,
 }
 
 impl Episode {
@@ -31,6 +35,11 @@ impl Episode {
     pub fn is_empty(&self) -> bool {
         self.reward.is_empty()
     }
+
+    /// Physics-state values per step (0 when none were recorded).
+    pub fn state_dim(&self) -> usize {
+        if self.reward.is_empty() { 0 } else { self.state.len() / self.reward.len() }
+    }
 }
 
 /// A segment: `len` steps of FIFO episode `episode` from step `start`.
@@ -40,7 +49,8 @@ pub struct SegRef {
     pub start: usize,
 }
 
-/// Segments copied out of the FIFO: `sa` `[n, len, dim]`, `reward` `[n, len]`, `episode_ids` `[n]`.
+/// Segments copied out of the FIFO: `sa` `[n, len, dim]`, `reward` `[n, len]`, `episode_ids` `[n]`, and
+/// `state` `[n, len, state_dim]` where the episodes kept their physics states (else empty, `state_dim` 0).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Segments {
     pub n: usize,
@@ -49,6 +59,8 @@ pub struct Segments {
     pub sa: Vec<f32>,
     pub reward: Vec<f32>,
     pub episode_ids: Vec<u64>,
+    pub state: Vec<f32>,
+    pub state_dim: usize,
 }
 
 /// Finished episodes of one run, oldest first, at most `capacity` of them.
@@ -114,12 +126,22 @@ impl EpisodeFifo {
         let d = self.dim;
         let mut out = Segments { n: refs.len(), len, dim: d, ..Default::default() };
         out.sa.reserve(refs.len() * len * d);
+        out.state_dim = refs.first().map_or(0, |r| self.episodes[r.episode].state_dim());
         for r in refs {
             let e = &self.episodes[r.episode];
             assert!(r.start + len <= e.len(), "segment past the end of its episode");
             out.sa.extend_from_slice(&e.sa[r.start * d..(r.start + len) * d]);
+            let k = out.state_dim;
+            if k > 0 && e.state_dim() == k {
+                out.state.extend_from_slice(&e.state[r.start * k..(r.start + len) * k]);
+            }
             out.reward.extend_from_slice(&e.reward[r.start..r.start + len]);
             out.episode_ids.push(e.id);
+        }
+        if out.state.len() != out.n * len * out.state_dim {
+            // some episode kept no states: none of these segments can be rendered from them
+            out.state.clear();
+            out.state_dim = 0;
         }
         out
     }
@@ -138,25 +160,27 @@ impl EpisodeRecorder {
         assert_eq!(first_ids.len(), envs);
         EpisodeRecorder {
             dim,
-            open: first_ids.iter().map(|&id| Episode { sa: vec![], reward: vec![], id }).collect(),
+            open: first_ids.iter().map(|&id| Episode { sa: vec![], reward: vec![], id, state: vec![] }).collect(),
         }
     }
 
-    /// Record one step of env `i`; when `done`, return the finished episode and open `next_id`.
-    pub fn step(&mut self, i: usize, obs: &[f32], act: &[f32], reward: f32, done: bool, next_id: u64) -> Option<Episode> {
+    /// Record one step of env `i` (with the physics state it led to, or `&[]`); when `done`, return the
+    /// finished episode and open `next_id`.
+    pub fn step(&mut self, i: usize, obs: &[f32], act: &[f32], reward: f32, done: bool, next_id: u64, state: &[f32]) -> Option<Episode> {
         let e = &mut self.open[i];
         e.sa.extend_from_slice(obs);
         e.sa.extend_from_slice(act);
+        e.state.extend_from_slice(state);
         debug_assert_eq!(e.sa.len(), (e.reward.len() + 1) * self.dim);
         e.reward.push(reward);
-        done.then(|| std::mem::replace(e, Episode { sa: vec![], reward: vec![], id: next_id }))
+        done.then(|| std::mem::replace(e, Episode { sa: vec![], reward: vec![], id: next_id, state: vec![] }))
     }
 }
 
 impl EpisodeRecorder {
     /// Throw away env `i`'s open episode and open `next_id`.
     pub fn discard(&mut self, i: usize, next_id: u64) {
-        self.open[i] = Episode { sa: vec![], reward: vec![], id: next_id };
+        self.open[i] = Episode { sa: vec![], reward: vec![], id: next_id, state: vec![] };
     }
 }
 
@@ -198,6 +222,7 @@ mod tests {
             sa: (0..len).flat_map(|t| [id as f32, t as f32]).collect(),
             reward: (0..len).map(|t| t as f32).collect(),
             id,
+            state: vec![],
         }
     }
 
@@ -250,11 +275,31 @@ mod tests {
     #[test]
     fn recorder_hands_over_finished_episodes() {
         let mut r = EpisodeRecorder::new(2, 2, &[0, 1]);
-        assert!(r.step(0, &[1.0], &[2.0], 0.5, false, 2).is_none());
-        let e = r.step(0, &[3.0], &[4.0], 1.5, true, 2).unwrap();
-        assert_eq!(e, Episode { sa: vec![1.0, 2.0, 3.0, 4.0], reward: vec![0.5, 1.5], id: 0 });
-        let e = r.step(0, &[5.0], &[6.0], 0.0, true, 3).unwrap();
+        assert!(r.step(0, &[1.0], &[2.0], 0.5, false, 2, &[]).is_none());
+        let e = r.step(0, &[3.0], &[4.0], 1.5, true, 2, &[]).unwrap();
+        assert_eq!(e, Episode { sa: vec![1.0, 2.0, 3.0, 4.0], reward: vec![0.5, 1.5], id: 0, state: vec![] });
+        let e = r.step(0, &[5.0], &[6.0], 0.0, true, 3, &[]).unwrap();
         assert_eq!(e.id, 2);
+    }
+
+    #[test]
+    fn physics_states_travel_with_their_steps_into_segments() {
+        let mut r = EpisodeRecorder::new(1, 2, &[0]);
+        for t in 0..4 {
+            let s = [10.0 * t as f32, 10.0 * t as f32 + 1.0, 10.0 * t as f32 + 2.0];
+            if let Some(e) = r.step(0, &[t as f32], &[0.0], 0.0, t == 3, 1, &s) {
+                let mut f = EpisodeFifo::new(2, 2);
+                f.push(e);
+                let segs = f.gather(&[SegRef { episode: 0, start: 1 }], 2);
+                assert_eq!(segs.state_dim, 3);
+                assert_eq!(segs.state, vec![10.0, 11.0, 12.0, 20.0, 21.0, 22.0]);
+                f.push(episode(9, 4)); // an episode without states
+                let mixed = f.gather(&[SegRef { episode: 0, start: 0 }, SegRef { episode: 1, start: 0 }], 2);
+                assert_eq!((mixed.state_dim, mixed.state.len()), (0, 0), "all or nothing");
+                return;
+            }
+        }
+        panic!("the episode ended at t = 3");
     }
 
     #[test]

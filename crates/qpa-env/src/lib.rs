@@ -74,6 +74,12 @@ pub trait BatchEnv {
     fn reset(&mut self) -> Vec<f32>;
     /// Step every environment once with `actions` `[envs, act_dim]`, resetting those whose episode ends.
     fn step(&mut self, actions: &[f32]) -> Result<StepResult>;
+    /// The physics state each environment's last step led to (before any auto-reset), `[envs, state_dim]`,
+    /// and `state_dim`: what rendering a queried segment needs. `None` where the observation is the state
+    /// (nav2d).
+    fn states(&self) -> Option<(&[f32], usize)> {
+        None
+    }
 }
 
 /// The DMC tasks that run through `jax_env` (Python).

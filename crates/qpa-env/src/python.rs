@@ -3,7 +3,7 @@
 //!
 //! Python exceptions become [`EnvError::Python`] in exactly one place ([`py_err`]).
 
-use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
@@ -31,6 +31,10 @@ pub struct PyBatchEnv {
     n: usize,
     /// qpos/qvel of the last step, kept for the query buffer.
     pub physics: PhysicsState,
+    /// The same as `[envs, nq + nv]` rows (qpos then qvel): [`BatchEnv::states`].
+    state_rows: Vec<f32>,
+    nq: usize,
+    nv: usize,
     /// Environments reset because their state went non-finite, so far (`env/nan_resets`).
     pub nan_resets: u64,
 }
@@ -53,7 +57,8 @@ impl PyBatchEnv {
                 episode_len,
                 info_names: vec![],
             };
-            Ok(PyBatchEnv { n: seeds.len(), spec, obj: obj.unbind(), physics: PhysicsState::default(), nan_resets: 0 })
+            let (nq, nv) = (get("nq")?, get("nv")?);
+            Ok(PyBatchEnv { n: seeds.len(), spec, obj: obj.unbind(), physics: PhysicsState::default(), state_rows: vec![], nq, nv, nan_resets: 0 })
         })
         .map_err(py_err)
     }
@@ -111,7 +116,34 @@ impl BatchEnv for PyBatchEnv {
         })
         .map_err(py_err)?;
         self.nan_resets += nan.iter().filter(|x| **x).count() as u64;
+        self.state_rows.clear();
+        for i in 0..self.n {
+            self.state_rows.extend_from_slice(&physics.qpos[i * self.nq..(i + 1) * self.nq]);
+            self.state_rows.extend_from_slice(&physics.qvel[i * self.nv..(i + 1) * self.nv]);
+        }
         self.physics = physics;
         Ok(StepResult { nan_reset: nan, ..out })
     }
+
+    fn states(&self) -> Option<(&[f32], usize)> {
+        Some((&self.state_rows, self.nq + self.nv))
+    }
+}
+
+/// Render `n` segments of `len` physics states (`states` `[n, len, state_dim]`, qpos then qvel) of `task`
+/// with MuJoCo (`jax_env.render`, GL backend from `MUJOCO_GL`), writing segment i's frames side by side
+/// as a PNG at `paths[i]`.
+pub fn render_strips(python_path: &str, task: &str, states: &[f32], len: usize, state_dim: usize, paths: &[String], width: u32, height: u32) -> Result<()> {
+    Python::attach(|py| -> PyResult<()> {
+        let sys = py.import("sys")?;
+        let path = sys.getattr("path")?;
+        if !path.contains(python_path)? {
+            path.call_method1("insert", (0, python_path))?;
+        }
+        let module = py.import("jax_env.render")?;
+        let arr = PyArray1::from_slice(py, states).reshape([paths.len(), len, state_dim])?;
+        module.getattr("render_strips")?.call1((task, arr, paths.to_vec(), width, height))?;
+        Ok(())
+    })
+    .map_err(py_err)
 }

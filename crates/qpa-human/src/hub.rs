@@ -57,7 +57,6 @@ pub struct SessionRequest {
 struct OpenPair {
     id: String,
     digest: String,
-    mirror: String,
     left: Clip,
     right: Clip,
     answer: Option<Choice>,
@@ -168,7 +167,7 @@ impl Hub {
                     let digest = pair_digest(&p.sigma0, &p.sigma1);
                     let mirror = pair_digest(&p.sigma1, &p.sigma0);
                     let answer = store.lookup(&digest, &mirror);
-                    OpenPair { id: format!("{ticket}-{q}"), digest, mirror, left: p.left.clone(), right: p.right.clone(), answer, reused: answer.is_some() }
+                    OpenPair { id: format!("{ticket}-{q}"), digest, left: p.left.clone(), right: p.right.clone(), answer, reused: answer.is_some() }
                 })
                 .collect();
             st.run_dirs.insert(req.run.clone(), req.run_dir.clone());
