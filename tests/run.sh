@@ -18,18 +18,19 @@ fi
 site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 export PYO3_PYTHON="$venv/bin/python"
 export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
-export MUJOCO_GL=disable
-"$venv/bin/python" -m pytest jax_env/tests
-# The labelling page's browser test (tests/human.rs): Debian's chromium and playwright-core from npm
-# (never `playwright install`: it downloads its own browser build).
-if [ ! -x /usr/bin/chromium ] || ! command -v npm >/dev/null; then
+# The labelling page's tests (tests/human.rs, jax_env/tests/test_render.py): MuJoCo renders on the CPU
+# through OSMesa (libosmesa6); Debian's chromium and playwright-core from npm drive the page (never
+# `playwright install`: it downloads its own browser build).
+if [ ! -x /usr/bin/chromium ] || ! command -v npm >/dev/null || ! ldconfig -p | grep libOSMesa >/dev/null; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium nodejs npm >/dev/null
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium nodejs npm libosmesa6 >/dev/null
   else
-    echo "the browser test needs /usr/bin/chromium, node and npm (Debian: apt-get install chromium nodejs npm)" >&2
+    echo "the labelling-page tests need /usr/bin/chromium, node, npm and libOSMesa (Debian: apt-get install chromium nodejs npm libosmesa6)" >&2
     exit 1
   fi
 fi
+export MUJOCO_GL=osmesa
+"$venv/bin/python" -m pytest jax_env/tests
 if ! cmp -s tests/browser/package-lock.json tests/browser/node_modules/.qpa-installed-lock; then
   npm ci --prefix tests/browser --no-audit --no-fund --loglevel=error
   cp tests/browser/package-lock.json tests/browser/node_modules/.qpa-installed-lock
