@@ -5,6 +5,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod csvlog;
+pub mod human;
 pub mod pref;
 pub mod sweep;
 pub mod train;
@@ -29,6 +30,7 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
     let labelled = sweep::plans(&sources, sets)?;
     let device = qpa_learn::device::select(device, false)?;
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
+    human::check(&all)?;
     train::create_run_dirs(out, &all)?;
     train_groups(&labelled, out, &device, progress, None)
 }
@@ -44,6 +46,7 @@ pub fn run_sweep(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
     if out.join(sweep::MANIFEST).exists() {
         anyhow::bail!("{} already holds a sweep: continue it with `qpa sweep --resume {}`", out.display(), out.display());
     }
+    human::check(&all)?;
     train::create_run_dirs(out, &all)?;
     manifest.save(out)?;
     train_groups(&labelled, out, &device, progress, Some(checkpoint_every))

@@ -18,6 +18,7 @@ use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, WindowS
 use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
+use crate::human::Labellers;
 
 /// Columns of `sessions.csv`, one row per feedback session of a run.
 pub const SESSION_COLUMNS: &[&str] = &[
@@ -59,6 +60,8 @@ pub struct Prefs {
     query_methods: Vec<QueryMethod>,
     explore: Vec<f64>,
     teachers: Vec<Teacher>,
+    /// Human and replay teachers (`teacher.kind`); scripted runs go to `teachers`.
+    labellers: Labellers,
     oracle: Teacher,
     pub budgets: Vec<Budget>,
     fifos: Vec<EpisodeFifo>,
@@ -84,7 +87,7 @@ impl Prefs {
         for d in dirs {
             logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
         }
-        Ok(Self::build(plans, logs, obs_dim, act_dim, episode_len, device))
+        Ok(Self::build(plans, logs, Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device))
     }
 
     /// The preference state of a checkpoint, its session logs reopened at their saved length.
@@ -97,12 +100,12 @@ impl Prefs {
         device: &Device,
         state: PrefsState,
     ) -> Result<Self> {
-        let mut p = Self::build(plans, vec![], obs_dim, act_dim, episode_len, device);
+        let mut p = Self::build(plans, vec![], Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
         p.restore(state, dirs)?;
         Ok(p)
     }
 
-    fn build(plans: &[RunPlan], logs: Vec<CsvLog>, obs_dim: usize, act_dim: usize, episode_len: usize, device: &Device) -> Self {
+    fn build(plans: &[RunPlan], logs: Vec<CsvLog>, labellers: Labellers, obs_dim: usize, act_dim: usize, episode_len: usize, device: &Device) -> Self {
         let cfg = plans[0].config.clone();
         let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
         let dim = obs_dim + act_dim;
@@ -116,6 +119,7 @@ impl Prefs {
             query_methods: plans.iter().map(|p| p.config.query.method).collect(),
             explore: plans.iter().map(|p| p.config.qpa.explore_fraction).collect(),
             teachers: plans.iter().map(|p| Teacher::new(&p.config.teacher)).collect(),
+            labellers,
             oracle: Teacher::new(&Default::default()),
             budgets: plans.iter().map(|p| Budget::new(p.config.query.max_feedback, p.config.query.per_session)).collect(),
             fifos: (0..plans.len()).map(|_| EpisodeFifo::new(cfg.query.buffer_episodes, dim)).collect(),
@@ -181,6 +185,11 @@ impl Prefs {
         Ok(())
     }
 
+    /// y of every pair in run `r`'s preference buffer, in the order they were labelled.
+    pub fn labels(&self, r: usize) -> &[f32] {
+        self.prefs[r].labels()
+    }
+
     /// r̂ of every environment's (obs, act): `obs` `[R·E, o]`, `act` `[R·E, a]` -> `[R·E]`.
     pub fn predict_step(&self, obs: &[f32], act: &[f32]) -> Vec<f32> {
         let (o, a, e) = (self.obs_dim, self.act_dim, self.envs_per_run);
@@ -199,11 +208,13 @@ impl Prefs {
         self.reward.predict(&refs).concat()
     }
 
-    /// Record env `i` (run-major) stepping; finished episodes enter the run's query buffer.
-    pub fn record(&mut self, i: usize, obs: &[f32], act: &[f32], true_reward: f32, done: bool, next_id: u64) {
+    /// Record env `i` (run-major) stepping, with the physics state it reached (`&[]` if none); finished
+    /// episodes enter the run's query buffer. States are kept only where a human teacher renders them.
+    pub fn record(&mut self, i: usize, obs: &[f32], act: &[f32], true_reward: f32, done: bool, next_id: u64, state: &[f32]) {
         let r = i / self.envs_per_run;
         self.open_returns[i] += true_reward as f64;
-        if let Some(ep) = self.recorder.step(i, obs, act, true_reward, done, next_id) {
+        let state = if self.labellers.renders_states(r) { state } else { &[] };
+        if let Some(ep) = self.recorder.step(i, obs, act, true_reward, done, next_id, state) {
             self.fifos[r].push(ep);
             let q = &mut self.recent_returns[r];
             if q.len() == 10 {
@@ -252,6 +263,7 @@ impl Prefs {
         // Label.
         let mut trained = vec![false; runs];
         let loglik = self.log_likelihood(sac, &selected);
+        let mut given = self.labellers.answer(&selected, self.label_window, self.obs_dim, step, &self.budgets)?;
         for r in 0..runs {
             let Some((s0, s1)) = &selected[r] else { continue };
             let seg = self.cfg.query.segment_len;
@@ -261,7 +273,10 @@ impl Prefs {
             };
             self.teachers[r].set_margin(margin, first);
             let (w0, w1) = (self.window_rewards(s0), self.window_rewards(s1));
-            let answers = self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]);
+            let answers = match given[r].take() {
+                Some(a) => a,
+                None => self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]),
+            };
             let rational = self.oracle.answer(&w0, &w1, seg, &mut self.rngs[r]);
             let (mut answered, mut noisy) = (0, 0);
             for (q, (a, o)) in answers.iter().zip(&rational).enumerate() {
@@ -271,7 +286,9 @@ impl Prefs {
                     noisy += (Answer::Label(*y) != *o) as u64;
                 }
             }
-            self.budgets[r].record(s0.n as u64, answered, noisy);
+            // a person's can't-tell is not counted against the budget (seed, human experiments)
+            let asked = if self.labellers.scripted(r) { s0.n as u64 } else { answered };
+            self.budgets[r].record(asked, answered, noisy);
             trained[r] = !self.prefs[r].is_empty();
             if self.cfg.run.method == Method::Surf {
                 self.add_unlabeled(r, sizes[r] * self.cfg.surf.inv_label_ratio);

@@ -50,6 +50,8 @@ pub struct RunSummary {
     pub error: Option<String>,
     /// Wall-clock seconds of the group's loop by phase (the same for every run of a group).
     pub timing: Timing,
+    /// y of every pair in the run's preference buffer at the end, in labelling order (empty for SAC).
+    pub labels: Vec<f32>,
 }
 
 /// Where a group's wall-clock time went. A GPU computes asynchronously: queued update work is waited
@@ -163,6 +165,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             nan_resets: 0,
             error: None,
             timing: Timing::default(),
+            labels: vec![],
         })
         .collect();
 
@@ -259,7 +262,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     open.id[i],
                 );
                 if let Some(p) = prefs.as_mut() {
-                    p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, open.next_id[r]);
+                    let state = env.states().map_or(&[][..], |(s, k)| &s[i * k..(i + 1) * k]);
+                    p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, open.next_id[r], state);
                 }
                 open.reward[i] += reward as f64;
                 open.truth[i] += truth as f64;
@@ -435,6 +439,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     for s in summaries.iter_mut() {
         s.timing = timing.clone();
     }
+    if let Some(p) = &prefs {
+        summaries.iter_mut().enumerate().for_each(|(r, s)| s.labels = p.labels(r).to_vec());
+    }
     Ok(summaries)
 }
 
@@ -551,7 +558,7 @@ fn evaluate(sac: &Sac, env: &mut dyn BatchEnv, spec: &EnvSpec, n: usize, runs: u
 }
 
 /// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.
-fn python_path() -> String {
+pub(crate) fn python_path() -> String {
     std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
 }
 

@@ -88,6 +88,12 @@ pub trait BatchEnv {
     fn load_state(&mut self, _state: &[u8]) -> Result<()> {
         Err(EnvError::NoCheckpoint(self.spec().name.clone()))
     }
+    /// The physics state each environment's last step led to (before any auto-reset), `[envs, state_dim]`,
+    /// and `state_dim`: what rendering a queried segment needs. `None` where the observation is the state
+    /// (nav2d).
+    fn states(&self) -> Option<(&[f32], usize)> {
+        None
+    }
 }
 
 /// The DMC tasks that run through `jax_env` (Python).
