@@ -63,6 +63,19 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Figures and table of finished (or running) runs: learning curves with a 95% band over seeds,
+    /// query log-likelihood curves, and mean ± std over the final evaluations, grouped by config less seed.
+    Report {
+        /// Run directories, or directories above them (searched for `config.toml`).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// Where `curves_<task>.png`, `loglik_<task>.png` and `table.md` go.
+        #[arg(long, default_value = "report")]
+        out: PathBuf,
+        /// Evaluations at the end of each run that the table averages.
+        #[arg(long, default_value_t = 10)]
+        last: usize,
+    },
 }
 
 /// Run the `qpa` command line `args` (the first item is the program name); returns the exit code.
@@ -87,6 +100,10 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 .map_err(anyhow::Error::from)
                 .and_then(|d| crate::bench::run(d, &spec, out.as_deref()))
         }
+        Command::Report { runs, out, last } => crate::report::report(&runs, &out, last).map(|table| {
+            println!("{table}");
+            eprintln!("wrote {}", out.display());
+        }),
     };
     match result {
         Ok(()) => 0,

@@ -5,6 +5,7 @@ pub mod bench;
 pub mod cli;
 pub mod csvlog;
 pub mod pref;
+pub mod report;
 pub mod train;
 
 use std::path::{Path, PathBuf};

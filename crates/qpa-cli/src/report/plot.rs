@@ -1,0 +1,199 @@
+//! Figures of `qpa report` as PNG, drawn with plotters' bitmap backend: mean lines with a shaded 95% band
+//! and dashed vertical markers, in the seed paper's colours (SAC green, PEBBLE blue, SURF brown, QPA red).
+//! Text uses the DejaVu Sans file shipped in `crates/qpa-cli/assets/` (ab_glyph), so no system font lookup
+//! happens and a bare machine draws the same pixels.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use anyhow::{Result, anyhow};
+use plotters::prelude::*;
+use plotters::style::{FontStyle, register_font};
+
+/// Figure size in pixels.
+pub const SIZE: (u32, u32) = (960, 640);
+
+static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+
+/// One x of a curve: the mean over seeds and its 95% band (`lo == hi == mean` with one seed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Point {
+    pub x: f64,
+    pub mean: f64,
+    pub lo: f64,
+    pub hi: f64,
+}
+
+pub struct Curve {
+    pub label: String,
+    pub color: RGBColor,
+    pub points: Vec<Point>,
+}
+
+pub struct Figure {
+    pub title: String,
+    pub x_desc: String,
+    pub y_desc: String,
+    pub curves: Vec<Curve>,
+    /// x positions of black dashed vertical lines (the last feedback step).
+    pub vlines: Vec<f64>,
+    /// Legend entry of the dashed lines.
+    pub vline_label: String,
+}
+
+const SAC: RGBColor = RGBColor(44, 160, 44);
+const QPA: RGBColor = RGBColor(214, 39, 40);
+const SURF: RGBColor = RGBColor(140, 86, 75);
+const PEBBLE: RGBColor = RGBColor(31, 119, 180);
+/// Matplotlib's tab10 less the four above: for further query schemes and settings.
+const OTHERS: [RGBColor; 6] = [
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// The colour of a method in the seed's figures; other PEBBLE query schemes and unknown methods take the
+/// remaining tab10 colours by `index`.
+pub fn color_for(method: &str, query: &str, index: usize) -> RGBColor {
+    match (method, query) {
+        ("sac", _) => SAC,
+        ("qpa", _) => QPA,
+        ("surf", _) => SURF,
+        ("pebble", "disagreement") => PEBBLE,
+        ("pebble", "uniform") => OTHERS[0],
+        _ => OTHERS[(index + 1) % OTHERS.len()],
+    }
+}
+
+fn fonts() -> Result<()> {
+    static DONE: OnceLock<bool> = OnceLock::new();
+    let ok = *DONE.get_or_init(|| register_font("sans-serif", FontStyle::Normal, FONT).is_ok());
+    if ok { Ok(()) } else { Err(anyhow!("the bundled DejaVuSans.ttf is not a usable font")) }
+}
+
+/// `1000` → `1k`, `1500000` → `1.5M`.
+pub fn steps_label(x: f64) -> String {
+    let (v, unit) = match x.abs() {
+        a if a >= 1e6 => (x / 1e6, "M"),
+        a if a >= 1e3 => (x / 1e3, "k"),
+        _ => (x, ""),
+    };
+    let s = format!("{v:.2}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    format!("{s}{unit}")
+}
+
+/// `y` with the decimals a tick spacing of `spacing` needs (trailing zeros dropped); never `-0`.
+pub fn number_label(y: f64, spacing: f64) -> String {
+    let decimals = (2.0 - spacing.abs().max(1e-9).log10().floor()).clamp(0.0, 9.0) as usize;
+    let s = format!("{y:.decimals$}");
+    let s = if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.') } else { &s };
+    if s == "-0" { "0".to_string() } else { s.to_string() }
+}
+
+fn y_range(fig: &Figure) -> (f64, f64) {
+    let ys = fig.curves.iter().flat_map(|c| c.points.iter().flat_map(|p| [p.lo, p.hi, p.mean]));
+    let (lo, hi) = ys.filter(|y| y.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = if hi > lo { 0.05 * (hi - lo) } else { 1.0 };
+    (lo - pad, hi + pad)
+}
+
+/// Draw `fig` into a PNG at `path`.
+pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
+    fonts()?;
+    let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", path.display());
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let x_max = fig.curves.iter().flat_map(|c| c.points.iter().map(|p| p.x)).chain(fig.vlines.iter().copied()).fold(1.0, f64::max);
+    let (y0, y1) = y_range(fig);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(&fig.title, ("sans-serif", 28))
+        .margin(20)
+        .x_label_area_size(60)
+        .y_label_area_size(90)
+        .build_cartesian_2d(0.0..x_max * 1.02, y0..y1)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .bold_line_style(BLACK.mix(0.08))
+        .light_line_style(TRANSPARENT)
+        .x_desc(&fig.x_desc)
+        .y_desc(&fig.y_desc)
+        .label_style(("sans-serif", 18))
+        .axis_desc_style(("sans-serif", 22))
+        .x_labels(6)
+        .y_labels(6)
+        .x_label_formatter(&|x| steps_label(*x))
+        .y_label_formatter(&|y| number_label(*y, (y1 - y0) / 6.0))
+        .draw()
+        .map_err(|e| err(&e))?;
+    let mut used: Vec<RGBColor> = Vec::new();
+    for c in &fig.curves {
+        // Two curves of one method (settings differ) must not share a colour.
+        let mut color = c.color;
+        let mut k = 0;
+        while used.contains(&color) && k < OTHERS.len() {
+            color = OTHERS[k];
+            k += 1;
+        }
+        used.push(color);
+        let band: Vec<(f64, f64)> =
+            c.points.iter().map(|p| (p.x, p.hi)).chain(c.points.iter().rev().map(|p| (p.x, p.lo))).collect();
+        chart.draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled()))).map_err(|e| err(&e))?;
+        chart
+            .draw_series(LineSeries::new(c.points.iter().map(|p| (p.x, p.mean)), color.stroke_width(3)))
+            .map_err(|e| err(&e))?
+            .label(&c.label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3)));
+    }
+    for (i, &x) in fig.vlines.iter().enumerate() {
+        let s = chart
+            .draw_series(DashedLineSeries::new(vec![(x, y0), (x, y1)], 10, 7, BLACK.stroke_width(2)))
+            .map_err(|e| err(&e))?;
+        if i == 0 && !fig.vline_label.is_empty() {
+            s.label(&fig.vline_label).legend(|(x, y)| {
+                EmptyElement::at((x, y)) + PathElement::new(vec![(0, 0), (9, 0)], BLACK.stroke_width(2)) + PathElement::new(vec![(15, 0), (24, 0)], BLACK.stroke_width(2))
+            });
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .label_font(("sans-serif", 18))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_labels_use_k_and_m() {
+        assert_eq!(steps_label(0.0), "0");
+        assert_eq!(steps_label(500.0), "500");
+        assert_eq!(steps_label(2500.0), "2.5k");
+        assert_eq!(steps_label(1_000_000.0), "1M");
+        assert_eq!(steps_label(250_000.0), "250k");
+    }
+
+    #[test]
+    fn number_labels_follow_the_tick_spacing_and_drop_minus_zero() {
+        // spacing 50 → no decimals; 2.3 → up to 2; 0.1 → up to 3, trailing zeros dropped
+        assert_eq!(number_label(-120.4, 50.0), "-120");
+        assert_eq!(number_label(-0.2, 50.0), "0");
+        assert_eq!(number_label(-4.999999, 2.3), "-5");
+        assert_eq!(number_label(2.5, 2.3), "2.5");
+        assert_eq!(number_label(-0.04, 0.1), "-0.04");
+    }
+}
