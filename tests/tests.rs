@@ -5,4 +5,5 @@ mod bridge;
 mod cli;
 mod learning;
 mod preferences;
+mod report;
 mod util;

@@ -15,6 +15,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 
 pub use csv::{CsvTable, read_csv};
+/// Width and height of every figure, in pixels.
+pub use plot::SIZE as FIGURE_SIZE;
 
 /// One run directory as read from disk.
 #[derive(Debug, Clone)]
@@ -451,4 +453,70 @@ fn table_markdown(panels: &[Panel], last: usize, groups: &[Group]) -> String {
         );
     }
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(method: &str, query: &str, ratio: &str, sessions: Vec<(f64, f64, Option<f64>)>) -> Run {
+        let settings: BTreeMap<String, String> = [
+            ("run.method", format!("\"{method}\"")),
+            ("query.method", format!("\"{query}\"")),
+            ("qpa.hybrid_ratio", ratio.to_string()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        Run {
+            dir: PathBuf::new(),
+            task: "nav2d".into(),
+            method: method.into(),
+            query: query.into(),
+            budget: 8,
+            total_steps: 100,
+            settings,
+            evals: vec![],
+            sessions,
+            stopped: None,
+        }
+    }
+
+    #[test]
+    fn groups_are_named_like_the_paper_and_same_names_get_their_differing_settings() {
+        let runs = vec![
+            run("qpa", "policy_aligned", "0.5", vec![]),
+            run("pebble", "disagreement", "0.5", vec![]),
+            run("qpa", "policy_aligned", "0.3", vec![]),
+            run("qpa", "policy_aligned", "0.5", vec![]),
+            run("pebble", "uniform", "0.5", vec![]),
+            run("surf", "disagreement", "0.5", vec![]),
+        ];
+        let labels: Vec<(String, usize)> = group_runs(runs).into_iter().map(|g| (g.label, g.runs.len())).collect();
+        let want = [
+            ("PEBBLE (uniform)", 1),
+            ("PEBBLE (disagreement)", 1),
+            ("SURF", 1),
+            ("QPA qpa.hybrid_ratio=0.3", 1),
+            ("QPA qpa.hybrid_ratio=0.5", 2),
+        ];
+        assert_eq!(labels, want.map(|(l, n)| (l.to_string(), n)));
+    }
+
+    #[test]
+    fn the_last_feedback_step_is_the_session_that_spent_the_budget() {
+        let spent = run("qpa", "policy_aligned", "0.5", vec![(100.0, 4.0, None), (200.0, 8.0, None)]);
+        assert_eq!(spent.last_feedback_step(), Some(200.0));
+        let left = run("qpa", "policy_aligned", "0.5", vec![(100.0, 4.0, None)]);
+        assert_eq!(left.last_feedback_step(), None);
+    }
+
+    #[test]
+    fn band_is_the_mean_and_t_interval_over_runs_at_each_step() {
+        // step 1: 1, 2, 3 → mean 2, half-width 4.30265/√3 = 2.48414; step 2: one run → no width
+        let pts = band(vec![vec![(1.0, 1.0), (2.0, 5.0)], vec![(1.0, 2.0)], vec![(1.0, 3.0)]]);
+        assert_eq!(pts.len(), 2);
+        assert!((pts[0].mean - 2.0).abs() < 1e-12 && (pts[0].hi - 2.0 - 2.48414).abs() < 1e-4);
+        assert_eq!((pts[1].lo, pts[1].mean, pts[1].hi), (5.0, 5.0, 5.0));
+    }
 }

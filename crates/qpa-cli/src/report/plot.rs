@@ -88,7 +88,7 @@ pub fn steps_label(x: f64) -> String {
 
 /// `y` with the decimals a tick spacing of `spacing` needs (trailing zeros dropped); never `-0`.
 pub fn number_label(y: f64, spacing: f64) -> String {
-    let decimals = (2.0 - spacing.abs().max(1e-9).log10().floor()).clamp(0.0, 9.0) as usize;
+    let decimals = (1.0 - spacing.abs().max(1e-9).log10().floor()).clamp(0.0, 9.0) as usize;
     let s = format!("{y:.decimals$}");
     let s = if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.') } else { &s };
     if s == "-0" { "0".to_string() } else { s.to_string() }
@@ -189,7 +189,7 @@ mod tests {
 
     #[test]
     fn number_labels_follow_the_tick_spacing_and_drop_minus_zero() {
-        // spacing 50 → no decimals; 2.3 → up to 2; 0.1 → up to 3, trailing zeros dropped
+        // spacing 50 → no decimals; 2.3 → up to 1; 0.1 → up to 2, trailing zeros dropped
         assert_eq!(number_label(-120.4, 50.0), "-120");
         assert_eq!(number_label(-0.2, 50.0), "0");
         assert_eq!(number_label(-4.999999, 2.3), "-5");

@@ -108,9 +108,8 @@ mod tests {
         for t in [0.3, 1.0, 2.5, 10.0] {
             close(t_two_sided_mass(t, 2), t / (2.0 + t * t).sqrt(), 1e-12);
         }
-        // df = 3: P(|T| < t) = (2/π)(θ + sinθ cosθ), θ = atan(t/√3); at t = √3, θ = π/3.
-        let th = std::f64::consts::FRAC_PI_3;
-        close(t_two_sided_mass(3f64.sqrt(), 3), 2.0 / std::f64::consts::PI * (th + th.sin() * th.cos()), 1e-12);
+        // df = 3: P(|T| < t) = (2/π)(θ + sinθ cosθ), θ = atan(t/√3); at t = 3, θ = π/3: 2/3 + √3/(2π).
+        close(t_two_sided_mass(3.0, 3), 2.0 / 3.0 + 3f64.sqrt() / (2.0 * std::f64::consts::PI), 1e-12);
     }
 
     #[test]

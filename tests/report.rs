@@ -1,0 +1,110 @@
+//! `qpa report` over synthetic run directories: the table's numbers worked by hand, PNGs that decode at
+//! the figure size, unfinished runs reported at the step they reached, and a malformed CSV named by file
+//! and line.
+
+use std::path::Path;
+use std::process::Command;
+
+use crate::util::qpa;
+
+/// A run directory with a minimal resolved config, `eval.csv` rows `(step, return)` and optional sessions
+/// `(step, total_feedback, log-likelihood)`.
+fn run_dir(root: &Path, name: &str, method: &str, query: &str, seed: u64, evals: &[(u64, f64)], sessions: Option<&[(u64, u64, f64)]>) {
+    let d = root.join(name);
+    std::fs::create_dir_all(&d).unwrap();
+    let cfg = format!(
+        "[run]\ntask = \"toy\"\nmethod = \"{method}\"\nseeds = [{seed}]\ntotal_steps = 1200\neval_every = 100\n\n\
+         [query]\nmethod = \"{query}\"\nmax_feedback = 4\n"
+    );
+    std::fs::write(d.join("config.toml"), cfg).unwrap();
+    let mut eval = String::from("episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback\n");
+    for (i, (s, r)) in evals.iter().enumerate() {
+        eval.push_str(&format!("{i},{s},{r},{r},0,0\n"));
+    }
+    std::fs::write(d.join("eval.csv"), eval).unwrap();
+    if let Some(rows) = sessions {
+        let mut text = String::from(
+            "session,step,total_feedback,labeled_feedback,noisy_feedback,reward_accuracy,reward_loss,reward_iterations,query_log_likelihood\n",
+        );
+        for (i, (s, f, ll)) in rows.iter().enumerate() {
+            text.push_str(&format!("{},{s},{f},{f},0,1,0.5,10,{ll}\n", i + 1));
+        }
+        std::fs::write(d.join("sessions.csv"), text).unwrap();
+    }
+}
+
+fn evals(n: usize, f: impl Fn(usize) -> f64) -> Vec<(u64, f64)> {
+    (0..n).map(|i| (100 * (i as u64 + 1), f(i))).collect()
+}
+
+/// QPA: 2 seeds, 12 evaluations each; the last 10 are 1..=10 and 11..=20. PEBBLE: seed 0 finished with
+/// 4.0 throughout, seed 1 stopped writing after 5 evaluations of 2.0. SAC: one seed at 100.
+fn synthetic(root: &Path) {
+    let sess: &[(u64, u64, f64)] = &[(300, 1, -3.0), (500, 2, -2.0), (700, 4, -1.0)];
+    run_dir(root, "toy__qpa__4__0", "qpa", "policy_aligned", 0, &evals(12, |i| if i < 2 { 0.0 } else { (i - 1) as f64 }), Some(sess));
+    run_dir(root, "toy__qpa__4__1", "qpa", "policy_aligned", 1, &evals(12, |i| if i < 2 { 0.0 } else { (i + 9) as f64 }), Some(sess));
+    run_dir(root, "toy__pebble__4__0", "pebble", "uniform", 0, &evals(12, |_| 4.0), Some(sess));
+    run_dir(root, "toy__pebble__4__1", "pebble", "uniform", 1, &evals(5, |_| 2.0), Some(&sess[..2]));
+    run_dir(root, "toy__sac__0__0", "sac", "uniform", 0, &evals(12, |_| 100.0), None);
+}
+
+fn png_size(path: &Path) -> (u32, u32) {
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    (info.width, info.height)
+}
+
+#[test]
+fn report_tables_the_final_evaluations_and_draws_decodable_pngs() {
+    let tmp = tempfile::tempdir().unwrap();
+    synthetic(&tmp.path().join("runs"));
+    let out_dir = tmp.path().join("rep");
+    let out = Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).arg("--out").arg(&out_dir).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = std::fs::read_to_string(out_dir.join("table.md")).unwrap();
+    assert!(stdout.contains(&table), "the table is printed");
+    // Paper order of columns, SAC in the row of the budget.
+    assert!(table.contains("| Task - total feedback | SAC | PEBBLE (uniform) | QPA |"), "{table}");
+    // QPA pooled 1..=20: mean 10.5, sample std √(665/19) = √35 = 5.916. Best non-SAC mean, so bold.
+    // PEBBLE: ten 4s and five 2s: mean 50/15 = 3.333, std √((10·(2/3)² + 5·(4/3)²)/14) = 0.976.
+    assert!(table.contains("| toy-4 | 100.00 ± 0.00 | 3.33 ± 0.98† | **10.50 ± 5.92** |"), "{table}");
+    assert!(table.contains("| toy | 4 | PEBBLE (uniform) | 2 | 5–10 | 500–1200 | 3.33 ± 0.98 | unfinished: 1 of 2 runs; fewer than 10 evaluations |"), "{table}");
+    assert!(table.contains("| toy | 4 | QPA | 2 | 10 | 1200 | 10.50 ± 5.92 | finished |"), "{table}");
+    let size = qpa_cli::report::FIGURE_SIZE;
+    assert_eq!(png_size(&out_dir.join("curves_toy.png")), size);
+    assert_eq!(png_size(&out_dir.join("loglik_toy.png")), size);
+}
+
+#[test]
+fn last_takes_fewer_final_evaluations() {
+    let tmp = tempfile::tempdir().unwrap();
+    synthetic(tmp.path());
+    let table = qpa_cli::report::report(&[tmp.path().to_path_buf()], &tmp.path().join("rep"), 1).unwrap();
+    // last evaluation only: QPA 10 and 20 → 15 ± 7.07; PEBBLE 4 and 2 → 3 ± 1.41
+    assert!(table.contains("| toy-4 | 100.00 ± 0.00 | 3.00 ± 1.41† | **15.00 ± 7.07** |"), "{table}");
+}
+
+#[test]
+fn a_malformed_csv_is_named_by_file_and_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    synthetic(tmp.path());
+    let bad = tmp.path().join("toy__qpa__4__1").join("eval.csv");
+    let mut text = std::fs::read_to_string(&bad).unwrap();
+    text = text.replacen("\n2,300,", "\n2,300,oops,", 1);
+    std::fs::write(&bad, text).unwrap();
+    let out = Command::new(qpa()).arg("report").arg(tmp.path()).arg("--out").arg(tmp.path().join("rep")).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("{}:4: 7 fields, the header has 6", bad.display())), "{err}");
+    assert!(!tmp.path().join("rep").join("table.md").exists(), "nothing is written from a bad run set");
+}
+
+#[test]
+fn a_directory_without_runs_is_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = qpa_cli::report::report(&[tmp.path().to_path_buf()], &tmp.path().join("rep"), 10).unwrap_err().to_string();
+    assert!(e.starts_with("no run directory"), "{e}");
+}
