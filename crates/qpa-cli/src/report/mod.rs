@@ -395,10 +395,11 @@ fn table_markdown(panels: &[Panel], last: usize, groups: &[Group]) -> String {
         }
     }
     let mut md = String::new();
+    let which = if last == 1 { "the final evaluation".to_string() } else { format!("the final {last} evaluations") };
     let _ = writeln!(
         md,
-        "Episode return: mean ± std over the final {last} evaluations of each run and all its seeds (sample std, \
-         n − 1, of the pooled values); bold: best non-SAC mean of the row; † some runs are unfinished (details below).\n"
+        "Episode return: mean ± std over {which} of each run and all its seeds (sample std, n − 1, of the \
+         pooled values); bold: best non-SAC mean of the row; † some runs are unfinished (details below).\n"
     );
     let _ = writeln!(md, "| Task - total feedback | {} |", columns.join(" | "));
     let _ = writeln!(md, "| --- |{}", " --- |".repeat(columns.len()));
