@@ -38,13 +38,15 @@ fn evals(n: usize, f: impl Fn(usize) -> f64) -> Vec<(u64, f64)> {
 }
 
 /// QPA: 2 seeds, 12 evaluations each; the last 10 are 1..=10 and 11..=20. PEBBLE: seed 0 finished with
-/// 4.0 throughout, seed 1 stopped writing after 5 evaluations of 2.0. SAC: one seed at 100.
+/// 4.0 throughout, seed 1 stopped writing after 5 evaluations of 2.0, seed 2 has none yet. SAC: one seed
+/// at 100.
 fn synthetic(root: &Path) {
     let sess: &[(u64, u64, f64)] = &[(300, 1, -3.0), (500, 2, -2.0), (700, 4, -1.0)];
     run_dir(root, "toy__qpa__4__0", "qpa", "policy_aligned", 0, &evals(12, |i| if i < 2 { 0.0 } else { (i - 1) as f64 }), Some(sess));
     run_dir(root, "toy__qpa__4__1", "qpa", "policy_aligned", 1, &evals(12, |i| if i < 2 { 0.0 } else { (i + 9) as f64 }), Some(sess));
     run_dir(root, "toy__pebble__4__0", "pebble", "uniform", 0, &evals(12, |_| 4.0), Some(sess));
     run_dir(root, "toy__pebble__4__1", "pebble", "uniform", 1, &evals(5, |_| 2.0), Some(&sess[..2]));
+    run_dir(root, "toy__pebble__4__2", "pebble", "uniform", 2, &[], Some(&[]));
     run_dir(root, "toy__sac__0__0", "sac", "uniform", 0, &evals(12, |_| 100.0), None);
 }
 
@@ -71,7 +73,7 @@ fn report_tables_the_final_evaluations_and_draws_decodable_pngs() {
     // QPA pooled 1..=20: mean 10.5, sample std √(665/19) = √35 = 5.916. Best non-SAC mean, so bold.
     // PEBBLE: ten 4s and five 2s: mean 50/15 = 3.333, std √((10·(2/3)² + 5·(4/3)²)/14) = 0.976.
     assert!(table.contains("| toy-4 | 100.00 ± 0.00 | 3.33 ± 0.98† | **10.50 ± 5.92** |"), "{table}");
-    assert!(table.contains("| toy | 4 | PEBBLE (uniform) | 2 | 5–10 | 500–1200 | 3.33 ± 0.98 | unfinished: 1 of 2 runs; fewer than 10 evaluations |"), "{table}");
+    assert!(table.contains("| toy | 4 | PEBBLE (uniform) | 2 | 5–10 | 500–1200 | 3.33 ± 0.98 | unfinished: 2 of 3 runs; 1 of 3 runs without an evaluation yet, left out; fewer than 10 evaluations |"), "{table}");
     assert!(table.contains("| toy | 4 | QPA | 2 | 10 | 1200 | 10.50 ± 5.92 | finished |"), "{table}");
     let size = qpa_cli::report::FIGURE_SIZE;
     assert_eq!(png_size(&out_dir.join("curves_toy.png")), size);

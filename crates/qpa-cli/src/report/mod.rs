@@ -77,7 +77,10 @@ pub struct CellStats {
     pub mean: f64,
     /// Sample std (n − 1) of the pooled final evaluations of all seeds.
     pub std: f64,
+    /// Runs with at least one evaluation (the ones the numbers pool).
     pub seeds: usize,
+    /// Runs of the group without any evaluation yet.
+    pub empty: usize,
     /// Fewest and most evaluations a run contributed (`last` unless a run has fewer).
     pub evals: (usize, usize),
     /// Fewest and most steps a run reached.
@@ -90,7 +93,7 @@ pub struct CellStats {
 pub fn cell_stats(g: &Group, last: usize) -> Option<CellStats> {
     let mut pooled = Vec::new();
     let (mut emin, mut emax, mut smin, mut smax) = (usize::MAX, 0, f64::INFINITY, 0.0f64);
-    for r in &g.runs {
+    for r in g.runs.iter().filter(|r| !r.evals.is_empty()) {
         let rets: Vec<f64> = r.evals.iter().map(|e| e.1).collect();
         let tail = stats::last_k(&rets, last);
         pooled.extend_from_slice(tail);
@@ -105,7 +108,8 @@ pub fn cell_stats(g: &Group, last: usize) -> Option<CellStats> {
     Some(CellStats {
         mean: stats::mean(&pooled),
         std: stats::sample_std(&pooled),
-        seeds: g.runs.len(),
+        seeds: g.runs.iter().filter(|r| !r.evals.is_empty()).count(),
+        empty: g.runs.iter().filter(|r| r.evals.is_empty()).count(),
         evals: (emin, emax),
         steps: (smin, smax),
         unfinished: g.runs.iter().filter(|r| r.stopped.is_none() && !r.finished()).count(),
@@ -434,11 +438,15 @@ fn table_markdown(panels: &[Panel], last: usize, groups: &[Group]) -> String {
     for (task, budget, label, s) in details {
         let evals = if s.evals.0 == s.evals.1 { format!("{}", s.evals.0) } else { format!("{}–{}", s.evals.0, s.evals.1) };
         let mut status = Vec::new();
+        let n = s.seeds + s.empty;
         if s.unfinished > 0 {
-            status.push(format!("unfinished: {} of {} runs", s.unfinished, s.seeds));
+            status.push(format!("unfinished: {} of {n} runs", s.unfinished));
         }
         if s.stopped > 0 {
-            status.push(format!("stopped early (error.txt): {} of {} runs", s.stopped, s.seeds));
+            status.push(format!("stopped early (error.txt): {} of {n} runs", s.stopped));
+        }
+        if s.empty > 0 {
+            status.push(format!("{} of {n} runs without an evaluation yet, left out", s.empty));
         }
         if s.evals.0 < last {
             status.push(format!("fewer than {last} evaluations"));

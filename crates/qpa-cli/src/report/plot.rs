@@ -133,19 +133,24 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
         .y_label_formatter(&|y| number_label(*y, (y1 - y0) / 6.0))
         .draw()
         .map_err(|e| err(&e))?;
-    let mut used: Vec<RGBColor> = Vec::new();
+    // Two curves of one method (settings differ) must not share a colour.
+    let mut colors: Vec<RGBColor> = Vec::new();
     for c in &fig.curves {
-        // Two curves of one method (settings differ) must not share a colour.
         let mut color = c.color;
         let mut k = 0;
-        while used.contains(&color) && k < OTHERS.len() {
+        while colors.contains(&color) && k < OTHERS.len() {
             color = OTHERS[k];
             k += 1;
         }
-        used.push(color);
+        colors.push(color);
+    }
+    // Every band first, so no band tints another method's line.
+    for (c, &color) in fig.curves.iter().zip(&colors) {
         let band: Vec<(f64, f64)> =
             c.points.iter().map(|p| (p.x, p.hi)).chain(c.points.iter().rev().map(|p| (p.x, p.lo))).collect();
         chart.draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled()))).map_err(|e| err(&e))?;
+    }
+    for (c, &color) in fig.curves.iter().zip(&colors) {
         chart
             .draw_series(LineSeries::new(c.points.iter().map(|p| (p.x, p.mean)), color.stroke_width(3)))
             .map_err(|e| err(&e))?
