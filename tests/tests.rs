@@ -6,5 +6,6 @@ mod cli;
 mod human;
 mod learning;
 mod preferences;
+mod report;
 mod resume;
 mod util;

@@ -7,6 +7,7 @@ pub mod cli;
 pub mod csvlog;
 pub mod human;
 pub mod pref;
+pub mod report;
 pub mod sweep;
 pub mod train;
 
