@@ -8,7 +8,14 @@ use qpa_env::EnvOptions;
 use crate::util::plans;
 
 fn opts(task: &str) -> EnvOptions<'_> {
-    EnvOptions { task, backend: "cpu", solver: "fast", episode_len: 4, python_path: concat!(env!("CARGO_MANIFEST_DIR"), "/../..") }
+    EnvOptions {
+        task,
+        backend: "cpu",
+        solver: "fast",
+        episode_len: 4,
+        python_path: concat!(env!("CARGO_MANIFEST_DIR"), "/../.."),
+        host: Default::default(),
+    }
 }
 
 #[test]

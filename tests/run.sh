@@ -10,11 +10,13 @@ if ! command -v cargo >/dev/null; then
   echo "cargo not found: install Rust >= 1.95 (rustup, or your distribution's rustc/cargo)" >&2
   exit 1
 fi
-# Python side: jax_env and the interpreter the qpa binary embeds.
+# Python side: jax_env, the interpreter the qpa binary embeds, and gymnasium for the host backend's gym tasks.
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
-"$venv/bin/python" -m pip install -q --disable-pip-version-check -r jax_env/requirements.txt
+"$venv/bin/python" -m pip install -q --disable-pip-version-check -r jax_env/requirements.txt -r host_env/requirements.txt
+# MetaWorld runs in its own venv (host backend workers); made once, then this returns at once.
+bash host_env/setup_metaworld.sh
 site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 export PYO3_PYTHON="$venv/bin/python"
 export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}"

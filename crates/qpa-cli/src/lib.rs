@@ -46,7 +46,17 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
             group[0].config.run.method.name()
         );
         let opts = train::TrainOptions { progress, trace_losses: false, poison: None };
-        let s = train::train_group(group, &dirs, &device, &opts)?;
+        let s = match train::train_group(group, &dirs, &device, &opts) {
+            Ok(s) => s,
+            Err(e) => {
+                // The group ends here (an environment worker failed, a file could not be written): what its
+                // runs logged so far stays, and each run directory says why it stopped.
+                for d in &dirs {
+                    let _ = std::fs::write(d.join("error.txt"), format!("{e:#}\n"));
+                }
+                return Err(e);
+            }
+        };
         for r in &s {
             if let Some(e) = r.evals.last() {
                 let nan = if r.nan_resets > 0 { format!("  env/nan_resets {}", r.nan_resets) } else { String::new() };
@@ -65,10 +75,11 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
 
 fn final_info(group: &[RunPlan], e: &train::EvalResult) -> String {
     let spec_names = match group[0].config.run.task.as_str() {
-        "nav2d" => vec!["final_distance"],
+        "nav2d" => vec![("final_distance", 1.0)],
+        t if t.starts_with("metaworld_") => vec![("success_rate", 100.0)],
         _ => vec![],
     };
-    spec_names.iter().zip(&e.final_info).map(|(n, v)| format!("{n} {v:.3}")).collect::<Vec<_>>().join(" ")
+    spec_names.iter().zip(&e.final_info).map(|((n, scale), v)| format!("{n} {:.3}", v * scale)).collect::<Vec<_>>().join(" ")
 }
 
 /// Mean ± std over seeds of the last evaluation's return, per (config, method, swept values).

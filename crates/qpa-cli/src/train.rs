@@ -76,6 +76,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         solver: cfg.env.solver.name(),
         episode_len: cfg.env.episode_len,
         python_path: &python_path,
+        host: (&cfg.env).into(),
     };
     let mut env = qpa_env::make(&env_opts, &env_seeds)?;
     let n_eval = cfg.run.eval_episodes;
@@ -90,7 +91,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut act_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Act, 0)).collect();
     let mut replay_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect();
 
-    let info_cols: Vec<String> = spec.info_names.iter().map(|n| format!("final_{n}")).collect();
+    let info_cols: Vec<String> = spec.eval_columns();
     let mut train_logs = Vec::with_capacity(runs);
     let mut eval_logs = Vec::with_capacity(runs);
     for dir in dirs {
@@ -270,7 +271,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     Some(fb.total as f64),
                     Some(fb.labeled as f64),
                 ];
-                row.extend(info.iter().map(|v| Some(*v)));
+                row.extend(spec.eval_values(&info).into_iter().map(Some));
                 eval_logs[r].row(&row)?;
                 eval_logs[r].flush()?;
                 train_logs[r].flush()?;

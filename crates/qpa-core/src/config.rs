@@ -67,7 +67,9 @@ pub struct Config {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RunConfig {
-    /// Task name: `nav2d` (native). Default: `nav2d`.
+    /// Task name: `nav2d` (native), a DMC task (`walker_walk`, ...), a MetaWorld v3 task
+    /// (`metaworld_door-unlock`, `metaworld_drawer-open`, `metaworld_door-open`) or `gym` (any Gymnasium id,
+    /// named by `env.gym_id`). Default: `nav2d`.
     pub task: String,
     /// Algorithm. Default: `sac`.
     pub method: Method,
@@ -112,6 +114,9 @@ pub enum Backend {
     Mjx,
     /// dm_control's own suite stepped one environment after another (the reference, CPU only).
     Cpu,
+    /// Worker processes, each under `env.python`, stepping Python environments (MetaWorld, Gymnasium)
+    /// through shared memory.
+    Host,
 }
 
 /// MJX constraint-solver settings.
@@ -144,11 +149,35 @@ pub struct EnvConfig {
     pub backend: Backend,
     /// MJX solver settings. Default: `fast`.
     pub solver: SolverChoice,
+    /// Interpreter the host workers run under (a path, or a name on PATH). Default: empty, which is
+    /// `$QPA_METAWORLD_PYTHON` or else `~/.cache/qpa-metaworld-venv/bin/python` (the venv
+    /// `host_env/setup_metaworld.sh` makes) for the MetaWorld tasks, and `python3` for `gym`.
+    pub python: String,
+    /// Gymnasium id of `run.task = "gym"`, made as `gymnasium.make(gym_id, max_episode_steps =
+    /// env.episode_len, **gym_kwargs)`; `module:Id` imports `module` first. Default: empty.
+    pub gym_id: String,
+    /// Host worker processes per environment batch; 0 is one per CPU core, never more than one per
+    /// environment. Default: 0.
+    pub workers: usize,
+    /// Seconds a host worker may take to answer one reset or step before the run ends with an error (its
+    /// start, imports included, gets at least 30 s). Default: 60.
+    pub worker_timeout: f64,
+    /// Keyword arguments of `gymnasium.make` for `run.task = "gym"`. Default: none.
+    pub gym_kwargs: toml::Table,
 }
 
 impl Default for EnvConfig {
     fn default() -> Self {
-        EnvConfig { episode_len: 1000, backend: Backend::Auto, solver: SolverChoice::Fast }
+        EnvConfig {
+            episode_len: 1000,
+            backend: Backend::Auto,
+            solver: SolverChoice::Fast,
+            python: String::new(),
+            gym_id: String::new(),
+            workers: 0,
+            worker_timeout: 60.0,
+            gym_kwargs: toml::Table::new(),
+        }
     }
 }
 
@@ -157,6 +186,7 @@ impl EnvConfig {
     pub fn resolved_backend(&self, task: &str) -> Backend {
         match (self.backend, task) {
             (Backend::Auto, "nav2d") => Backend::Native,
+            (Backend::Auto, t) if is_host_task(t) => Backend::Host,
             (Backend::Auto, _) => Backend::Mjx,
             (b, _) => b,
         }
@@ -170,6 +200,7 @@ impl Backend {
             Backend::Native => "native",
             Backend::Mjx => "mjx",
             Backend::Cpu => "cpu",
+            Backend::Host => "host",
         }
     }
 }
@@ -460,9 +491,26 @@ impl Default for QpaConfig {
     }
 }
 
-/// Tasks this build knows, so a config is checked before any run starts. All but nav2d run in `jax_env`.
-pub const KNOWN_TASKS: &[&str] =
-    &["nav2d", "walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
+/// Tasks this build knows, so a config is checked before any run starts. nav2d is native, the DMC tasks
+/// run in `jax_env`, the MetaWorld tasks and `gym` in host worker processes.
+pub const KNOWN_TASKS: &[&str] = &[
+    "nav2d",
+    "walker_walk",
+    "walker_run",
+    "cheetah_run",
+    "quadruped_walk",
+    "quadruped_run",
+    "humanoid_stand",
+    "metaworld_door-unlock",
+    "metaworld_drawer-open",
+    "metaworld_door-open",
+    "gym",
+];
+
+/// Tasks that only the host backend runs: MetaWorld and Gymnasium environments.
+pub fn is_host_task(task: &str) -> bool {
+    task == "gym" || task.starts_with("metaworld_")
+}
 
 /// One resolved run: a config with a single seed and no sweep left, plus what was swept to get it.
 #[derive(Debug, Clone, PartialEq)]
@@ -474,11 +522,16 @@ pub struct RunPlan {
 }
 
 impl RunPlan {
-    /// `runs/<task>__<method>__<budget>__<seed>` plus `__key=value` for each swept key.
+    /// `runs/<task>__<method>__<budget>__<seed>` plus `__key=value` for each swept key; a `gym` task is
+    /// named `gym_<env.gym_id>`.
     pub fn dir_name(&self) -> String {
+        let task = match self.config.run.task.as_str() {
+            "gym" => format!("gym_{}", self.config.env.gym_id.replace(':', "_")),
+            t => t.to_string(),
+        };
         let mut name = format!(
             "{}__{}__{}__{}",
-            self.config.run.task,
+            task,
             self.config.run.method.name(),
             self.budget(),
             self.seed
@@ -659,13 +712,22 @@ impl Config {
         }
         positive("env.episode_len", self.env.episode_len as f64)?;
         let backend = self.env.resolved_backend(&r.task);
-        let native = r.task == "nav2d";
-        if native != (backend == Backend::Native) {
+        let fits = match r.task.as_str() {
+            "nav2d" => backend == Backend::Native,
+            t if is_host_task(t) => backend == Backend::Host,
+            _ => matches!(backend, Backend::Mjx | Backend::Cpu),
+        };
+        if !fits {
             return Err(CoreError::invalid(
                 "env.backend",
-                format!("`{}` cannot run {} (nav2d is native; the DMC tasks run on mjx or cpu)", backend.name(), r.task),
+                format!(
+                    "`{}` cannot run {} (nav2d is native; the DMC tasks run on mjx or cpu; MetaWorld and gym on host)",
+                    backend.name(),
+                    r.task
+                ),
             ));
         }
+        self.validate_host()?;
         in_open_unit("sac.discount", s.discount, true)?;
         positive("sac.init_temperature", s.init_temperature)?;
         positive("sac.alpha_lr", s.alpha_lr)?;
@@ -705,6 +767,21 @@ impl Config {
 }
 
 impl Config {
+    fn validate_host(&self) -> Result<()> {
+        let (task, env) = (self.run.task.as_str(), &self.env);
+        if task == "gym" && env.gym_id.trim().is_empty() {
+            return Err(CoreError::invalid("env.gym_id", "run.task = \"gym\" needs a Gymnasium id (e.g. \"Pendulum-v1\")"));
+        }
+        if task != "gym" && !env.gym_id.is_empty() {
+            return Err(CoreError::invalid("env.gym_id", format!("only used with run.task = \"gym\" (run.task is {task})")));
+        }
+        if task != "gym" && !env.gym_kwargs.is_empty() {
+            return Err(CoreError::invalid("env.gym_kwargs", format!("only used with run.task = \"gym\" (run.task is {task})")));
+        }
+        positive("env.worker_timeout", env.worker_timeout)?;
+        Ok(())
+    }
+
     fn validate_preferences(&self) -> Result<()> {
         let (q, w, t, p, s, a) = (&self.query, &self.reward, &self.teacher, &self.pebble, &self.surf, &self.qpa);
         let ep = self.env.episode_len;
@@ -853,9 +930,37 @@ mod tests {
     #[test]
     fn a_backend_that_cannot_run_the_task_is_rejected() {
         let e = err(MIN, &["env.backend=\"mjx\""]);
-        assert_eq!(e, "env.backend: `mjx` cannot run nav2d (nav2d is native; the DMC tasks run on mjx or cpu)");
+        assert_eq!(
+            e,
+            "env.backend: `mjx` cannot run nav2d (nav2d is native; the DMC tasks run on mjx or cpu; MetaWorld and gym on host)"
+        );
         let e = err(MIN, &["run.task=\"walker_walk\"", "env.backend=\"native\""]);
         assert!(e.starts_with("env.backend: `native` cannot run walker_walk"), "{e}");
+    }
+
+    #[test]
+    fn metaworld_and_gym_tasks_run_on_the_host_backend_only() {
+        let mw = ["run.task=\"metaworld_door-unlock\"", "env.episode_len=500"];
+        let plans = parse(MIN, &mw.map(String::from)).unwrap().expand().unwrap();
+        assert_eq!(plans[0].config.env.resolved_backend("metaworld_door-unlock"), Backend::Host);
+        let e = err(MIN, &[mw[0], "env.backend=\"mjx\""]);
+        assert!(e.starts_with("env.backend: `mjx` cannot run metaworld_door-unlock"), "{e}");
+        let e = err(MIN, &["run.task=\"walker_walk\"", "env.backend=\"host\""]);
+        assert!(e.starts_with("env.backend: `host` cannot run walker_walk"), "{e}");
+    }
+
+    #[test]
+    fn a_gym_task_needs_an_id_and_is_named_by_it() {
+        let e = err(MIN, &["run.task=\"gym\""]);
+        assert!(e.starts_with("env.gym_id: run.task = \"gym\" needs a Gymnasium id"), "{e}");
+        let e = err(MIN, &["env.gym_id=\"Pendulum-v1\""]);
+        assert_eq!(e, "env.gym_id: only used with run.task = \"gym\" (run.task is nav2d)");
+        let sets = ["run.task=\"gym\"", "env.gym_id=\"pkg.mod:Thing-v0\"", "env.gym_kwargs={ g = 9.81 }"].map(String::from);
+        let plans = parse(MIN, &sets).unwrap().expand().unwrap();
+        assert_eq!(plans[0].dir_name(), "gym_pkg.mod_Thing-v0__sac__0__0");
+        assert_eq!(plans[0].config.env.gym_kwargs["g"].as_float(), Some(9.81));
+        let e = err(MIN, &[&sets[0], &sets[1], "env.worker_timeout=0"]);
+        assert_eq!(e, "env.worker_timeout: must be > 0 (got 0)");
     }
 
     #[test]

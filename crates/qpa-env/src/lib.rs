@@ -4,6 +4,7 @@
 //! themselves when an episode ends; the step result keeps the true successor observation apart from the
 //! observation to act on next, and termination apart from truncation, so time limits bootstrap.
 
+pub mod host;
 pub mod nav2d;
 #[cfg(feature = "python")]
 pub mod python;
@@ -19,6 +20,10 @@ pub enum EnvError {
     /// An exception raised in `jax_env` (Python).
     #[error("jax_env: {0}")]
     Python(String),
+    /// A host worker failed (raised, died or hung), or the pool could not start: the message names the
+    /// worker, its environments and the task, with the worker's traceback.
+    #[error("{0}")]
+    Host(String),
     /// The task needs a backend this build does not have.
     #[error("task `{task}` needs env.backend = mjx or cpu, which needs a build with the `python` feature")]
     NoPython { task: String },
@@ -34,9 +39,23 @@ pub struct EnvSpec {
     pub act_dim: usize,
     /// Time limit in control steps.
     pub episode_len: usize,
-    /// Per-step diagnostics the task reports beside the reward (nav2d: `distance`); evaluation logs the
-    /// value at each episode's last step as `final_<name>`.
+    /// Per-step diagnostics the task reports beside the reward (nav2d: `distance`; MetaWorld: `success`,
+    /// 1 once any step of the episode so far succeeded); evaluation logs the mean over episodes of the
+    /// value at each episode's last step (see [`EnvSpec::eval_columns`]).
     pub info_names: Vec<String>,
+}
+
+impl EnvSpec {
+    /// `eval.csv` columns of the info values: `final_<name>`, except MetaWorld's `success`, whose mean is
+    /// B-Pref's `success_rate` in percent.
+    pub fn eval_columns(&self) -> Vec<String> {
+        self.info_names.iter().map(|n| if n == "success" { "success_rate".into() } else { format!("final_{n}") }).collect()
+    }
+
+    /// The column values of [`EnvSpec::eval_columns`] from the per-info means over episodes.
+    pub fn eval_values(&self, means: &[f64]) -> Vec<f64> {
+        self.info_names.iter().zip(means).map(|(n, m)| if n == "success" { 100.0 * m } else { *m }).collect()
+    }
 }
 
 /// What one batched step returns; every vector is `[envs, ...]` row-major.
@@ -80,15 +99,18 @@ pub trait BatchEnv {
 pub const PYTHON_TASKS: &[&str] =
     &["walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
 
-/// How to build environments: `backend` is `native` (nav2d), `mjx` or `cpu` (dm_control's suite).
+/// How to build environments: `backend` is `native` (nav2d), `mjx` or `cpu` (dm_control's suite) or
+/// `host` (MetaWorld and Gymnasium in worker processes).
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnvOptions<'a> {
     pub task: &'a str,
     pub backend: &'a str,
     pub solver: &'a str,
     pub episode_len: usize,
-    /// Where `jax_env/` is importable from (prepended to Python's `sys.path`).
+    /// Where `jax_env/` is importable from (prepended to Python's `sys.path`), and where `host_env/` is.
     pub python_path: &'a str,
+    /// The host backend's `[env]` keys (interpreter, Gymnasium id, workers, timeout).
+    pub host: host::HostOptions,
 }
 
 /// Build `seeds.len()` environments (one seed per environment: its reset stream).
@@ -96,6 +118,9 @@ pub fn make(opts: &EnvOptions, seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
     match opts.task {
         "nav2d" => Ok(Box::new(nav2d::Nav2d::new(seeds.len(), opts.episode_len))),
         t if PYTHON_TASKS.contains(&t) => make_python(opts, seeds),
+        t if host::HostTask::resolve(t, &opts.host).is_some() => {
+            Ok(Box::new(host::HostPool::new(t, &opts.host, seeds, opts.episode_len, opts.python_path)?))
+        }
         other => Err(EnvError::UnknownTask(other.to_string())),
     }
 }
