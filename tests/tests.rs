@@ -3,6 +3,7 @@
 mod batching;
 mod bridge;
 mod cli;
+mod host;
 mod learning;
 mod preferences;
 mod util;

@@ -280,9 +280,13 @@ impl HostPool {
     ) -> Result<()> {
         let n = seeds.len();
         for (w, (lo, hi)) in slices(n, workers).into_iter().enumerate() {
+            // PYTHONPATH is the embedded interpreter's (the main venv's site-packages): a worker's interpreter
+            // brings its own, and the main venv's mujoco 4 must not shadow MetaWorld's mujoco 3.3.
             let mut child = Command::new(python)
                 .arg("-u")
                 .arg(script)
+                .env_remove("PYTHONPATH")
+                .env_remove("PYTHONHOME")
                 .stdin(Stdio::piped())
                 .stdout(Stdio::piped())
                 .stderr(Stdio::piped())
