@@ -21,6 +21,6 @@ site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["pur
 export PYO3_PYTHON="$venv/bin/python"
 export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 export MUJOCO_GL=disable
-"$venv/bin/python" -m pytest jax_env/tests
+"$venv/bin/python" -m pytest jax_env/tests host_env/tests
 # default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
 cargo test --locked "$@"
