@@ -160,7 +160,7 @@ pub struct EnvConfig {
     /// environment. Default: 0.
     pub workers: usize,
     /// Seconds a host worker may take to answer one reset or step before the run ends with an error (its
-    /// start, imports included, gets at least 30 s). Default: 60.
+    /// start, imports included, gets at least 30 s plus 2 s per environment it makes). Default: 60.
     pub worker_timeout: f64,
     /// Keyword arguments of `gymnasium.make` for `run.task = "gym"`. Default: none.
     pub gym_kwargs: toml::Table,

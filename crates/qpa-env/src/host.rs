@@ -42,8 +42,10 @@ pub const METAWORLD_TASKS: &[(&str, &str)] = &[
 /// Where the MetaWorld venv is when neither `env.python` nor `$QPA_METAWORLD_PYTHON` says otherwise.
 pub const METAWORLD_VENV: &str = ".cache/qpa-metaworld-venv";
 
-/// The start of a worker (imports, making the environments) may take at least this long.
+/// The start of a worker (imports, making its environments) may take at least this long, plus
+/// [`START_PER_ENV`] for each of its environments (a MetaWorld env takes ~0.3 s to make).
 const MIN_START_TIMEOUT: Duration = Duration::from_secs(30);
+const START_PER_ENV: Duration = Duration::from_secs(2);
 /// How much of a worker's stderr an error quotes.
 const STDERR_TAIL: usize = 6000;
 
@@ -231,6 +233,9 @@ impl HostPool {
     /// `episode_len`. `root` is where `host_env/` lives.
     pub fn new(task: &str, opts: &HostOptions, seeds: &[u64], episode_len: usize, root: &str) -> Result<Self> {
         let host = HostTask::resolve(task, opts).ok_or_else(|| EnvError::UnknownTask(task.to_string()))?;
+        if seeds.is_empty() {
+            return Err(EnvError::Host(format!("no environments of {task} to make (one seed per environment)")));
+        }
         let python = host.python(opts);
         let script = Path::new(root).join("host_env").join("worker.py");
         if !script.is_file() {
@@ -279,7 +284,9 @@ impl HostPool {
         tx: Sender<Msg>,
     ) -> Result<()> {
         let n = seeds.len();
-        for (w, (lo, hi)) in slices(n, workers).into_iter().enumerate() {
+        let parts = slices(n, workers);
+        let most = parts.iter().map(|(lo, hi)| hi - lo).max().unwrap_or(0) as u32;
+        for (w, (lo, hi)) in parts.into_iter().enumerate() {
             // PYTHONPATH is the embedded interpreter's (the main venv's site-packages): a worker's interpreter
             // brings its own, and the main venv's mujoco 4 must not shadow MetaWorld's mujoco 3.3.
             let mut child = Command::new(python)
@@ -315,7 +322,7 @@ impl HostPool {
             });
             self.send(w, &init.to_string())?;
         }
-        let start_timeout = self.timeout.max(MIN_START_TIMEOUT);
+        let start_timeout = self.timeout.max(MIN_START_TIMEOUT) + START_PER_ENV * most;
         let answers = self.gather("start", start_timeout)?;
         let mut dims = None;
         for (w, a) in answers.iter().enumerate() {
