@@ -406,6 +406,12 @@ impl HostPool {
                     let status = self.reap(w, Duration::from_secs(2));
                     return Err(self.fail(w, what, describe_exit(status)));
                 }
+                // Every reader sends its worker's end of output before it goes, so a closed channel means
+                // the pending workers' output has ended too.
+                Err(RecvTimeoutError::Disconnected) => {
+                    let status = self.reap(first, Duration::from_secs(2));
+                    return Err(self.fail(first, what, describe_exit(status)));
+                }
                 Err(RecvTimeoutError::Timeout) => {
                     self.dump_stack(first);
                     return Err(self.fail(
@@ -414,7 +420,6 @@ impl HostPool {
                         format!("did not answer within {:.3} s (env.worker_timeout) and was killed", timeout.as_secs_f64()),
                     ));
                 }
-                Err(RecvTimeoutError::Disconnected) => unreachable!("the pool holds a sender for as long as it lives"),
             }
         }
         Ok(answers)
