@@ -134,6 +134,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut eval_cols = columns(EVAL_COLUMNS);
     eval_cols.extend(info_cols.iter().cloned());
     let run_names: Vec<String> = plans.iter().map(|p| p.dir_name()).collect();
+    if opts.checkpoint.is_some() {
+        // find out now, not at the first checkpoint hours later
+        env.save_state().with_context(|| format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task))?;
+    }
     let resume_from = match &opts.checkpoint {
         Some(c) if opts.resume && c.path.exists() => Some(GroupCheckpoint::load(&c.path, &run_names)?),
         _ => None,
