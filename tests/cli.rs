@@ -146,14 +146,17 @@ fn bench_writes_a_table_with_every_workload() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("bench.md");
     let status = Command::new(qpa())
-        .args(["bench", "--runs", "1,2", "--hidden", "8", "--batch", "8", "--iters", "1", "--relabel", "10", "--matmul", "16", "--out"])
+        .args(["bench", "--runs", "1,2", "--hidden", "8", "--batch", "8", "--iters", "1", "--relabel", "10", "--matmul", "16"])
+        .args(["--precision", "f32,bf16", "--check-cpu", "3", "--out"])
         .arg(&out)
         .output()
         .unwrap();
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let md = std::fs::read_to_string(&out).unwrap();
-    assert!(md.contains("fp32 matmul 16x16"));
-    assert_eq!(md.matches("| SAC update").count(), 2);
+    assert!(md.contains("f32 matmul 16x16") && md.contains("bf16 matmul 16x16"), "{md}");
+    assert_eq!(md.matches("| SAC update").count(), 4, "R = 1, 2 at f32 and bf16 operands");
+    // the CPU backend against itself: identical from the same start
+    assert!(md.contains("losses **0.00e0**") && md.contains("predicted rewards on 10k rows **0.00e0**"), "{md}");
     assert_eq!(md.matches("| reward minibatch").count(), 2);
     assert_eq!(md.matches("| relabel 10 transitions per run").count(), 2);
 }

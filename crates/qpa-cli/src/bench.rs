@@ -107,7 +107,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     for &p in &spec.precisions {
         set_matmul_precision(p);
         let mut shapes: Vec<(usize, usize, usize)> = spec.runs.iter().map(|&r| (r, spec.hidden, spec.batch)).collect();
-        if p == spec.precisions[0] {
+        if p == spec.precisions[0] && (spec.hidden > 64 || spec.batch > 64) {
             // The op-overhead floor: tiny networks and batches, where arithmetic is negligible.
             for &r in [1, *spec.runs.iter().max().unwrap_or(&1)].iter() {
                 shapes.push((r, 64, 64));
