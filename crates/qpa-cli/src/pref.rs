@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use anyhow::Result;
 use burn::tensor::Device;
 
-use qpa_core::config::{Config, Method, QueryMethod, RunPlan};
+use qpa_core::config::{Config, Method, QueryMethod, RunPlan, RuneConfig};
 use qpa_core::preference::PreferenceBuffer;
 use qpa_core::query::{Budget, disagreement, entropy, kcenter_greedy, top_k};
 use qpa_core::replay::ReplayBuffer;
@@ -15,6 +15,7 @@ use qpa_core::rng::{Rng, Stream, stream};
 use qpa_core::segments::{EpisodeFifo, EpisodeRecorder, SegRef, Segments, Window};
 use qpa_core::teacher::{Answer, Teacher};
 use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, WindowSpec};
+use qpa_learn::PolicyLogProb;
 use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
@@ -58,6 +59,8 @@ pub struct Prefs {
     act_dim: usize,
     envs_per_run: usize,
     episode_len: usize,
+    /// RUNE's bonus schedule, where the method is RUNE.
+    rune: Option<RuneConfig>,
 }
 
 impl Prefs {
@@ -90,6 +93,7 @@ impl Prefs {
             open_returns: vec![0.0; plans.len() * e],
             logs,
             label_window: Window { start: (stored_len - seg) / 2, len: seg },
+            rune: (cfg.run.method == Method::Rune).then(|| cfg.rune.clone()),
             stored_len,
             cfg,
             obs_dim,
@@ -99,8 +103,9 @@ impl Prefs {
         })
     }
 
-    /// r̂ of every environment's (obs, act): `obs` `[R·E, o]`, `act` `[R·E, a]` -> `[R·E]`.
-    pub fn predict_step(&self, obs: &[f32], act: &[f32]) -> Vec<f32> {
+    /// The agent's reward for every environment's (obs, act) at environment step `step`: r̂, plus RUNE's
+    /// bonus where it applies. `obs` `[R·E, o]`, `act` `[R·E, a]` -> `[R·E]`.
+    pub fn predict_step(&self, step: u64, obs: &[f32], act: &[f32]) -> Vec<f32> {
         let (o, a, e) = (self.obs_dim, self.act_dim, self.envs_per_run);
         let runs = self.budgets.len();
         let rows: Vec<Vec<f32>> = (0..runs)
@@ -114,7 +119,37 @@ impl Prefs {
             })
             .collect();
         let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
-        self.reward.predict(&refs).concat()
+        self.agent_rewards(step, &refs).concat()
+    }
+
+    /// What the agent trains on for `rows[r]` (`[n, o + a]`) at environment step `step`: the ensemble's
+    /// mean, or for RUNE mean + β_t · std. The reference applies β_t at update time to a stored std; we
+    /// store the sum, so a transition carries the β_t of when it was stored or last relabelled (at most
+    /// `query.every` steps old while sessions run).
+    fn agent_rewards(&self, step: u64, rows: &[&[f32]]) -> Vec<Vec<f32>> {
+        match &self.rune {
+            Some(rune) => self.reward.predict_with_bonus(rows, rune.beta(step)),
+            None => self.reward.predict(rows),
+        }
+    }
+
+    /// Relabel the replay buffers of the runs with `which[r]` with the agent's reward at `step`.
+    pub fn relabel(&self, step: u64, replay: &mut ReplayBuffer, which: &[bool]) {
+        let rows: Vec<Vec<f32>> = (0..which.len()).map(|r| if which[r] { replay.obs_act(r) } else { vec![] }).collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+        for (r, rewards) in self.agent_rewards(step, &refs).into_iter().enumerate() {
+            if which[r] {
+                replay.relabel(r, &rewards);
+            }
+        }
+    }
+
+    /// Run `r`'s last `k` labelled pairs (fewer while it has fewer): `([n, 2, len, o + a], [n])`.
+    pub fn recent_pairs(&self, r: usize, k: usize) -> (&[f32], &[f32]) {
+        let p = &self.prefs[r];
+        let n = p.len().min(k);
+        let w = 2 * p.segment_len() * p.dim();
+        (&p.pairs()[(p.len() - n) * w..], &p.labels()[p.len() - n..])
     }
 
     /// Record env `i` (run-major) stepping; finished episodes enter the run's query buffer.
@@ -160,6 +195,12 @@ impl Prefs {
     /// One feedback session of every run with budget left: select, label, train the reward models, relabel
     /// the replay buffers. `first` is PEBBLE's first session (uniform queries, thresholds with ε once).
     pub fn session(&mut self, step: u64, first: bool, sac: &Sac, replay: &mut ReplayBuffer) -> Result<()> {
+        self.session_with(step, first, sac, Some(replay))
+    }
+
+    /// [`Prefs::session`] for any policy (the log-likelihood diagnostic) and an optional replay buffer to
+    /// relabel (on-policy PrefPPO has none).
+    pub fn session_with(&mut self, step: u64, first: bool, policy: &dyn PolicyLogProb, replay: Option<&mut ReplayBuffer>) -> Result<()> {
         let runs = self.budgets.len();
         let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
@@ -169,7 +210,7 @@ impl Prefs {
 
         // Label.
         let mut trained = vec![false; runs];
-        let loglik = self.log_likelihood(sac, &selected);
+        let loglik = self.log_likelihood(policy, &selected);
         for r in 0..runs {
             let Some((s0, s1)) = &selected[r] else { continue };
             let seg = self.cfg.query.segment_len;
@@ -213,11 +254,9 @@ impl Prefs {
             self.reward.train(&data, &spec, &mut self.rngs)
         };
 
-        // Relabel every run's whole replay buffer with its ensemble's mean.
-        let rows: Vec<Vec<f32>> = (0..runs).map(|r| replay.obs_act(r)).collect();
-        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
-        for (r, rewards) in self.reward.predict(&refs).into_iter().enumerate() {
-            replay.relabel(r, &rewards);
+        // Relabel every run's whole replay buffer with its ensemble's mean (RUNE: plus the bonus).
+        if let Some(replay) = replay {
+            self.relabel(step, replay, &vec![true; runs]);
         }
 
         for r in 0..runs {
@@ -276,7 +315,7 @@ impl Prefs {
     /// Per run, the mean log π(a|s) over every step of its queried segments (`None` where it asked
     /// nothing), under each run's own current policy: one batched call for all runs, rows zero-padded
     /// to the longest session.
-    fn log_likelihood(&self, sac: &Sac, selected: &[Option<(Segments, Segments)>]) -> Vec<Option<f64>> {
+    fn log_likelihood(&self, policy: &dyn PolicyLogProb, selected: &[Option<(Segments, Segments)>]) -> Vec<Option<f64>> {
         let (o, a) = (self.obs_dim, self.act_dim);
         let d = o + a;
         let steps: Vec<usize> = selected.iter().map(|s| s.as_ref().map_or(0, |(s0, _)| 2 * s0.n * s0.len)).collect();
@@ -295,7 +334,7 @@ impl Prefs {
             obs.resize(obs.len() + (rows - n) * o, 0.0);
             act.resize(act.len() + (rows - n) * a, 0.0);
         }
-        let lp = sac.log_prob(obs, act, rows);
+        let lp = policy.log_prob(obs, act, rows);
         steps
             .iter()
             .enumerate()

@@ -134,7 +134,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         let res = env.step(&actions)?;
         steps += e as u64;
         // The agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat).
-        let learned = prefs.as_ref().map(|p| p.predict_step(&obs, &actions));
+        let learned = prefs.as_ref().map(|p| p.predict_step(steps, &obs, &actions));
         for r in 0..runs {
             for k in 0..e {
                 let i = r * e + k;

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{CoreError, Result};
 
-/// Which algorithm a run trains. Every method is SAC underneath except PrefPPO (not yet built).
+/// Which algorithm a run trains. Every method is SAC underneath except PrefPPO.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
@@ -23,6 +23,12 @@ pub enum Method {
     Surf,
     /// QPA: policy-aligned queries, hybrid replay, snippet augmentation, one reward model.
     Qpa,
+    /// PrefPPO (B-Pref): on-policy PPO on the learned reward, many environments per run (`[ppo]`).
+    Prefppo,
+    /// MRN (Liu et al. 2022): PEBBLE plus a bilevel reward update through one critic step (`[mrn]`).
+    Mrn,
+    /// RUNE (Liang et al. 2022): PEBBLE plus an exploration bonus from the ensemble's spread (`[rune]`).
+    Rune,
 }
 
 impl Method {
@@ -32,6 +38,9 @@ impl Method {
             Method::Pebble => "pebble",
             Method::Surf => "surf",
             Method::Qpa => "qpa",
+            Method::Prefppo => "prefppo",
+            Method::Mrn => "mrn",
+            Method::Rune => "rune",
         }
     }
 }
@@ -57,6 +66,12 @@ pub struct Config {
     pub surf: SurfConfig,
     #[serde(default)]
     pub qpa: QpaConfig,
+    #[serde(default)]
+    pub ppo: PpoConfig,
+    #[serde(default)]
+    pub mrn: MrnConfig,
+    #[serde(default)]
+    pub rune: RuneConfig,
     /// Sweep grid: a TOML path (`"sac.actor_lr"`) mapped to a list of values. The cartesian product of all
     /// lists, times `run.seeds`, gives the runs. Runs whose networks have the same shapes train batched.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
@@ -460,6 +475,125 @@ impl Default for QpaConfig {
     }
 }
 
+/// `[ppo]`: PrefPPO's on-policy learner, stable-baselines3's PPO as B-Pref runs it (`train_PrefPPO.py`).
+/// Defaults are that script's defaults; its walker script sets `lr = 5e-5`, 3 × 256 hidden layers and
+/// 32 environments (`run.envs_per_run`). PrefPPO acts with its policy from the first step (no
+/// `run.seed_steps`) and uses `[query]`, `[reward]`, `[teacher]` and `pebble.knn_k` like PEBBLE; `[sac]`
+/// does not apply.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Adam learning rate of policy and value networks (one optimizer, constant). Default: 3e-4.
+    pub lr: f64,
+    /// Adam ε (stable-baselines3 sets 1e-5 for PPO). Default: 1e-5.
+    pub adam_eps: f64,
+    /// Rollout length per environment; a rollout is `n_steps × run.envs_per_run` transitions per run.
+    /// Default: 500.
+    pub n_steps: usize,
+    /// Minibatch size per run. Default: 64.
+    pub batch_size: usize,
+    /// Passes over each rollout. Default: 20.
+    pub n_epochs: usize,
+    /// Discount γ. Default: 0.99.
+    pub gamma: f64,
+    /// GAE λ. Default: 0.92.
+    pub gae_lambda: f64,
+    /// Initial clip range ε of the ratio; it decays linearly to 0 over `run.total_steps`. Default: 0.4.
+    pub clip_init: f64,
+    /// Entropy bonus coefficient. Default: 0.
+    pub ent_coef: f64,
+    /// Value loss coefficient. Default: 0.5.
+    pub vf_coef: f64,
+    /// Per-run global gradient-norm clip over all parameters. Default: 0.5.
+    pub max_grad_norm: f64,
+    /// Hidden width of the (separate) policy and value MLPs, tanh activations. Default: 1024.
+    pub hidden_dim: usize,
+    /// Hidden layers of each MLP. Default: 2.
+    pub hidden_layers: usize,
+    /// Generalized state-dependent exploration (gSDE) instead of a state-independent Gaussian. Default: true.
+    pub use_sde: bool,
+    /// Resample the gSDE exploration matrices every this many rollout steps. Default: 4.
+    pub sde_freq: usize,
+    /// Initial log std (of the gSDE weights, or of the actions without gSDE). Default: 0.
+    pub log_std_init: f64,
+    /// Normalise observations by running mean and variance (clipped to ±10), as `VecNormalize`. Default: true.
+    pub normalize_obs: bool,
+    /// Environment steps (all of a run's envs counted) of state-entropy pretraining. Default: 32_000.
+    pub unsup_steps: u64,
+    /// Passes over each pretraining rollout. Default: 50.
+    pub unsup_epochs: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            lr: 3e-4,
+            adam_eps: 1e-5,
+            n_steps: 500,
+            batch_size: 64,
+            n_epochs: 20,
+            gamma: 0.99,
+            gae_lambda: 0.92,
+            clip_init: 0.4,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            hidden_dim: 1024,
+            hidden_layers: 2,
+            use_sde: true,
+            sde_freq: 4,
+            log_std_init: 0.0,
+            normalize_obs: true,
+            unsup_steps: 32_000,
+            unsup_epochs: 50,
+        }
+    }
+}
+
+/// `[mrn]`: Meta-Reward-Net's bilevel update (Liu et al. 2022, `train_MRN.py`). Every `num_meta_steps`
+/// environment steps while feedback remains, the SAC update of that step is preceded by a reward step:
+/// one SGD step of a copy of the critic on r̂, then the gradient of the copy's preference loss over the
+/// last `query.per_session` labelled pairs flows back to r̂.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MrnConfig {
+    /// Environment steps between bilevel updates (the reference's walker command uses 1000). Default: 5000.
+    pub num_meta_steps: u64,
+    /// Weight of the outer (critic preference) loss. Default: 0.1.
+    pub outer_weight: f64,
+}
+
+impl Default for MrnConfig {
+    fn default() -> Self {
+        MrnConfig { num_meta_steps: 5000, outer_weight: 0.1 }
+    }
+}
+
+/// `[rune]`: RUNE's exploration bonus (Liang et al. 2022, `sac_explore.yaml`): the agent's reward is
+/// mean + β_t · std of the ensemble's per-step predictions, β_t = `beta_init` (1 − `beta_decay`)^t with t
+/// the environment step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RuneConfig {
+    /// β0. Default: 0.05.
+    pub beta_init: f64,
+    /// ρ, the decay per environment step. Default: 1e-5.
+    pub beta_decay: f64,
+}
+
+impl Default for RuneConfig {
+    fn default() -> Self {
+        RuneConfig { beta_init: 0.05, beta_decay: 1e-5 }
+    }
+}
+
+impl RuneConfig {
+    /// β_t at environment step `t`.
+    pub fn beta(&self, t: u64) -> f64 {
+        self.beta_init * (1.0 - self.beta_decay).powf(t as f64)
+    }
+}
+
 /// Tasks this build knows, so a config is checked before any run starts. All but nav2d run in `jax_env`.
 pub const KNOWN_TASKS: &[&str] =
     &["nav2d", "walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
@@ -696,7 +830,9 @@ impl Config {
             ));
         }
         // Minibatches are drawn with replacement, as the reference does (1000 seed steps, batch 1024).
-        positive("run.seed_steps", r.seed_steps as f64)?;
+        if r.method != Method::Prefppo {
+            positive("run.seed_steps", r.seed_steps as f64)?;
+        }
         if r.method != Method::Sac {
             self.validate_preferences()?;
         }
@@ -763,6 +899,29 @@ impl Config {
             }
             positive("surf.inv_label_ratio", s.inv_label_ratio as f64)?;
         }
+        match self.run.method {
+            Method::Prefppo => self.validate_ppo()?,
+            Method::Mrn => {
+                positive("mrn.num_meta_steps", self.mrn.num_meta_steps as f64)?;
+                positive("mrn.outer_weight", self.mrn.outer_weight)?;
+            }
+            Method::Rune => {
+                let b = &self.rune;
+                if !(b.beta_init >= 0.0 && b.beta_init.is_finite()) {
+                    return Err(CoreError::invalid("rune.beta_init", format!("must be >= 0 (got {})", b.beta_init)));
+                }
+                if !(0.0..1.0).contains(&b.beta_decay) {
+                    return Err(CoreError::invalid("rune.beta_decay", format!("must be in [0, 1) (got {})", b.beta_decay)));
+                }
+                if w.ensemble < 2 {
+                    return Err(CoreError::invalid(
+                        "reward.ensemble",
+                        format!("RUNE's bonus is the ensemble's std and needs reward.ensemble >= 2 (got {})", w.ensemble),
+                    ));
+                }
+            }
+            _ => {}
+        }
         if !(0.0..=1.0).contains(&a.hybrid_ratio) {
             return Err(CoreError::invalid("qpa.hybrid_ratio", format!("must be in [0, 1] (got {})", a.hybrid_ratio)));
         }
@@ -777,6 +936,47 @@ impl Config {
                     format!("must be >= qpa.policy_aligned_episodes ({})", a.policy_aligned_episodes),
                 ));
             }
+        }
+        Ok(())
+    }
+}
+
+impl Config {
+    fn validate_ppo(&self) -> Result<()> {
+        let p = &self.ppo;
+        positive("ppo.lr", p.lr)?;
+        positive("ppo.adam_eps", p.adam_eps)?;
+        positive("ppo.n_steps", p.n_steps as f64)?;
+        positive("ppo.batch_size", p.batch_size as f64)?;
+        positive("ppo.n_epochs", p.n_epochs as f64)?;
+        in_open_unit("ppo.gamma", p.gamma, true)?;
+        if !(0.0..=1.0).contains(&p.gae_lambda) {
+            return Err(CoreError::invalid("ppo.gae_lambda", format!("must be in [0, 1] (got {})", p.gae_lambda)));
+        }
+        positive("ppo.clip_init", p.clip_init)?;
+        for (key, v) in [("ppo.ent_coef", p.ent_coef), ("ppo.vf_coef", p.vf_coef)] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(CoreError::invalid(key, format!("must be >= 0 (got {v})")));
+            }
+        }
+        positive("ppo.max_grad_norm", p.max_grad_norm)?;
+        positive("ppo.hidden_dim", p.hidden_dim as f64)?;
+        positive("ppo.hidden_layers", p.hidden_layers as f64)?;
+        if p.use_sde {
+            positive("ppo.sde_freq", p.sde_freq as f64)?;
+        }
+        if !p.log_std_init.is_finite() {
+            return Err(CoreError::invalid("ppo.log_std_init", "must be finite"));
+        }
+        if p.unsup_steps > 0 {
+            positive("ppo.unsup_epochs", p.unsup_epochs as f64)?;
+        }
+        let rollout = p.n_steps * self.run.envs_per_run;
+        if p.batch_size > rollout {
+            return Err(CoreError::invalid(
+                "ppo.batch_size",
+                format!("must be <= ppo.n_steps x run.envs_per_run ({rollout})"),
+            ));
         }
         Ok(())
     }

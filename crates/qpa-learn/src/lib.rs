@@ -13,3 +13,9 @@ pub mod reward;
 pub mod sac;
 
 pub use error::{LearnError, Result};
+
+/// A batched policy's log-density of given actions: `obs` `[R, n, obs_dim]`, `act` `[R, n, act_dim]`
+/// -> `[R, n]` (the preference sessions' query log-likelihood diagnostic, for SAC and PPO alike).
+pub trait PolicyLogProb {
+    fn log_prob(&self, obs: Vec<f32>, act: Vec<f32>, n: usize) -> Vec<f32>;
+}

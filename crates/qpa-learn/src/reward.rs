@@ -130,6 +130,16 @@ impl RewardModel {
 
     /// r̂ averaged over each run's members for `rows[r]` (`[n_r, dim]`, lengths may differ).
     pub fn predict(&self, rows: &[&[f32]]) -> Vec<Vec<f32>> {
+        self.predict_inner(rows, None)
+    }
+
+    /// RUNE's reward: the members' mean plus `beta` times their standard deviation (population std, as
+    /// numpy's `np.std` in the reference), per step of `rows[r]`.
+    pub fn predict_with_bonus(&self, rows: &[&[f32]], beta: f64) -> Vec<Vec<f32>> {
+        self.predict_inner(rows, Some(beta))
+    }
+
+    fn predict_inner(&self, rows: &[&[f32]], beta: Option<f64>) -> Vec<Vec<f32>> {
         assert_eq!(rows.len(), self.runs);
         let mlp = self.mlp.valid();
         let device = mlp.layers[0].weight.val().device();
@@ -147,8 +157,15 @@ impl RewardModel {
                     host[k * c * d..k * c * d + (hi - at) * d].copy_from_slice(&x[at * d..hi * d]);
                 }
             }
-            let rew = Self::step_rewards(&mlp, self.per_slot(host, c, &device)); // [R·M, c, 1]
-            let mean = to_vec(rew.reshape([r, m, c]).mean_dim(1)); // [R, 1, c]
+            let rew = Self::step_rewards(&mlp, self.per_slot(host, c, &device)).reshape([r, m, c]); // [R, M, c]
+            let mean = rew.clone().mean_dim(1); // [R, 1, c]
+            let mean = match beta {
+                None => to_vec(mean),
+                Some(beta) => {
+                    let std = (rew - mean.clone()).square().mean_dim(1).sqrt(); // [R, 1, c]
+                    to_vec(mean + std * beta)
+                }
+            };
             for k in 0..r {
                 let hi = lens[k].min(at + c);
                 if hi > at {
@@ -513,6 +530,27 @@ mod tests {
     fn epochs_schedule_runs_whole_passes() {
         // 3 passes of ceil(40 / 16) = 3 minibatches
         assert_eq!(iterations_trained(RewardSchedule::Epochs, 3, 40), vec![9]);
+    }
+
+    #[test]
+    fn rune_bonus_adds_beta_times_the_members_population_std() {
+        let device = Device::flex().autodiff();
+        let model = RewardModel::new(&cfg(3), 2, &[4], &device);
+        let x = vec![0.3f32, -0.8, 0.9, 0.1];
+        let mean = model.predict(&[&x]);
+        let bonus = model.predict_with_bonus(&[&x], 0.5);
+        // the members one by one, their std written out (ddof 0)
+        let mlp = model.mlp.valid();
+        let d = mlp.layers[0].weight.val().device();
+        for row in 0..2 {
+            let xr = Tensor::<3>::from_data(TensorData::new(x[2 * row..2 * row + 2].repeat(3), [3, 1, 2]), &d);
+            let each: Vec<f64> = to_vec(RewardModel::step_rewards(&mlp, xr)).iter().map(|&v| v as f64).collect();
+            let mu = each.iter().sum::<f64>() / 3.0;
+            let sd = (each.iter().map(|v| (v - mu).powi(2)).sum::<f64>() / 3.0).sqrt();
+            assert!(sd > 1e-3, "members disagree at init");
+            assert!((mean[0][row] as f64 - mu).abs() < 1e-6);
+            assert!((bonus[0][row] as f64 - (mu + 0.5 * sd)).abs() < 1e-5, "{} vs {}", bonus[0][row], mu + 0.5 * sd);
+        }
     }
 
     #[test]

@@ -257,6 +257,12 @@ impl Sac {
     }
 }
 
+impl crate::PolicyLogProb for Sac {
+    fn log_prob(&self, obs: Vec<f32>, act: Vec<f32>, n: usize) -> Vec<f32> {
+        Sac::log_prob(self, obs, act, n)
+    }
+}
+
 fn adam(cfg: &SacConfig) -> ModuleOptimizer {
     AdamConfig::new()
         .with_beta_1(cfg.adam_beta1 as f32)
