@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod cli;
 pub mod csvlog;
+pub mod mrn;
 pub mod pref;
 pub mod train;
 

@@ -246,11 +246,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 }
                 hybrid = Some(p.hybrid());
             }
-            for _ in 0..updates {
-                let batch = match &hybrid {
+            let meta = crate::mrn::due(cfg, steps, e as u64, pref_start);
+            for u in 0..updates {
+                let mut batch = match &hybrid {
                     Some((ratio, windows)) => replay.sample_hybrid(b, ratio, windows, &mut replay_rngs),
                     None => replay.sample(b, &mut replay_rngs),
                 };
+                if let (true, 0, Some(p)) = (meta, u, prefs.as_mut()) {
+                    crate::mrn::bilevel_update(&sac, p, cfg, &mut batch, &mut replay, &mut replay_rngs, steps);
+                }
                 pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
             }
         }

@@ -7,8 +7,10 @@ pub mod entropy;
 pub mod error;
 pub mod init;
 pub mod losses;
+pub mod mrn;
 pub mod nets;
 pub mod params;
+pub mod ppo;
 pub mod reward;
 pub mod sac;
 

@@ -68,6 +68,8 @@ pub enum Activation {
     Relu,
     /// LeakyReLU with PyTorch's slope 0.01 (B-Pref's reward model).
     LeakyRelu,
+    /// tanh (stable-baselines3's default for PPO's policy and value networks).
+    Tanh,
 }
 
 /// An MLP `in -> hidden x layers -> out` batched over runs.
@@ -76,6 +78,8 @@ pub struct BatchedMlp {
     pub layers: Vec<BatchedLinear>,
     /// LeakyReLU (slope 0.01) between layers instead of ReLU.
     pub leaky: bool,
+    /// tanh between layers instead of ReLU.
+    pub tanh: bool,
 }
 
 impl BatchedMlp {
@@ -93,7 +97,7 @@ impl BatchedMlp {
         dims.extend(std::iter::repeat_n(hidden, hidden_layers));
         dims.push(fan_out);
         let layers = dims.windows(2).map(|d| BatchedLinear::new(d[0], d[1], init, rngs, device)).collect();
-        BatchedMlp { layers, leaky: activation == Activation::LeakyRelu }
+        BatchedMlp { layers, leaky: activation == Activation::LeakyRelu, tanh: activation == Activation::Tanh }
     }
 
     /// `[R, B, in] -> [R, B, out]`, no activation after the last layer.
@@ -102,7 +106,13 @@ impl BatchedMlp {
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
             if i < last {
-                x = if self.leaky { leaky_relu(x, 0.01) } else { relu(x) };
+                x = if self.tanh {
+                    x.tanh()
+                } else if self.leaky {
+                    leaky_relu(x, 0.01)
+                } else {
+                    relu(x)
+                };
             }
         }
         x

@@ -177,6 +177,21 @@ impl RewardModel {
         out
     }
 
+    /// One optimizer step of the runs with `active[r]` on `Σ_j c_j r̂(x_j)`, r̂ the members' mean, for
+    /// `rows` `[R, n, dim]` and fixed weights `c` `[R, n]` (MRN's outer gradient, see `mrn.rs`). Uses the
+    /// same Adam state as [`RewardModel::train`], as the reference steps `reward_model.opt`.
+    pub fn step_weighted(&mut self, rows: Vec<f32>, c: Vec<f32>, n: usize, active: &[bool]) {
+        let (r, m) = (self.runs, self.members);
+        assert_eq!(active.len(), r);
+        let device = self.mlp.layers[0].weight.val().device();
+        let rew = Self::step_rewards(&self.mlp, self.per_slot(rows, n, &device)).reshape([r, m, n]); // [R, M, n]
+        let c = Tensor::<3>::from_data(TensorData::new(c, [r, 1, n]), &device);
+        let loss = (rew.mean_dim(1) * c).sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &self.mlp);
+        let slot_active: Vec<bool> = (0..r * m).map(|s| active[s / m]).collect();
+        self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
+    }
+
     /// P_m[σ1 ≻ σ0] of every member for each run's `n` candidate pairs `pairs[r]` (`[n, 2, len, dim]`):
     /// returns per run `[M, n]`.
     pub fn preference_probs(&self, pairs: &[Vec<f32>], n: usize, len: usize) -> Vec<Vec<f32>> {
