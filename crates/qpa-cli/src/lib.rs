@@ -7,11 +7,13 @@ pub mod csvlog;
 pub mod mrn;
 pub mod pref;
 pub mod train;
+pub mod train_ppo;
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use qpa_core::config::{self, RunPlan};
+use burn::tensor::Device;
+use qpa_core::config::{self, Method, RunPlan};
 use qpa_learn::device::DeviceChoice;
 
 /// Read, override, type, expand and check a config file. Nothing is written.
@@ -47,7 +49,7 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
             group[0].config.run.method.name()
         );
         let opts = train::TrainOptions { progress, trace_losses: false, poison: None };
-        let s = train::train_group(group, &dirs, &device, &opts)?;
+        let s = train_group(group, &dirs, &device, &opts)?;
         for r in &s {
             if let Some(e) = r.evals.last() {
                 let nan = if r.nan_resets > 0 { format!("  env/nan_resets {}", r.nan_resets) } else { String::new() };
@@ -62,6 +64,14 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
         anyhow::bail!("{} of {} runs stopped early: {}", failed.len(), summaries.len(), failed.join("; "));
     }
     Ok(summaries.into_iter().map(|(s, _)| s).collect())
+}
+
+/// Train one group with its method's loop: PrefPPO's on-policy loop, or the SAC loop for the others.
+pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &train::TrainOptions) -> Result<Vec<train::RunSummary>> {
+    match plans[0].config.run.method {
+        Method::Prefppo => train_ppo::train_group(plans, dirs, device, opts),
+        _ => train::train_group(plans, dirs, device, opts),
+    }
 }
 
 fn final_info(group: &[RunPlan], e: &train::EvalResult) -> String {

@@ -411,11 +411,11 @@ fn evaluate(sac: &Sac, env: &mut dyn BatchEnv, spec: &EnvSpec, n: usize, runs: u
 }
 
 /// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.
-fn python_path() -> String {
+pub(crate) fn python_path() -> String {
     std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
 }
 
-fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {
+pub(crate) fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {
     stream(seed, s, i).random()
 }
 
@@ -425,13 +425,13 @@ fn uniform_actions(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
 }
 
 /// `per_run` standard-normal values for each run, run-major.
-fn normals(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
+pub(crate) fn normals(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
     rngs.iter_mut()
         .flat_map(|rng| (0..per_run).map(|_| StandardNormal.sample(rng)).collect::<Vec<f32>>())
         .collect()
 }
 
-fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {
+pub(crate) fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {
     if !show {
         return ProgressBar::hidden();
     }

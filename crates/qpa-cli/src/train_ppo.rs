@@ -1,0 +1,412 @@
+//! PrefPPO's training loop (B-Pref's `train_PrefPPO.py` on stable-baselines3's `PPO_REWARD`): one group of
+//! runs, each with `run.envs_per_run` environments, collecting `ppo.n_steps` steps per environment before
+//! every PPO update. The preference sessions are `pref.rs`'s, shared with the SAC methods.
+//!
+//! Schedule, as the reference: rollouts that start before `ppo.unsup_steps` are rewarded by the kNN state
+//! entropy (divided by its running std) and trained for `ppo.unsup_epochs` passes; the next rollout starts
+//! with the first (uniform) session and a fresh value head. After that the agent's reward is r̂ at the time
+//! of the step (an on-policy rollout is never relabelled), and a session follows any step that ends an
+//! episode once `query.every` steps have passed since the last one, while budget is left. The clip range
+//! decays linearly to 0 over `run.total_steps`. Observations are normalised for the networks only: the
+//! reward model and the query buffer see the raw ones (B-Pref feeds its reward model the normalised
+//! observations, whose statistics drift under it; the SAC methods here use raw observations too).
+//! Evaluation is the deterministic (mean) policy, as for the SAC methods.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use rand::seq::SliceRandom;
+
+use qpa_core::config::RunPlan;
+use qpa_core::rng::{Rng, Stream, stream};
+use qpa_env::BatchEnv;
+use qpa_learn::entropy::{RunningStd, knn_distance};
+use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
+
+use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
+use crate::pref::Prefs;
+use crate::train::{EvalResult, RunSummary, TrainOptions, env_seed, normals, progress_bar, python_path};
+
+/// Train a group of PrefPPO runs that share a batch key, each writing into its own directory.
+pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
+    assert!(!plans.is_empty() && plans.len() == dirs.len());
+    let cfg = &plans[0].config;
+    let p = &cfg.ppo;
+    let (runs, e) = (plans.len(), cfg.run.envs_per_run);
+    let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
+    let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e as u64).map(move |i| env_seed(s, Stream::Env, i))).collect();
+    let python_path = python_path();
+    let env_opts = qpa_env::EnvOptions {
+        task: &cfg.run.task,
+        backend: cfg.env.resolved_backend(&cfg.run.task).name(),
+        solver: cfg.env.solver.name(),
+        episode_len: cfg.env.episode_len,
+        python_path: &python_path,
+    };
+    let mut env = qpa_env::make(&env_opts, &env_seeds)?;
+    let n_eval = cfg.run.eval_episodes;
+    let eval_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..n_eval as u64).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
+    let mut eval_env = qpa_env::make(&env_opts, &eval_seeds)?;
+    let spec = env.spec().clone();
+    let (o, a) = (spec.obs_dim, spec.act_dim);
+
+    let mut ppo = Ppo::new(p, o, a, &seeds, device);
+    let mut prefs = Prefs::new(plans, dirs, o, a, spec.episode_len, device)?;
+    let mut norm = ObsNorm::new(runs, o, p.normalize_obs);
+    let mut act_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Act, 0)).collect();
+    let mut mb_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect();
+    let mut unsup_obs: Vec<Vec<f32>> = vec![Vec::new(); runs];
+    let mut ent_std = RunningStd::new(runs);
+
+    let info_cols: Vec<String> = spec.info_names.iter().map(|n| format!("final_{n}")).collect();
+    let mut train_logs = Vec::with_capacity(runs);
+    let mut eval_logs = Vec::with_capacity(runs);
+    for dir in dirs {
+        train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
+        let mut cols = columns(EVAL_COLUMNS);
+        cols.extend(info_cols.iter().cloned());
+        eval_logs.push(CsvLog::create(&dir.join("eval.csv"), cols)?);
+    }
+    let mut summaries: Vec<RunSummary> = plans
+        .iter()
+        .zip(dirs)
+        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None })
+        .collect();
+
+    let total = cfg.run.total_steps;
+    let bar = progress_bar(opts.progress, total, runs);
+    let (t_len, n) = (p.n_steps, runs * e);
+    let noise_len = ppo.noise_per_env();
+    let mut raw = env.reset();
+    norm.update(&raw, e);
+    let mut ep_reward = vec![0f64; n];
+    let mut ep_truth = vec![0f64; n];
+    let mut next_id = vec![e as u64; runs];
+    let mut episodes = vec![0u64; runs];
+    let mut last_row = vec![Instant::now(); runs];
+    let mut last: Option<PpoMetrics> = None;
+    let mut batch_reward = vec![f32::NAN; runs];
+    let (mut steps, mut next_eval) = (0u64, cfg.run.eval_every);
+    let (mut first_done, mut last_session) = (false, 0u64);
+
+    'rollouts: while steps < total {
+        if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
+            prefs.session_with(steps, true, &ppo, None)?;
+            (first_done, last_session) = (true, steps);
+            ppo.reset_value();
+        }
+        let unsup = steps < p.unsup_steps;
+        // the rollout, rows [t, R·E]
+        let mut r_obs = Vec::with_capacity(t_len * n * o);
+        let mut r_act = Vec::with_capacity(t_len * n * a);
+        let (mut r_rew, mut r_val, mut r_logp, mut r_done) =
+            (Vec::with_capacity(t_len * n), Vec::with_capacity(t_len * n), Vec::with_capacity(t_len * n), Vec::with_capacity(t_len * n));
+        let mut noise = Vec::new();
+        for t in 0..t_len {
+            // gSDE keeps its exploration matrices for `sde_freq` steps; plain Gaussian noise is fresh each step
+            if !p.use_sde || t % p.sde_freq == 0 {
+                noise = normals(&mut act_rngs, e * noise_len);
+            }
+            let nobs = norm.normalize(&raw, e);
+            let acted = ppo.act(nobs.clone(), e, Some(&noise));
+            let clipped: Vec<f32> = acted.action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+            let res = env.step(&clipped)?;
+            steps += e as u64;
+            let reward = if unsup {
+                state_entropy(&raw, &mut unsup_obs, &mut ent_std, runs, e, o, cfg.pebble.knn_k, device)
+            } else {
+                prefs.predict_step(steps, &raw, &clipped)
+            };
+            let mut any_done = false;
+            for i in 0..n {
+                let r = i / e;
+                let done = res.terminated[i] || res.truncated[i] || res.diverged(i);
+                any_done |= done;
+                if res.diverged(i) {
+                    summaries[r].nan_resets += 1;
+                    prefs.discard_open_episode(i, next_id[r]);
+                } else {
+                    prefs.record(i, &raw[i * o..(i + 1) * o], &clipped[i * a..(i + 1) * a], res.reward[i], done, next_id[r]);
+                }
+                ep_reward[i] += reward[i] as f64;
+                ep_truth[i] += res.reward[i] as f64;
+                if done {
+                    episodes[r] += 1;
+                    if summaries[r].error.is_none() && !res.diverged(i) {
+                        let pick = |v: Option<&Vec<f32>>| v.and_then(|v| v.get(r)).map(|x| *x as f64);
+                        let m = last.as_ref();
+                        let now = Instant::now();
+                        let fb = prefs.budgets[r];
+                        train_logs[r].row(&[
+                            Some(episodes[r] as f64),
+                            Some(steps as f64),
+                            Some(now.duration_since(last_row[r]).as_secs_f64()),
+                            Some(ep_reward[i]),
+                            Some(ep_truth[i]),
+                            Some(fb.total as f64),
+                            Some(fb.labeled as f64),
+                            Some(fb.noisy as f64),
+                            Some(batch_reward[r] as f64).filter(|x| x.is_finite()),
+                            pick(m.map(|m| &m.value_loss)),
+                            pick(m.map(|m| &m.policy_loss)),
+                            None,
+                            None,
+                            pick(m.map(|m| &m.entropy)),
+                        ])?;
+                        last_row[r] = now;
+                    }
+                    ep_reward[i] = 0.0;
+                    ep_truth[i] = 0.0;
+                    next_id[r] += 1;
+                }
+            }
+            r_obs.extend_from_slice(&nobs);
+            r_act.extend_from_slice(&acted.action);
+            r_rew.extend_from_slice(&reward);
+            r_val.extend_from_slice(&acted.value);
+            r_logp.extend_from_slice(&acted.log_prob);
+            r_done.extend((0..n).map(|i| res.terminated[i] || res.truncated[i] || res.diverged(i)));
+            raw = res.obs;
+            norm.update(&raw, e);
+
+            if any_done {
+                if !first_done && p.unsup_steps == 0 {
+                    prefs.session_with(steps, true, &ppo, None)?;
+                    (first_done, last_session) = (true, steps);
+                } else if first_done && prefs.any_budget_left() && steps - last_session >= cfg.query.every {
+                    prefs.session_with(steps, false, &ppo, None)?;
+                    last_session = steps;
+                }
+            }
+            if steps >= next_eval || steps >= total {
+                let results = evaluate(&ppo, &norm, eval_env.as_mut(), n_eval, runs, spec.episode_len, spec.info_names.len())?;
+                for (r, (ret, info)) in results.into_iter().enumerate() {
+                    if summaries[r].error.is_some() {
+                        continue;
+                    }
+                    let fb = prefs.budgets[r];
+                    let mut row = vec![Some(episodes[r] as f64), Some(steps as f64), Some(ret), Some(ret), Some(fb.total as f64), Some(fb.labeled as f64)];
+                    row.extend(info.iter().map(|v| Some(*v)));
+                    eval_logs[r].row(&row)?;
+                    eval_logs[r].flush()?;
+                    train_logs[r].flush()?;
+                    summaries[r].evals.push(EvalResult { step: steps, true_return: ret, final_info: info });
+                }
+                while next_eval <= steps {
+                    next_eval += cfg.run.eval_every;
+                }
+            }
+            bar.set_position(steps.min(total));
+            if steps >= total {
+                break 'rollouts;
+            }
+        }
+
+        // Advantages, then `epochs` passes of per-run shuffled minibatches.
+        let last_values = ppo.values(norm.normalize(&raw, e), e);
+        let (adv, ret) = gae(&r_rew, &r_val, &r_done, &last_values, n, p.gamma, p.gae_lambda);
+        for r in 0..runs {
+            let sum: f64 = (0..t_len).flat_map(|t| (0..e).map(move |k| t * n + r * e + k)).map(|j| r_rew[j] as f64).sum();
+            batch_reward[r] = (sum / (t_len * e) as f64) as f32;
+        }
+        let clip = p.clip_init * (1.0 - steps as f64 / total as f64);
+        let epochs = if unsup { p.unsup_epochs } else { p.n_epochs };
+        let rows = t_len * e;
+        for _ in 0..epochs {
+            let perms: Vec<Vec<usize>> = mb_rngs
+                .iter_mut()
+                .map(|rng| {
+                    let mut v: Vec<usize> = (0..rows).collect();
+                    v.shuffle(rng);
+                    v
+                })
+                .collect();
+            let mut start = 0;
+            while start < rows {
+                let size = p.batch_size.min(rows - start);
+                let mut mb = Minibatch {
+                    batch: size,
+                    obs: Vec::with_capacity(runs * size * o),
+                    act: Vec::with_capacity(runs * size * a),
+                    old_log_prob: Vec::with_capacity(runs * size),
+                    advantages: Vec::with_capacity(runs * size),
+                    returns: Vec::with_capacity(runs * size),
+                };
+                for (r, perm) in perms.iter().enumerate() {
+                    for &idx in &perm[start..start + size] {
+                        // rollout row of run r's transition idx = (t, k)
+                        let j = (idx / e) * n + r * e + idx % e;
+                        mb.obs.extend_from_slice(&r_obs[j * o..(j + 1) * o]);
+                        mb.act.extend_from_slice(&r_act[j * a..(j + 1) * a]);
+                        mb.old_log_prob.push(r_logp[j]);
+                        mb.advantages.push(adv[j]);
+                        mb.returns.push(ret[j]);
+                    }
+                }
+                let m = ppo.update(&mb, clip);
+                if opts.trace_losses {
+                    for (r, s) in summaries.iter_mut().enumerate() {
+                        s.loss_trace.push([m.value_loss[r], m.policy_loss[r]]);
+                    }
+                }
+                last = Some(m);
+                start += size;
+            }
+        }
+        if let Some(m) = &last {
+            stop_diverged_runs(m, steps, &mut summaries)?;
+        }
+    }
+    bar.finish_and_clear();
+    for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
+        log.flush()?;
+    }
+    Ok(summaries)
+}
+
+/// The pretraining reward of each env's observation `obs` `[R·E, o]`: its distance to the (k+1)-th nearest
+/// of the run's observations so far (itself included, as B-Pref's `EntReplayBuffer`), over the running std.
+fn state_entropy(obs: &[f32], seen: &mut [Vec<f32>], stats: &mut RunningStd, runs: usize, e: usize, o: usize, k: usize, device: &Device) -> Vec<f32> {
+    for r in 0..runs {
+        seen[r].extend_from_slice(&obs[r * e * o..(r + 1) * e * o]);
+    }
+    let stored = seen[0].len() / o;
+    if stored < 2 {
+        return vec![0.0; runs * e];
+    }
+    let full: Vec<&[f32]> = seen.iter().map(|v| v.as_slice()).collect();
+    let dist = knn_distance(obs, &full, runs, e, o, k.min(stored - 1), device);
+    let mut out = vec![0f32; runs * e];
+    for r in 0..runs {
+        stats.update(r, &dist[r * e..(r + 1) * e]);
+        let sd = stats.std(r).max(1e-8);
+        for j in 0..e {
+            out[r * e + j] = (dist[r * e + j] as f64 / sd) as f32;
+        }
+    }
+    out
+}
+
+/// Stop every run whose last update produced a non-finite loss; record why in `error.txt`.
+fn stop_diverged_runs(m: &PpoMetrics, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
+    for (r, s) in summaries.iter_mut().enumerate() {
+        if s.error.is_some() {
+            continue;
+        }
+        let checks = [("value_loss", &m.value_loss), ("policy_loss", &m.policy_loss)];
+        if let Some((name, v)) = checks.iter().find(|(_, v)| !v[r].is_finite()) {
+            let msg = format!("run {} (seed {}): non-finite {name} ({}) by step {step}; run stopped", s.dir.display(), s.seed, v[r]);
+            std::fs::write(s.dir.join("error.txt"), format!("{msg}\n")).with_context(|| format!("cannot write {}/error.txt", s.dir.display()))?;
+            eprintln!("error: {msg}");
+            s.error = Some(msg);
+        }
+    }
+    Ok(())
+}
+
+/// Every run's `n` evaluation episodes in parallel with the mean action (clipped), observations
+/// normalised by the training statistics: per run the mean return and the mean final info values.
+fn evaluate(ppo: &Ppo, norm: &ObsNorm, env: &mut dyn BatchEnv, n: usize, runs: usize, episode_len: usize, k: usize) -> Result<Vec<(f64, Vec<f64>)>> {
+    let mut obs = env.reset();
+    let mut ret = vec![0f64; runs * n];
+    let mut info = vec![0f64; runs * n * k];
+    let mut done = vec![false; runs * n];
+    let mut guard = 0;
+    while !done.iter().all(|d| *d) {
+        let actions: Vec<f32> = ppo.act(norm.normalize(&obs, n), n, None).action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+        let res = env.step(&actions)?;
+        for i in 0..runs * n {
+            if done[i] {
+                continue;
+            }
+            ret[i] += res.reward[i] as f64;
+            if res.terminated[i] || res.truncated[i] {
+                done[i] = true;
+                info[i * k..(i + 1) * k].iter_mut().zip(&res.info[i * k..(i + 1) * k]).for_each(|(d, s)| *d = *s as f64);
+            }
+        }
+        obs = res.obs;
+        guard += 1;
+        if guard > episode_len + 1 {
+            bail!("evaluation ran past the episode length ({episode_len}) without every episode ending");
+        }
+    }
+    Ok((0..runs)
+        .map(|r| {
+            let mean_ret = ret[r * n..(r + 1) * n].iter().sum::<f64>() / n as f64;
+            let mean_info = (0..k).map(|j| (0..n).map(|t| info[(r * n + t) * k + j]).sum::<f64>() / n as f64).collect();
+            (mean_ret, mean_info)
+        })
+        .collect())
+}
+
+/// Running mean and variance of each run's observations (stable-baselines3's `VecNormalize`: pseudo-count
+/// 1e-4, ε = 1e-8, clipped to ±10), or the identity when off.
+struct ObsNorm {
+    on: bool,
+    dim: usize,
+    mean: Vec<f64>,
+    var: Vec<f64>,
+    count: Vec<f64>,
+}
+
+impl ObsNorm {
+    fn new(runs: usize, dim: usize, on: bool) -> Self {
+        ObsNorm { on, dim, mean: vec![0.0; runs * dim], var: vec![1.0; runs * dim], count: vec![1e-4; runs] }
+    }
+
+    /// Add `obs` `[R·per_run, dim]`, each run's rows as one batch.
+    fn update(&mut self, obs: &[f32], per_run: usize) {
+        if !self.on {
+            return;
+        }
+        let d = self.dim;
+        for r in 0..self.count.len() {
+            let rows = &obs[r * per_run * d..(r + 1) * per_run * d];
+            let nb = per_run as f64;
+            let tot = self.count[r] + nb;
+            for j in 0..d {
+                let bm = rows.chunks(d).map(|x| x[j] as f64).sum::<f64>() / nb;
+                let bv = rows.chunks(d).map(|x| (x[j] as f64 - bm).powi(2)).sum::<f64>() / nb;
+                let (m, v) = (self.mean[r * d + j], self.var[r * d + j]);
+                let delta = bm - m;
+                self.mean[r * d + j] = m + delta * nb / tot;
+                self.var[r * d + j] = (v * self.count[r] + bv * nb + delta * delta * self.count[r] * nb / tot) / tot;
+            }
+            self.count[r] = tot;
+        }
+    }
+
+    /// `obs` `[R·per_run, dim]` normalised by each run's statistics.
+    fn normalize(&self, obs: &[f32], per_run: usize) -> Vec<f32> {
+        if !self.on {
+            return obs.to_vec();
+        }
+        let d = self.dim;
+        obs.chunks(d)
+            .enumerate()
+            .flat_map(|(i, x)| {
+                let r = i / per_run;
+                (0..d).map(move |j| ((x[j] as f64 - self.mean[r * d + j]) / (self.var[r * d + j] + 1e-8).sqrt()).clamp(-10.0, 10.0) as f32)
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn observation_statistics_are_kept_per_run() {
+        let mut norm = ObsNorm::new(2, 1, true);
+        // run 0 sees 1, 3 and run 1 sees 10, 30 (two envs each)
+        norm.update(&[1.0, 3.0, 10.0, 30.0], 2);
+        let z = norm.normalize(&[2.0, 3.0, 20.0, 30.0], 2);
+        // means 2 and 20 (up to the 1e-4 pseudo-count), stds 1 and 10
+        assert!(z[0].abs() < 1e-3 && (z[1] - 1.0).abs() < 1e-3, "{z:?}");
+        assert!(z[2].abs() < 1e-3 && (z[3] - 1.0).abs() < 1e-3, "{z:?}");
+    }
+}
