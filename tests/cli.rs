@@ -138,7 +138,7 @@ fn every_preset_config_is_valid() {
             n += 1;
         }
     }
-    assert_eq!(n, 4 + 24, "nav2d sac/pebble/surf/qpa and 6 DMC tasks x 4 methods");
+    assert_eq!(n, 7 + 24 + 3, "nav2d sac/pebble/surf/qpa/prefppo/mrn/rune, 6 DMC tasks x 4 methods, walker_walk prefppo/mrn/rune");
 }
 
 #[test]

@@ -4,5 +4,6 @@ mod batching;
 mod bridge;
 mod cli;
 mod learning;
+mod methods;
 mod preferences;
 mod util;

@@ -21,7 +21,7 @@ use crate::pref::Prefs;
 /// `mrn.num_meta_steps`, after PEBBLE's first session at `pref_start`.
 pub fn due(cfg: &Config, steps: u64, envs: u64, pref_start: u64) -> bool {
     let every = cfg.mrn.num_meta_steps;
-    cfg.run.method == Method::Mrn && steps > pref_start && steps / every > (steps - envs) / every
+    cfg.run.method == Method::Mrn && steps >= pref_start + envs && steps / every > (steps - envs) / every
 }
 
 /// One bilevel reward step of every run with feedback left, on `batch` (the SAC minibatch of this step,
@@ -79,4 +79,22 @@ pub fn bilevel_update(sac: &Sac, prefs: &mut Prefs, cfg: &Config, batch: &mut Ba
         }
     }
     prefs.relabel(step, replay, &active);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bilevel_step_is_due_when_the_step_count_crosses_a_multiple_after_the_first_session() {
+        let mut cfg = qpa_core::config::parse("[run]\nmethod = \"mrn\"\n[mrn]\nnum_meta_steps = 100\n", &[]).unwrap();
+        // one env: exactly the multiples after pref_start = 200
+        let due1: Vec<u64> = (1..=500).filter(|&s| due(&cfg, s, 1, 200)).collect();
+        assert_eq!(due1, vec![300, 400, 500]);
+        // three envs per step: the steps that pass 300, 400, 500
+        let due3: Vec<u64> = (1..=170).map(|k| 3 * k).filter(|&s| due(&cfg, s, 3, 200)).collect();
+        assert_eq!(due3, vec![300, 402, 501]);
+        cfg.run.method = Method::Pebble;
+        assert!(!due(&cfg, 300, 1, 200));
+    }
 }

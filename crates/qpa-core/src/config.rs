@@ -1139,6 +1139,32 @@ mod tests {
     }
 
     #[test]
+    fn a_ppo_minibatch_larger_than_a_rollout_is_rejected() {
+        let e = err(MIN, &["run.method=\"prefppo\"", "run.envs_per_run=4", "ppo.n_steps=10", "ppo.batch_size=64"]);
+        assert_eq!(e, "ppo.batch_size: must be <= ppo.n_steps x run.envs_per_run (40)");
+        let e = err(MIN, &["run.method=\"prefppo\"", "ppo.gae_lambda=1.5"]);
+        assert_eq!(e, "ppo.gae_lambda: must be in [0, 1] (got 1.5)");
+    }
+
+    #[test]
+    fn rune_needs_an_ensemble_and_a_decay_below_one() {
+        let e = err(MIN, &["run.method=\"rune\"", "reward.ensemble=1", "query.method=\"uniform\""]);
+        assert_eq!(e, "reward.ensemble: RUNE's bonus is the ensemble's std and needs reward.ensemble >= 2 (got 1)");
+        let e = err(MIN, &["run.method=\"rune\"", "rune.beta_decay=1.0"]);
+        assert_eq!(e, "rune.beta_decay: must be in [0, 1) (got 1)");
+        let e = err(MIN, &["run.method=\"mrn\"", "mrn.num_meta_steps=0"]);
+        assert_eq!(e, "mrn.num_meta_steps: must be > 0 (got 0)");
+    }
+
+    #[test]
+    fn rune_beta_decays_geometrically_per_environment_step() {
+        // 0.05 (1 − 1e-5)^100000 = 0.05 e^(100000 ln(1 − 1e-5)) = 0.05 e^(−1.000005) = 0.0183938
+        let r = RuneConfig::default();
+        assert_eq!(r.beta(0), 0.05);
+        assert!((r.beta(100_000) - 0.018_393_8).abs() < 1e-7, "{}", r.beta(100_000));
+    }
+
+    #[test]
     fn duplicate_seed_is_rejected() {
         let e = err(MIN, &["run.seeds=[1, 1]"]);
         assert_eq!(e, "run.seeds: seed 1 is listed twice");

@@ -1,0 +1,86 @@
+//! The baselines beyond PEBBLE learn the fast task from preferences: PrefPPO (on-policy, 16 environments a
+//! run), MRN (bilevel reward updates) and RUNE (ensemble-spread bonus) each reach the nav2d goal with the
+//! deterministic policy. A random policy returns ≈ −330 and ends ≈ 12 from the goal; the optimum is −50.9.
+//! Thresholds were checked on 8 (PrefPPO) and 12 (MRN, RUNE) seeds: every run ended within 1.1 of the goal
+//! with a return above −90.
+
+use burn::tensor::Device;
+use qpa_cli::train::{RunSummary, TrainOptions, create_run_dirs};
+
+use crate::util::plans;
+
+/// PEBBLE-scheduled SAC methods at test size: 3000 steps, 40 queries of 10-step segments.
+const SMALL_PREF: &str = r#"
+[run]
+task = "nav2d"
+method = "pebble"
+seeds = [0, 1]
+total_steps = 3000
+seed_steps = 300
+eval_every = 3000
+eval_episodes = 2
+[env]
+episode_len = 30
+[sac]
+hidden_dim = 32
+hidden_layers = 2
+batch_size = 64
+actor_lr = 1e-3
+critic_lr = 1e-3
+alpha_lr = 1e-3
+replay_capacity = 10000
+[pebble]
+unsup_steps = 300
+reset_update = 50
+[query]
+method = "disagreement"
+max_feedback = 40
+per_session = 5
+every = 250
+segment_len = 10
+buffer_episodes = 100
+large_batch = 5
+[reward]
+ensemble = 3
+hidden_dim = 32
+hidden_layers = 2
+update = 100
+[mrn]
+num_meta_steps = 25
+"#;
+
+fn train(text: &str, sets: &[&str]) -> Vec<RunSummary> {
+    let p = plans(text, sets);
+    let tmp = tempfile::tempdir().unwrap();
+    let dirs = create_run_dirs(tmp.path(), &p).unwrap();
+    qpa_cli::train_group(&p, &dirs, &Device::flex().autodiff(), &TrainOptions::default()).unwrap()
+}
+
+fn assert_reaches_the_goal(out: &[RunSummary]) {
+    for s in out {
+        let last = s.evals.last().expect("an evaluation at the end");
+        assert!(s.error.is_none(), "{:?}", s.error);
+        assert!(last.final_info[0] < 2.0 && last.true_return > -150.0, "seed {}: distance {}, return {}", s.seed, last.final_info[0], last.true_return);
+    }
+}
+
+#[test]
+fn prefppo_reaches_the_nav2d_goal_from_60_preferences() {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml")).unwrap();
+    let out = train(&text, &[
+        "run.seeds=[0, 3]", "run.total_steps=4800", "run.eval_every=4800", "query.max_feedback=60", "query.per_session=10",
+        "query.every=480", "query.segment_len=10", "reward.hidden_dim=32", "ppo.hidden_dim=32",
+    ]);
+    assert_eq!(out[0].evals.last().unwrap().step, 4800);
+    assert_reaches_the_goal(&out);
+}
+
+#[test]
+fn mrn_reaches_the_nav2d_goal_from_40_preferences() {
+    assert_reaches_the_goal(&train(SMALL_PREF, &["run.method=\"mrn\""]));
+}
+
+#[test]
+fn rune_reaches_the_nav2d_goal_from_40_preferences() {
+    assert_reaches_the_goal(&train(SMALL_PREF, &["run.method=\"rune\""]));
+}
