@@ -84,3 +84,47 @@ fn mrn_reaches_the_nav2d_goal_from_40_preferences() {
 fn rune_reaches_the_nav2d_goal_from_40_preferences() {
     assert_reaches_the_goal(&train(SMALL_PREF, &["run.method=\"rune\""]));
 }
+
+fn rel_close(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol * a.abs().max(b.abs()).max(1e-6)
+}
+
+/// Seed 2 trained alone and inside a batch of three: the same losses update by update and the same
+/// evaluations. MRN's bilevel steps and PrefPPO's rollouts draw only from each run's own streams.
+fn alone_equals_in_a_batch(text: &str, sets: &[&str]) {
+    let device = Device::flex().autodiff();
+    let opts = TrainOptions { trace_losses: true, ..Default::default() };
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |seeds: &str, dir: &str| {
+        let mut all = sets.to_vec();
+        all.push(seeds);
+        let p = plans(text, &all);
+        let dirs = create_run_dirs(&tmp.path().join(dir), &p).unwrap();
+        qpa_cli::train_group(&p, &dirs, &device, &opts).unwrap()
+    };
+    let alone = run("run.seeds=[2]", "alone").remove(0);
+    let batch = run("run.seeds=[0, 1, 2]", "batch");
+    let inside = batch.iter().find(|s| s.seed == 2).unwrap();
+    assert!(!alone.loss_trace.is_empty());
+    assert_eq!(alone.loss_trace.len(), inside.loss_trace.len());
+    for (u, (x, y)) in alone.loss_trace.iter().zip(&inside.loss_trace).enumerate() {
+        for k in 0..2 {
+            assert!(rel_close(x[k] as f64, y[k] as f64, 1e-4), "update {u} loss {k}: {} vs {}", x[k], y[k]);
+        }
+    }
+    for (x, y) in alone.evals.iter().zip(&inside.evals) {
+        assert!(rel_close(x.true_return, y.true_return, 1e-4), "{} vs {}", x.true_return, y.true_return);
+    }
+    assert_ne!(batch[0].loss_trace.last(), inside.loss_trace.last(), "different seeds are different runs");
+}
+
+#[test]
+fn prefppo_and_mrn_runs_train_the_same_alone_and_in_a_batch() {
+    let ppo = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml")).unwrap();
+    alone_equals_in_a_batch(&ppo, &[
+        "run.envs_per_run=4", "run.total_steps=960", "run.eval_every=480", "ppo.n_steps=60", "ppo.unsup_steps=240",
+        "ppo.n_epochs=2", "ppo.unsup_epochs=2", "query.every=240", "query.max_feedback=4", "ppo.hidden_dim=16", "reward.hidden_dim=16",
+    ]);
+    // two sessions (601, 851) and bilevel steps every 25 steps between them
+    alone_equals_in_a_batch(SMALL_PREF, &["run.method=\"mrn\"", "run.total_steps=1000", "run.eval_every=1000", "sac.hidden_dim=16"]);
+}

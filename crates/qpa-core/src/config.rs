@@ -90,7 +90,8 @@ pub struct RunConfig {
     pub seeds: Vec<u64>,
     /// Environment steps per run (each of a run's envs counts). Default: 1_000_000.
     pub total_steps: u64,
-    /// Steps with uniformly random actions before the first update. Default: 1000 (B-Pref).
+    /// Steps with uniformly random actions before the first update (SAC methods; PrefPPO acts with its
+    /// policy from the start). Default: 1000 (B-Pref).
     pub seed_steps: u64,
     /// Evaluate every this many environment steps. Default: 10_000.
     pub eval_every: u64,
@@ -785,7 +786,7 @@ impl Config {
         positive("run.eval_every", r.eval_every as f64)?;
         positive("run.eval_episodes", r.eval_episodes as f64)?;
         positive("run.envs_per_run", r.envs_per_run as f64)?;
-        if r.seed_steps > r.total_steps {
+        if r.seed_steps > r.total_steps && r.method != Method::Prefppo {
             return Err(CoreError::invalid(
                 "run.seed_steps",
                 format!("must be <= run.total_steps ({})", r.total_steps),

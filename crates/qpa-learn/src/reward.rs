@@ -336,7 +336,12 @@ impl RewardModel {
             }
             for _ in 0..windows.rounds {
                 for k in 0..bmax {
-                    let (w0, w1) = paired_windows(len, windows.min_len, windows.max_len, &mut rngs[s / m_n]);
+                    // padding rows draw nothing: a run's stream must not depend on the other runs' sizes
+                    let (w0, w1) = if k < idx.len() {
+                        paired_windows(len, windows.min_len, windows.max_len, &mut rngs[s / m_n])
+                    } else {
+                        (Window::full(len), Window::full(len))
+                    };
                     w0.mask_into(len, &mut out.mask);
                     w1.mask_into(len, &mut out.mask);
                     match idx.get(k) {
@@ -380,15 +385,21 @@ impl RewardModel {
             let r = s / m_n;
             let pool = data[r].unlabeled.unwrap_or(&[]);
             let nu = pool.len() / pair_w;
-            let live = !idx.is_empty() && nu > 0;
-            for _ in 0..bu {
+            // this slot's own rows only (bmax is the largest slot's): padding draws nothing
+            let mine = if nu > 0 { idx.len() * semi.mu } else { 0 };
+            for q in 0..bu {
+                let live = q < mine;
                 if live {
                     let i = rngs[r].random_range(0..nu);
                     sa.extend_from_slice(&pool[i * pair_w..(i + 1) * pair_w]);
                 } else {
                     sa.extend(std::iter::repeat_n(0.0, pair_w));
                 }
-                let (w0, w1) = paired_windows(len, windows.min_len, windows.max_len, &mut rngs[r]);
+                let (w0, w1) = if live {
+                    paired_windows(len, windows.min_len, windows.max_len, &mut rngs[r])
+                } else {
+                    (Window::full(len), Window::full(len))
+                };
                 w0.mask_into(len, &mut crop);
                 w1.mask_into(len, &mut crop);
                 semi.label_window.mask_into(len, &mut label_mask);
