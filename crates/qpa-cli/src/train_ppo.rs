@@ -10,7 +10,9 @@
 //! decays linearly to 0 over `run.total_steps`. Observations are normalised for the networks only: the
 //! reward model and the query buffer see the raw ones (B-Pref feeds its reward model the normalised
 //! observations, whose statistics drift under it; the SAC methods here use raw observations too).
-//! Evaluation is the deterministic (mean) policy, as for the SAC methods.
+//! Evaluation is the deterministic (mean) policy, as for the SAC methods. `train.csv` keeps the SAC
+//! columns: `critic_loss`, `actor_loss` and `actor_entropy` hold the value loss, the policy-gradient loss
+//! and the policy's entropy at the last minibatch, `batch_reward` the mean reward of the last rollout.
 
 use std::path::PathBuf;
 use std::time::Instant;
