@@ -25,6 +25,7 @@ use qpa_core::config::RunPlan;
 use qpa_core::rng::{Rng, Stream, stream};
 use qpa_env::BatchEnv;
 use qpa_learn::entropy::{RunningStd, knn_distance};
+use qpa_learn::PolicyLogProb;
 use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
@@ -95,7 +96,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
     'rollouts: while steps < total {
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
-            prefs.session_with(steps, true, &ppo, None)?;
+            prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
             (first_done, last_session) = (true, steps);
             ppo.reset_value();
         }
@@ -175,10 +176,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
             if any_done {
                 if !first_done && p.unsup_steps == 0 {
-                    prefs.session_with(steps, true, &ppo, None)?;
+                    prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
                     (first_done, last_session) = (true, steps);
                 } else if first_done && prefs.any_budget_left() && steps - last_session >= cfg.query.every {
-                    prefs.session_with(steps, false, &ppo, None)?;
+                    prefs.session_with(steps, false, &Normalized(&ppo, &norm), None)?;
                     last_session = steps;
                 }
             }
@@ -266,6 +267,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         log.flush()?;
     }
     Ok(summaries)
+}
+
+/// The policy as the sessions' log-likelihood diagnostic sees it: on raw observations, normalised here.
+struct Normalized<'a>(&'a Ppo, &'a ObsNorm);
+
+impl PolicyLogProb for Normalized<'_> {
+    fn log_prob(&self, obs: Vec<f32>, act: Vec<f32>, n: usize) -> Vec<f32> {
+        self.0.log_prob(self.1.normalize(&obs, n), act, n)
+    }
 }
 
 /// The pretraining reward of each env's observation `obs` `[R·E, o]`: its distance to the (k+1)-th nearest
