@@ -6,15 +6,18 @@ pub mod checkpoint;
 pub mod cli;
 pub mod csvlog;
 pub mod human;
+pub mod mrn;
 pub mod pref;
 pub mod report;
 pub mod sweep;
 pub mod train;
+pub mod train_ppo;
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use qpa_core::config::{self, RunPlan};
+use burn::tensor::Device;
+use qpa_core::config::{self, Method, RunPlan};
 use qpa_learn::device::DeviceChoice;
 
 /// Read, override, type, expand and check a config file. Nothing is written.
@@ -97,7 +100,7 @@ fn train_groups(
             None => None,
         };
         let opts = train::TrainOptions { progress, trace_losses: false, poison: None, checkpoint: checkpoint.clone(), resume: checkpoints.is_some() };
-        let s = match train::train_group(group, &dirs, device, &opts) {
+        let s = match train_group(group, &dirs, device, &opts) {
             Ok(s) => s,
             Err(e) => {
                 // The group ends here (an environment worker failed, a file could not be written): what its
@@ -131,6 +134,14 @@ fn train_groups(
         anyhow::bail!("{} of {} runs stopped early: {}", failed.len(), summaries.len(), failed.join("; "));
     }
     Ok(summaries.into_iter().map(|(s, _)| s).collect())
+}
+
+/// Train one group with its method's loop: PrefPPO's on-policy loop, or the SAC loop for the others.
+pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &train::TrainOptions) -> Result<Vec<train::RunSummary>> {
+    match plans[0].config.run.method {
+        Method::Prefppo => train_ppo::train_group(plans, dirs, device, opts),
+        _ => train::train_group(plans, dirs, device, opts),
+    }
 }
 
 fn final_info(group: &[RunPlan], e: &train::EvalResult) -> String {

@@ -323,6 +323,12 @@ impl Sac {
     }
 }
 
+impl crate::PolicyLogProb for Sac {
+    fn log_prob(&self, obs: Vec<f32>, act: Vec<f32>, n: usize) -> Vec<f32> {
+        Sac::log_prob(self, obs, act, n)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
