@@ -6,6 +6,7 @@ mod cli;
 mod host;
 mod human;
 mod learning;
+mod methods;
 mod preferences;
 mod report;
 mod resume;

@@ -239,7 +239,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         timing.env += t1.elapsed().as_secs_f64();
         steps += e as u64;
         // The agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat).
-        let learned = prefs.as_ref().map(|p| p.predict_step(&obs, &actions));
+        let learned = prefs.as_ref().map(|p| p.predict_step(steps, &obs, &actions));
         for r in 0..runs {
             for k in 0..e {
                 let i = r * e + k;
@@ -358,11 +358,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 }
                 hybrid = Some(p.hybrid());
             }
-            for _ in 0..updates {
-                let batch = match &hybrid {
+            let meta = crate::mrn::due(cfg, steps, e as u64, pref_start);
+            for u in 0..updates {
+                let mut batch = match &hybrid {
                     Some((ratio, windows)) => replay.sample_hybrid(b, ratio, windows, &mut replay_rngs),
                     None => replay.sample(b, &mut replay_rngs),
                 };
+                if let (true, 0, Some(p)) = (meta, u, prefs.as_mut()) {
+                    crate::mrn::bilevel_update(&sac, p, cfg, &mut batch, &mut replay, &mut replay_rngs, steps);
+                }
                 pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
             }
         }
@@ -567,7 +571,7 @@ pub(crate) fn python_path() -> String {
     std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
 }
 
-fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {
+pub(crate) fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {
     stream(seed, s, i).random()
 }
 
@@ -577,13 +581,13 @@ fn uniform_actions(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
 }
 
 /// `per_run` standard-normal values for each run, run-major.
-fn normals(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
+pub(crate) fn normals(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
     rngs.iter_mut()
         .flat_map(|rng| (0..per_run).map(|_| StandardNormal.sample(rng)).collect::<Vec<f32>>())
         .collect()
 }
 
-fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {
+pub(crate) fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {
     if !show {
         return ProgressBar::hidden();
     }
