@@ -47,6 +47,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         solver: cfg.env.solver.name(),
         episode_len: cfg.env.episode_len,
         python_path: &python_path,
+        host: (&cfg.env).into(),
     };
     let mut env = qpa_env::make(&env_opts, &env_seeds)?;
     let n_eval = cfg.run.eval_episodes;
@@ -63,7 +64,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut unsup_obs: Vec<Vec<f32>> = vec![Vec::new(); runs];
     let mut ent_std = RunningStd::new(runs);
 
-    let info_cols: Vec<String> = spec.info_names.iter().map(|n| format!("final_{n}")).collect();
+    let info_cols: Vec<String> = spec.eval_columns();
     let mut train_logs = Vec::with_capacity(runs);
     let mut eval_logs = Vec::with_capacity(runs);
     for dir in dirs {
@@ -75,7 +76,16 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
-        .map(|(p, d)| RunSummary { dir: d.clone(), seed: p.seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None })
+        .map(|(p, d)| RunSummary {
+            dir: d.clone(),
+            seed: p.seed,
+            evals: vec![],
+            loss_trace: vec![],
+            nan_resets: 0,
+            error: None,
+            timing: Default::default(),
+            labels: vec![],
+        })
         .collect();
 
     let total = cfg.run.total_steps;
@@ -131,7 +141,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     summaries[r].nan_resets += 1;
                     prefs.discard_open_episode(i, next_id[r]);
                 } else {
-                    prefs.record(i, &raw[i * o..(i + 1) * o], &clipped[i * a..(i + 1) * a], res.reward[i], done, next_id[r]);
+                    let state = env.states().map_or(&[][..], |(s, k)| &s[i * k..(i + 1) * k]);
+                    prefs.record(i, &raw[i * o..(i + 1) * o], &clipped[i * a..(i + 1) * a], res.reward[i], done, next_id[r], state);
                 }
                 ep_reward[i] += reward[i] as f64;
                 ep_truth[i] += res.reward[i] as f64;
@@ -191,7 +202,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     }
                     let fb = prefs.budgets[r];
                     let mut row = vec![Some(episodes[r] as f64), Some(steps as f64), Some(ret), Some(ret), Some(fb.total as f64), Some(fb.labeled as f64)];
-                    row.extend(info.iter().map(|v| Some(*v)));
+                    row.extend(spec.eval_values(&info).into_iter().map(Some));
                     eval_logs[r].row(&row)?;
                     eval_logs[r].flush()?;
                     train_logs[r].flush()?;
