@@ -60,10 +60,11 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
 
     let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20);
-    // 20 kill points at random, their waits adding up to half the uninterrupted sweep's time: every restart
-    // also redoes the work since its checkpoint, so the sweep cannot finish before the 20th kill.
+    // 20 kill points at random, their waits adding up to a quarter of the uninterrupted sweep's time: every
+    // restart also redoes the work since its checkpoint, so the sweep cannot finish before the 20th kill
+    // (which waits for the first group to finish, then for its share).
     let raw: Vec<f64> = (0..20).map(|_| rng.random_range(0.2..1.8)).collect();
-    let waits: Vec<f64> = raw.iter().map(|x| x / raw.iter().sum::<f64>() * 0.5 * clean_secs).collect();
+    let waits: Vec<f64> = raw.iter().map(|x| x / raw.iter().sum::<f64>() * 0.25 * clean_secs).collect();
     let (mut kills, mut finished_early) = (0, false);
     // Runs found finished after a kill, with their logs then: later resumes must leave them as they were.
     let mut finished_seen: Vec<(String, String)> = Vec::new();
@@ -71,6 +72,13 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
         let first = sweep(&killed);
         let mut child = spawn(if kills == 0 { &first } else { &resume });
         // kill somewhere in a window that scales with how long the whole sweep takes here
+        if kills == 19 {
+            // the last kill comes after the first group finished, so a resume must skip finished runs
+            let any_finished = || std::fs::read_dir(&killed).unwrap().any(|e| e.unwrap().path().join("finished").exists());
+            while !any_finished() && child.try_wait().unwrap().is_none() {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
         let wait = Duration::from_secs_f64(waits[kills]);
         let deadline = Instant::now() + wait;
         while Instant::now() < deadline && child.try_wait().unwrap().is_none() {

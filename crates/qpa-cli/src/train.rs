@@ -54,6 +54,31 @@ pub struct RunSummary {
     pub labels: Vec<f32>,
 }
 
+impl RunSummary {
+    /// A run that has not trained yet.
+    pub fn new(dir: PathBuf, seed: u64) -> Self {
+        RunSummary { dir, seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None, timing: Timing::default(), labels: vec![] }
+    }
+}
+
+/// The training and the evaluation environments of a group: `run.envs_per_run` and `run.eval_episodes`
+/// per run, each environment's resets drawn from its run's own stream.
+pub(crate) fn make_envs(cfg: &Config, seeds: &[u64]) -> Result<(Box<dyn BatchEnv>, Box<dyn BatchEnv>)> {
+    let (e, n_eval) = (cfg.run.envs_per_run as u64, cfg.run.eval_episodes as u64);
+    let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e).map(move |i| env_seed(s, Stream::Env, i))).collect();
+    let eval_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..n_eval).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
+    let python_path = python_path();
+    let env_opts = qpa_env::EnvOptions {
+        task: &cfg.run.task,
+        backend: cfg.env.resolved_backend(&cfg.run.task).name(),
+        solver: cfg.env.solver.name(),
+        episode_len: cfg.env.episode_len,
+        python_path: &python_path,
+        host: (&cfg.env).into(),
+    };
+    Ok((qpa_env::make(&env_opts, &env_seeds)?, qpa_env::make(&env_opts, &eval_seeds)?))
+}
+
 /// Where a group's wall-clock time went. A GPU computes asynchronously: queued update work is waited
 /// for by the next read-back (usually the next `act`), so `act` absorbs some of `updates` there.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -107,21 +132,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let (runs, e) = (plans.len(), cfg.run.envs_per_run);
     let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
 
-    let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e as u64).map(move |i| env_seed(s, Stream::Env, i))).collect();
-    let python_path = python_path();
-    let env_opts = qpa_env::EnvOptions {
-        task: &cfg.run.task,
-        backend: cfg.env.resolved_backend(&cfg.run.task).name(),
-        solver: cfg.env.solver.name(),
-        episode_len: cfg.env.episode_len,
-        python_path: &python_path,
-        host: (&cfg.env).into(),
-    };
-    let mut env = qpa_env::make(&env_opts, &env_seeds)?;
+    let (mut env, mut eval_env) = make_envs(cfg, &seeds)?;
     let n_eval = cfg.run.eval_episodes;
-    let eval_seeds: Vec<u64> =
-        seeds.iter().flat_map(|&s| (0..n_eval as u64).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
-    let mut eval_env = qpa_env::make(&env_opts, &eval_seeds)?;
     let spec = env.spec().clone();
     let (o, a) = (spec.obs_dim, spec.act_dim);
 
@@ -162,16 +174,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
-        .map(|(p, d)| RunSummary {
-            dir: d.clone(),
-            seed: p.seed,
-            evals: vec![],
-            loss_trace: vec![],
-            nan_resets: 0,
-            error: None,
-            timing: Timing::default(),
-            labels: vec![],
-        })
+        .map(|(p, d)| RunSummary::new(d.clone(), p.seed))
         .collect();
 
     let mut resume_from = resume_from;

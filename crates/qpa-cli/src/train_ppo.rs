@@ -30,7 +30,7 @@ use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::pref::Prefs;
-use crate::train::{EvalResult, RunSummary, TrainOptions, env_seed, normals, progress_bar, python_path};
+use crate::train::{EvalResult, RunSummary, TrainOptions, make_envs, normals, progress_bar};
 
 /// Train a group of PrefPPO runs that share a batch key, each writing into its own directory.
 pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
@@ -39,20 +39,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let p = &cfg.ppo;
     let (runs, e) = (plans.len(), cfg.run.envs_per_run);
     let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
-    let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e as u64).map(move |i| env_seed(s, Stream::Env, i))).collect();
-    let python_path = python_path();
-    let env_opts = qpa_env::EnvOptions {
-        task: &cfg.run.task,
-        backend: cfg.env.resolved_backend(&cfg.run.task).name(),
-        solver: cfg.env.solver.name(),
-        episode_len: cfg.env.episode_len,
-        python_path: &python_path,
-        host: (&cfg.env).into(),
-    };
-    let mut env = qpa_env::make(&env_opts, &env_seeds)?;
+    let (mut env, mut eval_env) = make_envs(cfg, &seeds)?;
     let n_eval = cfg.run.eval_episodes;
-    let eval_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..n_eval as u64).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
-    let mut eval_env = qpa_env::make(&env_opts, &eval_seeds)?;
     let spec = env.spec().clone();
     let (o, a) = (spec.obs_dim, spec.act_dim);
 
@@ -76,16 +64,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
-        .map(|(p, d)| RunSummary {
-            dir: d.clone(),
-            seed: p.seed,
-            evals: vec![],
-            loss_trace: vec![],
-            nan_resets: 0,
-            error: None,
-            timing: Default::default(),
-            labels: vec![],
-        })
+        .map(|(p, d)| RunSummary::new(d.clone(), p.seed))
         .collect();
 
     let total = cfg.run.total_steps;
