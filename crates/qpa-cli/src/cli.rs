@@ -41,10 +41,11 @@ enum Command {
         matmul_precision: MatmulPrecision,
     },
     /// `train` that survives being killed: checkpoints every group, and `--resume DIR` finishes a sweep
-    /// (finished runs are skipped, unfinished groups continue from their last checkpoint).
+    /// (finished runs are skipped, unfinished groups continue from their last checkpoint). Groups may train
+    /// concurrently: `--gpus`/`--workers` (processes of this host) or `--ray ADDRESS` (a Ray cluster).
     Sweep {
         /// The TOML configs (as `train`); not with --resume, which reads them from the sweep directory.
-        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+        #[arg(long, required_unless_present_any = ["resume", "list_groups"], conflicts_with_all = ["resume", "list_groups"])]
         config: Vec<PathBuf>,
         #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
         sets: Vec<String>,
@@ -57,6 +58,34 @@ enum Command {
         /// Environment steps per run between checkpoints.
         #[arg(long, default_value_t = 10_000, conflicts_with = "resume")]
         checkpoint_every: u64,
+        /// Only write the sweep directory (sweep.toml, run directories); train it later with --resume.
+        #[arg(long, conflicts_with = "resume")]
+        prepare: bool,
+        /// Print the groups of the sweep in DIR as JSON lines (`group`, `runs`, `task`, `method`, `finished`).
+        #[arg(long, value_name = "DIR")]
+        list_groups: Option<PathBuf>,
+        /// With --resume: train only this group (its index in --list-groups).
+        #[arg(long, value_name = "K", requires = "resume", conflicts_with_all = ["gpus", "workers", "ray"])]
+        group: Option<usize>,
+        /// Train groups concurrently, one process per listed GPU, each pinned to its device.
+        #[arg(long, value_name = "I,J,...", value_parser = crate::distribute::parse_gpus, conflicts_with_all = ["workers", "ray"])]
+        gpus: Option<Vec<usize>>,
+        /// Train groups concurrently in this many processes sharing --device (e.g. CPU cores).
+        #[arg(long, value_name = "N", conflicts_with = "ray")]
+        workers: Option<usize>,
+        /// Submit each group as a task to the Ray cluster at ADDRESS (`HOST:PORT` or `auto`). The sweep
+        /// directory and the qpa binary must be at the same paths on every node.
+        #[arg(long, value_name = "ADDRESS")]
+        ray: Option<String>,
+        /// GPUs a group's Ray task asks for (0 for CPU-only clusters).
+        #[arg(long, default_value_t = 1.0, requires = "ray")]
+        ray_gpus_per_group: f64,
+        /// Times Ray retries a group whose worker was lost (it resumes from its checkpoint).
+        #[arg(long, default_value_t = 3, requires = "ray")]
+        ray_max_retries: u32,
+        /// The Python that has `ray` installed (runs the driver); default $QPA_PYTHON, else python3.
+        #[arg(long, requires = "ray")]
+        python: Option<PathBuf>,
         #[arg(long, default_value = "cpu")]
         device: String,
         #[arg(long)]
@@ -137,13 +166,56 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 .map_err(anyhow::Error::from)
                 .and_then(|d| crate::run_train(&config, &sets, &out, d, !quiet).map(|_| ()))
         }
-        Command::Sweep { config, sets, out, resume, checkpoint_every, device, quiet, matmul_precision } => {
+        Command::Sweep {
+            config,
+            sets,
+            out,
+            resume,
+            checkpoint_every,
+            prepare,
+            list_groups,
+            group,
+            gpus,
+            workers,
+            ray,
+            ray_gpus_per_group,
+            ray_max_retries,
+            python,
+            device,
+            quiet,
+            matmul_precision,
+        } => {
             set_matmul_precision(matmul_precision);
-            device.parse::<DeviceChoice>().map_err(anyhow::Error::from).and_then(|d| match &resume {
-                Some(dir) => crate::resume_sweep(dir, d, !quiet).map(|_| ()),
-                None if checkpoint_every == 0 => Err(anyhow::anyhow!("--checkpoint-every must be at least 1")),
-                None => crate::run_sweep(&config, &sets, &out, d, !quiet, checkpoint_every).map(|_| ()),
-            })
+            let spread = gpus.is_some() || workers.is_some() || ray.is_some();
+            (|| -> anyhow::Result<()> {
+                if let Some(dir) = &list_groups {
+                    return crate::distribute::list_groups(dir);
+                }
+                let d: DeviceChoice = device.parse()?;
+                let dir = match &resume {
+                    Some(dir) => dir.clone(),
+                    None if checkpoint_every == 0 => anyhow::bail!("--checkpoint-every must be at least 1"),
+                    None if prepare || spread => {
+                        crate::prepare_sweep(&config, &sets, &out, checkpoint_every)?;
+                        out.clone()
+                    }
+                    None => return crate::run_sweep(&config, &sets, &out, d, !quiet, checkpoint_every).map(|_| ()),
+                };
+                let precision = matmul_precision.name();
+                if prepare {
+                    eprintln!("prepared {}: train it with `qpa sweep --resume {}`", dir.display(), dir.display());
+                    Ok(())
+                } else if let Some(ids) = gpus {
+                    crate::distribute::run_pool(&dir, &crate::distribute::Slots::Gpus(ids), &device, precision)
+                } else if let Some(n) = workers {
+                    crate::distribute::run_pool(&dir, &crate::distribute::Slots::Workers(n), &device, precision)
+                } else if let Some(address) = ray {
+                    let spec = crate::distribute::RaySpec { address, gpus_per_group: ray_gpus_per_group, max_retries: ray_max_retries, python: python.unwrap_or_else(|| std::env::var_os("QPA_PYTHON").unwrap_or("python3".into()).into()) };
+                    crate::distribute::run_ray(&dir, &spec, &device, precision)
+                } else {
+                    crate::resume_sweep(&dir, d, !quiet, group).map(|_| ())
+                }
+            })()
         }
         Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, out } => {
             let spec = crate::bench::BenchSpec {

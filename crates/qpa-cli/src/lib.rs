@@ -5,6 +5,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod csvlog;
+pub mod distribute;
 pub mod human;
 pub mod pref;
 pub mod report;
@@ -33,16 +34,23 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     human::check(&all)?;
     train::create_run_dirs(out, &all)?;
-    train_groups(&labelled, out, &device, progress, None)
+    train_groups(&labelled, out, &device, progress, None, None)
 }
 
 /// `qpa sweep`: `qpa train` that can be resumed. The sweep's inputs go to `out/sweep.toml`, every group
 /// checkpoints itself every `checkpoint_every` steps under `out/.checkpoints/`, and a run that completes
 /// gets a `finished` marker.
 pub fn run_sweep(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool, checkpoint_every: u64) -> Result<Vec<train::RunSummary>> {
+    let device = qpa_learn::device::select(device, false)?;
+    let labelled = prepare_sweep(configs, sets, out, checkpoint_every)?;
+    train_groups(&labelled, out, &device, progress, Some(checkpoint_every), None)
+}
+
+/// The first half of `qpa sweep`: check every run, then write `out/sweep.toml` and the run directories.
+/// Nothing trains; `qpa sweep --resume out [--group K]` (or a pool of them) does that afterwards.
+pub fn prepare_sweep(configs: &[PathBuf], sets: &[String], out: &Path, checkpoint_every: u64) -> Result<Vec<(String, RunPlan)>> {
     let manifest = sweep::Manifest { configs: sweep::read_sources(configs)?, sets: sets.to_vec(), checkpoint_every };
     let labelled = sweep::plans(&manifest.configs, &manifest.sets)?;
-    let device = qpa_learn::device::select(device, false)?;
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     if out.join(sweep::MANIFEST).exists() {
         anyhow::bail!("{} already holds a sweep: continue it with `qpa sweep --resume {}`", out.display(), out.display());
@@ -50,16 +58,24 @@ pub fn run_sweep(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
     human::check(&all)?;
     train::create_run_dirs(out, &all)?;
     manifest.save(out)?;
-    train_groups(&labelled, out, &device, progress, Some(checkpoint_every))
+    Ok(labelled)
 }
 
 /// `qpa sweep --resume DIR`: finish the sweep in `dir`. Finished runs are skipped; an unfinished group
 /// goes on from its last checkpoint (or starts over when it made none), its logs cut back to that point.
-pub fn resume_sweep(dir: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
+/// With `group`, only that group (its index in `qpa sweep --list-groups DIR`) trains: groups of one sweep
+/// may run at the same time in separate processes (a pool, a Ray cluster).
+pub fn resume_sweep(dir: &Path, device: DeviceChoice, progress: bool, group: Option<usize>) -> Result<Vec<train::RunSummary>> {
     let manifest = sweep::Manifest::load(dir)?;
     let labelled = sweep::plans(&manifest.configs, &manifest.sets)?;
+    if let Some(k) = group {
+        let n = train::group_plans(labelled.iter().map(|(_, p)| p.clone()).collect()).len();
+        if k >= n {
+            anyhow::bail!("--group {k}: the sweep in {} has {n} groups (0 to {})", dir.display(), n - 1);
+        }
+    }
     let device = qpa_learn::device::select(device, false)?;
-    train_groups(&labelled, dir, &device, progress, Some(manifest.checkpoint_every))
+    train_groups(&labelled, dir, &device, progress, Some(manifest.checkpoint_every), group)
 }
 
 /// Train the groups of `labelled` (run dirs exist under `out`). With `checkpoints` (a sweep), groups
@@ -70,12 +86,21 @@ fn train_groups(
     device: &burn::tensor::Device,
     progress: bool,
     checkpoints: Option<u64>,
+    only: Option<usize>,
 ) -> Result<Vec<train::RunSummary>> {
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     let groups = train::group_plans(all);
     let mut summaries = Vec::new();
     for (g, group) in groups.iter().enumerate() {
+        if only.is_some_and(|k| k != g) {
+            continue;
+        }
         let dirs: Vec<PathBuf> = group.iter().map(|p| out.join(p.dir_name())).collect();
+        // A sweep's group is trained by one process at a time (held until this iteration ends).
+        let _lock = match checkpoints {
+            Some(_) => Some(distribute::lock_group(out, group)?),
+            None => None,
+        };
         if checkpoints.is_some() && dirs.iter().all(|d| d.join(sweep::FINISHED).exists()) {
             eprintln!("group {}/{}: finished before, skipped", g + 1, groups.len());
             continue;

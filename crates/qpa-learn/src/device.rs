@@ -59,15 +59,32 @@ pub fn describe(device: &Device) -> String {
     format!("{device:?}")
 }
 
+/// The environment variable that pins a GPU run to one discrete GPU by index (set by `qpa sweep --gpus`
+/// and the Ray driver for each group's process); unset, the adapter is wgpu's default.
+pub const GPU_INDEX_VAR: &str = "QPA_GPU";
+
+/// The adapter `QPA_GPU` names, or the default one.
+#[allow(dead_code)]
+fn gpu_kind() -> Result<burn::tensor::DeviceKind> {
+    match std::env::var(GPU_INDEX_VAR) {
+        Ok(v) => v
+            .trim()
+            .parse::<usize>()
+            .map(burn::tensor::DeviceKind::DiscreteGpu)
+            .map_err(|_| LearnError::Device(format!("{GPU_INDEX_VAR}={v}: expected a GPU index (0, 1, ...)"))),
+        Err(_) => Ok(burn::tensor::DeviceKind::DefaultDevice),
+    }
+}
+
 #[allow(unused_variables)]
 fn gpu_device(vulkan: bool) -> Result<Device> {
     #[cfg(feature = "vulkan")]
     if vulkan {
-        return Ok(Device::vulkan(burn::tensor::DeviceKind::DefaultDevice));
+        return Ok(Device::vulkan(gpu_kind()?));
     }
     #[cfg(feature = "wgpu")]
     if !vulkan {
-        return Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice));
+        return Ok(Device::wgpu(gpu_kind()?));
     }
     Err(LearnError::Device(format!(
         "this build has no {} backend: rebuild with `--features {}`",

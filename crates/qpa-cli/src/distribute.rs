@@ -1,0 +1,209 @@
+//! A sweep spread over processes: its groups listed for a driver (`qpa sweep --list-groups DIR`), a pool
+//! of local processes with one device each (`--gpus 0,1` or `--workers N`), and a Ray cluster through the
+//! driver in `python/qpa_ray.py` (`--ray ADDRESS`). Every process trains one group with
+//! `qpa sweep --resume DIR --group K`; groups share nothing they write (each has its own run directories,
+//! checkpoint and log), and a per-group lock keeps two processes off the same group.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+
+use qpa_core::config::RunPlan;
+
+use crate::{sweep, train};
+
+/// The Ray driver, run with `python -c` so that the `qpa` binary needs no files beside it.
+const RAY_DRIVER: &str = include_str!("../../../python/qpa_ray.py");
+
+/// Take the lock of `group` in the sweep `dir` (`.checkpoints/<first-run>+<n>.lock`), waiting while another
+/// process holds it. The lock goes with the returned file (and with the process, however it ends).
+pub fn lock_group(dir: &Path, group: &[RunPlan]) -> Result<File> {
+    let path = sweep::checkpoint_path(dir, group).with_extension("lock");
+    std::fs::create_dir_all(path.parent().expect("checkpoints live in a folder"))?;
+    let file = File::options().create(true).truncate(false).write(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            eprintln!("{} is held by another process training this group: waiting for it", path.display());
+            file.lock().with_context(|| format!("cannot lock {}", path.display()))?;
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(e).with_context(|| format!("cannot lock {}", path.display())),
+    }
+    Ok(file)
+}
+
+/// One group of a sweep, as `--list-groups` prints it (one JSON object a line).
+#[derive(Debug, Clone, Serialize)]
+pub struct GroupInfo {
+    /// The index `--group` takes.
+    pub group: usize,
+    /// Its run directories, relative to the sweep directory.
+    pub runs: Vec<String>,
+    pub task: String,
+    pub method: String,
+    /// Every run of the group has its `finished` marker.
+    pub finished: bool,
+}
+
+/// The groups of the sweep in `dir`, in the order `qpa sweep --resume` trains them.
+pub fn groups(dir: &Path) -> Result<Vec<GroupInfo>> {
+    let manifest = sweep::Manifest::load(dir)?;
+    let labelled = sweep::plans(&manifest.configs, &manifest.sets)?;
+    let groups = train::group_plans(labelled.into_iter().map(|(_, p)| p).collect());
+    Ok(groups
+        .iter()
+        .enumerate()
+        .map(|(g, runs)| GroupInfo {
+            group: g,
+            runs: runs.iter().map(|p| p.dir_name()).collect(),
+            task: runs[0].config.run.task.clone(),
+            method: runs[0].config.run.method.name().to_string(),
+            finished: runs.iter().all(|p| dir.join(p.dir_name()).join(sweep::FINISHED).exists()),
+        })
+        .collect())
+}
+
+/// `qpa sweep --list-groups DIR`: the groups as JSON lines.
+pub fn list_groups(dir: &Path) -> Result<()> {
+    for g in groups(dir)? {
+        println!("{}", serde_json::to_string(&g).expect("a group always serialises"));
+    }
+    Ok(())
+}
+
+/// Where a group's process writes its stderr, in pool and Ray runs.
+pub fn group_log(dir: &Path, group: usize) -> PathBuf {
+    dir.join(".checkpoints").join(format!("group-{group}.log"))
+}
+
+/// Which device each pool process gets.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Slots {
+    /// One process per GPU index, pinned to it (`QPA_GPU` and `CUDA_VISIBLE_DEVICES`).
+    Gpus(Vec<usize>),
+    /// This many processes sharing the `--device` (the CPU, or the default GPU).
+    Workers(usize),
+}
+
+impl Slots {
+    fn pins(&self) -> Vec<Option<usize>> {
+        match self {
+            Slots::Gpus(ids) => ids.iter().map(|&i| Some(i)).collect(),
+            Slots::Workers(n) => vec![None; *n],
+        }
+    }
+}
+
+/// The command line of the process that trains `group` of the sweep in `dir`.
+fn group_command(dir: &Path, group: usize, device: &str, precision: &str) -> Result<Command> {
+    let exe = std::env::current_exe().context("cannot find the qpa binary")?;
+    let mut cmd = Command::new(exe);
+    cmd.args(["sweep", "--quiet", "--resume"]).arg(dir).args(["--group", &group.to_string(), "--device", device, "--matmul-precision", precision]);
+    Ok(cmd)
+}
+
+/// `qpa sweep --gpus 0,1 | --workers N`: train the unfinished groups of the sweep in `dir`, as many at a
+/// time as there are slots, each in its own process. A group that fails leaves its runs' `error.txt` and
+/// its log; the others go on, and the error names every failed group.
+pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Result<()> {
+    let pins = slots.pins();
+    if pins.is_empty() {
+        bail!("a pool needs at least one slot (--gpus 0,1,... or --workers N >= 1)");
+    }
+    let all = groups(dir)?;
+    let mut todo: Vec<usize> = all.iter().filter(|g| !g.finished).map(|g| g.group).collect();
+    todo.reverse(); // popped from the back: the sweep's order
+    eprintln!("{} of {} groups to train on {} slots", todo.len(), all.len(), pins.len());
+    let mut running: Vec<Option<(usize, Child)>> = (0..pins.len()).map(|_| None).collect();
+    let mut failed: Vec<String> = Vec::new();
+    loop {
+        for (slot, pin) in pins.iter().enumerate() {
+            if running[slot].is_none()
+                && let Some(g) = todo.pop()
+            {
+                let log = group_log(dir, g);
+                std::fs::create_dir_all(log.parent().expect("logs live in a folder"))?;
+                let mut cmd = group_command(dir, g, device, precision)?;
+                if let Some(i) = pin {
+                    cmd.env("QPA_GPU", i.to_string()).env("CUDA_VISIBLE_DEVICES", i.to_string());
+                }
+                let err = File::create(&log).with_context(|| format!("cannot write {}", log.display()))?;
+                let child = cmd.stdin(Stdio::null()).stdout(Stdio::inherit()).stderr(err).spawn().context("cannot start a group process")?;
+                let on = pin.map(|i| format!("GPU {i}")).unwrap_or_else(|| format!("slot {slot}"));
+                eprintln!("group {g} ({} runs): started on {on}, log {}", all[g].runs.len(), log.display());
+                running[slot] = Some((g, child));
+            }
+        }
+        if running.iter().all(Option::is_none) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        for r in running.iter_mut() {
+            let Some((g, child)) = r else { continue };
+            if let Some(status) = child.try_wait()? {
+                if status.success() {
+                    eprintln!("group {g}: finished");
+                } else {
+                    eprintln!("group {g}: failed ({status}), see {}", group_log(dir, *g).display());
+                    failed.push(format!("group {g} ({status}, log {})", group_log(dir, *g).display()));
+                }
+                *r = None;
+            }
+        }
+    }
+    if !failed.is_empty() {
+        bail!("{} of the groups failed: {}; `qpa sweep --resume {}` continues them", failed.len(), failed.join("; "), dir.display());
+    }
+    Ok(())
+}
+
+/// How `qpa sweep --ray` runs its groups.
+#[derive(Debug, Clone)]
+pub struct RaySpec {
+    /// The cluster: `HOST:PORT` of the head's GCS, or `auto`.
+    pub address: String,
+    /// GPUs each group's task asks for (0: CPU only).
+    pub gpus_per_group: f64,
+    /// Retries of a group whose worker was lost.
+    pub max_retries: u32,
+    /// The Python with `ray` installed.
+    pub python: PathBuf,
+}
+
+/// `qpa sweep --ray ADDRESS`: hand the sweep in `dir` to the Ray driver, which submits one task per
+/// unfinished group. `dir` and this binary must be at the same paths on every node (shared storage).
+pub fn run_ray(dir: &Path, spec: &RaySpec, device: &str, precision: &str) -> Result<()> {
+    let exe = std::env::current_exe().context("cannot find the qpa binary")?;
+    let dir = std::path::absolute(dir).with_context(|| format!("cannot resolve {}", dir.display()))?;
+    let status = Command::new(&spec.python)
+        .arg("-c")
+        .arg(RAY_DRIVER)
+        .args(["--address", &spec.address, "--dir"])
+        .arg(&dir)
+        .arg("--qpa")
+        .arg(&exe)
+        .args(["--num-gpus", &spec.gpus_per_group.to_string(), "--max-retries", &spec.max_retries.to_string()])
+        .args(["--device", device, "--matmul-precision", precision])
+        .status()
+        .with_context(|| format!("cannot start the Ray driver with {} (set --python to the Python that has `ray`)", spec.python.display()))?;
+    if !status.success() {
+        bail!("the Ray driver failed ({status}); `qpa sweep --resume {} --ray {}` continues the sweep", dir.display(), spec.address);
+    }
+    Ok(())
+}
+
+/// Parse `--gpus 0,1,3`.
+pub fn parse_gpus(s: &str) -> Result<Vec<usize>, String> {
+    let ids: Result<Vec<usize>, _> = s.split(',').map(|t| t.trim().parse::<usize>()).collect();
+    let ids = ids.map_err(|_| format!("--gpus takes device indices separated by commas (`0,1,2`), not `{s}`"))?;
+    let mut seen = ids.clone();
+    seen.sort();
+    seen.dedup();
+    if seen.len() != ids.len() {
+        return Err(format!("--gpus names a device twice: `{s}`"));
+    }
+    Ok(ids)
+}
