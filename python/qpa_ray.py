@@ -47,7 +47,10 @@ def train_group(qpa, sweep_dir, group, device, precision):
     os.makedirs(os.path.dirname(log), exist_ok=True)
     cmd = [qpa, "sweep", "--quiet", "--resume", sweep_dir, "--group", str(group), "--device", device, "--matmul-precision", precision]
     t0 = time.time()
+    node = ray.get_runtime_context().get_node_id()
     with open(log, "ab") as err:
+        err.write(f"qpa_ray: group {group} attempt on node {node} ({ray.util.get_node_ip_address()}, pid {os.getpid()})\n".encode())
+        err.flush()
         proc = subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err, env=env, preexec_fn=_die_with_parent)
     out = proc.stdout.decode(errors="replace")
     where = f"{ray.util.get_node_ip_address()} pid {os.getpid()}"

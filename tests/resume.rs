@@ -28,7 +28,7 @@ fn spawn(args: &[String]) -> Child {
 }
 
 /// Every CSV of every run, without the wall-clock `duration` column.
-fn logs(dir: &Path) -> Vec<(String, String)> {
+pub fn logs(dir: &Path) -> Vec<(String, String)> {
     let mut out = Vec::new();
     let mut runs: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir() && !p.ends_with(".checkpoints")).collect();
     runs.sort();

@@ -3,6 +3,7 @@
 mod batching;
 mod bridge;
 mod cli;
+mod distribute;
 mod host;
 mod human;
 mod learning;

@@ -1,0 +1,214 @@
+//! A sweep's groups spread over processes: a local pool (`--workers`) and a Ray cluster of two worker
+//! nodes on this machine (`--ray`, one of whose nodes is killed mid-group), each ending with the same logs
+//! as a single-process sweep of the same configs.
+
+use std::io::{BufRead as _, BufReader, Write as _};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use crate::resume::logs;
+use crate::util::qpa;
+
+/// nav2d SAC and QPA, two seeds, `sac.actor_lr` swept over two values: four groups of two runs.
+fn sweep_args(out: &Path) -> Vec<String> {
+    let cfg = |n: &str| format!("{}/../../configs/{n}", env!("CARGO_MANIFEST_DIR"));
+    let mut a: Vec<String> = vec!["sweep".into(), "--quiet".into(), "--checkpoint-every".into(), "150".into(), "--out".into(), out.display().to_string()];
+    a.extend(["--config".into(), cfg("nav2d_sac.toml"), "--config".into(), cfg("nav2d_qpa.toml")]);
+    for s in [
+        "run.total_steps=1800",
+        "run.seed_steps=300",
+        "run.eval_every=600",
+        "run.seeds=[0,1]",
+        "sac.hidden_dim=32",
+        "sac.batch_size=32",
+        "sac.replay_capacity=5000",
+        "pebble.unsup_steps=300",
+        "query.every=600",
+        "sweep.\"sac.actor_lr\"=[1e-3,5e-4]",
+    ] {
+        a.extend(["--set".into(), s.into()]);
+    }
+    a
+}
+
+/// The logs of the sweep trained in one process, made once for all tests here.
+fn single_process_logs() -> &'static Vec<(String, String)> {
+    static LOGS: OnceLock<Vec<(String, String)>> = OnceLock::new();
+    LOGS.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("single");
+        let res = Command::new(qpa()).args(sweep_args(&out)).output().unwrap();
+        assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+        let l = logs(&out);
+        assert_eq!(l.len(), 20, "4 SAC runs x 2 logs + 4 QPA runs x 3 logs");
+        l
+    })
+}
+
+fn assert_same_logs(dir: &Path) {
+    let (want, got) = (single_process_logs(), logs(dir));
+    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    for ((name, a), (_, b)) in want.iter().zip(&got) {
+        assert_eq!(a, b, "{name} differs from the single-process sweep's");
+    }
+}
+
+/// The groups of a sweep, as `--list-groups` prints them.
+fn groups(dir: &Path) -> Vec<serde_json::Value> {
+    let res = Command::new(qpa()).args(["sweep", "--list-groups"]).arg(dir).output().unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    String::from_utf8(res.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+#[test]
+fn a_sweep_trained_by_two_worker_processes_matches_a_single_process_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("pool");
+    let t0 = Instant::now();
+    let res = Command::new(qpa()).args(sweep_args(&out)).args(["--workers", "2"]).output().unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    eprintln!("pool of 2: {:.1} s", t0.elapsed().as_secs_f64());
+    let g = groups(&out);
+    assert_eq!(g.len(), 4);
+    assert!(g.iter().all(|g| g["finished"] == true), "{g:?}");
+    assert_same_logs(&out);
+}
+
+#[test]
+fn a_group_out_of_range_is_refused_by_its_index_and_count() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("s");
+    let res = Command::new(qpa()).args(sweep_args(&out)).arg("--prepare").output().unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    assert!(groups(&out).iter().all(|g| g["finished"] == false));
+    let res = Command::new(qpa()).args(["sweep", "--quiet", "--resume"]).arg(&out).args(["--group", "4"]).output().unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("--group 4") && err.contains("has 4 groups"), "{err}");
+}
+
+fn group_log(dir: &Path, group: u64) -> PathBuf {
+    dir.join(".checkpoints").join(format!("group-{group}.log"))
+}
+
+/// The Python with `ray` (tests/run.sh installs it into the venv it names as PYO3_PYTHON).
+fn python() -> PathBuf {
+    std::env::var_os("QPA_PYTHON").or_else(|| std::env::var_os("PYO3_PYTHON")).unwrap_or("python3".into()).into()
+}
+
+/// `python/local_cluster.py`: a head and two worker nodes of one CPU each, shut down on drop.
+struct Cluster {
+    child: Child,
+    stdin: Option<ChildStdin>,
+    lines: std::io::Lines<BufReader<std::process::ChildStdout>>,
+    address: String,
+    nodes: Vec<String>,
+}
+
+impl Cluster {
+    fn start(log: &Path) -> Cluster {
+        let script = format!("{}/../../python/local_cluster.py", env!("CARGO_MANIFEST_DIR"));
+        let mut child = Command::new(python())
+            .args([script.as_str(), "--workers", "2", "--cpus-per-worker", "1"])
+            .env("RAY_USAGE_STATS_ENABLED", "0")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(log).unwrap())
+            .spawn()
+            .unwrap();
+        let stdin = child.stdin.take();
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let (mut address, mut nodes) = (String::new(), Vec::new());
+        while nodes.len() < 2 {
+            let Some(Ok(line)) = lines.next() else {
+                panic!("the local Ray cluster did not start (is `ray` installed in {}?):\n{}", python().display(), std::fs::read_to_string(log).unwrap())
+            };
+            match line.split_once(' ') {
+                Some(("address", a)) => address = a.to_string(),
+                Some(("node", n)) => nodes.push(n.to_string()),
+                _ => {}
+            }
+        }
+        Cluster { child, stdin, lines, address, nodes }
+    }
+
+    /// Kill a worker node as if its machine were lost.
+    fn remove_node(&mut self, id: &str) {
+        let stdin = self.stdin.as_mut().unwrap();
+        writeln!(stdin, "remove-node {id}").unwrap();
+        stdin.flush().unwrap();
+        let answer = self.lines.next().unwrap().unwrap();
+        assert_eq!(answer, format!("removed {id}"));
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        drop(self.stdin.take()); // stdin closed: the script shuts the cluster down and exits
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(60) {
+            if self.child.try_wait().unwrap().is_some() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[test]
+fn a_sweep_on_a_two_node_ray_cluster_that_loses_a_node_mid_group_matches_a_single_process_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t0 = Instant::now();
+    let mut cluster = Cluster::start(&tmp.path().join("cluster.log"));
+    let up = t0.elapsed().as_secs_f64();
+    let out = tmp.path().join("ray");
+    let driver_log = tmp.path().join("driver.log");
+    let t1 = Instant::now();
+    let mut sweep = Command::new(qpa())
+        .args(sweep_args(&out))
+        .args(["--ray", &cluster.address, "--ray-gpus-per-group", "0", "--ray-max-retries", "2", "--python"])
+        .arg(python())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&driver_log).unwrap())
+        .spawn()
+        .unwrap();
+    // Once a group has checkpointed, kill the node that trains it.
+    let ck_dir = out.join(".checkpoints");
+    let (victim, node) = loop {
+        assert!(t1.elapsed() < Duration::from_secs(120), "no group checkpointed: {}", std::fs::read_to_string(&driver_log).unwrap_or_default());
+        assert!(sweep.try_wait().unwrap().is_none(), "the sweep ended before any group checkpointed: {}", std::fs::read_to_string(&driver_log).unwrap());
+        let ck = std::fs::read_dir(&ck_dir).into_iter().flatten().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "ckpt"));
+        if let Some(ck) = ck {
+            let first_run = ck.file_stem().unwrap().to_string_lossy().rsplit_once('+').unwrap().0.to_string();
+            let g = groups(&out).into_iter().find(|g| g["runs"][0] == first_run.as_str()).unwrap()["group"].as_u64().unwrap();
+            let log = std::fs::read_to_string(group_log(&out, g)).unwrap();
+            let node = log.lines().find_map(|l| l.split(" attempt on node ").nth(1)).unwrap().split(' ').next().unwrap().to_string();
+            break (g, node);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(cluster.nodes.contains(&node), "{node} is one of {:?}", cluster.nodes);
+    cluster.remove_node(&node);
+    let status = loop {
+        assert!(t1.elapsed() < Duration::from_secs(180), "the sweep did not finish: {}", std::fs::read_to_string(&driver_log).unwrap());
+        if let Some(s) = sweep.try_wait().unwrap() {
+            break s;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "{}", std::fs::read_to_string(&driver_log).unwrap());
+    let swept = t1.elapsed().as_secs_f64();
+    let log = std::fs::read_to_string(group_log(&out, victim)).unwrap();
+    let attempts: Vec<&str> = log.lines().filter(|l| l.contains(" attempt on node ")).collect();
+    assert_eq!(attempts.len(), 2, "group {victim} ran once more after its node was lost:\n{log}");
+    assert!(!attempts[1].contains(&node), "the retry ran on the surviving node:\n{log}");
+    assert!(log.lines().any(|l| l.starts_with("resumed 2 runs at step ") && !l.ends_with("step 0")), "the retry went on from the checkpoint:\n{log}");
+    assert_same_logs(&out);
+    let t2 = Instant::now();
+    drop(cluster);
+    eprintln!("ray: cluster up {up:.1} s, sweep with a lost node {swept:.1} s, shutdown {:.1} s", t2.elapsed().as_secs_f64());
+}
