@@ -11,10 +11,11 @@ if ! command -v cargo >/dev/null; then
   exit 1
 fi
 # Python side: jax_env, the interpreter the qpa binary embeds, and gymnasium for the host backend's gym tasks.
+# ray: the driver of `qpa sweep --ray` and the local cluster of its test (tests/distribute.rs).
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
-"$venv/bin/python" -m pip install -q --disable-pip-version-check -r jax_env/requirements.txt -r host_env/requirements.txt
+"$venv/bin/python" -m pip install -q --disable-pip-version-check -r jax_env/requirements.txt -r host_env/requirements.txt -r python/requirements.txt
 # MetaWorld runs in its own venv (host backend workers); made once, then this returns at once.
 bash host_env/setup_metaworld.sh
 site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
