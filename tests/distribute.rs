@@ -93,6 +93,35 @@ fn group_log(dir: &Path, group: u64) -> PathBuf {
     dir.join(".checkpoints").join(format!("group-{group}.log"))
 }
 
+#[test]
+fn a_group_started_twice_trains_once_while_the_second_waits_for_its_lock() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("s");
+    let res = Command::new(qpa()).args(sweep_args(&out)).arg("--prepare").output().unwrap();
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let group0 = || {
+        Command::new(qpa()).args(["sweep", "--quiet", "--resume"]).arg(&out).args(["--group", "0"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
+    };
+    let first = group0();
+    let t0 = Instant::now();
+    while !std::fs::read_dir(out.join(".checkpoints")).into_iter().flatten().any(|e| e.unwrap().path().extension().is_some_and(|x| x == "ckpt")) {
+        assert!(t0.elapsed() < Duration::from_secs(60), "group 0 never checkpointed");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let second = group0().wait_with_output().unwrap();
+    let first = first.wait_with_output().unwrap();
+    assert!(first.status.success() && second.status.success(), "{}\n{}", String::from_utf8_lossy(&first.stderr), String::from_utf8_lossy(&second.stderr));
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(err.contains("held by another process") && err.contains("finished before, skipped"), "{err}");
+    let runs: Vec<String> = groups(&out)[0]["runs"].as_array().unwrap().iter().map(|r| r.as_str().unwrap().to_string()).collect();
+    let want: Vec<_> = single_process_logs().iter().filter(|(n, _)| runs.iter().any(|r| n.starts_with(&format!("{r}/")))).collect();
+    let got = logs(&out);
+    assert_eq!(want.len(), 4, "2 SAC runs x 2 logs");
+    for (name, text) in want {
+        assert_eq!(got.iter().find(|(n, _)| n == name).map(|(_, t)| t), Some(text), "{name}");
+    }
+}
+
 /// The Python with `ray` (tests/run.sh installs it into the venv it names as PYO3_PYTHON).
 fn python() -> PathBuf {
     std::env::var_os("QPA_PYTHON").or_else(|| std::env::var_os("PYO3_PYTHON")).unwrap_or("python3".into()).into()

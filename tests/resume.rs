@@ -120,7 +120,9 @@ fn a_damaged_checkpoint_is_refused_by_name_and_the_logs_are_kept() {
     let ck_dir = out.join(".checkpoints");
     let mut child = ok;
     let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(60) && std::fs::read_dir(&ck_dir).map(|d| d.count() == 0).unwrap_or(true) {
+    // (the group's lock file is there from the start: wait for the checkpoint itself)
+    let has_ckpt = || std::fs::read_dir(&ck_dir).map(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt"))).unwrap_or(false);
+    while t0.elapsed() < Duration::from_secs(60) && !has_ckpt() {
         std::thread::sleep(Duration::from_millis(10));
     }
     std::thread::sleep(Duration::from_millis(100));

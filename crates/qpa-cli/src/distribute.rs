@@ -207,3 +207,15 @@ pub fn parse_gpus(s: &str) -> Result<Vec<usize>, String> {
     }
     Ok(ids)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gpu_lists_take_distinct_indices() {
+        assert_eq!(parse_gpus("0,1, 3"), Ok(vec![0, 1, 3]));
+        assert!(parse_gpus("0,0").unwrap_err().contains("twice"));
+        assert!(parse_gpus("0,gpu1").unwrap_err().contains("`0,gpu1`"));
+    }
+}
