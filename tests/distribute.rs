@@ -77,7 +77,7 @@ fn a_sweep_trained_by_two_worker_processes_matches_a_single_process_one() {
 }
 
 #[test]
-fn a_group_out_of_range_is_refused_by_its_index_and_count() {
+fn a_group_out_of_range_or_a_gpu_named_twice_is_refused_by_its_value() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("s");
     let res = Command::new(qpa()).args(sweep_args(&out)).arg("--prepare").output().unwrap();
@@ -87,6 +87,11 @@ fn a_group_out_of_range_is_refused_by_its_index_and_count() {
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("--group 4") && err.contains("has 4 groups"), "{err}");
+    let res = Command::new(qpa()).args(["sweep", "--quiet", "--resume"]).arg(&out).args(["--gpus", "0,1,0"]).output().unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("names a device twice: `0,1,0`"), "{err}");
+    assert!(!out.join(".checkpoints").exists(), "nothing trained");
 }
 
 fn group_log(dir: &Path, group: u64) -> PathBuf {

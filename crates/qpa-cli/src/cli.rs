@@ -68,8 +68,8 @@ enum Command {
         #[arg(long, value_name = "K", requires = "resume", conflicts_with_all = ["gpus", "workers", "ray"])]
         group: Option<usize>,
         /// Train groups concurrently, one process per listed GPU, each pinned to its device.
-        #[arg(long, value_name = "I,J,...", value_parser = crate::distribute::parse_gpus, conflicts_with_all = ["workers", "ray"])]
-        gpus: Option<Vec<usize>>,
+        #[arg(long, value_name = "I,J,...", conflicts_with_all = ["workers", "ray"])]
+        gpus: Option<String>,
         /// Train groups concurrently in this many processes sharing --device (e.g. CPU cores).
         #[arg(long, value_name = "N", conflicts_with = "ray")]
         workers: Option<usize>,
@@ -191,6 +191,9 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 if let Some(dir) = &list_groups {
                     return crate::distribute::list_groups(dir);
                 }
+                if let Some(ids) = &gpus {
+                    crate::distribute::parse_gpus(ids).map_err(anyhow::Error::msg)?; // before anything is written
+                }
                 let d: DeviceChoice = device.parse()?;
                 let dir = match &resume {
                     Some(dir) => dir.clone(),
@@ -206,6 +209,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                     eprintln!("prepared {}: train it with `qpa sweep --resume {}`", dir.display(), dir.display());
                     Ok(())
                 } else if let Some(ids) = gpus {
+                    let ids = crate::distribute::parse_gpus(&ids).map_err(anyhow::Error::msg)?;
                     crate::distribute::run_pool(&dir, &crate::distribute::Slots::Gpus(ids), &device, precision)
                 } else if let Some(n) = workers {
                     crate::distribute::run_pool(&dir, &crate::distribute::Slots::Workers(n), &device, precision)
