@@ -64,19 +64,30 @@ pub struct GroupCheckpoint {
     pub prefs: Option<PrefsState>,
 }
 
-impl GroupCheckpoint {
-    pub fn new(runs: Vec<String>, state: LoopState, sac: SacState, replay: ReplayBuffer, env: Vec<u8>, eval_env: Vec<u8>, prefs: Option<PrefsState>) -> Self {
-        GroupCheckpoint { version: VERSION, runs, state, sac, replay, env, eval_env, prefs }
-    }
+/// What [`GroupCheckpoint`] holds, borrowed from the running group: saving copies nothing (the replay
+/// buffers are the bulk of a checkpoint). Preceded by the version, it has [`GroupCheckpoint`]'s fields in
+/// the same order, and postcard encodes a struct as its fields in order, so it reads back as one.
+#[derive(Serialize)]
+pub struct CheckpointParts<'a> {
+    pub runs: &'a [String],
+    pub state: &'a LoopState,
+    pub sac: &'a SacState,
+    pub replay: &'a ReplayBuffer,
+    pub env: &'a [u8],
+    pub eval_env: &'a [u8],
+    pub prefs: Option<&'a PrefsState>,
+}
 
-    /// Write atomically: `path.tmp`, fsync, rename over `path`, fsync the directory.
-    pub fn save(&self, path: &Path) -> Result<()> {
+impl GroupCheckpoint {
+    /// Write `parts` atomically, streamed: `path.tmp`, fsync, rename over `path`, fsync the directory.
+    pub fn save(parts: &CheckpointParts, path: &Path) -> Result<()> {
         let tmp = path.with_extension("tmp");
-        let bytes = postcard::to_stdvec(self).context("encoding the checkpoint")?;
         {
-            let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-            f.write_all(&bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-            f.sync_all()?;
+            let f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+            let mut out = std::io::BufWriter::new(f);
+            postcard::to_io(&(VERSION, parts), &mut out).with_context(|| format!("cannot write {}", tmp.display()))?;
+            out.flush().with_context(|| format!("cannot write {}", tmp.display()))?;
+            out.get_ref().sync_all()?;
         }
         std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
         if let Some(dir) = path.parent() {

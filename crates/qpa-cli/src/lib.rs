@@ -16,16 +16,15 @@ pub mod train_ppo;
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use burn::tensor::Device;
-use qpa_core::config::{self, Method, RunPlan};
+use qpa_core::config::{Method, RunPlan};
 use qpa_learn::device::DeviceChoice;
 
 /// Read, override, type, expand and check a config file. Nothing is written.
 pub fn load_plans(path: &Path, sets: &[String]) -> Result<Vec<RunPlan>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
-    let cfg = config::parse(&text, sets).with_context(|| format!("invalid config {}", path.display()))?;
-    Ok(cfg.expand().with_context(|| format!("invalid config {}", path.display()))?)
+    let sources = sweep::read_sources(&[path.to_path_buf()])?;
+    Ok(sweep::plans(&sources, sets)?.into_iter().map(|(_, p)| p).collect())
 }
 
 /// `qpa train`: every run of every config, grouped into batches, under `out`. Prints one line per run and,

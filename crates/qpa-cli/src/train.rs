@@ -15,6 +15,7 @@ use rand::Rng as _;
 use rand_distr::{Distribution, StandardNormal};
 
 use qpa_core::config::{Config, RunPlan};
+use qpa_core::query::Budget;
 use qpa_core::replay::ReplayBuffer;
 use qpa_core::rng::{Rng, Stream, stream};
 use qpa_env::{BatchEnv, EnvSpec};
@@ -22,7 +23,7 @@ use qpa_learn::sac::{HostMetrics, Sac};
 
 use qpa_learn::entropy::{RunningStd, knn_distance};
 
-use crate::checkpoint::{CheckpointSpec, GroupCheckpoint, LoopState};
+use crate::checkpoint::{CheckpointParts, CheckpointSpec, GroupCheckpoint, LoopState};
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::pref::{Prefs, uses_preferences};
 
@@ -150,7 +151,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         // find out now, not at the first checkpoint hours later
         env.save_state().with_context(|| format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task))?;
     }
-    let resume_from = match &opts.checkpoint {
+    let mut resume_from = match &opts.checkpoint {
         Some(c) if opts.resume && c.path.exists() => Some(GroupCheckpoint::load(&c.path, &run_names)?),
         _ => None,
     };
@@ -177,7 +178,6 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         .map(|(p, d)| RunSummary::new(d.clone(), p.seed))
         .collect();
 
-    let mut resume_from = resume_from;
     let mut prefs = match (uses_preferences(cfg), resume_from.as_mut().map(|ck| ck.prefs.take())) {
         (false, None | Some(None)) => None,
         (true, None) => Some(Prefs::new(plans, dirs, o, a, spec.episode_len, device)?),
@@ -378,26 +378,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
         if steps >= next_eval || steps >= total {
             let t_eval = Instant::now();
-            let results = evaluate(&sac, eval_env.as_mut(), &spec, n_eval, runs)?;
-            for (r, (ret, info)) in results.into_iter().enumerate() {
-                if summaries[r].error.is_some() {
-                    continue;
-                }
-                let fb = prefs.as_ref().map(|p| p.budgets[r]).unwrap_or_default();
-                let mut row = vec![
-                    Some(episodes[r] as f64),
-                    Some(steps as f64),
-                    Some(ret),
-                    Some(ret),
-                    Some(fb.total as f64),
-                    Some(fb.labeled as f64),
-                ];
-                row.extend(spec.eval_values(&info).into_iter().map(Some));
-                eval_logs[r].row(&row)?;
-                eval_logs[r].flush()?;
-                train_logs[r].flush()?;
-                summaries[r].evals.push(EvalResult { step: steps, true_return: ret, final_info: info });
-            }
+            let results = evaluate(eval_env.as_mut(), &spec, n_eval, runs, |o| sac.act(o, n_eval, None))?;
+            let budgets = prefs.as_ref().map_or_else(|| vec![Budget::default(); runs], |p| p.budgets.clone());
+            let mut logs = RunLogs { train: &mut train_logs, eval: &mut eval_logs, summaries: &mut summaries };
+            logs.evaluation(results, steps, &episodes, &budgets, &spec)?;
             while next_eval <= steps {
                 next_eval += cfg.run.eval_every;
             }
@@ -428,8 +412,17 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 Some(p) => Some(p.snapshot()?),
                 None => None,
             };
-            let ck = GroupCheckpoint::new(run_names.clone(), state, sac.snapshot(), replay.clone(), env.save_state()?, eval_env.save_state()?, ps);
-            ck.save(&c.path)?;
+            let (sac_state, env_state, eval_state) = (sac.snapshot(), env.save_state()?, eval_env.save_state()?);
+            let parts = CheckpointParts {
+                runs: &run_names,
+                state: &state,
+                sac: &sac_state,
+                replay: &replay,
+                env: &env_state,
+                eval_env: &eval_state,
+                prefs: ps.as_ref(),
+            };
+            GroupCheckpoint::save(&parts, &c.path)?;
             while next_ckpt <= steps {
                 next_ckpt += every;
             }
@@ -490,6 +483,39 @@ impl OpenEpisodes {
     }
 }
 
+/// The logs of a group's runs, as the training loops write them.
+pub(crate) struct RunLogs<'a> {
+    pub train: &'a mut [CsvLog],
+    pub eval: &'a mut [CsvLog],
+    pub summaries: &'a mut [RunSummary],
+}
+
+impl RunLogs<'_> {
+    /// One evaluation of every run still going: its `eval.csv` row (both logs flushed) and its summary.
+    pub fn evaluation(&mut self, results: Vec<(f64, Vec<f64>)>, steps: u64, episodes: &[u64], budgets: &[Budget], spec: &EnvSpec) -> Result<()> {
+        for (r, (ret, info)) in results.into_iter().enumerate() {
+            if self.summaries[r].error.is_some() {
+                continue;
+            }
+            let fb = budgets[r];
+            let mut row = vec![
+                Some(episodes[r] as f64),
+                Some(steps as f64),
+                Some(ret),
+                Some(ret),
+                Some(fb.total as f64),
+                Some(fb.labeled as f64),
+            ];
+            row.extend(spec.eval_values(&info).into_iter().map(Some));
+            self.eval[r].row(&row)?;
+            self.eval[r].flush()?;
+            self.train[r].flush()?;
+            self.summaries[r].evals.push(EvalResult { step: steps, true_return: ret, final_info: info });
+        }
+        Ok(())
+    }
+}
+
 /// Stop every run whose latest update produced a non-finite loss or temperature: record why in its
 /// summary and `error.txt`. Runs share no arithmetic, so the others go on unaffected.
 fn stop_diverged_runs(m: &HostMetrics, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
@@ -530,9 +556,15 @@ fn sac_update(
     metrics
 }
 
-/// Run every run's evaluation episodes in parallel with deterministic actions; returns per run the mean
-/// return and the mean final info values.
-fn evaluate(sac: &Sac, env: &mut dyn BatchEnv, spec: &EnvSpec, n: usize, runs: usize) -> Result<Vec<(f64, Vec<f64>)>> {
+/// Run every run's evaluation episodes in parallel with the deterministic actions `policy` gives for
+/// `[R, n, obs]` observations; returns per run the mean return and the mean final info values.
+pub(crate) fn evaluate(
+    env: &mut dyn BatchEnv,
+    spec: &EnvSpec,
+    n: usize,
+    runs: usize,
+    mut policy: impl FnMut(Vec<f32>) -> Vec<f32>,
+) -> Result<Vec<(f64, Vec<f64>)>> {
     let k = spec.info_names.len();
     let mut obs = env.reset();
     let mut ret = vec![0f64; runs * n];
@@ -540,7 +572,7 @@ fn evaluate(sac: &Sac, env: &mut dyn BatchEnv, spec: &EnvSpec, n: usize, runs: u
     let mut done = vec![false; runs * n];
     let mut guard = 0;
     while !done.iter().all(|d| *d) {
-        let actions = sac.act(obs.clone(), n, None);
+        let actions = policy(obs.clone());
         let res = env.step(&actions)?;
         for i in 0..runs * n {
             if done[i] {

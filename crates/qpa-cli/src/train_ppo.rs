@@ -17,20 +17,19 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use burn::tensor::Device;
 use rand::seq::SliceRandom;
 
 use qpa_core::config::RunPlan;
 use qpa_core::rng::{Rng, Stream, stream};
-use qpa_env::BatchEnv;
 use qpa_learn::entropy::{RunningStd, knn_distance};
 use qpa_learn::PolicyLogProb;
 use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::pref::Prefs;
-use crate::train::{EvalResult, RunSummary, TrainOptions, make_envs, normals, progress_bar};
+use crate::train::{RunLogs, RunSummary, TrainOptions, evaluate, make_envs, normals, progress_bar};
 
 /// Train a group of PrefPPO runs that share a batch key, each writing into its own directory.
 pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
@@ -174,19 +173,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 }
             }
             if steps >= next_eval || steps >= total {
-                let results = evaluate(&ppo, &norm, eval_env.as_mut(), n_eval, runs, spec.episode_len, spec.info_names.len())?;
-                for (r, (ret, info)) in results.into_iter().enumerate() {
-                    if summaries[r].error.is_some() {
-                        continue;
-                    }
-                    let fb = prefs.budgets[r];
-                    let mut row = vec![Some(episodes[r] as f64), Some(steps as f64), Some(ret), Some(ret), Some(fb.total as f64), Some(fb.labeled as f64)];
-                    row.extend(spec.eval_values(&info).into_iter().map(Some));
-                    eval_logs[r].row(&row)?;
-                    eval_logs[r].flush()?;
-                    train_logs[r].flush()?;
-                    summaries[r].evals.push(EvalResult { step: steps, true_return: ret, final_info: info });
-                }
+                let results = evaluate(eval_env.as_mut(), &spec, n_eval, runs, |o| {
+                    ppo.act(norm.normalize(&o, n_eval), n_eval, None).action.iter().map(|x| x.clamp(-1.0, 1.0)).collect()
+                })?;
+                let mut logs = RunLogs { train: &mut train_logs, eval: &mut eval_logs, summaries: &mut summaries };
+                logs.evaluation(results, steps, &episodes, &prefs.budgets, &spec)?;
                 while next_eval <= steps {
                     next_eval += cfg.run.eval_every;
                 }
@@ -306,42 +297,6 @@ fn stop_diverged_runs(m: &PpoMetrics, step: u64, summaries: &mut [RunSummary]) -
         }
     }
     Ok(())
-}
-
-/// Every run's `n` evaluation episodes in parallel with the mean action (clipped), observations
-/// normalised by the training statistics: per run the mean return and the mean final info values.
-fn evaluate(ppo: &Ppo, norm: &ObsNorm, env: &mut dyn BatchEnv, n: usize, runs: usize, episode_len: usize, k: usize) -> Result<Vec<(f64, Vec<f64>)>> {
-    let mut obs = env.reset();
-    let mut ret = vec![0f64; runs * n];
-    let mut info = vec![0f64; runs * n * k];
-    let mut done = vec![false; runs * n];
-    let mut guard = 0;
-    while !done.iter().all(|d| *d) {
-        let actions: Vec<f32> = ppo.act(norm.normalize(&obs, n), n, None).action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
-        let res = env.step(&actions)?;
-        for i in 0..runs * n {
-            if done[i] {
-                continue;
-            }
-            ret[i] += res.reward[i] as f64;
-            if res.terminated[i] || res.truncated[i] {
-                done[i] = true;
-                info[i * k..(i + 1) * k].iter_mut().zip(&res.info[i * k..(i + 1) * k]).for_each(|(d, s)| *d = *s as f64);
-            }
-        }
-        obs = res.obs;
-        guard += 1;
-        if guard > episode_len + 1 {
-            bail!("evaluation ran past the episode length ({episode_len}) without every episode ending");
-        }
-    }
-    Ok((0..runs)
-        .map(|r| {
-            let mean_ret = ret[r * n..(r + 1) * n].iter().sum::<f64>() / n as f64;
-            let mean_info = (0..k).map(|j| (0..n).map(|t| info[(r * n + t) * k + j]).sum::<f64>() / n as f64).collect();
-            (mean_ret, mean_info)
-        })
-        .collect())
 }
 
 /// Running mean and variance of each run's observations (stable-baselines3's `VecNormalize`: pseudo-count
