@@ -38,6 +38,11 @@ pub struct BenchSpec {
     pub check_cpu: usize,
     /// Skip the reward-model and relabel rows.
     pub no_reward: bool,
+    /// Also time the SAC update's parts (matmuls in each layout, one layer and one Q-network forward and
+    /// backward, the critic step alone) at the largest R, to see where an update's time goes.
+    pub micro: bool,
+    /// Seconds any one row may spend timing (after its first call, which is always reported).
+    pub row_cap_s: f64,
 }
 
 /// Matmul FLOPs of one SAC update of one run (forward 2·in·out per row per layer, backward twice that).
@@ -65,6 +70,31 @@ fn time<F: FnMut()>(iters: usize, mut f: F) -> f64 {
     t0.elapsed().as_secs_f64() / iters as f64
 }
 
+/// One row's timing: the first call (compilation, autotuning) on its own, then up to `iters` calls or
+/// `cap_s` seconds, whichever comes first. `None` per call when the first call alone used the cap.
+struct Timed {
+    first_s: f64,
+    per_call_s: Option<f64>,
+    calls: usize,
+}
+
+fn time_capped<F: FnMut()>(iters: usize, cap_s: f64, mut f: F) -> Timed {
+    let t0 = Instant::now();
+    f();
+    let first_s = t0.elapsed().as_secs_f64();
+    if first_s > cap_s {
+        return Timed { first_s, per_call_s: None, calls: 0 };
+    }
+    f();
+    let t0 = Instant::now();
+    let mut calls = 0;
+    while calls < iters && (calls == 0 || t0.elapsed().as_secs_f64() < cap_s) {
+        f();
+        calls += 1;
+    }
+    Timed { first_s, per_call_s: Some(t0.elapsed().as_secs_f64() / calls as f64), calls }
+}
+
 fn random(n: usize, seed: u64) -> Vec<f32> {
     let mut rng = stream(seed, Stream::Replay, 0);
     (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
@@ -77,6 +107,11 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     let mut md = String::new();
     let argv: Vec<String> = std::env::args().collect();
     writeln!(md, "# qpa bench on {name}\n\nCommand: `{}`\n", argv.join(" "))?;
+    let dtypes = |d: &Device| {
+        use burn::tensor::FloatDType::{BF16, F16};
+        format!("bf16 arithmetic: {}, f16 arithmetic: {}", d.supports_dtype(BF16), d.supports_dtype(F16))
+    };
+    writeln!(md, "Device dtype support (burn's `supports_dtype`): {}\n", dtypes(&device))?;
 
     // Peak: one large square matmul, per operand precision.
     let n = spec.matmul;
@@ -102,8 +137,8 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     writeln!(md, "% of peak below is against the first f32 row (or the first precision timed).\n")?;
 
     // SAC updates.
-    writeln!(md, "| workload | matmul | R | ms per call | run-updates/s | achieved TFLOP/s | % of peak |")?;
-    writeln!(md, "|---|---|---:|---:|---:|---:|---:|")?;
+    writeln!(md, "| workload | matmul | R | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
+    writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|")?;
     for &p in &spec.precisions {
         set_matmul_precision(p);
         let mut shapes: Vec<(usize, usize, usize)> = spec.runs.iter().map(|&r| (r, spec.hidden, spec.batch)).collect();
@@ -114,12 +149,28 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             }
         }
         for (r, hidden, bt) in shapes {
-            let t = time_sac(spec, r, hidden, bt, &device);
+            let cfg = SacConfig { hidden_dim: hidden, batch_size: bt, ..Default::default() };
+            device.memory_cleanup();
+            let timed = time_sac_capped(spec, &cfg, r, &device);
+            let mem = memory_gb(&device);
+            let Some(t) = timed.per_call_s else {
+                writeln!(
+                    md,
+                    "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | first call {:.0} ms, over the {} s cap | – | – | – | {mem} |",
+                    spec.obs,
+                    spec.act,
+                    p.name(),
+                    timed.first_s * 1e3,
+                    spec.row_cap_s
+                )?;
+                save(out, &md)?;
+                continue;
+            };
             let flops = sac_update_flops(spec.obs, spec.act, hidden, 2, bt);
             let tflops = flops * r as f64 / t / 1e12;
             writeln!(
                 md,
-                "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | {:.2} | {:.0} | {tflops:.3} | {:.1}% |",
+                "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |",
                 spec.obs,
                 spec.act,
                 p.name(),
@@ -130,6 +181,9 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             eprintln!("sac {} R={r} hidden={hidden} batch={bt}: {:.2} ms", p.name(), t * 1e3);
             save(out, &md)?;
         }
+    }
+    if spec.micro {
+        micro_rows(spec, &device, &mut md, out)?;
     }
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
     if spec.check_cpu > 0 {
@@ -188,15 +242,91 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     save(out, &md)
 }
 
-/// Seconds per batched SAC update of `r` runs at the given sizes (random batch, fixed noise).
-fn time_sac(spec: &BenchSpec, r: usize, hidden: usize, bt: usize, device: &Device) -> f64 {
-    let cfg = SacConfig { hidden_dim: hidden, batch_size: bt, ..Default::default() };
+/// The parts of one SAC update at the largest R, per precision: the three matmul layouts an MLP layer's
+/// forward and backward use, one hidden layer forward and forward + backward through autodiff, one
+/// Q-network forward + backward, and (per precision) the critic step alone next to the whole update.
+fn micro_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&Path>) -> Result<()> {
+    use qpa_learn::nets::{Activation, BatchedLinear, BatchedMlp, Init, matmul, tensor3};
+    let r = *spec.runs.iter().max().unwrap_or(&1);
+    let (h, bt) = (spec.hidden, spec.batch);
+    let plain = device.clone().without_autodiff();
+    writeln!(md, "\n### Parts of an update (R = {r}, hidden {h}, batch {bt}; each row: first call, then up to {} calls or {} s)\n", spec.iters, spec.row_cap_s)?;
+    writeln!(md, "| part | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
+    writeln!(md, "|---|---|---:|---:|---:|---:|")?;
+    let row = |md: &mut String, name: &str, p: MatmulPrecision, flops: f64, t: Timed| -> Result<()> {
+        let (ms, tf) = match t.per_call_s {
+            Some(s) => (format!("{:.3}", s * 1e3), if flops > 0.0 { format!("{:.2}", flops / s / 1e12) } else { "–".into() }),
+            None => ("over the cap".into(), "–".into()),
+        };
+        writeln!(md, "| {name} | {} | {:.1} | {ms} | {} | {tf} |", p.name(), t.first_s * 1e3, t.calls)?;
+        eprintln!("micro {name} {}: first {:.1} ms, {ms} ms/call", p.name(), t.first_s * 1e3);
+        save(out, md)
+    };
+    let mm = 2.0 * (r * bt * h * h) as f64;
+    for &p in &spec.precisions {
+        set_matmul_precision(p);
+        let x = tensor3(random(r * bt * h, 21), [r, bt, h], &plain); // activations [R, B, H]
+        let w = tensor3(random(r * h * h, 22), [r, h, h], &plain); // weights [R, H, H]
+        let g = tensor3(random(r * bt * h, 23), [r, bt, h], &plain); // output gradient [R, B, H]
+        let read = |t: Tensor<3>| {
+            let _ = to_vec(t.slice([0..1, 0..1, 0..1]));
+        };
+        let t = time_capped(spec.iters, spec.row_cap_s, || read(matmul(x.clone(), w.clone())));
+        row(md, "matmul x·W [R,B,H]·[R,H,H]", p, mm, t)?;
+        let t = time_capped(spec.iters, spec.row_cap_s, || read(matmul(x.clone().swap_dims(1, 2), g.clone())));
+        row(md, "matmul xᵀ·g (weight gradient)", p, mm, t)?;
+        let t = time_capped(spec.iters, spec.row_cap_s, || read(matmul(g.clone(), w.clone().swap_dims(1, 2))));
+        row(md, "matmul g·Wᵀ (input gradient)", p, mm, t)?;
+        if let Some(dt) = p.dtype() {
+            let t = time_capped(spec.iters, spec.row_cap_s, || read(x.clone().cast(dt).cast(burn::tensor::FloatDType::F32)));
+            row(md, "cast [R,B,H] there and back", p, 0.0, t)?;
+        }
+
+        let mut rngs: Vec<_> = (0..r as u64).map(|s| stream(s, Stream::Init, 0)).collect();
+        let layer = BatchedLinear::new(h, h, Init::Orthogonal, &mut rngs, device);
+        let xa = tensor3(random(r * bt * h, 21), [r, bt, h], device);
+        let t = time_capped(spec.iters, spec.row_cap_s, || read(layer.forward(xa.clone())));
+        row(md, "layer H→H forward (autodiff graph)", p, mm, t)?;
+        let t = time_capped(spec.iters, spec.row_cap_s, || {
+            let grads = layer.forward(xa.clone().require_grad()).sum().backward();
+            read(layer.weight.grad(&grads).expect("weight gradient"));
+        });
+        row(md, "layer H→H forward + backward", p, 3.0 * mm, t)?;
+        let q = BatchedMlp::new(spec.obs + spec.act, h, 2, 1, Activation::Relu, Init::Orthogonal, &mut rngs, device);
+        let xq = tensor3(random(r * bt * (spec.obs + spec.act), 24), [r, bt, spec.obs + spec.act], device);
+        let qflops = 3.0 * 2.0 * (r * bt * ((spec.obs + spec.act) * h + h * h + h)) as f64;
+        let t = time_capped(spec.iters, spec.row_cap_s, || {
+            let grads = q.forward(xq.clone()).square().mean().backward();
+            read(q.layers[1].weight.grad(&grads).expect("weight gradient"));
+        });
+        row(md, "Q-network forward + backward (30→H→H→1)", p, qflops, t)?;
+
+        let full = sac_update_flops(spec.obs, spec.act, h, 2, bt) * r as f64;
+        for (name, freq) in [("SAC critic step alone", u64::MAX), ("SAC whole update", 1)] {
+            let cfg = SacConfig { hidden_dim: h, batch_size: bt, actor_update_freq: freq, ..Default::default() };
+            let t = time_sac_capped(spec, &cfg, r, device);
+            // the critic step's share of the FLOPs: actor fwd + 2 target Q fwd + 2 Q fwd/bwd of the total
+            let share = if freq == 1 { 1.0 } else { critic_share(spec.obs, spec.act, h, bt) };
+            row(md, name, p, full * share, t)?;
+        }
+    }
+    Ok(())
+}
+
+/// The critic step's fraction of [`sac_update_flops`].
+fn critic_share(obs: usize, act: usize, hidden: usize, batch: usize) -> f64 {
+    let all = sac_update_flops(obs, act, hidden, 2, batch);
+    let mlp = |i: usize, o: usize| (2 * (i * hidden + hidden * hidden + hidden * o) * batch) as f64;
+    (mlp(obs, 2 * act) + 2.0 * mlp(obs + act, 1) + 6.0 * mlp(obs + act, 1)) / all
+}
+
+fn time_sac_capped(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> Timed {
     let seeds: Vec<u64> = (0..r as u64).collect();
-    let mut sac = Sac::new(&cfg, spec.obs, spec.act, &seeds, device);
-    let batch = random_batch(r, bt, spec.obs, spec.act, 3);
+    let mut sac = Sac::new(cfg, spec.obs, spec.act, &seeds, device);
+    let batch = random_batch(r, cfg.batch_size, spec.obs, spec.act, 3);
     let mut rng = stream(7, Stream::Act, 0);
-    let noise: Vec<f32> = (0..r * bt * spec.act).map(|_| StandardNormal.sample(&mut rng)).collect();
-    time(spec.iters, || {
+    let noise: Vec<f32> = (0..r * cfg.batch_size * spec.act).map(|_| StandardNormal.sample(&mut rng)).collect();
+    time_capped(spec.iters, spec.row_cap_s, || {
         let m = sac.update(&batch, noise.clone(), noise.clone());
         let _ = to_vec(m.critic_loss);
     })
@@ -301,6 +431,14 @@ pub fn check_against_cpu(device: &Device, updates: usize, md: &mut String) -> Re
     )?;
     eprintln!("check vs cpu: sac loss {loss_err:.2e} params {p_err:.2e}; reward {pred_err:.2e}");
     Ok(())
+}
+
+/// What the device's allocator holds (reserved pages, the figure that bounds how many runs fit), in GB.
+fn memory_gb(device: &Device) -> String {
+    match device.memory_pool_usage() {
+        Some(u) => format!("{:.2}", u.bytes_reserved as f64 / 1e9),
+        None => "–".into(),
+    }
 }
 
 /// Write the table so far: a bench cut short keeps the rows it measured.

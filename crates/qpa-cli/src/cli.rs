@@ -129,6 +129,13 @@ enum Command {
         /// Skip the reward-model and relabel rows.
         #[arg(long)]
         no_reward: bool,
+        /// Also time the parts of an update at the largest R (matmul layouts, one layer, one Q-network,
+        /// the critic step alone).
+        #[arg(long)]
+        micro: bool,
+        /// Seconds any one row may spend timing after its first call.
+        #[arg(long, default_value_t = 20.0)]
+        row_cap_s: f64,
         /// Markdown file to write (also printed).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -221,7 +228,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 }
             })()
         }
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, out } => {
+        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, micro, row_cap_s, out } => {
             let spec = crate::bench::BenchSpec {
                 runs,
                 obs,
@@ -234,6 +241,8 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 precisions: precision,
                 check_cpu,
                 no_reward,
+                micro,
+                row_cap_s,
             };
             device
                 .parse::<DeviceChoice>()

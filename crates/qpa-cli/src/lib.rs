@@ -177,7 +177,8 @@ fn final_info(group: &[RunPlan], e: &train::EvalResult) -> String {
     spec_names.iter().zip(&e.final_info).map(|((n, scale), v)| format!("{n} {:.3}", v * scale)).collect::<Vec<_>>().join(" ")
 }
 
-/// Mean ± std over seeds of the last evaluation's return, per (config, method, swept values).
+/// Mean ± sample std (n − 1, as `qpa report`) over seeds of the last evaluation's return, per (config,
+/// method, swept values).
 fn print_means(labelled: &[(String, RunPlan)], done: &[(train::RunSummary, RunPlan)]) {
     let mut rows: Vec<(String, Vec<f64>)> = Vec::new();
     for (name, plan) in labelled {
@@ -199,7 +200,7 @@ fn print_means(labelled: &[(String, RunPlan)], done: &[(train::RunSummary, RunPl
     for (label, v) in rows {
         let n = v.len() as f64;
         let mean = v.iter().sum::<f64>() / n;
-        let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+        let sd = if v.len() > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
         println!("  {label:<60} {mean:>9.2} ± {sd:.2}  ({} seeds)", v.len());
     }
 }

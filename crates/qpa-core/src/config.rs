@@ -691,7 +691,8 @@ pub struct RunPlan {
 }
 
 impl RunPlan {
-    /// `runs/<task>__<method>__<budget>__<seed>` plus `__key=value` for each swept key; a `gym` task is
+    /// `runs/<task>__<method>__<budget>__<seed>` plus `__key-value` for each swept key (no `=`: some tools
+    /// and file transfers refuse it in names); a `gym` task is
     /// named `gym_<env.gym_id>`.
     pub fn dir_name(&self) -> String {
         let task = match self.config.run.task.as_str() {
@@ -706,7 +707,7 @@ impl RunPlan {
             self.seed
         );
         for (k, v) in &self.swept {
-            name.push_str(&format!("__{k}={v}"));
+            name.push_str(&format!("__{k}-{v}"));
         }
         name.replace(['/', ' ', '"'], "_")
     }

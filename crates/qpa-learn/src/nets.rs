@@ -93,7 +93,8 @@ impl MatmulPrecision {
         }
     }
 
-    fn dtype(self) -> Option<FloatDType> {
+    /// The operand dtype, `None` for plain f32.
+    pub fn dtype(self) -> Option<FloatDType> {
         match self {
             Self::F32 => None,
             Self::Bf16 => Some(FloatDType::BF16),
