@@ -188,7 +188,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
     if spec.check_cpu > 0 {
         writeln!(md)?;
-        check_against_cpu(&device, spec.check_cpu, &mut md)?;
+        check_against_cpu(&device, spec.check_cpu, spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32), &mut md)?;
         save(out, &md)?;
     }
     if spec.no_reward {
@@ -366,8 +366,14 @@ fn params_host<M: burn::module::Module>(m: &M) -> Vec<f32> {
 
 /// Same start, same minibatches, same noise on `device` and on the CPU backend: the largest relative
 /// difference of the per-update losses, and of the parameters after the last update. SAC at obs 24, act 6,
-/// 256x2, batch 256, R = 3; the reward model (3 members, 3x256) over as many minibatches.
-pub fn check_against_cpu(device: &Device, updates: usize, md: &mut String) -> Result<()> {
+/// 256x2, batch 256, R = 3; the reward model (3 members, 3x256) over as many minibatches. The device's
+/// matmuls run at `precision`, the CPU's at f32: with a half precision this is the drift it costs.
+pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPrecision, md: &mut String) -> Result<()> {
+    let on_device = |f: &mut dyn FnMut()| {
+        set_matmul_precision(precision);
+        f();
+        set_matmul_precision(MatmulPrecision::F32);
+    };
     let cpu = Device::flex().autodiff();
     let (r, bt, o, a) = (3usize, 256usize, 24usize, 6usize);
     let cfg = SacConfig { hidden_dim: 256, batch_size: bt, ..Default::default() };
@@ -380,7 +386,8 @@ pub fn check_against_cpu(device: &Device, updates: usize, md: &mut String) -> Re
         let batch = random_batch(r, bt, o, a, 100 + 4 * u as u64);
         let n1: Vec<f32> = (0..r * bt * a).map(|_| StandardNormal.sample(&mut rng)).collect();
         let n2: Vec<f32> = (0..r * bt * a).map(|_| StandardNormal.sample(&mut rng)).collect();
-        let g = gpu_sac.update(&batch, n1.clone(), n2.clone()).to_host();
+        let mut g = Default::default();
+        on_device(&mut || g = gpu_sac.update(&batch, n1.clone(), n2.clone()).to_host());
         let c = cpu_sac.update(&batch, n1, n2).to_host();
         let e = rel_err(&g.critic_loss, &c.critic_loss).max(rel_err(&g.actor_loss, &c.actor_loss));
         if e >= 1e-4 && first_over.is_none() {
@@ -390,7 +397,11 @@ pub fn check_against_cpu(device: &Device, updates: usize, md: &mut String) -> Re
     }
     let p_err = rel_err(&params_host(&gpu_sac.actor), &params_host(&cpu_sac.actor))
         .max(rel_err(&params_host(&gpu_sac.critic), &params_host(&cpu_sac.critic)));
-    writeln!(md, "Device vs CPU backend, same start and batches ({updates} SAC updates, R = {r}, 256x2, batch {bt}):")?;
+    writeln!(
+        md,
+        "Device ({} matmuls) vs CPU backend (f32), same start and batches ({updates} SAC updates, R = {r}, 256x2, batch {bt}):",
+        precision.name()
+    )?;
     writeln!(
         md,
         "- SAC: max relative error of per-update losses **{loss_err:.2e}** (first update at ≥ 1e-4: {}), of the final parameters **{p_err:.2e}**",
@@ -416,11 +427,14 @@ pub fn check_against_cpu(device: &Device, updates: usize, md: &mut String) -> Re
     };
     let mut rg: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
     let mut rc = rg.clone();
-    let sg = gpu_rm.train(&data, &spec, &mut rg);
+    let mut sg = Default::default();
+    on_device(&mut || sg = gpu_rm.train(&data, &spec, &mut rg));
     let sc = cpu_rm.train(&data, &spec, &mut rc);
     let rows = random(10_000 * d, 77);
     let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
-    let (pg, pc) = (gpu_rm.predict(&refs), cpu_rm.predict(&refs));
+    let mut pg = Vec::new();
+    on_device(&mut || pg = gpu_rm.predict(&refs));
+    let pc = cpu_rm.predict(&refs);
     let pred_err = pg.iter().zip(&pc).map(|(x, y)| rel_err(x, y)).fold(0f64, f64::max);
     writeln!(
         md,

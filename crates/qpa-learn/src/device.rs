@@ -76,8 +76,60 @@ fn gpu_kind() -> Result<burn::tensor::DeviceKind> {
     }
 }
 
+/// Where a GPU build made with the `kernel-cache` feature keeps compiled kernels and autotune results
+/// between processes; unset: `$XDG_CACHE_HOME/qpa/kernels` or `~/.cache/qpa/kernels`; `off`: nothing is kept.
+/// A `cubecl.toml` (or `burn.toml` with a `[cubecl]` section) in the working directory or above wins over
+/// both, as cubecl reads it.
+pub const KERNEL_CACHE_VAR: &str = "QPA_KERNEL_CACHE";
+
+/// The kernel cache directory [`KERNEL_CACHE_VAR`] chooses (`None`: off).
+pub fn kernel_cache_dir() -> Option<std::path::PathBuf> {
+    match std::env::var(KERNEL_CACHE_VAR) {
+        Ok(v) if v == "off" => None,
+        Ok(v) if !v.is_empty() => Some(v.into()),
+        _ => {
+            let base = std::env::var_os("XDG_CACHE_HOME")
+                .map(std::path::PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache")))?;
+            Some(base.join("qpa").join("kernels"))
+        }
+    }
+}
+
+/// Give cubecl qpa's defaults before the first GPU device exists: kernels and autotune results persist
+/// in [`kernel_cache_dir`] (with `kernel-cache`). Does nothing where a cubecl config file is present or
+/// cubecl was configured already.
+#[cfg(feature = "kernel-cache")]
+fn configure_cubecl() {
+    use cubecl_runtime::config::{CubeClRuntimeConfig, RuntimeConfig, cache::CacheConfig};
+    let user_file = std::env::current_dir().ok().is_some_and(|cwd| {
+        cwd.ancestors().any(|d| ["cubecl.toml", "CubeCL.toml", "burn.toml", "Burn.toml"].iter().any(|f| d.join(f).is_file()))
+    });
+    if user_file {
+        return;
+    }
+    let mut config = CubeClRuntimeConfig::default().override_from_env();
+    match kernel_cache_dir() {
+        Some(dir) => {
+            if let Err(e) = std::fs::create_dir_all(&dir) {
+                eprintln!("qpa: kernel cache {} unusable ({e}); kernels are compiled afresh", dir.display());
+                config.autotune.disable_cache = true;
+            } else {
+                config.environment.path = CacheConfig::Directory(dir);
+                config.compilation.cache = true;
+            }
+        }
+        None => config.autotune.disable_cache = true,
+    }
+    let _ = CubeClRuntimeConfig::try_set(config);
+}
+
+#[cfg(not(feature = "kernel-cache"))]
+fn configure_cubecl() {}
+
 #[allow(unused_variables)]
 fn gpu_device(vulkan: bool) -> Result<Device> {
+    configure_cubecl();
     #[cfg(feature = "vulkan")]
     if vulkan {
         return Ok(Device::vulkan(gpu_kind()?));
