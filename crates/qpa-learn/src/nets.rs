@@ -118,6 +118,18 @@ pub fn matmul_precision() -> MatmulPrecision {
     }
 }
 
+/// The static loss scale of the process's precision: losses are multiplied by it before `backward` and
+/// gradients divided by it after (see [`crate::params::unscale`]). With f16 operands the backward matmuls
+/// read the output gradients rounded to f16, whose normal range ends at 6.1e-5; per-element gradients of
+/// a batch-mean loss sit around 1e-5..1e-3 and would lose bits or flush to zero. 2^10 is a power of two,
+/// so scaling and unscaling are exact in f32. bf16 shares f32's exponent range and needs no scale.
+pub fn loss_scale() -> f64 {
+    match matmul_precision() {
+        MatmulPrecision::F16 => 1024.0,
+        _ => 1.0,
+    }
+}
+
 /// `a · b` at the process's matmul precision; the result is `f32`.
 pub fn matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
     matmul_at(a, b, matmul_precision())

@@ -85,6 +85,23 @@ pub fn clip_grad_norm_per_run<M: Module>(module: &M, mut grads: GradientsParams,
     grads
 }
 
+/// Divide every gradient of `module` by `scale` (the loss scale it was computed under; see
+/// [`crate::nets::loss_scale`]). A scale of 1 returns the gradients untouched.
+pub fn unscale<M: Module>(module: &M, mut grads: GradientsParams, scale: f64) -> GradientsParams {
+    if scale == 1.0 {
+        return grads;
+    }
+    let mut ids = Ids(Vec::new());
+    module.visit(&mut ids);
+    for (id, rank) in ids.0 {
+        assert_eq!(rank, 3, "batched parameters are rank 3 ([R, ..])");
+        if let Some(g) = grads.remove::<3>(id) {
+            grads.register::<3>(id, g / scale);
+        }
+    }
+    grads
+}
+
 /// Adam over batched parameters where each slot of the leading dimension (a run, or a run's ensemble
 /// member) steps only while it is active, with its own step count and bias correction. A slot that sits
 /// out keeps its parameters and moments bit for bit, which burn's Adam cannot do (a zero gradient still
@@ -252,6 +269,33 @@ mod tests {
         assert!((before[0] - 20001.0).abs() < 1e-2 && (before[1] - 3.0).abs() < 1e-5);
         assert!((after[0].sqrt() - 2.0).abs() < 1e-4, "{after:?}");
         assert!((after[1] - 3.0).abs() < 1e-5, "{after:?}");
+    }
+
+    #[test]
+    fn the_f16_loss_scale_keeps_gradients_that_f16_operands_flush_to_zero() {
+        use crate::nets::{MatmulPrecision, matmul_at};
+        let d = Device::flex().autodiff();
+        let mut rngs = vec![stream(0, Stream::Init, 0)];
+        let layer = BatchedLinear::new(4, 3, Init::TorchDefault, &mut rngs, &d);
+        let x = tensor3((0..8).map(|i| 0.5 + i as f32 * 0.1).collect(), [1, 2, 4], &d);
+        // A loss whose output gradient, 1e-8 per element, is below f16's smallest subnormal (6e-8).
+        let loss = |p: MatmulPrecision| (matmul_at(x.clone(), layer.weight.val(), p) * 1e-8).sum();
+        let weight_grad = |p: MatmulPrecision, scale: f64| {
+            let g = GradientsParams::from_grads((loss(p) * scale).backward(), &layer);
+            let g = unscale(&layer, g, scale);
+            to_vec(g.get::<3>(layer.weight.id).expect("weight gradient"))
+        };
+        let exact = weight_grad(MatmulPrecision::F32, 1.0);
+        // f32: scaling by a power of two and back is exact
+        assert_eq!(weight_grad(MatmulPrecision::F32, 1024.0), exact);
+        // f16 without a scale: the output gradient rounds to zero, and so does the weight gradient
+        assert!(weight_grad(MatmulPrecision::F16, 1.0).iter().all(|g| *g == 0.0));
+        // f16 with the scale: 1e-8 · 1024 ≈ 1e-5 is representable; the gradient survives (f16 subnormal
+        // spacing 6e-8 on 1e-5: a relative error of a few 1e-3)
+        let scaled = weight_grad(MatmulPrecision::F16, 1024.0);
+        for (g, e) in scaled.iter().zip(&exact) {
+            assert!((g - e).abs() <= 2e-2 * e.abs(), "{g} vs {e}");
+        }
     }
 
     #[test]

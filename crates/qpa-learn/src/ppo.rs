@@ -299,7 +299,9 @@ impl Ppo {
             self.cfg.ent_coef,
             self.cfg.vf_coef,
         );
-        let grads = GradientsParams::from_grads(loss.total.clone().sum().backward(), &self.net);
+        let scale = crate::nets::loss_scale();
+        let raw = (loss.total.clone().sum() * scale).backward();
+        let grads = crate::params::unscale(&self.net, GradientsParams::from_grads(raw, &self.net), scale);
         let grads = clip_grad_norm_per_run(&self.net, grads, r, self.cfg.max_grad_norm);
         self.net = self.opt.step(self.cfg.lr, self.net.clone(), grads);
         PpoMetrics {

@@ -199,7 +199,8 @@ impl RewardModel {
         let rew = Self::step_rewards(&self.mlp, self.per_slot(rows, n, &device)).reshape([r, m, n]); // [R, M, n]
         let c = Tensor::<3>::from_data(TensorData::new(c, [r, 1, n]), &device);
         let loss = (rew.mean_dim(1) * c).sum();
-        let grads = GradientsParams::from_grads(loss.backward(), &self.mlp);
+        let scale = crate::nets::loss_scale();
+        let grads = crate::params::unscale(&self.mlp, GradientsParams::from_grads((loss * scale).backward(), &self.mlp), scale);
         let slot_active: Vec<bool> = (0..r * m).map(|s| active[s / m]).collect();
         self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
     }
@@ -278,7 +279,9 @@ impl RewardModel {
             let hit = s1.greater(s0).float().equal(y.greater_elem(0.5).float()).float() * w.clone();
             let hits = to_vec(hit.sum_dim(1));
             let counts = to_vec(w.sum_dim(1));
-            let grads = GradientsParams::from_grads(loss.clone().sum().backward(), &self.mlp);
+            let scale = crate::nets::loss_scale();
+            let raw = (loss.clone().sum() * scale).backward();
+            let grads = crate::params::unscale(&self.mlp, GradientsParams::from_grads(raw, &self.mlp), scale);
             let slot_active: Vec<bool> = (0..slots).map(|s| active[s / m_n]).collect();
             self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
             let losses = to_vec(loss);

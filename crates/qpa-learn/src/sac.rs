@@ -16,8 +16,8 @@ use qpa_core::replay::Batch;
 use qpa_core::rng::{Rng, Stream, stream};
 
 use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
-use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, tensor3, to_vec};
-use crate::params::{MaskedAdam, clip_grad_norm_per_run, polyak_update};
+use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, loss_scale, tensor3, to_vec};
+use crate::params::{MaskedAdam, clip_grad_norm_per_run, polyak_update, unscale};
 use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
 
 /// Per-run diagnostics of one update, still on the device: read them with [`UpdateMetrics::to_host`].
@@ -224,7 +224,9 @@ impl Sac {
         let target = soft_td_target(reward.clone(), not_done, self.cfg.discount, tq1, tq2, alpha.clone(), next.log_prob);
         let (q1, q2) = self.critic.forward(obs.clone(), act);
         let c_loss = critic_loss(q1, q2, target); // [R]
-        let mut grads = GradientsParams::from_grads(c_loss.clone().sum().backward(), &self.critic);
+        let scale = loss_scale();
+        let raw = (c_loss.clone().sum() * scale).backward();
+        let mut grads = unscale(&self.critic, GradientsParams::from_grads(raw, &self.critic), scale);
         if self.cfg.grad_clip_norm > 0.0 {
             grads = clip_grad_norm_per_run(&self.critic, grads, r, self.cfg.grad_clip_norm);
         }
@@ -251,14 +253,14 @@ impl Sac {
             } else {
                 a_loss.clone().sum()
             };
-            let mut raw = total.backward();
-            let mut actor_grads = GradientsParams::from_module(&mut raw, &self.actor);
+            let mut raw = (total * scale).backward();
+            let mut actor_grads = unscale(&self.actor, GradientsParams::from_module(&mut raw, &self.actor), scale);
             if self.cfg.grad_clip_norm > 0.0 {
                 actor_grads = clip_grad_norm_per_run(&self.actor, actor_grads, r, self.cfg.grad_clip_norm);
             }
             self.actor = self.actor_opt.step(self.actor.clone(), actor_grads, &all);
             if self.cfg.learnable_temperature {
-                let t_grads = GradientsParams::from_module(&mut raw, &self.temperature);
+                let t_grads = unscale(&self.temperature, GradientsParams::from_module(&mut raw, &self.temperature), scale);
                 self.temperature = self.temperature_opt.step(self.temperature.clone(), t_grads, &all);
             }
             metrics.actor_loss = Some(a_loss.detach());
