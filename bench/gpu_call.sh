@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# One device call's worth of GPU measurements, by stage; each stage leaves its numbers under $OUT.
+# Run on the GPU box from the project root with `.gl/` (Vulkan loader debs), `.gpubuild/` (the packaged
+# extension `qpa-gpu.tar.gz` from crates/qpa-py/package.sh, and the MuJoCo/MJX wheels in `whl/`) and
+# `.pylib/` carried along:
+#   bash bench/gpu_call.sh micro|cache|train [extra qpa args]
+# Stages:
+#   micro  one process: SAC rows at R = 15 and the parts of an update (--micro) in f16 and f32, the device
+#          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
+#   cache  (a build with the kernel-cache feature) the same SAC rows twice in fresh processes, the second
+#          starting from the first's kernel cache; then 3 processes at once on the one GPU.
+#   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
+set -uo pipefail
+stage=${1:?stage: micro, cache or train}
+shift
+OUT=${OUT:?OUT must name the output folder}
+for f in .gl/*.deb; do dpkg -x "$f" /; done
+ldconfig
+export VK_DRIVER_FILES=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
+mkdir -p /tmp/q && tar -C /tmp/q -xzf .gpubuild/qpa-gpu.tar.gz
+export PYTHONPATH=/tmp/q/qpa-gpu:$PWD/.pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
+export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt"
+stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
+
+case "$stage" in
+micro)
+  printf '[compilation]\nlogger = { level = "basic", file = "%s/compile.log" }\n[autotune]\nlogger = { level = "minimal", file = "%s/autotune.log" }\n' "$OUT" "$OUT" > cubecl.toml
+  (while sleep 2; do echo "$(date +%s) $(wc -l < "$OUT/compile.log" 2>/dev/null) $(wc -l < "$OUT/autotune.log" 2>/dev/null)"; done) > "$OUT/rate.txt" &
+  sampler=$!
+  timeout 400 python -m qpa bench --device vulkan --runs 15 --iters 8 --precision f16,f32 --micro --row-cap-s 4 \
+    --no-reward --matmul 2048 --check-cpu 300 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
+  kill $sampler
+  rm -f cubecl.toml
+  gzip -9 "$OUT"/compile.log "$OUT"/autotune.log
+  ;;
+cache)
+  export QPA_KERNEL_CACHE=/tmp/qpa-kernels
+  for pass in cold warm; do
+    /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout 200 python -m qpa bench --device vulkan \
+      --runs 15,45 --iters 10 --precision f16,f32 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
+  done
+  du -sh /tmp/qpa-kernels > "$OUT/cache_size.txt"
+  for i in 1 2 3; do
+    timeout 120 python -m qpa bench --device vulkan --runs 15 --iters 30 --precision f16 --no-reward --matmul 256 \
+      --row-cap-s 20 --out "$OUT/concurrent_$i.md" 2>&1 | stamp > "$OUT/concurrent_$i.log" &
+  done
+  wait
+  ;;
+train)
+  timeout 500 python -m qpa sweep --config configs/walker_walk_qpa.toml --device vulkan --quiet --checkpoint-every 100000000 --out /tmp/sweep \
+    --set 'sweep.query.max_feedback=[100,200,300]' "$@" 2>&1 | stamp > "$OUT/sweep.log"
+  for d in /tmp/sweep/*/; do
+    b="$OUT/runs/$(basename "$d" | tr '=' '-')"
+    mkdir -p "$b" && cp "$d"/*.csv "$d"/config.toml "$b"/ 2>/dev/null
+  done
+  ;;
+*) echo "unknown stage $stage" >&2; exit 2 ;;
+esac
+ls -la "$OUT"
