@@ -1,5 +1,6 @@
 """Shared pieces of the MJX tasks: the state pytree, model loading from dm_control's assets, solver
-settings, and dm_control's reward shaping (``tolerance``) written for jax.numpy.
+settings, the physics implementation (MJX's JAX one, or MuJoCo Warp through MJX: ``impl``), and
+dm_control's reward shaping (``tolerance``) written for jax.numpy.
 
 What this module does not do: batching, auto-reset and time limits (``wrappers.py``), host transfer
 (``batch.py``).
@@ -142,10 +143,11 @@ def physics_step(mx: mjx.Model, data: mjx.Data, action: jax.Array, n_substeps: i
     return data
 
 
-def make_data(mx: mjx.Model, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
+def make_data(mx: mjx.Model, qpos: jax.Array, qvel: jax.Array | None = None, blank: mjx.Data | None = None) -> mjx.Data:
     """Data at (qpos, qvel) with kinematics and sensors computed; ``time`` strongly typed (mujoco#2306:
-    a weak-typed time makes the second call of a jitted step recompile)."""
-    data = mjx.make_data(mx)
+    a weak-typed time makes the second call of a jitted step recompile). ``blank`` is the empty data to
+    start from (``MjxTask.blank``; default: ``mjx.make_data(mx)``, which only the JAX implementation has)."""
+    data = mjx.make_data(mx) if blank is None else blank
     data = data.replace(qpos=qpos, time=jnp.zeros((), dtype=data.qpos.dtype))
     if qvel is not None:
         data = data.replace(qvel=qvel)
@@ -163,18 +165,48 @@ class MjxTask:
     fast_solver: Solver
     episode_len: int = 1000
 
-    def __init__(self, solver: str = "fast"):
+    def __init__(self, solver: str = "fast", impl: str = "jax", worlds: int = 1):
+        """``impl``: 'jax' (MJX's own) or 'warp' (MuJoCo Warp through MJX, ``warp_impl``); ``worlds``: how
+        many environments one batched call steps (Warp sizes its shared contact buffer by it)."""
         xml, assets = dm_control_asset(self.domain)
         xml = self.edit_xml(xml)
         if solver not in ("fast", "dm_control"):
             raise ValueError(f"solver must be 'fast' or 'dm_control', got {solver!r}")
+        if impl not in ("jax", "warp"):
+            raise ValueError(f"impl must be 'jax' or 'warp', got {impl!r}")
+        self.impl = impl
         self.mj_model = load_model(xml, assets, self.fast_solver if solver == "fast" else None)
-        self.mx = mjx.put_model(self.mj_model)
+        #: the JAX implementation's model: the physics of impl 'jax', the contact search of every impl
+        self.mx_jax = mjx.put_model(self.mj_model)
+        self.mx = self.mx_jax
+        self._blank = None
+        #: Warp's buffer sizes (naconmax, njmax); empty for impl 'jax'
+        self.warp_sizes: dict = {}
+        if impl == "warp":
+            from jax_env import warp_impl
+
+            self.mx, self._blank, self.warp_sizes = warp_impl.put(self.mj_model, self.mx_jax, worlds)
         self.setup()
         # shape only: tracing is instant, running an unjitted mjx.forward took ~100 s per domain
-        probe = jax.eval_shape(lambda q: self.observe(make_data(self.mx, q)), jnp.asarray(self.mj_model.qpos0))
+        probe = jax.eval_shape(lambda q: self.observe(self.data_at(q)), jnp.asarray(self.mj_model.qpos0))
         self.obs_dim = int(probe.shape[0])
         self.act_dim = int(self.mj_model.nu)
+        if impl == "warp":
+            self._trace_step()
+
+    def _trace_step(self) -> None:
+        """Trace one reset and control step (shapes only) so that an unsupported part of the model fails
+        here, with the reason, rather than at the first step of a run."""
+        from jax_env.warp_impl import WarpError
+
+        try:
+            jax.eval_shape(lambda k: self.step(self.reset(k), jnp.zeros(self.act_dim)), jax.random.PRNGKey(0))
+        except Exception as e:
+            raise WarpError(f"its reset or control step does not trace on MuJoCo Warp ({type(e).__name__}: {e})") from e
+
+    def data_at(self, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
+        """``make_data`` on this task's physics model (and, for Warp, its blank data)."""
+        return make_data(self.mx, qpos, qvel, None if self._blank is None else self._blank())
 
     def setup(self) -> None:
         """Look up body, joint and sensor ids once the model exists."""

@@ -2,6 +2,8 @@
 
 Backends:
 - ``mjx``: the ported tasks, ``jax.vmap``-ed and jitted once per task and batch size (GPU, or CPU JAX).
+- ``warp``: the same tasks, resets and batching, the physics stepped by MuJoCo Warp through MJX
+  (``warp_impl``: a CUDA GPU, else Warp's CPU kernels).
 - ``cpu``: dm_control's own suite, one environment after another (the reference and the CPU fallback).
 
 Every step returns host numpy arrays: the true successor observation, the observation to act on next
@@ -19,6 +21,8 @@ import numpy as np
 from jax_env.registry import DM_CONTROL_NAMES
 
 EPISODE_LEN = 1000
+#: env.backend values this module runs (the config's `auto`, `native` and `host` are resolved in Rust).
+BACKENDS = ("mjx", "warp", "cpu")
 
 
 class StepOut(tuple):
@@ -35,13 +39,16 @@ class BatchEnv:
     def __init__(self, task: str, seeds, backend: str = "mjx", solver: str = "fast", episode_len: int = EPISODE_LEN):
         if task not in DM_CONTROL_NAMES:
             raise ValueError(f"unknown task {task!r} (known: {', '.join(sorted(DM_CONTROL_NAMES))})")
-        if backend not in ("mjx", "cpu"):
-            raise ValueError(f"env.backend must be 'mjx' or 'cpu' for {task}, got {backend!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"env.backend must be one of {', '.join(BACKENDS)} for {task}, got {backend!r}")
         self.task_name = task
         self.n = len(seeds)
         self.episode_len = int(episode_len)
         self.backend = backend
-        self._impl = _Mjx(task, seeds, solver, self.episode_len) if backend == "mjx" else _DmControl(task, seeds, self.episode_len)
+        if backend == "cpu":
+            self._impl = _DmControl(task, seeds, self.episode_len)
+        else:
+            self._impl = _Mjx(task, seeds, solver, self.episode_len, impl="jax" if backend == "mjx" else "warp")
         self.obs_dim, self.act_dim, self.nq, self.nv = self._impl.dims()
 
     def reset(self) -> np.ndarray:
@@ -121,18 +128,19 @@ class _DmControl:
 
 
 class _Mjx:
-    def __init__(self, task, seeds, solver, episode_len):
+    def __init__(self, task, seeds, solver, episode_len, impl="jax"):
         import jax
 
         from jax_env.registry import make_task
 
         self.jax = jax
-        self.task = make_task(task, solver)
+        self.name = task
+        self.task = make_task(task, solver, impl, worlds=len(seeds))
         self.episode_len = episode_len
         self.keys = jax.vmap(jax.random.PRNGKey)(np.asarray(seeds, dtype=np.uint32))
         self._reset = jax.jit(jax.vmap(self.task.reset))
         self._step = jax.jit(jax.vmap(self.task.step))
-        self._where = jax.jit(lambda m, a, b: jax.tree_util.tree_map(lambda x, y: _select(m, x, y), a, b))
+        self._where = jax.jit(jax.vmap(_select))
         self.state = None
         self.t = np.zeros(len(seeds), dtype=np.int64)
 
@@ -154,6 +162,8 @@ class _Mjx:
         jax = self.jax
         self.state = self._step(self.state, jax.numpy.asarray(actions))
         next_obs, reward, qpos, qvel = jax.device_get((self.state.obs, self.state.reward, self.state.data.qpos, self.state.data.qvel))
+        if self.task.warp_sizes:
+            self._check_warp_sizes()
         next_obs, reward = np.asarray(next_obs), np.asarray(reward)
         self.t += 1
         nan = ~(np.isfinite(next_obs).all(axis=1) & np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1) & np.isfinite(reward))
@@ -167,6 +177,14 @@ class _Mjx:
             self.t[done] = 0
         n = len(self.t)
         return (next_obs, obs, reward, np.zeros(n, bool), trunc & ~nan, nan, np.asarray(qpos), np.asarray(qvel))
+
+    def _check_warp_sizes(self):
+        from jax_env.warp_impl import overflow
+
+        impl = self.state.data._impl
+        what = overflow(*self.jax.device_get((impl.nacon, impl.nefc)), self.task.warp_sizes)
+        if what is not None:
+            raise RuntimeError(f"warp backend, {self.name}: MuJoCo Warp's buffers overflowed ({what}); its contacts past them were dropped")
 
     def get_state(self):
         leaves = self.jax.tree_util.tree_leaves(self.state) if self.state is not None else None
@@ -185,8 +203,14 @@ class _Mjx:
         self.state = self.jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in s["leaves"]])
 
 
-def _select(mask, x, y):
-    import jax.numpy as jnp
+def _select(done, fresh, state):
+    """One environment's ``fresh`` state where ``done`` else ``state`` (under ``vmap``). The physics data
+    merges through ``Data.where``: Warp's contact buffer is one for the whole batch and is not selected."""
+    import dataclasses
 
-    m = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
-    return jnp.where(m, x, y)
+    import jax
+
+    data = state.data.where(done, fresh.data)
+    strip = lambda s: dataclasses.replace(s, data=None)  # noqa: E731
+    rest = jax.tree_util.tree_map(lambda x, y: jax.numpy.where(done, x, y), strip(fresh), strip(state))
+    return dataclasses.replace(rest, data=data)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from jax_env.base import MjxTask, Solver, make_data, physics_step, sensor_slice, tolerance
+from jax_env.base import MjxTask, Solver, physics_step, sensor_slice, tolerance
 
 RUN_SPEED = 10.0
 SETTLE_STEPS = 200
@@ -31,7 +31,7 @@ class Cheetah(MjxTask):
         draw = jax.random.uniform(key, (m.njnt,), minval=lo, maxval=hi)
         # every cheetah joint is a hinge or slide with one qpos (dm_control asserts nq == njnt)
         qpos = jnp.where(limited, draw, jnp.asarray(m.qpos0))
-        data = make_data(self.mx, qpos)
+        data = self.data_at(qpos)
         data = physics_step(self.mx, data, jnp.zeros(m.nu), SETTLE_STEPS)
         return data.replace(time=jnp.zeros_like(data.time))
 

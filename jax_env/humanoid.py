@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from jax_env.base import MjxTask, Solver, body_id, contact_at, make_data, randomize_joints, sensor_slice, tolerance
+from jax_env.base import MjxTask, Solver, body_id, contact_at, randomize_joints, sensor_slice, tolerance
 
 STAND_HEIGHT = 1.4
 MAX_DRAWS = 1000
@@ -55,7 +55,7 @@ class Humanoid(MjxTask):
             key, _, n, _ = carry
             key, sub = jax.random.split(key)
             qpos = randomize_joints(self.mj_model, qpos0, sub)
-            return key, qpos, n + 1, contact_at(self.mx, qpos)
+            return key, qpos, n + 1, contact_at(self.mx_jax, qpos)
 
         def again(carry):
             _, _, n, touching = carry
@@ -63,7 +63,7 @@ class Humanoid(MjxTask):
 
         start = (key, qpos0, jnp.zeros((), jnp.int32), jnp.ones((), bool))
         _, qpos, _, _ = jax.lax.while_loop(again, draw, start)
-        return make_data(self.mx, qpos)
+        return self.data_at(qpos)
 
     def observe(self, data: mjx.Data) -> jax.Array:
         torso_mat = data.xmat[self._torso]

@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from jax_env.base import MjxTask, Solver, body_id, contact_at, make_data, sensor_slice, tolerance
+from jax_env.base import MjxTask, Solver, body_id, contact_at, sensor_slice, tolerance
 
 WALK_SPEED = 0.5
 RUN_SPEED = 5.0
@@ -50,9 +50,9 @@ class Quadruped(MjxTask):
     n_substeps = 4
     fast_solver = Solver(iterations=4, ls_iterations=8)
 
-    def __init__(self, speed: float, solver: str = "fast"):
+    def __init__(self, speed: float, solver: str = "fast", impl: str = "jax", worlds: int = 1):
         self.speed = speed
-        super().__init__(solver)
+        super().__init__(solver, impl, worlds)
 
     def edit_xml(self, xml: str) -> str:
         from dm_control.suite import quadruped
@@ -88,11 +88,11 @@ class Quadruped(MjxTask):
 
         def up(carry):
             k, _ = carry
-            return k + 1, contact_at(self.mx, at_height(k + 1))
+            return k + 1, contact_at(self.mx_jax, at_height(k + 1))
 
         k0 = jnp.zeros((), jnp.int32)
-        k, _ = jax.lax.while_loop(again, up, (k0, contact_at(self.mx, at_height(k0))))
-        return make_data(self.mx, at_height(k))
+        k, _ = jax.lax.while_loop(again, up, (k0, contact_at(self.mx_jax, at_height(k0))))
+        return self.data_at(at_height(k))
 
     def observe(self, data: mjx.Data) -> jax.Array:
         return jnp.concatenate(

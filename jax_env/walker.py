@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from jax_env.base import MjxTask, Solver, body_id, make_data, randomize_joints, sensor_slice, tolerance
+from jax_env.base import MjxTask, Solver, body_id, randomize_joints, sensor_slice, tolerance
 
 STAND_HEIGHT = 1.2
 
@@ -21,9 +21,9 @@ class Walker(MjxTask):
     n_substeps = 10
     fast_solver = Solver(iterations=2, ls_iterations=5)
 
-    def __init__(self, speed: float, solver: str = "fast"):
+    def __init__(self, speed: float, solver: str = "fast", impl: str = "jax", worlds: int = 1):
         self.speed = speed
-        super().__init__(solver)
+        super().__init__(solver, impl, worlds)
 
     def setup(self) -> None:
         self._torso = body_id(self.mj_model, "torso")
@@ -31,7 +31,7 @@ class Walker(MjxTask):
 
     def init(self, key: jax.Array) -> mjx.Data:
         qpos = randomize_joints(self.mj_model, jnp.asarray(self.mj_model.qpos0), key)
-        return make_data(self.mx, qpos)
+        return self.data_at(qpos)
 
     def observe(self, data: mjx.Data) -> jax.Array:
         orient = data.xmat[1:][:, 0, [0, 2]].reshape(-1)  # [xx, xz] per body
