@@ -128,6 +128,9 @@ pub enum Backend {
     Native,
     /// `jax_env` on MuJoCo MJX (GPU, or CPU JAX).
     Mjx,
+    /// `jax_env`'s MJX tasks with the physics stepped by MuJoCo Warp through MJX (needs `warp-lang`;
+    /// a CUDA GPU, else Warp's slow CPU kernels).
+    Warp,
     /// dm_control's own suite stepped one environment after another (the reference, CPU only).
     Cpu,
     /// Worker processes, each under `env.python`, stepping Python environments (MetaWorld, Gymnasium)
@@ -215,6 +218,7 @@ impl Backend {
             Backend::Auto => "auto",
             Backend::Native => "native",
             Backend::Mjx => "mjx",
+            Backend::Warp => "warp",
             Backend::Cpu => "cpu",
             Backend::Host => "host",
         }
@@ -886,13 +890,13 @@ impl Config {
         let fits = match r.task.as_str() {
             "nav2d" => backend == Backend::Native,
             t if is_host_task(t) => backend == Backend::Host,
-            _ => matches!(backend, Backend::Mjx | Backend::Cpu),
+            _ => matches!(backend, Backend::Mjx | Backend::Warp | Backend::Cpu),
         };
         if !fits {
             return Err(CoreError::invalid(
                 "env.backend",
                 format!(
-                    "`{}` cannot run {} (nav2d is native; the DMC tasks run on mjx or cpu; MetaWorld and gym on host)",
+                    "`{}` cannot run {} (nav2d is native; the DMC tasks run on mjx, warp or cpu; MetaWorld and gym on host)",
                     backend.name(),
                     r.task
                 ),
@@ -1175,10 +1179,22 @@ mod tests {
         let e = err(MIN, &["env.backend=\"mjx\""]);
         assert_eq!(
             e,
-            "env.backend: `mjx` cannot run nav2d (nav2d is native; the DMC tasks run on mjx or cpu; MetaWorld and gym on host)"
+            "env.backend: `mjx` cannot run nav2d (nav2d is native; the DMC tasks run on mjx, warp or cpu; MetaWorld and gym on host)"
         );
         let e = err(MIN, &["run.task=\"walker_walk\"", "env.backend=\"native\""]);
         assert!(e.starts_with("env.backend: `native` cannot run walker_walk"), "{e}");
+        let e = err(MIN, &["env.backend=\"warp\""]);
+        assert!(e.starts_with("env.backend: `warp` cannot run nav2d"), "{e}");
+    }
+
+    #[test]
+    fn the_warp_backend_runs_the_dmc_tasks_and_a_misspelt_backend_lists_the_allowed_ones() {
+        let plans = parse(MIN, &["run.task=\"cheetah_run\"".into(), "env.backend=\"warp\"".into()]).unwrap().expand().unwrap();
+        assert_eq!(plans[0].config.env.resolved_backend("cheetah_run"), Backend::Warp);
+        assert_eq!(Backend::Warp.name(), "warp");
+        let e = err(MIN, &["run.task=\"cheetah_run\"", "env.backend=\"wrap\""]);
+        assert!(e.starts_with("env.backend:") && e.contains("`wrap`"), "{e}");
+        assert!(e.contains("`auto`, `native`, `mjx`, `warp`, `cpu`, `host`"), "{e}");
     }
 
     #[test]

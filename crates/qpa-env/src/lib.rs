@@ -31,7 +31,7 @@ pub enum EnvError {
     #[error("{0}")]
     Host(String),
     /// The task needs a backend this build does not have.
-    #[error("task `{task}` needs env.backend = mjx or cpu, which needs a build with the `python` feature")]
+    #[error("task `{task}` needs env.backend = mjx, warp or cpu, which needs a build with the `python` feature")]
     NoPython { task: String },
 }
 
@@ -119,7 +119,8 @@ pub trait BatchEnv {
 pub const PYTHON_TASKS: &[&str] =
     &["walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
 
-/// How to build environments: `backend` is `native` (nav2d), `mjx` or `cpu` (dm_control's suite) or
+/// How to build environments: `backend` is `native` (nav2d), `mjx`, `warp` (MuJoCo Warp through MJX) or
+/// `cpu` (dm_control's suite) or
 /// `host` (MetaWorld and Gymnasium in worker processes).
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnvOptions<'a> {

@@ -40,7 +40,7 @@ pub struct PyBatchEnv {
 }
 
 impl PyBatchEnv {
-    /// `task` on `backend` (`mjx` or `cpu`), one environment per seed. `python_path` is prepended to
+    /// `task` on `backend` (`mjx`, `warp` or `cpu`), one environment per seed. `python_path` is prepended to
     /// `sys.path` (the repository root, where `jax_env/` lives).
     pub fn new(task: &str, backend: &str, solver: &str, seeds: &[u64], episode_len: usize, python_path: &str) -> Result<Self> {
         Python::attach(|py| -> PyResult<Self> {
