@@ -1,8 +1,9 @@
 """Environment throughput: our batched control step (jitted, with the copy of every output to host numpy,
 as the Rust trainer receives it) beside raw ``mjx.step`` on the same batch, compile times, and dm_control's
-own CPU stepping (one environment, one thread).
+own CPU stepping (one environment, one thread), for each ``--backends`` (``mjx``, ``warp``: MuJoCo Warp
+through MJX, whose raw step is then ``mjx.step`` on the Warp model).
 
-    python -m jax_env.bench --tasks walker_walk cheetah_run --batches 64 1024 8192 --out results.json
+    python -m jax_env.bench --tasks walker_walk cheetah_run --batches 64 1024 8192 --backends mjx warp --out results.json
 
 Prints a markdown table. Timings are wall-clock over ``--steps`` calls after two warm-up calls (the second
 call of a jitted MJX step used to recompile: mujoco#2306).
@@ -26,26 +27,25 @@ def _time(fn, steps):
     return (time.perf_counter() - t0) / steps
 
 
-def bench_task(name, batches, steps, solver):
+def bench_task(name, batches, steps, solver, backend="mjx"):
     import jax
     from mujoco import mjx
 
     from jax_env.batch import BatchEnv
-    from jax_env.registry import make_task
 
     rows = []
-    task = make_task(name, solver)
     for b in batches:
+        t0 = time.perf_counter()
+        env = BatchEnv(name, list(range(b)), backend=backend, solver=solver)
+        task = env._impl.task
         rng = np.random.default_rng(0)
         actions = rng.uniform(-1, 1, size=(b, task.act_dim)).astype(np.float32)
-        t0 = time.perf_counter()
-        env = BatchEnv(name, list(range(b)), backend="mjx", solver=solver)
         env.reset()
         env.step(actions)
         compile_s = time.perf_counter() - t0
         ours = _time(lambda: env.step(actions), steps)
 
-        # raw mjx.step: one physics step on the same batch, outputs left on the device
+        # raw mjx.step: one physics step on the same batch (the backend's model), outputs left on the device
         data = env._impl.state.data
         raw_step = jax.jit(jax.vmap(lambda d: mjx.step(task.mx, d)))
         t0 = time.perf_counter()
@@ -61,6 +61,7 @@ def bench_task(name, batches, steps, solver):
         rows.append(
             dict(
                 task=name,
+                backend=backend,
                 batch=b,
                 solver=solver,
                 n_substeps=task.n_substeps,
@@ -99,23 +100,33 @@ def main():
     ap.add_argument("--batches", nargs="+", type=int, default=[64, 1024, 8192])
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--solver", default="fast")
+    ap.add_argument("--backends", nargs="+", default=["mjx"], choices=["mjx", "warp"])
     ap.add_argument("--dm-steps", type=int, default=2000)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     import jax
 
     device = str(jax.devices()[0])
+    if "warp" in args.backends:
+        from jax_env.warp_impl import require_warp
+
+        require_warp()
+        import warp
+
+        # MJX runs Warp on the CUDA device JAX has, else on the CPU (mujoco.mjx._src.io._resolve_device)
+        device += f"; warp {warp.config.version} kernels on {'cuda' if jax.default_backend() == 'gpu' else 'cpu'}"
     rows, dm = [], {}
     for name in args.tasks:
-        rows += bench_task(name, args.batches, args.steps, args.solver)
+        for backend in args.backends:
+            rows += bench_task(name, args.batches, args.steps, args.solver, backend)
         dm[name] = bench_dm_control(name, args.dm_steps)
         print(json.dumps(dict(task=name, dm_control_cpu_control_steps_per_s=dm[name])), flush=True)
     print(f"\ndevice: {device}\n")
-    print("| task | B | control steps/s (ours, to host) | physics steps/s (ours) | raw mjx.step physics steps/s | ours/raw | compile s (ours / raw) | dm_control CPU control steps/s |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| task | backend | B | control steps/s (ours, to host) | physics steps/s (ours) | raw mjx.step physics steps/s | ours/raw | compile s (ours / raw) | dm_control CPU control steps/s |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(
-            f"| {r['task']} | {r['batch']} | {r['control_steps_per_s']:,.0f} | {r['physics_steps_per_s_ours']:,.0f} | "
+            f"| {r['task']} | {r['backend']} | {r['batch']} | {r['control_steps_per_s']:,.0f} | {r['physics_steps_per_s_ours']:,.0f} | "
             f"{r['raw_mjx_physics_steps_per_s']:,.0f} | {r['ours_over_raw']:.2f} | {r['compile_s']:.1f} / {r['raw_compile_s']:.1f} | "
             f"{dm[r['task']]:,.0f} |"
         )

@@ -37,6 +37,20 @@ fn dm_control_walker_steps_through_the_bridge_with_auto_reset() {
 }
 
 #[test]
+fn the_warp_backend_steps_walker_through_the_bridge_and_a_wrong_backend_is_named() {
+    let mut env = qpa_env::make(&EnvOptions { backend: "warp", episode_len: 3, ..opts("walker_walk") }, &[1, 2]).unwrap();
+    assert_eq!((env.spec().obs_dim, env.spec().act_dim, env.num_envs()), (24, 6, 2));
+    env.reset();
+    let r = (0..3).map(|_| env.step(&[0.1; 12]).unwrap()).last().unwrap();
+    assert_eq!(r.truncated, vec![true; 2]);
+    assert!(r.reward.iter().all(|x| (0.0..=1.0).contains(x)) && !(0..2).any(|i| r.diverged(i)));
+    let states = env.states().expect("warp environments report their physics state").1;
+    assert_eq!(states, 9 + 9, "walker's qpos and qvel");
+    let e = qpa_env::make(&EnvOptions { backend: "wrap", ..opts("walker_walk") }, &[0]).err().unwrap().to_string();
+    assert!(e.contains("env.backend must be one of mjx, warp, cpu for walker_walk, got 'wrap'"), "{e}");
+}
+
+#[test]
 fn a_wrong_action_batch_is_an_error_not_a_crash() {
     let mut env = qpa_env::make(&opts("cheetah_run"), &[0]).unwrap();
     env.reset();
