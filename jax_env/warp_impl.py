@@ -51,6 +51,10 @@ def require_warp() -> None:
         except Exception as e:  # ImportError, or warp's own RuntimeError at init
             reason = f"{type(e).__name__}: {e}"
         raise WarpError(f"warp backend needs warp-lang (pip install {WARP_LANG}; tests/run.sh installs it): {reason}")
+    import warp
+
+    # no banner and no line per kernel module loaded (hundreds a process); errors and warnings still print
+    warp.config.log_level = warp.LOG_WARNING
 
 
 def capacity(mx_jax: mjx.Model) -> tuple[int, int]:
