@@ -83,8 +83,15 @@ def test_the_fast_solver_settings_reach_the_warp_model():
         assert task.mx.impl.value == "warp"
 
 
-def test_a_restored_warp_batch_continues_with_the_same_steps_and_resets():
-    env = BatchEnv("walker_walk", [7, 8], backend="warp", episode_len=3)
+@pytest.fixture(scope="module")
+def walker():
+    """Two warp walkers with 3-step episodes, shared by the tests below (each starts with a reset): one
+    jit of the batch's reset and step instead of one per test."""
+    return BatchEnv("walker_walk", [7, 8], backend="warp", episode_len=3)
+
+
+def test_a_restored_warp_batch_continues_with_the_same_steps_and_resets(walker):
+    env = walker
     env.reset()
     rng = np.random.default_rng(2)
     env.step(rng.uniform(-1, 1, size=(2, env.act_dim)).astype(np.float32))
@@ -101,17 +108,23 @@ def test_a_restored_warp_batch_continues_with_the_same_steps_and_resets():
         BatchEnv("walker_walk", [7, 8], backend="mjx", episode_len=3).set_state(blob)
 
 
-def test_a_non_finite_warp_environment_is_reset_alone():
-    env = BatchEnv("walker_walk", [3, 4], backend="warp", episode_len=100)
+def test_a_non_finite_warp_environment_is_reset_alone(walker):
+    env = walker
     env.reset()
+    a = np.zeros((2, env.act_dim), np.float32)
+    clean = env.get_state()
+    want = env.step(a)
+    env.set_state(clean)
     s = env._impl.state
     env._impl.state = dataclasses.replace(s, data=s.data.replace(qvel=s.data.qvel.at[0].set(jnp.nan)))
-    a = np.zeros((2, env.act_dim), np.float32)
     next_obs, obs, reward, term, trunc, nan, qpos, qvel = env.step(a)
     assert nan.tolist() == [True, False] and not trunc.any()
     assert not np.isfinite(next_obs[0]).all() and np.isfinite(obs).all()
     assert env._impl.t.tolist() == [0, 1]
-    # the reset environment steps on from its new start; the other was not touched
+    # the other environment stepped as without the NaN beside it (Warp's contact buffer is shared)
+    np.testing.assert_array_equal(next_obs[1], want[0][1])
+    np.testing.assert_array_equal(qvel[1], want[7][1])
+    # the reset environment steps on from its new start
     next_obs, obs, *_ = env.step(a)
     assert np.isfinite(next_obs).all() and env._impl.t.tolist() == [1, 2]
 
