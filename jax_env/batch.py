@@ -161,9 +161,13 @@ class _Mjx:
     def step(self, actions):
         jax = self.jax
         self.state = self._step(self.state, jax.numpy.asarray(actions))
-        next_obs, reward, qpos, qvel = jax.device_get((self.state.obs, self.state.reward, self.state.data.qpos, self.state.data.qvel))
+        fetch = (self.state.obs, self.state.reward, self.state.data.qpos, self.state.data.qvel)
         if self.task.warp_sizes:
-            self._check_warp_sizes()
+            # Warp's counts of contacts (whole batch) and constraint rows (per world), in the same transfer
+            fetch += (self.state.data._impl.nacon, self.state.data._impl.nefc)
+        next_obs, reward, qpos, qvel, *counts = jax.device_get(fetch)
+        if counts:
+            self._check_warp_sizes(*counts)
         next_obs, reward = np.asarray(next_obs), np.asarray(reward)
         self.t += 1
         nan = ~(np.isfinite(next_obs).all(axis=1) & np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1) & np.isfinite(reward))
@@ -178,13 +182,12 @@ class _Mjx:
         n = len(self.t)
         return (next_obs, obs, reward, np.zeros(n, bool), trunc & ~nan, nan, np.asarray(qpos), np.asarray(qvel))
 
-    def _check_warp_sizes(self):
+    def _check_warp_sizes(self, nacon, nefc):
         from jax_env.warp_impl import overflow
 
-        impl = self.state.data._impl
-        what = overflow(*self.jax.device_get((impl.nacon, impl.nefc)), self.task.warp_sizes)
+        what = overflow(nacon, nefc, self.task.warp_sizes)
         if what is not None:
-            raise RuntimeError(f"warp backend, {self.name}: MuJoCo Warp's buffers overflowed ({what}); its contacts past them were dropped")
+            raise RuntimeError(f"warp backend, {self.name}: MuJoCo Warp's buffers overflowed ({what}); what did not fit was dropped")
 
     def get_state(self):
         leaves = self.jax.tree_util.tree_leaves(self.state) if self.state is not None else None

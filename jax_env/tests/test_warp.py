@@ -129,6 +129,14 @@ def test_a_non_finite_warp_environment_is_reset_alone(walker):
     assert np.isfinite(next_obs).all() and env._impl.t.tolist() == [1, 2]
 
 
+def test_a_step_past_warps_buffer_sizes_is_an_error_naming_the_task(walker, monkeypatch):
+    walker.reset()
+    # sizes below any count: the check runs on every step's real counts
+    monkeypatch.setattr(walker._impl.task, "warp_sizes", {"naconmax": -1, "njmax": -1})
+    with pytest.raises(RuntimeError, match=r"warp backend, walker_walk: MuJoCo Warp's buffers overflowed \(0 contacts in the batch, room for -1\)"):
+        walker.step(np.zeros((2, walker.act_dim), np.float32))
+
+
 def test_missing_warp_lang_is_named_when_the_environments_are_built(monkeypatch):
     import mujoco.mjx.warp as mjxw
 
