@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One device call's worth of GPU measurements, by stage; each stage leaves its numbers under $OUT.
 # Run on the GPU box from the project root with `.gl/` (Vulkan loader debs), `.gpubuild/` (the packaged
-# extension `qpa-gpu.tar.gz` from crates/qpa-py/package.sh, and the MuJoCo/MJX wheels in `whl/`) and
-# `.pylib/` carried along:
+# extension `qpa-gpu.tar.xz` from crates/qpa-py/package.sh, xz-compressed to fit the carry limit, and for
+# the train stage the MuJoCo/MJX wheels in `whl/`) and, for the train stage, `.pylib/` (dm_control) carried:
 #   bash bench/gpu_call.sh micro|cache|train [extra qpa args]
 # Stages:
 #   micro  one process: SAC rows at R = 15 and the parts of an update (--micro) in f16 and f32, the device
@@ -17,8 +17,12 @@ OUT=${OUT:?OUT must name the output folder}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
 export VK_DRIVER_FILES=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
-mkdir -p /tmp/q && tar -C /tmp/q -xzf .gpubuild/qpa-gpu.tar.gz
-export PYTHONPATH=/tmp/q/qpa-gpu:$PWD/.pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
+mkdir -p /tmp/q && tar -C /tmp/q -xf .gpubuild/qpa-gpu.tar.*
+if ls .gpubuild/whl/*.whl > /dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpubuild/whl/*.whl
+fi
+export PYTHONPATH=/tmp/q/qpa-gpu:/tmp/site:$PWD/.pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
+export XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable
 export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt"
 stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
