@@ -13,4 +13,6 @@ rm -rf "$out" && mkdir -p "$out/qpa"
 cp crates/qpa-py/python/qpa/*.py "$out/qpa/"
 cp "$CARGO_TARGET_DIR/release/lib_qpa.so" "$out/qpa/_qpa.abi3.so"
 cp -r jax_env "$out/jax_env" && cp -r host_env "$out/host_env" && find "$out" -name __pycache__ -prune -exec rm -rf {} +
-du -sh "$out"
+strip "$out/qpa/_qpa.abi3.so"
+tar -C dist -cJf dist/qpa-gpu.tar.xz qpa-gpu
+du -sh "$out" dist/qpa-gpu.tar.xz
