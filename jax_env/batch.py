@@ -2,7 +2,8 @@
 
 Backends:
 - ``mjx``: the ported tasks, ``jax.vmap``-ed and jitted once per task and batch size (GPU, or CPU JAX).
-- ``cpu``: dm_control's own suite, one environment after another (the reference and the CPU fallback).
+- ``cpu``: dm_control's own suite, one environment after another (the reference and the CPU fallback);
+  with ``threads`` != 1 the batch is split over worker processes (``jax_env.cpu_pool``), same results.
 
 Every step returns host numpy arrays: the true successor observation, the observation to act on next
 (after auto-reset), reward, termination/truncation flags, a flag for environments reset because their
@@ -32,7 +33,7 @@ def _flat(obs) -> np.ndarray:
 class BatchEnv:
     """``len(seeds)`` environments of ``task``; environment i draws its resets from ``seeds[i]``."""
 
-    def __init__(self, task: str, seeds, backend: str = "mjx", solver: str = "fast", episode_len: int = EPISODE_LEN):
+    def __init__(self, task: str, seeds, backend: str = "mjx", solver: str = "fast", episode_len: int = EPISODE_LEN, threads: int = 1):
         if task not in DM_CONTROL_NAMES:
             raise ValueError(f"unknown task {task!r} (known: {', '.join(sorted(DM_CONTROL_NAMES))})")
         if backend not in ("mjx", "cpu"):
@@ -41,7 +42,7 @@ class BatchEnv:
         self.n = len(seeds)
         self.episode_len = int(episode_len)
         self.backend = backend
-        self._impl = _Mjx(task, seeds, solver, self.episode_len) if backend == "mjx" else _DmControl(task, seeds, self.episode_len)
+        self._impl = _Mjx(task, seeds, solver, self.episode_len) if backend == "mjx" else _DmControl(task, seeds, self.episode_len, threads)
         self.obs_dim, self.act_dim, self.nq, self.nv = self._impl.dims()
 
     def reset(self) -> np.ndarray:
@@ -65,7 +66,16 @@ class BatchEnv:
 
 
 class _DmControl:
-    def __init__(self, task, seeds, episode_len):
+    """dm_control's suite, stepped one environment after another; ``threads`` != 1 (0 = all cores) hands
+    the batch to worker processes that each run this serial loop on a slice (``jax_env.cpu_pool``)."""
+
+    def __init__(self, task, seeds, episode_len, threads=1):
+        from jax_env.cpu_pool import CpuPool, resolve_workers
+
+        self.workers = resolve_workers(int(threads), len(seeds))
+        self.pool = CpuPool(task, list(seeds), episode_len, self.workers) if self.workers > 1 else None
+        if self.pool is not None:
+            return
         from dm_control import suite
 
         domain, name = DM_CONTROL_NAMES[task]
@@ -74,15 +84,21 @@ class _DmControl:
         self.t = np.zeros(len(seeds), dtype=np.int64)
 
     def dims(self):
+        if self.pool is not None:
+            return self.pool.dims()
         e = self.envs[0]
         obs = _flat(e.reset().observation)
         return obs.shape[0], e.action_spec().shape[0], e.physics.model.nq, e.physics.model.nv
 
     def reset(self):
+        if self.pool is not None:
+            return self.pool.reset()
         self.t[:] = 0
         return np.stack([_flat(e.reset().observation) for e in self.envs])
 
     def step(self, actions):
+        if self.pool is not None:
+            return self.pool.step(actions)
         n = len(self.envs)
         next_obs, obs, reward = [], [], np.zeros(n, np.float32)
         trunc, nan = np.zeros(n, bool), np.zeros(n, bool)
@@ -104,6 +120,8 @@ class _DmControl:
         return (np.stack(next_obs), np.stack(obs), reward, np.zeros(n, bool), trunc, nan, np.stack(qpos), np.stack(qvel))
 
     def get_state(self):
+        if self.pool is not None:
+            return self.pool.get_state()
         return {
             "t": self.t.copy(),
             "physics": [e.physics.get_state().copy() for e in self.envs],
@@ -112,6 +130,8 @@ class _DmControl:
         }
 
     def set_state(self, s):
+        if self.pool is not None:
+            return self.pool.set_state(s)
         self.t = s["t"].copy()
         for e, p, r, (count, reset_next) in zip(self.envs, s["physics"], s["random"], s["env_steps"]):
             with e.physics.reset_context():
