@@ -122,13 +122,14 @@ impl Default for RunConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Backend {
-    /// `native` for nav2d, `mjx` for the DMC tasks.
+    /// `native` for nav2d, `host` for MetaWorld and gym; for the DMC tasks `cpu` below
+    /// `env.mjx_min_batch` environments or when JAX has no GPU, else `mjx` ([`EnvConfig::dmc_backend`]).
     Auto,
     /// In-process Rust (nav2d).
     Native,
     /// `jax_env` on MuJoCo MJX (GPU, or CPU JAX).
     Mjx,
-    /// dm_control's own suite stepped one environment after another (the reference, CPU only).
+    /// dm_control's own suite (the reference, CPU only), on `env.threads` cores.
     Cpu,
     /// Worker processes, each under `env.python`, stepping Python environments (MetaWorld, Gymnasium)
     /// through shared memory.
@@ -180,6 +181,18 @@ pub struct EnvConfig {
     pub worker_timeout: f64,
     /// Keyword arguments of `gymnasium.make` for `run.task = "gym"`. Default: none.
     pub gym_kwargs: toml::Table,
+    /// Cores the `cpu` backend steps one environment batch on (this process and `threads - 1` worker
+    /// processes, each owning a slice of the batch); 0 is one per CPU core, never more than one per
+    /// environment; 1 steps the batch one environment after another in this process. Every value gives
+    /// the same steps bit for bit. Default: 0.
+    pub threads: usize,
+    /// Environments in one run batch (`runs × run.envs_per_run`) from which `env.backend = "auto"` runs
+    /// the DMC tasks on `mjx` (if JAX has a GPU); below it, and without a GPU, on `cpu`. 0 is `mjx`
+    /// whenever JAX has a GPU. Default: 1024, from bench/results/2026-12-12-h100-env-and-torch.md: on an
+    /// H100, MJX walker_walk gave 3.1k control steps/s at B = 64 (dm_control: 5.7k on one of the box's 16
+    /// cores) and 70k at B = 1024, where 16 cores of dm_control would give at most 16 × 5.7k = 91k. The
+    /// crossover against `cpu` on all cores is between those (`python -m jax_env.bench` measures it).
+    pub mjx_min_batch: usize,
 }
 
 impl Default for EnvConfig {
@@ -193,8 +206,17 @@ impl Default for EnvConfig {
             workers: 0,
             worker_timeout: 60.0,
             gym_kwargs: toml::Table::new(),
+            threads: 0,
+            mjx_min_batch: 1024,
         }
     }
+}
+
+/// What `env.backend = "auto"` picked for a DMC task, and why (for the log).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BackendChoice {
+    pub backend: Backend,
+    pub reason: String,
 }
 
 impl EnvConfig {
@@ -205,6 +227,29 @@ impl EnvConfig {
             (Backend::Auto, t) if is_host_task(t) => Backend::Host,
             (Backend::Auto, _) => Backend::Mjx,
             (b, _) => b,
+        }
+    }
+
+    /// The backend a batch of `batch` environments of `task` runs on. Explicit choices and the non-DMC
+    /// tasks are [`EnvConfig::resolved_backend`]'s; `auto` on a DMC task is `cpu` below
+    /// `env.mjx_min_batch` environments, else `mjx` if `jax_has_gpu()` (asked only then), else `cpu`.
+    /// `reason` is set when `auto` decided.
+    pub fn dmc_backend(&self, task: &str, batch: usize, jax_has_gpu: impl FnOnce() -> bool) -> BackendChoice {
+        let fixed = self.resolved_backend(task);
+        if self.backend != Backend::Auto || fixed != Backend::Mjx {
+            return BackendChoice { backend: fixed, reason: String::new() };
+        }
+        let min = self.mjx_min_batch;
+        if batch < min {
+            return BackendChoice {
+                backend: Backend::Cpu,
+                reason: format!("{batch} environments < env.mjx_min_batch = {min}"),
+            };
+        }
+        if jax_has_gpu() {
+            BackendChoice { backend: Backend::Mjx, reason: format!("{batch} environments >= env.mjx_min_batch = {min} and JAX has a GPU") }
+        } else {
+            BackendChoice { backend: Backend::Cpu, reason: format!("JAX has no GPU ({batch} environments)") }
         }
     }
 }
@@ -899,6 +944,13 @@ impl Config {
             ));
         }
         self.validate_host()?;
+        let may_be_cpu = self.env.backend == Backend::Cpu || (self.env.backend == Backend::Auto && backend == Backend::Mjx);
+        if self.env.threads != 0 && !may_be_cpu {
+            return Err(CoreError::invalid(
+                "env.threads",
+                format!("only used by the cpu backend ({} runs on {})", r.task, backend.name()),
+            ));
+        }
         in_open_unit("sac.discount", s.discount, true)?;
         positive("sac.init_temperature", s.init_temperature)?;
         positive("sac.alpha_lr", s.alpha_lr)?;
@@ -1179,6 +1231,67 @@ mod tests {
         );
         let e = err(MIN, &["run.task=\"walker_walk\"", "env.backend=\"native\""]);
         assert!(e.starts_with("env.backend: `native` cannot run walker_walk"), "{e}");
+    }
+
+    #[test]
+    fn auto_runs_small_dmc_batches_and_gpu_less_machines_on_cpu_and_large_gpu_batches_on_mjx() {
+        let env = EnvConfig { mjx_min_batch: 64, ..EnvConfig::default() };
+        let gpu_asked = std::cell::Cell::new(false);
+        let ask = |gpu: bool| {
+            gpu_asked.set(false);
+            let g = &gpu_asked;
+            move || {
+                g.set(true);
+                gpu
+            }
+        };
+        let small = env.dmc_backend("walker_walk", 63, ask(true));
+        assert_eq!((small.backend, small.reason.as_str()), (Backend::Cpu, "63 environments < env.mjx_min_batch = 64"));
+        assert!(!gpu_asked.get(), "below the threshold JAX is not asked");
+        let large = env.dmc_backend("walker_walk", 64, ask(true));
+        assert_eq!(large.backend, Backend::Mjx, "{}", large.reason);
+        assert!(gpu_asked.get());
+        let no_gpu = env.dmc_backend("cheetah_run", 4096, ask(false));
+        assert_eq!((no_gpu.backend, no_gpu.reason.as_str()), (Backend::Cpu, "JAX has no GPU (4096 environments)"));
+        // 0: mjx whenever there is a GPU
+        let zero = EnvConfig { mjx_min_batch: 0, ..EnvConfig::default() };
+        assert_eq!(zero.dmc_backend("walker_walk", 1, ask(true)).backend, Backend::Mjx);
+        // the default threshold: the paper's 15 runs x 1 env go to cpu
+        assert_eq!(EnvConfig::default().dmc_backend("walker_walk", 15, ask(true)).backend, Backend::Cpu);
+    }
+
+    #[test]
+    fn explicit_backends_and_non_dmc_tasks_ignore_the_batch_and_the_gpu() {
+        let never = || -> bool { panic!("an explicit backend asks JAX nothing") };
+        for (backend, task, want) in [
+            (Backend::Mjx, "walker_walk", Backend::Mjx),
+            (Backend::Cpu, "walker_walk", Backend::Cpu),
+            (Backend::Auto, "nav2d", Backend::Native),
+            (Backend::Auto, "metaworld_door-unlock", Backend::Host),
+        ] {
+            let env = EnvConfig { backend, ..EnvConfig::default() };
+            let c = env.dmc_backend(task, 1_000_000, never);
+            assert_eq!((c.backend, c.reason.as_str()), (want, ""), "{backend:?} on {task}");
+            assert_eq!(env.dmc_backend(task, 1, never).backend, want);
+        }
+    }
+
+    #[test]
+    fn env_threads_is_refused_where_no_cpu_backend_can_run() {
+        let dmc = ["run.task=\"walker_walk\"", "env.threads=4"];
+        for backend in ["\"cpu\"", "\"auto\""] {
+            let sets = [dmc[0], dmc[1], &format!("env.backend={backend}")].map(String::from);
+            let plans = parse(MIN, &sets).unwrap().expand().unwrap();
+            assert_eq!(plans[0].config.env.threads, 4);
+        }
+        let e = err(MIN, &[dmc[0], dmc[1], "env.backend=\"mjx\""]);
+        assert_eq!(e, "env.threads: only used by the cpu backend (walker_walk runs on mjx)");
+        let e = err(MIN, &["env.threads=2"]);
+        assert_eq!(e, "env.threads: only used by the cpu backend (nav2d runs on native)");
+        let e = err(MIN, &[dmc[0], "env.threads=-1"]);
+        assert!(e.contains("threads"), "a negative count names the key: {e}");
+        let e = err(MIN, &[dmc[0], "env.mjx_min_batch=-5"]);
+        assert!(e.contains("mjx_min_batch"), "a negative threshold names the key: {e}");
     }
 
     #[test]
