@@ -1,8 +1,11 @@
 """Environment throughput: our batched control step (jitted, with the copy of every output to host numpy,
-as the Rust trainer receives it) beside raw ``mjx.step`` on the same batch, compile times, and dm_control's
-own CPU stepping (one environment, one thread).
+as the Rust trainer receives it) beside raw ``mjx.step`` on the same batch, compile times, dm_control's
+own CPU stepping (one environment, one thread), and the ``cpu`` backend's batch on ``--cpu-threads`` cores
+(``env.threads``; 0 = all) at the same batch sizes up to ``--cpu-max-batch``: where MJX overtakes it is
+the crossover ``env.mjx_min_batch`` stands for.
 
-    python -m jax_env.bench --tasks walker_walk cheetah_run --batches 64 1024 8192 --out results.json
+    python -m jax_env.bench --tasks walker_walk cheetah_run --batches 15 64 256 1024 8192 --out results.json
+    python -m jax_env.bench --skip-mjx --batches 15 64 256    # the cpu rows alone (no JAX compile)
 
 Prints a markdown table. Timings are wall-clock over ``--steps`` calls after two warm-up calls (the second
 call of a jitted MJX step used to recompile: mujoco#2306).
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -76,6 +80,29 @@ def bench_task(name, batches, steps, solver):
     return rows
 
 
+def bench_cpu(name, b, threads, steps, min_s=2.0):
+    """The ``cpu`` backend's ``BatchEnv.step`` on ``b`` environments over ``threads`` cores: control
+    steps/s over at least ``steps`` calls and ``min_s`` seconds, after two warm-up calls."""
+    from jax_env.batch import BatchEnv
+
+    t0 = time.perf_counter()
+    env = BatchEnv(name, list(range(b)), backend="cpu", threads=threads)
+    env.reset()
+    start_s = time.perf_counter() - t0
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(4, b, env.act_dim)).astype(np.float32)
+    env.step(actions[0])
+    env.step(actions[1])
+    n, t0 = 0, time.perf_counter()
+    while n < steps or time.perf_counter() - t0 < min_s:
+        env.step(actions[n % 4])
+        n += 1
+    rate = b * n / (time.perf_counter() - t0)
+    workers = env._impl.workers
+    if env._impl.pool is not None:
+        env._impl.pool.close()
+    return dict(task=name, batch=b, threads=workers, cpu_control_steps_per_s=rate, start_s=start_s)
+
+
 def bench_dm_control(name, steps):
     from dm_control import suite
 
@@ -100,16 +127,37 @@ def main():
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--solver", default="fast")
     ap.add_argument("--dm-steps", type=int, default=2000)
+    ap.add_argument("--cpu-threads", nargs="+", type=int, default=[1, 0], help="env.threads of the cpu rows (0 = all cores, 1 = the serial loop)")
+    ap.add_argument("--cpu-max-batch", type=int, default=1024, help="largest batch the cpu rows run")
+    ap.add_argument("--skip-mjx", action="store_true", help="only the dm_control and cpu rows")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    rows, dm, cpu = [], {}, []
+    for name in args.tasks:
+        if not args.skip_mjx:
+            rows += bench_task(name, args.batches, args.steps, args.solver)
+        dm[name] = bench_dm_control(name, args.dm_steps)
+        print(json.dumps(dict(task=name, dm_control_cpu_control_steps_per_s=dm[name])), flush=True)
+        for b in (b for b in args.batches if b <= args.cpu_max_batch):
+            for threads in args.cpu_threads:
+                cpu.append(bench_cpu(name, b, threads, args.steps))
+                print(json.dumps(cpu[-1]), flush=True)
+    print(f"\n{len(os.sched_getaffinity(0))} CPU cores\n")
+    print("| task | B | cpu backend threads | cpu control steps/s | x one dm_control env | start s | mjx control steps/s (same B) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    mjx = {(r["task"], r["batch"]): r["control_steps_per_s"] for r in rows}
+    for c in cpu:
+        m = mjx.get((c["task"], c["batch"]))
+        print(
+            f"| {c['task']} | {c['batch']} | {c['threads']} | {c['cpu_control_steps_per_s']:,.0f} | "
+            f"{c['cpu_control_steps_per_s'] / dm[c['task']]:.2f} | {c['start_s']:.1f} | {'—' if m is None else f'{m:,.0f}'} |"
+        )
+    if args.skip_mjx:
+        _save(args.out, dict(device="cpu", rows=rows, dm_control=dm, cpu=cpu))
+        return
     import jax
 
     device = str(jax.devices()[0])
-    rows, dm = [], {}
-    for name in args.tasks:
-        rows += bench_task(name, args.batches, args.steps, args.solver)
-        dm[name] = bench_dm_control(name, args.dm_steps)
-        print(json.dumps(dict(task=name, dm_control_cpu_control_steps_per_s=dm[name])), flush=True)
     print(f"\ndevice: {device}\n")
     print("| task | B | control steps/s (ours, to host) | physics steps/s (ours) | raw mjx.step physics steps/s | ours/raw | compile s (ours / raw) | dm_control CPU control steps/s |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -119,9 +167,13 @@ def main():
             f"{r['raw_mjx_physics_steps_per_s']:,.0f} | {r['ours_over_raw']:.2f} | {r['compile_s']:.1f} / {r['raw_compile_s']:.1f} | "
             f"{dm[r['task']]:,.0f} |"
         )
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(device=device, rows=rows, dm_control=dm), f, indent=1)
+    _save(args.out, dict(device=device, rows=rows, dm_control=dm, cpu=cpu))
+
+
+def _save(path, results):
+    if path:
+        with open(path, "w") as f:
+            json.dump(results, f, indent=1)
 
 
 if __name__ == "__main__":
