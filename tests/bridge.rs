@@ -13,6 +13,7 @@ fn opts(task: &str) -> EnvOptions<'_> {
         backend: "cpu",
         solver: "fast",
         episode_len: 4,
+        threads: 1,
         python_path: concat!(env!("CARGO_MANIFEST_DIR"), "/../.."),
         host: Default::default(),
     }
@@ -34,6 +35,33 @@ fn dm_control_walker_steps_through_the_bridge_with_auto_reset() {
     assert!(r.reward.iter().all(|x| (0.0..=1.0).contains(x)));
     assert_ne!(r.next_obs, r.obs, "the next observation after a time limit is a fresh episode's");
     assert!(!(0..3).any(|i| r.diverged(i)));
+}
+
+#[test]
+fn the_cpu_backend_on_two_cores_steps_and_restores_as_one_core_does() {
+    // worker processes started from the embedded interpreter (whose sys.executable is not python)
+    let two = EnvOptions { threads: 2, ..opts("walker_walk") };
+    let seeds = [4, 5, 6];
+    let (mut one, mut many) = (qpa_env::make(&opts("walker_walk"), &seeds).unwrap(), qpa_env::make(&two, &seeds).unwrap());
+    assert_eq!(one.reset(), many.reset());
+    let actions: Vec<Vec<f32>> = (0..12).map(|t| (0..18).map(|i| ((t * 18 + i) as f32 * 0.37).sin()).collect()).collect();
+    let same = |a: &qpa_env::StepResult, b: &qpa_env::StepResult| {
+        assert_eq!((&a.next_obs, &a.obs, &a.reward, &a.truncated), (&b.next_obs, &b.obs, &b.reward, &b.truncated));
+    };
+    for a in &actions[..6] {
+        same(&one.step(a).unwrap(), &many.step(a).unwrap());
+        assert_eq!(one.states().unwrap().0, many.states().unwrap().0, "qpos and qvel");
+    }
+    // a state saved on two cores continues on one, across the episode ends (every 4 steps)
+    let saved = many.save_state().unwrap();
+    let mut restored = qpa_env::make(&opts("walker_walk"), &[0, 1, 2]).unwrap();
+    restored.reset();
+    restored.load_state(&saved).unwrap();
+    for a in &actions[6..] {
+        let want = many.step(a).unwrap();
+        same(&want, &restored.step(a).unwrap());
+        same(&want, &one.step(a).unwrap());
+    }
 }
 
 #[test]

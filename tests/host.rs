@@ -148,7 +148,7 @@ fn metaworld_door_unlock_runs_a_500_step_episode_and_reports_success() {
 
     // env 0 replays the scripted actions, env 1 (another seed) stands still
     let mut env = qpa_env::make(
-        &qpa_env::EnvOptions { task: "metaworld_door-unlock", backend: "host", solver: "fast", episode_len: 500, python_path: ROOT, host: opts },
+        &qpa_env::EnvOptions { task: "metaworld_door-unlock", backend: "host", solver: "fast", episode_len: 500, threads: 1, python_path: ROOT, host: opts },
         &[seed, 12],
     )
     .unwrap();

@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod csvlog;
 pub mod distribute;
+mod env_backend;
 pub mod human;
 pub mod mrn;
 pub mod pref;

@@ -71,9 +71,11 @@ pub(crate) fn make_envs(cfg: &Config, seeds: &[u64]) -> Result<(Box<dyn BatchEnv
     let python_path = python_path();
     let env_opts = qpa_env::EnvOptions {
         task: &cfg.run.task,
-        backend: cfg.env.resolved_backend(&cfg.run.task).name(),
+        // `auto` decides on the training batch; the evaluation environments follow it
+        backend: crate::env_backend::choose(cfg, env_seeds.len()),
         solver: cfg.env.solver.name(),
         episode_len: cfg.env.episode_len,
+        threads: cfg.env.threads,
         python_path: &python_path,
         host: (&cfg.env).into(),
     };

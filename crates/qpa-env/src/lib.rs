@@ -127,6 +127,8 @@ pub struct EnvOptions<'a> {
     pub backend: &'a str,
     pub solver: &'a str,
     pub episode_len: usize,
+    /// Cores the `cpu` backend steps the batch on (`env.threads`; 0 = all, 1 = this process alone).
+    pub threads: usize,
     /// Where `jax_env/` is importable from (prepended to Python's `sys.path`), and where `host_env/` is.
     pub python_path: &'a str,
     /// The host backend's `[env]` keys (interpreter, Gymnasium id, workers, timeout).
@@ -147,7 +149,19 @@ pub fn make(opts: &EnvOptions, seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
 
 #[cfg(feature = "python")]
 fn make_python(opts: &EnvOptions, seeds: &[u64]) -> Result<Box<dyn BatchEnv>> {
-    Ok(Box::new(python::PyBatchEnv::new(opts.task, opts.backend, opts.solver, seeds, opts.episode_len, opts.python_path)?))
+    Ok(Box::new(python::PyBatchEnv::new(opts, seeds)?))
+}
+
+/// Whether JAX (in the embedded interpreter) runs on a GPU: what `env.backend = "auto"`
+/// asks before it picks `mjx`. `Ok(false)` when JAX is not importable.
+#[cfg(feature = "python")]
+pub fn jax_has_gpu() -> Result<bool> {
+    python::jax_has_gpu()
+}
+
+#[cfg(not(feature = "python"))]
+pub fn jax_has_gpu() -> Result<bool> {
+    Ok(false)
 }
 
 #[cfg(not(feature = "python"))]

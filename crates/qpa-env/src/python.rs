@@ -7,7 +7,7 @@ use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::{BatchEnv, EnvError, EnvSpec, Result, StepResult};
+use crate::{BatchEnv, EnvError, EnvOptions, EnvSpec, Result, StepResult};
 
 fn py_err(e: PyErr) -> EnvError {
     Python::attach(|py| {
@@ -40,15 +40,17 @@ pub struct PyBatchEnv {
 }
 
 impl PyBatchEnv {
-    /// `task` on `backend` (`mjx` or `cpu`), one environment per seed. `python_path` is prepended to
-    /// `sys.path` (the repository root, where `jax_env/` lives).
-    pub fn new(task: &str, backend: &str, solver: &str, seeds: &[u64], episode_len: usize, python_path: &str) -> Result<Self> {
+    /// `opts.task` on `opts.backend` (`mjx` or `cpu`), one environment per seed. `opts.python_path` is
+    /// prepended to `sys.path` (the repository root, where `jax_env/` lives).
+    pub fn new(opts: &EnvOptions, seeds: &[u64]) -> Result<Self> {
+        let (task, episode_len) = (opts.task, opts.episode_len);
         Python::attach(|py| -> PyResult<Self> {
             let sys = py.import("sys")?;
-            sys.getattr("path")?.call_method1("insert", (0, python_path))?;
+            sys.getattr("path")?.call_method1("insert", (0, opts.python_path))?;
             let module = py.import("jax_env.batch")?;
             let seeds: Vec<u32> = seeds.iter().map(|&s| (s & 0xffff_ffff) as u32).collect();
-            let obj = module.getattr("BatchEnv")?.call1((task, seeds.clone(), backend, solver, episode_len))?;
+            let args = (task, seeds.clone(), opts.backend, opts.solver, episode_len, opts.threads);
+            let obj = module.getattr("BatchEnv")?.call1(args)?;
             let get = |k: &str| -> PyResult<usize> { obj.getattr(k)?.extract() };
             let spec = EnvSpec {
                 name: task.to_string(),
@@ -62,6 +64,15 @@ impl PyBatchEnv {
         })
         .map_err(py_err)
     }
+}
+
+/// `jax.default_backend() == "gpu"`, `false` where JAX does not import.
+pub fn jax_has_gpu() -> Result<bool> {
+    Python::attach(|py| -> PyResult<bool> {
+        let Ok(jax) = py.import("jax") else { return Ok(false) };
+        Ok(jax.call_method0("default_backend")?.extract::<String>()? == "gpu")
+    })
+    .map_err(py_err)
 }
 
 fn f32s(item: Bound<'_, PyAny>) -> PyResult<Vec<f32>> {
