@@ -47,6 +47,12 @@ pub struct BenchSpec {
 
 /// Matmul FLOPs of one SAC update of one run (forward 2·in·out per row per layer, backward twice that).
 pub fn sac_update_flops(obs: usize, act: usize, hidden: usize, layers: usize, batch: usize) -> f64 {
+    let (critic_step, actor_step) = sac_step_flops(obs, act, hidden, layers, batch);
+    critic_step + actor_step
+}
+
+/// [`sac_update_flops`] split into the critic step and the actor step.
+fn sac_step_flops(obs: usize, act: usize, hidden: usize, layers: usize, batch: usize) -> (f64, f64) {
     let mlp = |i: usize, o: usize| {
         let mut dims = vec![i];
         dims.extend(std::iter::repeat_n(hidden, layers));
@@ -57,21 +63,12 @@ pub fn sac_update_flops(obs: usize, act: usize, hidden: usize, layers: usize, ba
     // critic step: actor fwd on s', 2 target Q fwd, 2 Q fwd + bwd; actor step: actor fwd + bwd, 2 Q fwd + bwd
     let critic_step = actor + 2.0 * q + 2.0 * 3.0 * q;
     let actor_step = 3.0 * actor + 2.0 * 3.0 * q;
-    critic_step + actor_step
-}
-
-fn time<F: FnMut()>(iters: usize, mut f: F) -> f64 {
-    f();
-    f();
-    let t0 = Instant::now();
-    for _ in 0..iters {
-        f();
-    }
-    t0.elapsed().as_secs_f64() / iters as f64
+    (critic_step, actor_step)
 }
 
 /// One row's timing: the first call (compilation, autotuning) on its own, then up to `iters` calls or
-/// `cap_s` seconds, whichever comes first. `None` per call when the first call alone used the cap.
+/// `cap_s` seconds (`f64::INFINITY`: no cap), whichever comes first. `None` per call when the first call
+/// alone used the cap.
 struct Timed {
     first_s: f64,
     per_call_s: Option<f64>,
@@ -107,25 +104,26 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     let mut md = String::new();
     let argv: Vec<String> = std::env::args().collect();
     writeln!(md, "# qpa bench on {name}\n\nCommand: `{}`\n", argv.join(" "))?;
-    let dtypes = |d: &Device| {
+    {
         use burn::tensor::FloatDType::{BF16, F16};
-        format!("bf16 arithmetic: {}, f16 arithmetic: {}", d.supports_dtype(BF16), d.supports_dtype(F16))
-    };
-    writeln!(md, "Device dtype support (burn's `supports_dtype`): {}\n", dtypes(&device))?;
+        let (bf16, f16) = (device.supports_dtype(BF16), device.supports_dtype(F16));
+        writeln!(md, "Device dtype support (burn's `supports_dtype`): bf16 arithmetic: {bf16}, f16 arithmetic: {f16}\n")?;
+    }
 
     // Peak: one large square matmul, per operand precision.
     let n = spec.matmul;
-    let plain = Device::from(device.clone());
+    let plain = device.clone().without_autodiff();
     let a: Tensor<2> = Tensor::from_data(TensorData::new(random(n * n, 1), [n, n]), &plain);
     let b: Tensor<2> = Tensor::from_data(TensorData::new(random(n * n, 2), [n, n]), &plain);
     let mut peak = f64::NAN;
     for &p in &spec.precisions {
         set_matmul_precision(p);
         let (a, b) = (a.clone(), b.clone());
-        let t = time(spec.iters.min(10), || {
+        let timed = time_capped(spec.iters.min(10), f64::INFINITY, || {
             let c = qpa_learn::nets::matmul(a.clone(), b.clone());
             let _ = to_vec(c.slice([0..1, 0..1]));
         });
+        let t = timed.per_call_s.expect("no cap");
         let tf = 2.0 * (n as f64).powi(3) / t / 1e12;
         if p == MatmulPrecision::F32 || peak.is_nan() {
             peak = tf;
@@ -153,16 +151,9 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             device.memory_cleanup();
             let timed = time_sac_capped(spec, &cfg, r, &device);
             let mem = memory_gb(&device);
+            let label = format!("| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} |", spec.obs, spec.act, p.name());
             let Some(t) = timed.per_call_s else {
-                writeln!(
-                    md,
-                    "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | first call {:.0} ms, over the {} s cap | – | – | – | {mem} |",
-                    spec.obs,
-                    spec.act,
-                    p.name(),
-                    timed.first_s * 1e3,
-                    spec.row_cap_s
-                )?;
+                writeln!(md, "{label} first call {:.0} ms, over the {} s cap | – | – | – | {mem} |", timed.first_s * 1e3, spec.row_cap_s)?;
                 save(out, &md)?;
                 continue;
             };
@@ -170,10 +161,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             let tflops = flops * r as f64 / t / 1e12;
             writeln!(
                 md,
-                "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |",
-                spec.obs,
-                spec.act,
-                p.name(),
+                "{label} {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |",
                 t * 1e3,
                 r as f64 / t,
                 100.0 * tflops / peak
@@ -183,7 +171,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         }
     }
     if spec.micro {
-        micro_rows(spec, &device, &mut md, out)?;
+        micro_rows(spec, &device, &plain, &mut md, out)?;
     }
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
     if spec.check_cpu > 0 {
@@ -245,11 +233,11 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
 /// The parts of one SAC update at the largest R, per precision: the three matmul layouts an MLP layer's
 /// forward and backward use, one hidden layer forward and forward + backward through autodiff, one
 /// Q-network forward + backward, and (per precision) the critic step alone next to the whole update.
-fn micro_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&Path>) -> Result<()> {
+/// `plain` is `device` without autodiff.
+fn micro_rows(spec: &BenchSpec, device: &Device, plain: &Device, md: &mut String, out: Option<&Path>) -> Result<()> {
     use qpa_learn::nets::{Activation, BatchedLinear, BatchedMlp, Init, matmul, tensor3};
     let r = *spec.runs.iter().max().unwrap_or(&1);
     let (h, bt) = (spec.hidden, spec.batch);
-    let plain = device.clone().without_autodiff();
     writeln!(md, "\n### Parts of an update (R = {r}, hidden {h}, batch {bt}; each row: first call, then up to {} calls or {} s)\n", spec.iters, spec.row_cap_s)?;
     writeln!(md, "| part | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
     writeln!(md, "|---|---|---:|---:|---:|---:|")?;
@@ -265,9 +253,9 @@ fn micro_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&P
     let mm = 2.0 * (r * bt * h * h) as f64;
     for &p in &spec.precisions {
         set_matmul_precision(p);
-        let x = tensor3(random(r * bt * h, 21), [r, bt, h], &plain); // activations [R, B, H]
-        let w = tensor3(random(r * h * h, 22), [r, h, h], &plain); // weights [R, H, H]
-        let g = tensor3(random(r * bt * h, 23), [r, bt, h], &plain); // output gradient [R, B, H]
+        let x = tensor3(random(r * bt * h, 21), [r, bt, h], plain); // activations [R, B, H]
+        let w = tensor3(random(r * h * h, 22), [r, h, h], plain); // weights [R, H, H]
+        let g = tensor3(random(r * bt * h, 23), [r, bt, h], plain); // output gradient [R, B, H]
         let read = |t: Tensor<3>| {
             let _ = to_vec(t.slice([0..1, 0..1, 0..1]));
         };
@@ -301,23 +289,15 @@ fn micro_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&P
         });
         row(md, "Q-network forward + backward (30→H→H→1)", p, qflops, t)?;
 
-        let full = sac_update_flops(spec.obs, spec.act, h, 2, bt) * r as f64;
-        for (name, freq) in [("SAC critic step alone", u64::MAX), ("SAC whole update", 1)] {
+        let (critic_step, actor_step) = sac_step_flops(spec.obs, spec.act, h, 2, bt);
+        // actor_update_freq = u64::MAX: the actor steps at the first (warm-up) update only
+        for (name, freq, flops) in [("SAC critic step alone", u64::MAX, critic_step), ("SAC whole update", 1, critic_step + actor_step)] {
             let cfg = SacConfig { hidden_dim: h, batch_size: bt, actor_update_freq: freq, ..Default::default() };
             let t = time_sac_capped(spec, &cfg, r, device);
-            // the critic step's share of the FLOPs: actor fwd + 2 target Q fwd + 2 Q fwd/bwd of the total
-            let share = if freq == 1 { 1.0 } else { critic_share(spec.obs, spec.act, h, bt) };
-            row(md, name, p, full * share, t)?;
+            row(md, name, p, flops * r as f64, t)?;
         }
     }
     Ok(())
-}
-
-/// The critic step's fraction of [`sac_update_flops`].
-fn critic_share(obs: usize, act: usize, hidden: usize, batch: usize) -> f64 {
-    let all = sac_update_flops(obs, act, hidden, 2, batch);
-    let mlp = |i: usize, o: usize| (2 * (i * hidden + hidden * hidden + hidden * o) * batch) as f64;
-    (mlp(obs, 2 * act) + 2.0 * mlp(obs + act, 1) + 6.0 * mlp(obs + act, 1)) / all
 }
 
 fn time_sac_capped(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> Timed {
@@ -369,11 +349,16 @@ fn params_host<M: burn::module::Module>(m: &M) -> Vec<f32> {
 /// 256x2, batch 256, R = 3; the reward model (3 members, 3x256) over as many minibatches. The device's
 /// matmuls run at `precision`, the CPU's at f32: with a half precision this is the drift it costs.
 pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPrecision, md: &mut String) -> Result<()> {
-    let on_device = |f: &mut dyn FnMut()| {
-        set_matmul_precision(precision);
-        f();
-        set_matmul_precision(MatmulPrecision::F32);
-    };
+    /// `f` with the process's matmul precision set to `p` (and back after it: the rows after this check
+    /// run at the bench's first precision whether or not it ran).
+    fn at<T>(p: MatmulPrecision, f: impl FnOnce() -> T) -> T {
+        let before = qpa_learn::nets::matmul_precision();
+        set_matmul_precision(p);
+        let out = f();
+        set_matmul_precision(before);
+        out
+    }
+    let f32 = MatmulPrecision::F32;
     let cpu = Device::flex().autodiff();
     let (r, bt, o, a) = (3usize, 256usize, 24usize, 6usize);
     let cfg = SacConfig { hidden_dim: 256, batch_size: bt, ..Default::default() };
@@ -386,9 +371,8 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
         let batch = random_batch(r, bt, o, a, 100 + 4 * u as u64);
         let n1: Vec<f32> = (0..r * bt * a).map(|_| StandardNormal.sample(&mut rng)).collect();
         let n2: Vec<f32> = (0..r * bt * a).map(|_| StandardNormal.sample(&mut rng)).collect();
-        let mut g = Default::default();
-        on_device(&mut || g = gpu_sac.update(&batch, n1.clone(), n2.clone()).to_host());
-        let c = cpu_sac.update(&batch, n1, n2).to_host();
+        let g = at(precision, || gpu_sac.update(&batch, n1.clone(), n2.clone()).to_host());
+        let c = at(f32, || cpu_sac.update(&batch, n1, n2).to_host());
         let e = rel_err(&g.critic_loss, &c.critic_loss).max(rel_err(&g.actor_loss, &c.actor_loss));
         if e >= 1e-4 && first_over.is_none() {
             first_over = Some(u);
@@ -427,14 +411,12 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     };
     let mut rg: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
     let mut rc = rg.clone();
-    let mut sg = Default::default();
-    on_device(&mut || sg = gpu_rm.train(&data, &spec, &mut rg));
-    let sc = cpu_rm.train(&data, &spec, &mut rc);
+    let sg = at(precision, || gpu_rm.train(&data, &spec, &mut rg));
+    let sc = at(f32, || cpu_rm.train(&data, &spec, &mut rc));
     let rows = random(10_000 * d, 77);
     let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
-    let mut pg = Vec::new();
-    on_device(&mut || pg = gpu_rm.predict(&refs));
-    let pc = cpu_rm.predict(&refs);
+    let pg = at(precision, || gpu_rm.predict(&refs));
+    let pc = at(f32, || cpu_rm.predict(&refs));
     let pred_err = pg.iter().zip(&pc).map(|(x, y)| rel_err(x, y)).fold(0f64, f64::max);
     writeln!(
         md,

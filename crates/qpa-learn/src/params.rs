@@ -69,17 +69,23 @@ pub fn grad_sq_norm_per_run<M: Module>(module: &M, grads: &GradientsParams, runs
 
 /// Scale each run's gradients so that its global norm is at most `max_norm` (torch's
 /// `clip_grad_norm_`, applied to each run on its own).
-pub fn clip_grad_norm_per_run<M: Module>(module: &M, mut grads: GradientsParams, runs: usize, max_norm: f64) -> GradientsParams {
+pub fn clip_grad_norm_per_run<M: Module>(module: &M, grads: GradientsParams, runs: usize, max_norm: f64) -> GradientsParams {
     let Some(sq) = grad_sq_norm_per_run(module, &grads, runs) else {
         return grads;
     };
     // torch: coef = max_norm / (norm + 1e-6), clamped to at most 1.
     let coef = ((sq.sqrt() + 1e-6).recip() * max_norm).clamp_max(1.0).reshape([runs, 1, 1]); // [R, 1, 1]
+    map_grads(module, grads, |g| g * coef.clone())
+}
+
+/// Replace each of `module`'s (rank-3) gradients `g` by `f(g)`.
+fn map_grads<M: Module>(module: &M, mut grads: GradientsParams, f: impl Fn(Tensor<3>) -> Tensor<3>) -> GradientsParams {
     let mut ids = Ids(Vec::new());
     module.visit(&mut ids);
-    for (id, _) in ids.0 {
+    for (id, rank) in ids.0 {
+        assert_eq!(rank, 3, "batched parameters are rank 3 ([R, ..])");
         if let Some(g) = grads.remove::<3>(id) {
-            grads.register::<3>(id, g * coef.clone());
+            grads.register::<3>(id, f(g));
         }
     }
     grads
@@ -87,19 +93,11 @@ pub fn clip_grad_norm_per_run<M: Module>(module: &M, mut grads: GradientsParams,
 
 /// Divide every gradient of `module` by `scale` (the loss scale it was computed under; see
 /// [`crate::nets::loss_scale`]). A scale of 1 returns the gradients untouched.
-pub fn unscale<M: Module>(module: &M, mut grads: GradientsParams, scale: f64) -> GradientsParams {
+pub fn unscale<M: Module>(module: &M, grads: GradientsParams, scale: f64) -> GradientsParams {
     if scale == 1.0 {
         return grads;
     }
-    let mut ids = Ids(Vec::new());
-    module.visit(&mut ids);
-    for (id, rank) in ids.0 {
-        assert_eq!(rank, 3, "batched parameters are rank 3 ([R, ..])");
-        if let Some(g) = grads.remove::<3>(id) {
-            grads.register::<3>(id, g / scale);
-        }
-    }
-    grads
+    map_grads(module, grads, |g| g / scale)
 }
 
 /// Adam over batched parameters where each slot of the leading dimension (a run, or a run's ensemble
