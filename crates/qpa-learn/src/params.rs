@@ -91,6 +91,13 @@ fn map_grads<M: Module>(module: &M, mut grads: GradientsParams, f: impl Fn(Tenso
     grads
 }
 
+/// The gradients of the scalar `loss` for `module`'s parameters, computed under the process's loss scale
+/// ([`crate::nets::loss_scale`]: `loss · s` differentiated, the gradients divided by `s`).
+pub fn loss_grads<M: Module>(loss: Tensor<1>, module: &M) -> GradientsParams {
+    let scale = crate::nets::loss_scale();
+    unscale(module, GradientsParams::from_grads((loss * scale).backward(), module), scale)
+}
+
 /// Divide every gradient of `module` by `scale` (the loss scale it was computed under; see
 /// [`crate::nets::loss_scale`]). A scale of 1 returns the gradients untouched.
 pub fn unscale<M: Module>(module: &M, grads: GradientsParams, scale: f64) -> GradientsParams {

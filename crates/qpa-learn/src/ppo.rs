@@ -11,7 +11,7 @@
 //! This owns the networks and their Adam state; rollouts, minibatches and noise come from the caller.
 
 use burn::module::{Module, Param};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use qpa_core::config::PpoConfig;
@@ -299,9 +299,7 @@ impl Ppo {
             self.cfg.ent_coef,
             self.cfg.vf_coef,
         );
-        let scale = crate::nets::loss_scale();
-        let raw = (loss.total.clone().sum() * scale).backward();
-        let grads = crate::params::unscale(&self.net, GradientsParams::from_grads(raw, &self.net), scale);
+        let grads = crate::params::loss_grads(loss.total.clone().sum(), &self.net);
         let grads = clip_grad_norm_per_run(&self.net, grads, r, self.cfg.max_grad_norm);
         self.net = self.opt.step(self.cfg.lr, self.net.clone(), grads);
         PpoMetrics {

@@ -9,7 +9,6 @@
 //! host from the runs' buffers (the buffers can be larger than a GPU should hold for many runs).
 
 use burn::module::Module;
-use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng as _;
 use rand::seq::SliceRandom;
@@ -199,8 +198,7 @@ impl RewardModel {
         let rew = Self::step_rewards(&self.mlp, self.per_slot(rows, n, &device)).reshape([r, m, n]); // [R, M, n]
         let c = Tensor::<3>::from_data(TensorData::new(c, [r, 1, n]), &device);
         let loss = (rew.mean_dim(1) * c).sum();
-        let scale = crate::nets::loss_scale();
-        let grads = crate::params::unscale(&self.mlp, GradientsParams::from_grads((loss * scale).backward(), &self.mlp), scale);
+        let grads = crate::params::loss_grads(loss, &self.mlp);
         let slot_active: Vec<bool> = (0..r * m).map(|s| active[s / m]).collect();
         self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
     }
@@ -279,9 +277,7 @@ impl RewardModel {
             let hit = s1.greater(s0).float().equal(y.greater_elem(0.5).float()).float() * w.clone();
             let hits = to_vec(hit.sum_dim(1));
             let counts = to_vec(w.sum_dim(1));
-            let scale = crate::nets::loss_scale();
-            let raw = (loss.clone().sum() * scale).backward();
-            let grads = crate::params::unscale(&self.mlp, GradientsParams::from_grads(raw, &self.mlp), scale);
+            let grads = crate::params::loss_grads(loss.clone().sum(), &self.mlp);
             let slot_active: Vec<bool> = (0..slots).map(|s| active[s / m_n]).collect();
             self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
             let losses = to_vec(loss);

@@ -17,7 +17,7 @@ use qpa_core::rng::{Rng, Stream, stream};
 
 use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
 use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, loss_scale, tensor3, to_vec};
-use crate::params::{MaskedAdam, clip_grad_norm_per_run, polyak_update, unscale};
+use crate::params::{MaskedAdam, clip_grad_norm_per_run, loss_grads, polyak_update, unscale};
 use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
 
 /// Per-run diagnostics of one update, still on the device: read them with [`UpdateMetrics::to_host`].
@@ -224,9 +224,7 @@ impl Sac {
         let target = soft_td_target(reward.clone(), not_done, self.cfg.discount, tq1, tq2, alpha.clone(), next.log_prob);
         let (q1, q2) = self.critic.forward(obs.clone(), act);
         let c_loss = critic_loss(q1, q2, target); // [R]
-        let scale = loss_scale();
-        let raw = (c_loss.clone().sum() * scale).backward();
-        let mut grads = unscale(&self.critic, GradientsParams::from_grads(raw, &self.critic), scale);
+        let mut grads = loss_grads(c_loss.clone().sum(), &self.critic);
         if self.cfg.grad_clip_norm > 0.0 {
             grads = clip_grad_norm_per_run(&self.critic, grads, r, self.cfg.grad_clip_norm);
         }
@@ -253,6 +251,8 @@ impl Sac {
             } else {
                 a_loss.clone().sum()
             };
+            // one backward for the actor and the temperature: loss_grads' scaling by hand
+            let scale = loss_scale();
             let mut raw = (total * scale).backward();
             let mut actor_grads = unscale(&self.actor, GradientsParams::from_module(&mut raw, &self.actor), scale);
             if self.cfg.grad_clip_norm > 0.0 {
