@@ -5,6 +5,10 @@
 # the train stage the MuJoCo/MJX wheels in `whl/`) and, for the train stage, `.pylib/` (dm_control) carried:
 #   bash bench/gpu_call.sh micro|cache|train [extra qpa args]
 # Stages:
+#   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
+#          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
+#          CPU check at f32) and f16: SAC rows R = 1, 5, 15, 45, the op floor, --micro parts, reward-model
+#          step and 500k relabel; its kernel cache comes back as kernels.tar.xz for the next calls.
 #   micro  one process: SAC rows at R = 15 and the parts of an update (--micro) in f16 and f32, the device
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
 #   cache  (a build with the kernel-cache feature) the same SAC rows twice in fresh processes, the second
@@ -24,10 +28,20 @@ fi
 export PYTHONPATH=/tmp/q/qpa-gpu:/tmp/site:$PWD/.pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
 export XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable
 export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
+# A kernel cache an earlier call brought back (cubecl's under /tmp/qpa-kernels, the driver's pipelines
+# under ~/.cache/nvidia) starts this call's processes warm; the cache stage clears it for its cold pass.
+export QPA_KERNEL_CACHE=/tmp/qpa-kernels
+[ -f .gpubuild/kernels.tar.xz ] && tar -C / -xJf .gpubuild/kernels.tar.xz
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt"
 stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
 
 case "$stage" in
+bench)
+  timeout 110 python bench/torch_sac.py --runs 1 5 15 45 --procs 1 15 --iters 20 --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
+  timeout "${QPA_BENCH_S:-420}" python -m qpa bench --device vulkan --runs 1,5,15,45 --iters 10 --precision f32,f16 --micro \
+    --row-cap-s 4 --matmul 4096 --check-cpu 300 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
+  tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels "${HOME#/}/.cache/nvidia"
+  ;;
 micro)
   printf '[compilation]\nlogger = { level = "basic", file = "%s/compile.log" }\n[autotune]\nlogger = { level = "minimal", file = "%s/autotune.log" }\n' "$OUT" "$OUT" > cubecl.toml
   (while sleep 2; do echo "$(date +%s) $(wc -l < "$OUT/compile.log" 2>/dev/null) $(wc -l < "$OUT/autotune.log" 2>/dev/null)"; done) > "$OUT/rate.txt" &
@@ -39,7 +53,7 @@ micro)
   gzip -9 "$OUT"/compile.log "$OUT"/autotune.log
   ;;
 cache)
-  export QPA_KERNEL_CACHE=/tmp/qpa-kernels
+  rm -rf /tmp/qpa-kernels "$HOME/.cache/nvidia"
   for pass in cold warm; do
     /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout 200 python -m qpa bench --device vulkan \
       --runs 15,45 --iters 10 --precision f16,f32 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
