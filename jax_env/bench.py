@@ -1,19 +1,13 @@
 """Environment throughput: our batched control step (jitted, with the copy of every output to host numpy,
-<<<<<<< HEAD
-as the Rust trainer receives it) beside raw ``mjx.step`` on the same batch, compile times, and dm_control's
-own CPU stepping (one environment, one thread), for each ``--backends`` (``mjx``, ``warp``: MuJoCo Warp
-through MJX, whose raw step is then ``mjx.step`` on the Warp model).
-
-    python -m jax_env.bench --tasks walker_walk cheetah_run --batches 64 1024 8192 --backends mjx warp --out results.json
-=======
 as the Rust trainer receives it) beside raw ``mjx.step`` on the same batch, compile times, dm_control's
 own CPU stepping (one environment, one thread), and the ``cpu`` backend's batch on ``--cpu-threads`` cores
 (``env.threads``; 0 = all) at the same batch sizes up to ``--cpu-max-batch``: where MJX overtakes it is
-the crossover ``env.mjx_min_batch`` stands for.
+the crossover ``env.mjx_min_batch`` stands for. ``--backends`` picks ``mjx`` and/or ``warp`` (MuJoCo Warp
+through MJX, whose raw step is then ``mjx.step`` on the Warp model).
 
     python -m jax_env.bench --tasks walker_walk cheetah_run --batches 15 64 256 1024 8192 --out results.json
+    python -m jax_env.bench --tasks walker_walk --backends mjx warp
     python -m jax_env.bench --skip-mjx --batches 15 64 256    # the cpu rows alone (no JAX compile)
->>>>>>> cpuphys
 
 Prints a markdown table. Timings are wall-clock over ``--steps`` calls after two warm-up calls (the second
 call of a jitted MJX step used to recompile: mujoco#2306).
@@ -144,7 +138,8 @@ def main():
     rows, dm, cpu = [], {}, []
     for name in args.tasks:
         if not args.skip_mjx:
-            rows += bench_task(name, args.batches, args.steps, args.solver)
+            for backend in args.backends:
+                rows += bench_task(name, args.batches, args.steps, args.solver, backend)
         dm[name] = bench_dm_control(name, args.dm_steps)
         print(json.dumps(dict(task=name, dm_control_cpu_control_steps_per_s=dm[name])), flush=True)
         for b in (b for b in args.batches if b <= args.cpu_max_batch):
@@ -167,7 +162,6 @@ def main():
     import jax
 
     device = str(jax.devices()[0])
-<<<<<<< HEAD
     if "warp" in args.backends:
         from jax_env.warp_impl import require_warp
 
@@ -176,14 +170,6 @@ def main():
 
         # MJX runs Warp on the CUDA device JAX has, else on the CPU (mujoco.mjx._src.io._resolve_device)
         device += f"; warp {warp.config.version} kernels on {'cuda' if jax.default_backend() == 'gpu' else 'cpu'}"
-    rows, dm = [], {}
-    for name in args.tasks:
-        for backend in args.backends:
-            rows += bench_task(name, args.batches, args.steps, args.solver, backend)
-        dm[name] = bench_dm_control(name, args.dm_steps)
-        print(json.dumps(dict(task=name, dm_control_cpu_control_steps_per_s=dm[name])), flush=True)
-=======
->>>>>>> cpuphys
     print(f"\ndevice: {device}\n")
     print("| task | backend | B | control steps/s (ours, to host) | physics steps/s (ours) | raw mjx.step physics steps/s | ours/raw | compile s (ours / raw) | dm_control CPU control steps/s |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
