@@ -66,9 +66,11 @@ fn sac_step_flops(obs: usize, act: usize, hidden: usize, layers: usize, batch: u
     (critic_step, actor_step)
 }
 
-/// One row's timing: the first call (compilation, autotuning) on its own, then up to `iters` calls or
-/// `cap_s` seconds (`f64::INFINITY`: no cap), whichever comes first. `None` per call when the first call
-/// alone used the cap.
+/// One row's timing: the first call (compilation, autotuning) on its own, a second call (warm-up: new
+/// shapes met after the first call compile there), then up to `iters` calls or `cap_s` seconds
+/// (`f64::INFINITY`: no cap), whichever comes first. A long first call does not cost the row its
+/// steady-state figure (a fresh GPU process spends minutes compiling before its first update); `None` per
+/// call only when the warm-up call alone used the cap.
 struct Timed {
     first_s: f64,
     per_call_s: Option<f64>,
@@ -79,10 +81,11 @@ fn time_capped<F: FnMut()>(iters: usize, cap_s: f64, mut f: F) -> Timed {
     let t0 = Instant::now();
     f();
     let first_s = t0.elapsed().as_secs_f64();
-    if first_s > cap_s {
+    let t1 = Instant::now();
+    f();
+    if t1.elapsed().as_secs_f64() > cap_s {
         return Timed { first_s, per_call_s: None, calls: 0 };
     }
-    f();
     let t0 = Instant::now();
     let mut calls = 0;
     while calls < iters && (calls == 0 || t0.elapsed().as_secs_f64() < cap_s) {
@@ -135,8 +138,8 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     writeln!(md, "% of peak below is against the first f32 row (or the first precision timed).\n")?;
 
     // SAC updates.
-    writeln!(md, "| workload | matmul | R | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
-    writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|")?;
+    writeln!(md, "| workload | matmul | R | first call s | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
+    writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
     for &p in &spec.precisions {
         set_matmul_precision(p);
         let mut shapes: Vec<(usize, usize, usize)> = spec.runs.iter().map(|&r| (r, spec.hidden, spec.batch)).collect();
@@ -151,9 +154,15 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             device.memory_cleanup();
             let timed = time_sac_capped(spec, &cfg, r, &device);
             let mem = memory_gb(&device);
-            let label = format!("| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} |", spec.obs, spec.act, p.name());
+            let label = format!(
+                "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | {:.1} |",
+                spec.obs,
+                spec.act,
+                p.name(),
+                timed.first_s
+            );
             let Some(t) = timed.per_call_s else {
-                writeln!(md, "{label} first call {:.0} ms, over the {} s cap | – | – | – | {mem} |", timed.first_s * 1e3, spec.row_cap_s)?;
+                writeln!(md, "{label} warm-up call over the {} s cap | – | – | – | {mem} |", spec.row_cap_s)?;
                 save(out, &md)?;
                 continue;
             };
@@ -166,7 +175,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
                 r as f64 / t,
                 100.0 * tflops / peak
             )?;
-            eprintln!("sac {} R={r} hidden={hidden} batch={bt}: {:.2} ms", p.name(), t * 1e3);
+            eprintln!("sac {} R={r} hidden={hidden} batch={bt}: first call {:.1} s, then {:.2} ms", p.name(), timed.first_s, t * 1e3);
             save(out, &md)?;
         }
     }
