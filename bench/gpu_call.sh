@@ -3,7 +3,7 @@
 # Run on the GPU box from the project root with `.gl/` (Vulkan loader debs), `.gpubuild/` (the packaged
 # extension `qpa-gpu.tar.xz` from crates/qpa-py/package.sh, xz-compressed to fit the carry limit, and for
 # the train stage the MuJoCo/MJX wheels in `whl/`) and, for the train stage, `.pylib/` (dm_control) carried:
-#   bash bench/gpu_call.sh micro|cache|train [extra qpa args]
+#   bash bench/gpu_call.sh bench|micro|cache|env|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
@@ -11,11 +11,14 @@
 #          step and 500k relabel; its kernel cache comes back as kernels.tar.xz for the next calls.
 #   micro  one process: SAC rows at R = 15 and the parts of an update (--micro) in f16 and f32, the device
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
-#   cache  (a build with the kernel-cache feature) the same SAC rows twice in fresh processes, the second
-#          starting from the first's kernel cache; then 3 processes at once on the one GPU.
+#   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
+#          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
+#   env    (wheels and .pylib carried) jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
+#          8192 beside raw mjx.step and dm_control, and the cpu backend serial and on all cores (B = 15 too);
+#          extra args replace the task list. Each task compiles 30-110 s per batch size.
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 set -uo pipefail
-stage=${1:?stage: micro, cache or train}
+stage=${1:?stage: bench, micro, cache, env or train}
 shift
 OUT=${OUT:?OUT must name the output folder}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
@@ -53,17 +56,20 @@ micro)
   gzip -9 "$OUT"/compile.log "$OUT"/autotune.log
   ;;
 cache)
+  # Does a second process at the same precision start fast from the first's kernel cache? A fresh process
+  # spent 187-190 s before its first paper-size update (session 4, H100), per precision and new shape.
   rm -rf /tmp/qpa-kernels "$HOME/.cache/nvidia"
   for pass in cold warm; do
-    /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout 200 python -m qpa bench --device vulkan \
-      --runs 15,45 --iters 10 --precision f16,f32 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
+    /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout "${QPA_PASS_S:-270}" python -m qpa bench --device vulkan \
+      --runs 15 --iters 10 --precision f16 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
   done
-  du -sh /tmp/qpa-kernels > "$OUT/cache_size.txt"
-  for i in 1 2 3; do
-    timeout 120 python -m qpa bench --device vulkan --runs 15 --iters 30 --precision f16 --no-reward --matmul 256 \
-      --row-cap-s 20 --out "$OUT/concurrent_$i.md" 2>&1 | stamp > "$OUT/concurrent_$i.log" &
-  done
-  wait
+  du -sh /tmp/qpa-kernels "$HOME/.cache/nvidia" > "$OUT/cache_size.txt" 2>&1
+  tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels "${HOME#/}/.cache/nvidia"
+  ;;
+env)
+  tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(quadruped_walk walker_run quadruped_run)
+  timeout "${QPA_ENV_S:-540}" python -m jax_env.bench --tasks "${tasks[@]}" --batches 15 64 1024 8192 --steps 20 \
+    --cpu-threads 1 0 --cpu-max-batch 1024 --out "$OUT/env.json" 2>&1 | grep -v '^Failed to import' | stamp > "$OUT/env.log"
   ;;
 train)
   timeout 500 python -m qpa sweep --config configs/walker_walk_qpa.toml --device vulkan --quiet --checkpoint-every 100000000 --out /tmp/sweep \
