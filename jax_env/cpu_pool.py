@@ -93,7 +93,11 @@ class CpuPool:
         for lo, hi in self.bounds[1:]:
             parent, child = socket.socketpair()
             code = f"from jax_env.cpu_pool import _worker; _worker({child.fileno()})"
-            p = subprocess.Popen([python, "-c", code], pass_fds=(child.fileno(),), env=child_env, stdin=subprocess.DEVNULL)
+            # process_group=0: a terminal's Ctrl-C or `timeout`'s signal to the group reaches the trainer
+            # alone, which saves every worker's state in its checkpoint before the workers are closed
+            p = subprocess.Popen(
+                [python, "-c", code], pass_fds=(child.fileno(),), env=child_env, stdin=subprocess.DEVNULL, process_group=0
+            )
             child.close()
             conn = Connection(parent.detach())
             conn.send((task, [int(x) for x in seeds[lo:hi]], episode_len))

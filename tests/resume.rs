@@ -117,6 +117,53 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
 }
 
 #[test]
+fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninterrupted_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (clean, stopped) = (tmp.path().join("clean"), tmp.path().join("stopped"));
+    let cfg = configs(tmp.path());
+    // no periodic checkpoint within the 4500 steps: the only one is the one the signal asks for
+    let sweep = |out: &Path| -> Vec<String> {
+        let mut a = vec!["sweep".to_string(), "--quiet".into(), "--checkpoint-every".into(), "1000000".into(), "--out".into(), out.display().to_string()];
+        a.extend(cfg.iter().cloned());
+        a
+    };
+    let t0 = Instant::now();
+    let out = spawn(&sweep(&clean)).wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let clean_secs = t0.elapsed().as_secs_f64();
+
+    let mut child = spawn(&sweep(&stopped));
+    // into the second group (QPA: preferences, sessions, hybrid replay), then a while further
+    let any_finished = || std::fs::read_dir(&stopped).is_ok_and(|mut d| d.any(|e| e.unwrap().path().join("finished").exists()));
+    while !any_finished() && child.try_wait().unwrap().is_none() {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_secs_f64(0.15 * clean_secs));
+    assert!(child.try_wait().unwrap().is_none(), "the sweep finished before the signal: make it longer");
+    let kill = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(128 + 15), "exit code of a SIGTERM stop; stderr:\n{stderr}");
+    assert!(stderr.contains("stopped by SIGTERM at step"), "{stderr}");
+    let ckpts: Vec<_> =
+        std::fs::read_dir(stopped.join(".checkpoints")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "ckpt")).collect();
+    assert_eq!(ckpts.len(), 1, "one checkpoint, of the group that was training: {ckpts:?}");
+    assert!(!stopped.read_dir().unwrap().any(|e| e.unwrap().path().join("error.txt").exists()), "a stop is not an error");
+
+    let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), stopped.display().to_string()];
+    let out = spawn(&resume).wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resumed 2 runs at step"), "the QPA group went on from the signal's checkpoint: {stderr}");
+    let (want, got) = (logs(&clean), logs(&stopped));
+    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    for ((name, a), (_, b)) in want.iter().zip(&got) {
+        assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");
+    }
+}
+
+#[test]
 fn a_damaged_checkpoint_is_refused_by_name_and_the_logs_are_kept() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("s");

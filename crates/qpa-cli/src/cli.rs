@@ -165,6 +165,11 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
             return if e.use_stderr() { 2 } else { 0 };
         }
     };
+    if matches!(cli.command, Command::Train { .. } | Command::Sweep { .. }) {
+        if let Err(e) = crate::stop::install() {
+            eprintln!("warning: SIGINT/SIGTERM will end training without a checkpoint ({e})");
+        }
+    }
     let result = match cli.command {
         Command::Train { config, sets, out, device, quiet, matmul_precision } => {
             set_matmul_precision(matmul_precision);
@@ -256,9 +261,15 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
     };
     match result {
         Ok(()) => 0,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            1
-        }
+        Err(e) => match e.downcast_ref::<crate::stop::Stopped>() {
+            Some(s) => {
+                eprintln!("{s}");
+                s.signal.exit_code()
+            }
+            None => {
+                eprintln!("error: {e:#}");
+                1
+            }
+        },
     }
 }

@@ -11,6 +11,7 @@ pub mod human;
 pub mod mrn;
 pub mod pref;
 pub mod report;
+pub mod stop;
 pub mod sweep;
 pub mod train;
 pub mod train_ppo;
@@ -127,6 +128,7 @@ fn train_groups(
         let opts = train::TrainOptions { progress, trace_losses: false, poison: None, checkpoint: checkpoint.clone(), resume: checkpoints.is_some() };
         let s = match train_group(group, &dirs, device, &opts) {
             Ok(s) => s,
+            Err(e) if e.is::<stop::Stopped>() => return Err(e),
             Err(e) => {
                 // The group ends here (an environment worker failed, a file could not be written): what its
                 // runs logged so far stays, and each run directory says why it stopped.

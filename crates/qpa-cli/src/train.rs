@@ -389,8 +389,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
             timing.eval += t_eval.elapsed().as_secs_f64();
         }
-        if steps >= next_ckpt && steps < total {
-            let c = opts.checkpoint.as_ref().expect("next_ckpt is set only with a checkpoint spec");
+        // SIGINT/SIGTERM: checkpoint now (a sweep) and stop; `qpa sweep --resume` goes on from here
+        let stop = crate::stop::requested();
+        if (steps >= next_ckpt || stop.is_some()) && steps < total && opts.checkpoint.is_some() {
+            let c = opts.checkpoint.as_ref().expect("checked just above");
             let state = LoopState {
                 steps,
                 next_eval,
@@ -428,6 +430,14 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             while next_ckpt <= steps {
                 next_ckpt += every;
             }
+        }
+        if let Some(signal) = stop.filter(|_| steps < total) {
+            bar.finish_and_clear();
+            for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
+                log.flush()?;
+            }
+            let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
+            return Err(crate::stop::Stopped { signal, step: steps, checkpoint }.into());
         }
         if let Some((r, at)) = opts.poison {
             if steps == at {

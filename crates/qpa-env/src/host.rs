@@ -19,7 +19,7 @@ use std::collections::BTreeSet;
 use std::fs::File;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::fs::FileExt;
-use std::os::unix::process::ExitStatusExt;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -297,6 +297,9 @@ impl HostPool {
                 .stdin(Stdio::piped())
                 .stdout(Stdio::piped())
                 .stderr(Stdio::piped())
+                // its own process group: a terminal's Ctrl-C or `timeout`'s signal reaches the trainer only,
+                // which checkpoints (worker states included) before it ends the workers
+                .process_group(0)
                 .spawn()
                 .map_err(|e| {
                     let hint = if self.task.kind == "metaworld" { "; `bash host_env/setup_metaworld.sh` makes the MetaWorld venv" } else { "" };

@@ -1,0 +1,98 @@
+//! A stop request from outside: SIGINT (Ctrl-C) or SIGTERM (`timeout`, a batch scheduler's preemption).
+//! The first one asks the training loop to save a checkpoint at its next step and exit; a second one
+//! ends the process at once (the signal's default action), for a user who will not wait.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
+
+use signal_hook::consts::{SIGINT, SIGTERM};
+
+struct Flags {
+    /// Set by the first SIGINT/SIGTERM; a later one finds it set and takes the default action.
+    any: Arc<AtomicBool>,
+    /// Which signal that was (0: none).
+    which: Arc<AtomicUsize>,
+}
+
+fn flags() -> &'static Flags {
+    static FLAGS: OnceLock<Flags> = OnceLock::new();
+    FLAGS.get_or_init(|| Flags { any: Arc::new(AtomicBool::new(false)), which: Arc::new(AtomicUsize::new(0)) })
+}
+
+/// Route SIGINT and SIGTERM to [`requested`] for the rest of the process; calling it again does nothing.
+/// Environment workers run in process groups of their own, so a terminal's Ctrl-C or `timeout`'s signal
+/// to the group reaches only the trainer, which still needs them to save their states.
+pub fn install() -> std::io::Result<()> {
+    static INSTALLED: OnceLock<std::io::Result<()>> = OnceLock::new();
+    let r = INSTALLED.get_or_init(|| {
+        let f = flags();
+        for sig in [SIGINT, SIGTERM] {
+            // registered first, so it runs before this signal sets the flag: only a second signal ends us
+            signal_hook::flag::register_conditional_default(sig, f.any.clone())?;
+            signal_hook::flag::register_usize(sig, f.which.clone(), sig as usize)?;
+            signal_hook::flag::register(sig, f.any.clone())?;
+        }
+        Ok(())
+    });
+    match r {
+        Ok(()) => Ok(()),
+        Err(e) => Err(std::io::Error::new(e.kind(), e.to_string())),
+    }
+}
+
+/// The signal that asked to stop, if one did.
+pub fn requested() -> Option<Signal> {
+    match flags().which.load(Ordering::SeqCst) {
+        0 => None,
+        s => Some(Signal(s as i32)),
+    }
+}
+
+/// A stop signal's number, named as shells name it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Signal(pub i32);
+
+impl Signal {
+    pub fn name(self) -> &'static str {
+        match self.0 {
+            SIGINT => "SIGINT",
+            SIGTERM => "SIGTERM",
+            _ => "a signal",
+        }
+    }
+
+    /// The exit code shells give a process ended by this signal (128 + its number).
+    pub fn exit_code(self) -> i32 {
+        128 + self.0
+    }
+}
+
+/// The error a run stopped on request ends with: its checkpoint is written (when it has one).
+#[derive(Debug)]
+pub struct Stopped {
+    pub signal: Signal,
+    pub step: u64,
+    pub checkpoint: Option<std::path::PathBuf>,
+}
+
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.checkpoint {
+            Some(p) => write!(
+                f,
+                "stopped by {} at step {}; checkpoint {} written: `qpa sweep --resume` goes on from there",
+                self.signal.name(),
+                self.step,
+                p.display()
+            ),
+            None => write!(
+                f,
+                "stopped by {} at step {}; the logs so far are kept, but `qpa train` makes no checkpoint: use `qpa sweep` to resume",
+                self.signal.name(),
+                self.step
+            ),
+        }
+    }
+}
+
+impl std::error::Error for Stopped {}
