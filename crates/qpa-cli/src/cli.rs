@@ -165,10 +165,10 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
             return if e.use_stderr() { 2 } else { 0 };
         }
     };
-    if matches!(cli.command, Command::Train { .. } | Command::Sweep { .. }) {
-        if let Err(e) = crate::stop::install() {
-            eprintln!("warning: SIGINT/SIGTERM will end training without a checkpoint ({e})");
-        }
+    if matches!(cli.command, Command::Train { .. } | Command::Sweep { .. })
+        && let Err(e) = crate::stop::install()
+    {
+        eprintln!("warning: SIGINT/SIGTERM will end training without a checkpoint ({e})");
     }
     let result = match cli.command {
         Command::Train { config, sets, out, device, quiet, matmul_precision } => {

@@ -87,7 +87,8 @@ impl std::fmt::Display for Stopped {
             ),
             None => write!(
                 f,
-                "stopped by {} at step {}; the logs so far are kept, but `qpa train` makes no checkpoint: use `qpa sweep` to resume",
+                "stopped by {} at step {}; the logs so far are kept, no checkpoint was made (`qpa train` and PrefPPO make none; \
+                 `qpa sweep` with SAC-based methods does)",
                 self.signal.name(),
                 self.step
             ),

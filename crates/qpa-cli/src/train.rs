@@ -391,8 +391,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         }
         // SIGINT/SIGTERM: checkpoint now (a sweep) and stop; `qpa sweep --resume` goes on from here
         let stop = crate::stop::requested();
-        if (steps >= next_ckpt || stop.is_some()) && steps < total && opts.checkpoint.is_some() {
-            let c = opts.checkpoint.as_ref().expect("checked just above");
+        if let Some(c) = opts.checkpoint.as_ref().filter(|_| (steps >= next_ckpt || stop.is_some()) && steps < total) {
             let state = LoopState {
                 steps,
                 next_eval,

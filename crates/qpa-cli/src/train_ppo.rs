@@ -83,6 +83,14 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let (mut first_done, mut last_session) = (false, 0u64);
 
     'rollouts: while steps < total {
+        if let Some(signal) = crate::stop::requested() {
+            // PrefPPO keeps no checkpoint yet: stop between rollouts with the logs written so far
+            bar.finish_and_clear();
+            for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
+                log.flush()?;
+            }
+            return Err(crate::stop::Stopped { signal, step: steps, checkpoint: None }.into());
+        }
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
             prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
             (first_done, last_session) = (true, steps);
