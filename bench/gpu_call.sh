@@ -72,12 +72,17 @@ env)
     --cpu-threads 1 0 --cpu-max-batch 1024 --out "$OUT/env.json" 2>&1 | grep -v '^Failed to import' | stamp > "$OUT/env.log"
   ;;
 train)
-  timeout 500 python -m qpa sweep --config configs/walker_walk_qpa.toml --device vulkan --quiet --checkpoint-every 100000000 --out /tmp/sweep \
-    --set 'sweep.query.max_feedback=[100,200,300]' "$@" 2>&1 | stamp > "$OUT/sweep.log"
-  for d in /tmp/sweep/*/; do
-    b="$OUT/runs/$(basename "$d" | tr '=' '-')"
-    mkdir -p "$b" && cp "$d"/*.csv "$d"/config.toml "$b"/ 2>/dev/null
-  done
+  # A warm box keeps /tmp between calls: a later call resumes the sweep where SIGTERM (from `timeout`, well
+  # inside the call's limit) checkpointed it. Extra args go to a new sweep (e.g. --set env.backend=mjx).
+  if [ -f /tmp/sweep/sweep.toml ]; then
+    cmd=(sweep --resume /tmp/sweep)
+  else
+    cmd=(sweep --config configs/walker_walk_qpa.toml --checkpoint-every 100000000 --out /tmp/sweep
+         --set 'sweep.query.max_feedback=[100,200,300]' "$@")
+  fi
+  timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
+  # what comes back is at most 8 files: the runs' logs as one archive
+  (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz" --exclude=.checkpoints --exclude='*.ckpt' -- */*.csv */config.toml sweep.toml)
   ;;
 *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
