@@ -3,7 +3,7 @@
 # Run on the GPU box from the project root with `.gl/` (Vulkan loader debs), `.gpubuild/` (the packaged
 # extension `qpa-gpu.tar.xz` from crates/qpa-py/package.sh, xz-compressed to fit the carry limit, and for
 # the train stage the MuJoCo/MJX wheels in `whl/`) and, for the train stage, `.pylib/` (dm_control) carried:
-#   bash bench/gpu_call.sh bench|micro|cache|env|train [extra args]
+#   bash bench/gpu_call.sh bench|micro|cache|iteration|env|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
@@ -13,12 +13,14 @@
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
+#   iteration  (wheels and .pylib carried) `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
+#          whole-iteration row and the projected wall-clock of the 500k-step sweep.
 #   env    (wheels and .pylib carried) jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
 #          8192 beside raw mjx.step and dm_control, and the cpu backend serial and on all cores (B = 15 too);
 #          extra args replace the task list. Each task compiles 30-110 s per batch size.
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, env or train}
+stage=${1:?stage: bench, micro, cache, iteration, env or train}
 shift
 OUT=${OUT:?OUT must name the output folder}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
@@ -65,6 +67,14 @@ cache)
   done
   du -sh /tmp/qpa-kernels "$HOME/.cache/nvidia" > "$OUT/cache_size.txt" 2>&1
   tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels "${HOME#/}/.cache/nvidia"
+  ;;
+iteration)
+  # (wheels and .pylib carried) the whole-iteration row and the walker_walk-100 projection, MJX physics:
+  # 3 budgets x 5 seeds batched; unsupervised pretraining shortened so the warm-up run fits the call
+  timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device vulkan --runs 15 --iters 5 --precision "${QPA_PRECISION:-f32}" --no-reward \
+    --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
+    --iteration-set 'env.backend="mjx"' --iteration-set pebble.unsup_steps=1000 --iteration-steps 300 --out "$OUT/iteration.md" "$@" 2>&1 \
+    | grep -v '^Failed to import' | stamp > "$OUT/iteration.log"
   ;;
 env)
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(quadruped_walk walker_run quadruped_run)

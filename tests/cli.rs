@@ -142,6 +142,35 @@ fn every_preset_config_is_valid() {
 }
 
 #[test]
+fn bench_times_a_whole_training_iteration_and_projects_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("bench.md");
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_qpa.toml");
+    let small = ["run.seeds=[0,1]", "run.seed_steps=100", "pebble.unsup_steps=100", "run.total_steps=5000", "sac.hidden_dim=16", "sac.batch_size=16"];
+    let mut cmd = Command::new(qpa());
+    cmd.args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--iters", "1", "--no-reward", "--matmul", "16"]);
+    cmd.args(["--iteration", cfg, "--iteration-steps", "60", "--out"]).arg(&out);
+    for s in small {
+        cmd.args(["--iteration-set", s]);
+    }
+    let status = cmd.output().unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let md = std::fs::read_to_string(&out).unwrap();
+    let row = md.lines().find(|l| l.starts_with("| nav2d qpa")).unwrap_or_else(|| panic!("no iteration row: {md}"));
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    assert_eq!(cells[2], "2 × 1", "the group's runs batched: {row}");
+    assert!(md.contains("warm-up run to step 210 s"), "warm-up to seed + unsupervised steps + 10: {md}");
+    let per_step: f64 = cells[5].parse().unwrap();
+    assert!(per_step > 0.0, "a positive steady per-step cost: {row}");
+    assert!(cells[8].ends_with("min**"), "a projected wall-clock for 5000 steps: {row}");
+
+    let ppo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");
+    let status = Command::new(qpa()).args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--matmul", "16", "--iteration", ppo]).output().unwrap();
+    assert!(!status.status.success());
+    assert!(String::from_utf8_lossy(&status.stderr).contains("PrefPPO"), "{}", String::from_utf8_lossy(&status.stderr));
+}
+
+#[test]
 fn bench_writes_a_table_with_every_workload() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("bench.md");

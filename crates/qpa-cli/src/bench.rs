@@ -43,6 +43,11 @@ pub struct BenchSpec {
     pub micro: bool,
     /// Seconds any one row may spend timing (after its first call, which is always reported).
     pub row_cap_s: f64,
+    /// Training configs (with `iteration_sets`) whose first group times a whole training iteration.
+    pub iteration: Vec<std::path::PathBuf>,
+    pub iteration_sets: Vec<String>,
+    /// Steps per run the iteration row times beyond its warm-up.
+    pub iteration_steps: u64,
 }
 
 /// Matmul FLOPs of one SAC update of one run (forward 2·in·out per row per layer, backward twice that).
@@ -111,6 +116,11 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         use burn::tensor::FloatDType::{BF16, F16};
         let (bf16, f16) = (device.supports_dtype(BF16), device.supports_dtype(F16));
         writeln!(md, "Device dtype support (burn's `supports_dtype`): bf16 arithmetic: {bf16}, f16 arithmetic: {f16}\n")?;
+    }
+
+    if !spec.iteration.is_empty() {
+        iteration_row(spec, &device, &mut md)?;
+        save(out, &md)?;
     }
 
     // Peak: one large square matmul, per operand precision.
@@ -447,6 +457,77 @@ fn memory_gb(device: &Device) -> String {
 }
 
 /// Write the table so far: a bench cut short keeps the rows it measured.
+/// A whole training iteration (env step, act, SAC update, with the method's reward model) of the first
+/// group `spec.iteration` expands to, all its runs batched, and the projected wall-clock of the config's
+/// whole run. The group trains twice in this process into a temporary folder: to `w + 10` steps per run and
+/// to `w + iteration_steps`, where `w` is where preference learning starts (seed steps plus unsupervised
+/// pretraining). Start-up, compilation, the first session and the final evaluation are in both, so the
+/// difference over `iteration_steps - 10` is the steady per-step cost.
+fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<()> {
+    use qpa_core::config::Method;
+    let sources = crate::sweep::read_sources(&spec.iteration)?;
+    let plans: Vec<_> = crate::sweep::plans(&sources, &spec.iteration_sets)?.into_iter().map(|(_, p)| p).collect();
+    let group = crate::train::group_plans(plans).into_iter().next().context("--iteration: the configs expand to no run")?;
+    let c = group[0].config.clone();
+    if c.run.method == Method::Prefppo {
+        anyhow::bail!("--iteration times the SAC loop; PrefPPO's iteration is a rollout and is not measured here");
+    }
+    if spec.iteration_steps <= 10 {
+        anyhow::bail!("--iteration-steps must be more than 10 (the warm-up run's steps past the start of preference learning)");
+    }
+    let w = c.run.seed_steps + if c.run.method == Method::Sac { 0 } else { c.pebble.unsup_steps };
+    let tmp = std::env::temp_dir().join(format!("qpa-bench-iteration-{}", std::process::id()));
+    let mut timings = Vec::new();
+    for (k, steps) in [w + 10, w + spec.iteration_steps].into_iter().enumerate() {
+        let mut g = group.clone();
+        for p in g.iter_mut() {
+            p.config.run.total_steps = steps;
+            p.config.run.eval_every = steps; // the final evaluation only, the same in both runs
+        }
+        let out = tmp.join(k.to_string());
+        let dirs = crate::train::create_run_dirs(&out, &g)?;
+        let t0 = Instant::now();
+        let s = crate::train_group(&g, &dirs, device, &crate::train::TrainOptions::default());
+        let wall = t0.elapsed().as_secs_f64();
+        let _ = std::fs::remove_dir_all(&tmp);
+        let s = s?;
+        eprintln!("iteration run to step {steps}: {wall:.1} s ({})", s[0].timing.line());
+        timings.push((wall, s[0].timing.clone()));
+    }
+    let ((w_wall, w_t), (l_wall, _)) = (&timings[0], &timings[1]);
+    let per_step = (l_wall - w_wall) / (spec.iteration_steps - 10) as f64;
+    let evals = c.run.total_steps.div_ceil(c.run.eval_every.max(1));
+    let projected = w_wall + per_step * c.run.total_steps.saturating_sub(w + 10) as f64 + w_t.eval * evals.saturating_sub(1) as f64;
+    writeln!(
+        md,
+        "| training iteration | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steps/s per run | run-updates/s | projected wall-clock of {} steps |",
+        w + 10,
+        c.run.total_steps
+    )?;
+    writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---:|")?;
+    writeln!(
+        md,
+        "| {} {} ({}) | {} × {} | {w_wall:.1} | {:.1} | {:.2} | {:.1} | {:.0} | **{}** |\n",
+        c.run.task,
+        c.run.method.name(),
+        spec.iteration.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "),
+        group.len(),
+        c.run.envs_per_run,
+        w_t.sessions,
+        per_step * 1e3,
+        1.0 / per_step,
+        group.len() as f64 * c.sac.updates_per_step as f64 / per_step,
+        if projected < 7200.0 { format!("{:.1} min", projected / 60.0) } else { format!("{:.1} h", projected / 3600.0) }
+    )?;
+    writeln!(
+        md,
+        "The projection: the warm-up run, then the steady per-step cost for the rest of the steps, plus one \
+         evaluation's cost (the warm-up run's) per `run.eval_every`; later preference sessions and their \
+         relabels are not in it (the first one, with its compilation, is in the warm-up run).\n"
+    )?;
+    Ok(())
+}
+
 fn save(out: Option<&Path>, md: &str) -> Result<()> {
     if let Some(p) = out {
         std::fs::write(p, md).with_context(|| format!("cannot write {}", p.display()))?;

@@ -136,6 +136,16 @@ enum Command {
         /// Seconds any one row may spend timing after its first call.
         #[arg(long, default_value_t = 20.0)]
         row_cap_s: f64,
+        /// A training config (repeatable, like `train --config`): time a whole training iteration of its
+        /// first group (all runs batched) and project the wall-clock of its whole run.
+        #[arg(long)]
+        iteration: Vec<PathBuf>,
+        /// Overrides for the `--iteration` configs (`KEY=VALUE`, as `train --set`; sweeps expand).
+        #[arg(long = "iteration-set")]
+        iteration_set: Vec<String>,
+        /// Steps per run the iteration row times beyond its warm-up.
+        #[arg(long, default_value_t = 500)]
+        iteration_steps: u64,
         /// Markdown file to write (also printed).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -233,7 +243,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 }
             })()
         }
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, micro, row_cap_s, out } => {
+        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, micro, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
             let spec = crate::bench::BenchSpec {
                 runs,
                 obs,
@@ -248,6 +258,9 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 no_reward,
                 micro,
                 row_cap_s,
+                iteration,
+                iteration_sets: iteration_set,
+                iteration_steps,
             };
             device
                 .parse::<DeviceChoice>()
