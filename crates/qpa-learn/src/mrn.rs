@@ -44,7 +44,7 @@ pub fn inner_step(critic: &Critic, x: Tensor<3>, target: Tensor<3>, lr: f64) -> 
     let copy = critic.clone();
     let (q1, q2) = (copy.q1.forward(x.clone()), copy.q2.forward(x));
     let loss = critic_loss(q1, q2, target.detach()).sum();
-    let mut grads = GradientsParams::from_grads(loss.backward(), &copy);
+    let mut grads = crate::params::loss_grads(loss, &copy);
     copy.map(&mut SgdStep { grads: &mut grads, lr })
 }
 
@@ -121,7 +121,7 @@ pub fn reward_weights(
     let b = x.dims()[1];
     let stepped = inner_step(critic, x.clone(), target, lr);
     let outer = outer_loss(&stepped, x0, x1, y, w, outer_weight);
-    let grads = GradientsParams::from_grads(outer.clone().sum().backward(), &stepped);
+    let grads = crate::params::loss_grads(outer.clone().sum(), &stepped);
     let (g1, g2) = (layer_grads(&stepped.q1, &grads), layer_grads(&stepped.q2, &grads));
     // the directional derivatives at ψ (the copy before its step), along g
     let jvp = mlp_jvp(&critic.q1, &g1, x.clone()) + mlp_jvp(&critic.q2, &g2, x); // [R, B, 1]
