@@ -77,6 +77,31 @@ fn a_sweep_trained_by_two_worker_processes_matches_a_single_process_one() {
 }
 
 #[test]
+fn a_sigterm_to_a_pool_stops_its_groups_at_checkpoints_starts_no_more_and_the_resume_matches() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("pool");
+    let mut child = Command::new(qpa()).args(sweep_args(&out)).args(["--workers", "1"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    // the first group's process is training once its run directories have a train.csv with rows
+    let training = || std::fs::read_dir(&out).is_ok_and(|d| d.flatten().any(|e| std::fs::read_to_string(e.path().join("train.csv")).is_ok_and(|t| t.lines().count() > 20)));
+    let t0 = Instant::now();
+    while !training() {
+        assert!(child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(120), "the pool ended before training");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // to the pool's process alone: it passes the signal on to its group process, which has its own group
+    assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    let res = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(128 + 15), "{stderr}");
+    assert!(stderr.contains("group 0: stopped, its checkpoint written") && !stderr.contains("group 1 ("), "{stderr}");
+    let g = groups(&out);
+    assert!(g.iter().all(|g| g["finished"] == false), "nothing finished, nothing more started: {g:?}");
+    let resumed = Command::new(qpa()).args(["sweep", "--quiet", "--resume"]).arg(&out).args(["--workers", "2"]).output().unwrap();
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    assert_same_logs(&out);
+}
+
+#[test]
 fn a_group_out_of_range_or_a_gpu_named_twice_is_refused_by_its_value() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("s");

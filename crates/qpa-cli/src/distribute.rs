@@ -6,6 +6,7 @@
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, Stdio};
 
 use anyhow::{Context, Result, bail};
@@ -119,7 +120,20 @@ pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Res
     eprintln!("{} of {} groups to train on {} slots", todo.len(), all.len(), pins.len());
     let mut running: Vec<Option<(usize, Child)>> = (0..pins.len()).map(|_| None).collect();
     let mut failed: Vec<String> = Vec::new();
+    let mut stopping: Option<crate::stop::Signal> = None;
     loop {
+        if stopping.is_none()
+            && let Some(sig) = crate::stop::requested()
+        {
+            // start nothing more; each running group checkpoints and exits on the signal passed on once
+            // (group processes have process groups of their own, so only this one reaches them)
+            eprintln!("{}: no more groups start; the running ones checkpoint and stop", sig.name());
+            for (_, child) in running.iter().flatten() {
+                let _ = Command::new("kill").arg(format!("-{}", sig.0)).arg(child.id().to_string()).status();
+            }
+            stopping = Some(sig);
+            todo.clear();
+        }
         for (slot, pin) in pins.iter().enumerate() {
             if running[slot].is_none()
                 && let Some(g) = todo.pop()
@@ -131,7 +145,13 @@ pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Res
                     cmd.env("QPA_GPU", i.to_string()).env("CUDA_VISIBLE_DEVICES", i.to_string());
                 }
                 let err = File::create(&log).with_context(|| format!("cannot write {}", log.display()))?;
-                let child = cmd.stdin(Stdio::null()).stdout(Stdio::inherit()).stderr(err).spawn().context("cannot start a group process")?;
+                let child = cmd
+                    .stdin(Stdio::null())
+                    .stdout(Stdio::inherit())
+                    .stderr(err)
+                    .process_group(0)
+                    .spawn()
+                    .context("cannot start a group process")?;
                 let on = pin.map(|i| format!("GPU {i}")).unwrap_or_else(|| format!("slot {slot}"));
                 eprintln!("group {g} ({} runs): started on {on}, log {}", all[g].runs.len(), log.display());
                 running[slot] = Some((g, child));
@@ -146,6 +166,8 @@ pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Res
             if let Some(status) = child.try_wait()? {
                 if status.success() {
                     eprintln!("group {g}: finished");
+                } else if stopping.is_some_and(|sig| status.code() == Some(sig.exit_code())) {
+                    eprintln!("group {g}: stopped, its checkpoint written");
                 } else {
                     eprintln!("group {g}: failed ({status}), see {}", group_log(dir, *g).display());
                     failed.push(format!("group {g} ({status}, log {})", group_log(dir, *g).display()));
@@ -156,6 +178,9 @@ pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Res
     }
     if !failed.is_empty() {
         bail!("{} of the groups failed: {}; `qpa sweep --resume {}` continues them", failed.len(), failed.join("; "), dir.display());
+    }
+    if let Some(signal) = stopping {
+        return Err(crate::stop::Stopped { signal, step: None, checkpoint: Some(dir.join(".checkpoints")) }.into());
     }
     Ok(())
 }

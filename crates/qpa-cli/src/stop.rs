@@ -71,26 +71,23 @@ impl Signal {
 #[derive(Debug)]
 pub struct Stopped {
     pub signal: Signal,
-    pub step: u64,
+    /// The step per run it stopped at (`None`: a pool of group processes, each at its own).
+    pub step: Option<u64>,
     pub checkpoint: Option<std::path::PathBuf>,
 }
 
 impl std::fmt::Display for Stopped {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stopped by {}", self.signal.name())?;
+        if let Some(step) = self.step {
+            write!(f, " at step {step}")?;
+        }
         match &self.checkpoint {
-            Some(p) => write!(
-                f,
-                "stopped by {} at step {}; checkpoint {} written: `qpa sweep --resume` goes on from there",
-                self.signal.name(),
-                self.step,
-                p.display()
-            ),
+            Some(p) => write!(f, "; checkpoint written to {}: `qpa sweep --resume` goes on from there", p.display()),
             None => write!(
                 f,
-                "stopped by {} at step {}; the logs so far are kept, no checkpoint was made (`qpa train` and PrefPPO make none; \
-                 `qpa sweep` with SAC-based methods does)",
-                self.signal.name(),
-                self.step
+                "; the logs so far are kept, no checkpoint was made (`qpa train` and PrefPPO make none; `qpa sweep` with \
+                 SAC-based methods does)"
             ),
         }
     }

@@ -436,7 +436,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 log.flush()?;
             }
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
-            return Err(crate::stop::Stopped { signal, step: steps, checkpoint }.into());
+            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint }.into());
         }
         if let Some((r, at)) = opts.poison {
             if steps == at {

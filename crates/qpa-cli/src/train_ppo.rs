@@ -89,7 +89,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
                 log.flush()?;
             }
-            return Err(crate::stop::Stopped { signal, step: steps, checkpoint: None }.into());
+            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint: None }.into());
         }
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
             prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
