@@ -81,6 +81,39 @@ fn report_tables_the_final_evaluations_and_draws_decodable_pngs() {
 }
 
 #[test]
+fn paper_puts_our_cells_beside_the_seed_tables_and_names_a_bad_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    synthetic(&tmp.path().join("runs"));
+    let csv = tmp.path().join("seed.csv");
+    std::fs::write(&csv, "# a comment\ntask,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,4,SURF,3,1\nother,4,QPA,1,1\n").unwrap();
+    let out_dir = tmp.path().join("rep");
+    let out = Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).arg("--out").arg(&out_dir).arg("--paper").arg(&csv).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let cmp = std::fs::read_to_string(out_dir.join("comparison.md")).unwrap();
+    // ours: QPA 10.50 ± 5.92 over 2 seeds at step 1200 (see the test above); paper 12 ± 1
+    assert!(cmp.contains("| toy-4 | QPA | 10.50 ± 5.92 | 2 | 1200 | 12.00 ± 1.00 | -1.50 | 0.88 |"), "{cmp}");
+    assert!(!cmp.contains("| SURF |") && !cmp.contains("other-4"), "only cells both have: {cmp}");
+    assert!(cmp.contains("1 of our 3 cells have a paper value; the paper file has 3 cells."), "{cmp}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&cmp), "printed after the table");
+
+    std::fs::write(&csv, "task,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,four,QPA,1,1\n").unwrap();
+    let fresh = tmp.path().join("rep2");
+    let out = Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).arg("--out").arg(&fresh).arg("--paper").arg(&csv).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("seed.csv:3: feedback `four` is not a whole number"), "{err}");
+    assert!(!fresh.exists(), "a bad paper file is refused before anything is written");
+}
+
+#[test]
+fn the_committed_seed_table_parses_with_four_methods_per_task() {
+    let cells = qpa_cli::report::paper::read(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../results/seed_table.csv"))).unwrap();
+    assert_eq!(cells.len(), 15 * 4, "15 task-feedback rows of the seed's table, SAC/PEBBLE/SURF/QPA each");
+    let qpa = cells.iter().find(|c| c.task == "walker_walk" && c.feedback == 100 && c.method == "QPA").unwrap();
+    assert_eq!((qpa.mean, qpa.std), (802.65, 133.44));
+}
+
+#[test]
 fn last_takes_fewer_final_evaluations() {
     let tmp = tempfile::tempdir().unwrap();
     synthetic(tmp.path());

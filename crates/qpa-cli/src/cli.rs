@@ -162,6 +162,10 @@ enum Command {
         /// Evaluations at the end of each run that the table averages.
         #[arg(long, default_value_t = 10)]
         last: usize,
+        /// A CSV of the seed paper's table (`task,feedback,method,mean,std`, e.g. `results/seed_table.csv`):
+        /// also write `comparison.md`, our cells beside the paper's.
+        #[arg(long)]
+        paper: Option<PathBuf>,
     },
 }
 
@@ -267,7 +271,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 .map_err(anyhow::Error::from)
                 .and_then(|d| crate::bench::run(d, &spec, out.as_deref()))
         }
-        Command::Report { runs, out, last } => crate::report::report(&runs, &out, last).map(|table| {
+        Command::Report { runs, out, last, paper } => crate::report::report_against(&runs, &out, last, paper.as_deref()).map(|table| {
             println!("{table}");
             eprintln!("wrote {}", out.display());
         }),

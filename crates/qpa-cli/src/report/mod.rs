@@ -5,6 +5,7 @@
 //! It reads only `config.toml`, `eval.csv`, `sessions.csv` and `error.txt`; it trains nothing.
 
 mod csv;
+pub mod paper;
 mod plot;
 pub mod stats;
 
@@ -328,9 +329,19 @@ fn title(p: &Panel) -> String {
 
 /// Write the figures and `table.md` into `out`; returns the table's markdown.
 pub fn report(paths: &[PathBuf], out: &Path, last: usize) -> Result<String> {
+    report_against(paths, out, last, None)
+}
+
+/// [`report`], and with `paper` (a CSV of the seed paper's table, [`paper::read`]) our cells beside the
+/// paper's in `comparison.md`, appended to the returned text.
+pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<&Path>) -> Result<String> {
     if last == 0 {
         bail!("--last: must be >= 1 (got 0)");
     }
+    let paper = match paper {
+        Some(p) => Some((p, paper::read(p)?)),
+        None => None,
+    };
     let runs = find_run_dirs(paths)?.iter().map(|d| load_run(d)).collect::<Result<Vec<_>>>()?;
     let groups = group_runs(runs);
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
@@ -382,8 +393,18 @@ pub fn report(paths: &[PathBuf], out: &Path, last: usize) -> Result<String> {
             plot::draw(&fig, &out.join(format!("loglik_{}.png", p.stem)))?;
         }
     }
-    let table = table_markdown(&panels, last, &groups);
+    let mut table = table_markdown(&panels, last, &groups);
     std::fs::write(out.join("table.md"), &table).with_context(|| format!("cannot write {}/table.md", out.display()))?;
+    if let Some((source, cells)) = paper {
+        let ours: Vec<(String, u64, String, CellStats)> = panels
+            .iter()
+            .flat_map(|p| p.groups.iter().filter_map(|g| cell_stats(g, last).map(|s| (p.task.clone(), p.budget, g.label.clone(), s))))
+            .collect();
+        let cmp = paper::comparison_markdown(&ours, &cells, source);
+        std::fs::write(out.join("comparison.md"), &cmp).with_context(|| format!("cannot write {}/comparison.md", out.display()))?;
+        table.push('\n');
+        table.push_str(&cmp);
+    }
     Ok(table)
 }
 
