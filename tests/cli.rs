@@ -149,7 +149,7 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
     let small = ["run.seeds=[0,1]", "run.seed_steps=100", "pebble.unsup_steps=100", "run.total_steps=5000", "sac.hidden_dim=16", "sac.batch_size=16"];
     let mut cmd = Command::new(qpa());
     cmd.args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--iters", "1", "--no-reward", "--matmul", "16"]);
-    cmd.args(["--iteration", cfg, "--iteration-steps", "60", "--out"]).arg(&out);
+    cmd.args(["--iteration", cfg, "--iteration-steps", "300", "--out"]).arg(&out);
     for s in small {
         cmd.args(["--iteration-set", s]);
     }

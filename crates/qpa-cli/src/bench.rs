@@ -459,10 +459,11 @@ fn memory_gb(device: &Device) -> String {
 /// Write the table so far: a bench cut short keeps the rows it measured.
 /// A whole training iteration (env step, act, SAC update, with the method's reward model) of the first
 /// group `spec.iteration` expands to, all its runs batched, and the projected wall-clock of the config's
-/// whole run. The group trains twice in this process into a temporary folder: to `w + 10` steps per run and
-/// to `w + iteration_steps`, where `w` is where preference learning starts (seed steps plus unsupervised
-/// pretraining). Start-up, compilation, the first session and the final evaluation are in both, so the
-/// difference over `iteration_steps - 10` is the steady per-step cost.
+/// whole run. The group trains three times in this process into a temporary folder: to `w + 10` steps per
+/// run (paying compilation and every other first-time cost), to `w + 10` again and to
+/// `w + iteration_steps`, where `w` is where preference learning starts (seed steps plus unsupervised
+/// pretraining). The last two differ only by the steps between, so their difference over
+/// `iteration_steps - 10` is the steady per-step cost; the first gives the real start-up.
 fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<()> {
     use qpa_core::config::Method;
     let sources = crate::sweep::read_sources(&spec.iteration)?;
@@ -478,7 +479,7 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     let w = c.run.seed_steps + if c.run.method == Method::Sac { 0 } else { c.pebble.unsup_steps };
     let tmp = std::env::temp_dir().join(format!("qpa-bench-iteration-{}", std::process::id()));
     let mut timings = Vec::new();
-    for (k, steps) in [w + 10, w + spec.iteration_steps].into_iter().enumerate() {
+    for (k, steps) in [w + 10, w + 10, w + spec.iteration_steps].into_iter().enumerate() {
         let mut g = group.clone();
         for p in g.iter_mut() {
             p.config.run.total_steps = steps;
@@ -494,8 +495,15 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
         eprintln!("iteration run to step {steps}: {wall:.1} s ({})", s[0].timing.line());
         timings.push((wall, s[0].timing.clone()));
     }
-    let ((w_wall, w_t), (l_wall, _)) = (&timings[0], &timings[1]);
-    let per_step = (l_wall - w_wall) / (spec.iteration_steps - 10) as f64;
+    let ((w_wall, w_t), (b_wall, _), (l_wall, _)) = (&timings[0], &timings[1], &timings[2]);
+    let per_step = (l_wall - b_wall) / (spec.iteration_steps - 10) as f64;
+    if per_step <= 0.0 {
+        anyhow::bail!(
+            "--iteration: {} more steps took no longer than 10 ({l_wall:.2} s vs {b_wall:.2} s): the timing noise is larger than \
+             their cost; raise --iteration-steps",
+            spec.iteration_steps - 10
+        );
+    }
     let evals = c.run.total_steps.div_ceil(c.run.eval_every.max(1));
     let projected = w_wall + per_step * c.run.total_steps.saturating_sub(w + 10) as f64 + w_t.eval * evals.saturating_sub(1) as f64;
     writeln!(
