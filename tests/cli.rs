@@ -138,7 +138,11 @@ fn every_preset_config_is_valid() {
             n += 1;
         }
     }
-    assert_eq!(n, 7 + 24 + 3 + 12, "nav2d sac/pebble/surf/qpa/prefppo/mrn/rune, 6 DMC tasks x 4 methods, walker_walk prefppo/mrn/rune, 3 MetaWorld tasks x 4 methods");
+    assert_eq!(
+        n,
+        7 + 2 + 24 + 3 + 12,
+        "nav2d sac/pebble/surf/qpa/prefppo/mrn/rune, nav2d_paper qpa/pebble, 6 DMC tasks x 4 methods, walker_walk prefppo/mrn/rune, 3 MetaWorld tasks x 4 methods"
+    );
 }
 
 #[test]
