@@ -476,14 +476,14 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     if spec.iteration_steps <= 10 {
         anyhow::bail!("--iteration-steps must be more than 10 (the warm-up run's steps past the start of preference learning)");
     }
-    let w = c.run.seed_steps + if c.run.method == Method::Sac { 0 } else { c.pebble.unsup_steps };
+    let w = crate::train::preference_start(&c);
     let tmp = std::env::temp_dir().join(format!("qpa-bench-iteration-{}", std::process::id()));
     let mut timings = Vec::new();
     for (k, steps) in [w + 10, w + 10, w + spec.iteration_steps].into_iter().enumerate() {
         let mut g = group.clone();
         for p in g.iter_mut() {
             p.config.run.total_steps = steps;
-            p.config.run.eval_every = steps; // the final evaluation only, the same in both runs
+            p.config.run.eval_every = steps; // the final evaluation only, the same in every run
         }
         let out = tmp.join(k.to_string());
         let dirs = crate::train::create_run_dirs(&out, &g)?;

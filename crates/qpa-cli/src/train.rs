@@ -188,7 +188,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     };
     // PEBBLE's schedule: seed steps, then unsupervised steps, then the first session; sessions follow
     // every `query.every` steps while budget is left.
-    let pref_start = cfg.run.seed_steps + if prefs.is_some() { cfg.pebble.unsup_steps } else { 0 };
+    let pref_start = preference_start(cfg);
     let mut first_done = false;
     let mut last_session = 0u64;
     let mut ent_std = RunningStd::new(runs);
@@ -431,10 +431,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
         }
         if let Some(signal) = stop.filter(|_| steps < total) {
-            bar.finish_and_clear();
-            for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
-                log.flush()?;
-            }
+            close(&bar, &mut train_logs, &mut eval_logs)?;
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
             return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint }.into());
         }
@@ -446,10 +443,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         }
         bar.set_position(steps.min(total));
     }
-    bar.finish_and_clear();
-    for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
-        log.flush()?;
-    }
+    close(&bar, &mut train_logs, &mut eval_logs)?;
     timing.total = t_start.elapsed().as_secs_f64();
     timing.steps = steps;
     for s in summaries.iter_mut() {
@@ -631,6 +625,21 @@ pub(crate) fn normals(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
     rngs.iter_mut()
         .flat_map(|rng| (0..per_run).map(|_| StandardNormal.sample(rng)).collect::<Vec<f32>>())
         .collect()
+}
+
+/// The step of the first preference session: after the random seed steps and, for the methods that learn
+/// from preferences, PEBBLE's unsupervised pretraining.
+pub(crate) fn preference_start(cfg: &Config) -> u64 {
+    cfg.run.seed_steps + if uses_preferences(cfg) { cfg.pebble.unsup_steps } else { 0 }
+}
+
+/// The end of a training loop, finished or stopped: the progress bar cleared, every log flushed.
+pub(crate) fn close(bar: &ProgressBar, train_logs: &mut [CsvLog], eval_logs: &mut [CsvLog]) -> Result<()> {
+    bar.finish_and_clear();
+    for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
+        log.flush()?;
+    }
+    Ok(())
 }
 
 pub(crate) fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {

@@ -29,7 +29,7 @@ use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::pref::Prefs;
-use crate::train::{RunLogs, RunSummary, TrainOptions, evaluate, make_envs, normals, progress_bar};
+use crate::train::{RunLogs, RunSummary, TrainOptions, close, evaluate, make_envs, normals, progress_bar};
 
 /// Train a group of PrefPPO runs that share a batch key, each writing into its own directory.
 pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
@@ -85,10 +85,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     'rollouts: while steps < total {
         if let Some(signal) = crate::stop::requested() {
             // PrefPPO keeps no checkpoint yet: stop between rollouts with the logs written so far
-            bar.finish_and_clear();
-            for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
-                log.flush()?;
-            }
+            close(&bar, &mut train_logs, &mut eval_logs)?;
             return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint: None }.into());
         }
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
@@ -251,10 +248,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             stop_diverged_runs(m, steps, &mut summaries)?;
         }
     }
-    bar.finish_and_clear();
-    for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
-        log.flush()?;
-    }
+    close(&bar, &mut train_logs, &mut eval_logs)?;
     Ok(summaries)
 }
 
