@@ -23,6 +23,13 @@ fn configs(dir: &Path) -> Vec<String> {
     args
 }
 
+/// `qpa sweep` of `cfg` into `out`, checkpointing every `every` steps per run.
+fn sweep_args(cfg: &[String], every: u64, out: &Path) -> Vec<String> {
+    let mut a = vec!["sweep".to_string(), "--quiet".into(), "--checkpoint-every".into(), every.to_string(), "--out".into(), out.display().to_string()];
+    a.extend(cfg.iter().cloned());
+    a
+}
+
 fn spawn(args: &[String]) -> Child {
     Command::new(qpa()).args(args).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
 }
@@ -48,11 +55,7 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
     let tmp = tempfile::tempdir().unwrap();
     let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
     let cfg = configs(tmp.path());
-    let sweep = |out: &Path| -> Vec<String> {
-        let mut a = vec!["sweep".to_string(), "--quiet".into(), "--checkpoint-every".into(), "150".into(), "--out".into(), out.display().to_string()];
-        a.extend(cfg.iter().cloned());
-        a
-    };
+    let sweep = |out: &Path| sweep_args(&cfg, 150, out);
     let t0 = Instant::now();
     let status = spawn(&sweep(&clean)).wait_with_output().unwrap();
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
@@ -122,11 +125,7 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
     let (clean, stopped) = (tmp.path().join("clean"), tmp.path().join("stopped"));
     let cfg = configs(tmp.path());
     // no periodic checkpoint within the 4500 steps: the only one is the one the signal asks for
-    let sweep = |out: &Path| -> Vec<String> {
-        let mut a = vec!["sweep".to_string(), "--quiet".into(), "--checkpoint-every".into(), "1000000".into(), "--out".into(), out.display().to_string()];
-        a.extend(cfg.iter().cloned());
-        a
-    };
+    let sweep = |out: &Path| sweep_args(&cfg, 1000000, out);
     let t0 = Instant::now();
     let out = spawn(&sweep(&clean)).wait_with_output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
