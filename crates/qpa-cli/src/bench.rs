@@ -65,9 +65,11 @@ fn sac_step_flops(obs: usize, act: usize, hidden: usize, layers: usize, batch: u
         dims.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64).sum::<f64>() * batch as f64
     };
     let (actor, q) = (mlp(obs, 2 * act), mlp(obs + act, 1));
-    // critic step: actor fwd on s', 2 target Q fwd, 2 Q fwd + bwd; actor step: actor fwd + bwd, 2 Q fwd + bwd
+    // critic step: actor fwd on s', 2 target Q fwd, 2 Q fwd + bwd; actor step: actor fwd + bwd, 2 Q fwd and
+    // their backward to the action only (the critic is frozen there: no weight gradients, one product per
+    // layer instead of two; PyTorch's reference computes and discards them, 2 Q x 3 instead of 2 Q x 2)
     let critic_step = actor + 2.0 * q + 2.0 * 3.0 * q;
-    let actor_step = 3.0 * actor + 2.0 * 3.0 * q;
+    let actor_step = 3.0 * actor + 2.0 * 2.0 * q;
     (critic_step, actor_step)
 }
 

@@ -19,7 +19,8 @@ use crate::pref::PrefsState;
 use crate::train::{EvalResult, OpenEpisodes};
 
 /// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.
-const VERSION: u32 = 1;
+/// 2: the twin critics are one network of 2R slots (`nets::Critic`), its optimizer 2R slots.
+const VERSION: u32 = 2;
 
 /// Where and how often a group saves itself.
 #[derive(Debug, Clone, PartialEq)]

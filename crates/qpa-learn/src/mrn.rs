@@ -21,7 +21,7 @@ use burn::tensor::{Device, Tensor};
 use qpa_core::replay::Batch;
 
 use crate::losses::{bradley_terry_loss, critic_loss, soft_td_target, squashed_sample};
-use crate::nets::{BatchedMlp, Critic, tensor3, to_vec};
+use crate::nets::{BatchedMlp, Critic, tensor3, to_vec, twice};
 use crate::sac::Sac;
 
 /// `p ← p − lr · g` for every parameter with a gradient; the result is a fresh leaf for autodiff.
@@ -42,7 +42,7 @@ impl ModuleMapper for SgdStep<'_> {
 /// `[R, B, o + a]`. The loss is summed over runs, so each run's step uses its own gradient only.
 pub fn inner_step(critic: &Critic, x: Tensor<3>, target: Tensor<3>, lr: f64) -> Critic {
     let copy = critic.clone();
-    let (q1, q2) = (copy.q1.forward(x.clone()), copy.q2.forward(x));
+    let (q1, q2) = copy.forward_x(x);
     let loss = critic_loss(q1, q2, target.detach()).sum();
     let mut grads = crate::params::loss_grads(loss, &copy);
     copy.map(&mut SgdStep { grads: &mut grads, lr })
@@ -53,12 +53,9 @@ pub fn inner_step(critic: &Critic, x: Tensor<3>, target: Tensor<3>, lr: f64) -> 
 /// (`x0`, `x1` `[R, P, o + a]`, `y`, `w` `[R, P]`, w = 0 for padding).
 pub fn outer_loss(critic: &Critic, x0: Tensor<3>, x1: Tensor<3>, y: Tensor<2>, w: Tensor<2>, outer_weight: f64) -> Tensor<1> {
     let (r, p) = (y.dims()[0], y.dims()[1]);
-    let ce = |q: &BatchedMlp| {
-        let s0 = q.forward(x0.clone()).reshape([r, p]);
-        let s1 = q.forward(x1.clone()).reshape([r, p]);
-        bradley_terry_loss(s0, s1, y.clone(), w.clone())
-    };
-    (ce(&critic.q1) + ce(&critic.q2)) * outer_weight
+    let ((a0, b0), (a1, b1)) = (critic.forward_x(x0), critic.forward_x(x1));
+    let ce = |s0: Tensor<3>, s1: Tensor<3>| bradley_terry_loss(s0.reshape([r, p]), s1.reshape([r, p]), y.clone(), w.clone());
+    (ce(a0, a1) + ce(b0, b1)) * outer_weight
 }
 
 /// Forward-mode derivative of `mlp` at `x` `[R, B, in]` along parameter directions `tangents`
@@ -118,13 +115,13 @@ pub fn reward_weights(
     lr: f64,
     outer_weight: f64,
 ) -> (Tensor<3>, Tensor<1>) {
-    let b = x.dims()[1];
+    let [r, b, _] = x.dims();
     let stepped = inner_step(critic, x.clone(), target, lr);
     let outer = outer_loss(&stepped, x0, x1, y, w, outer_weight);
     let grads = crate::params::loss_grads(outer.clone().sum(), &stepped);
-    let (g1, g2) = (layer_grads(&stepped.q1, &grads), layer_grads(&stepped.q2, &grads));
-    // the directional derivatives at ψ (the copy before its step), along g
-    let jvp = mlp_jvp(&critic.q1, &g1, x.clone()) + mlp_jvp(&critic.q2, &g2, x); // [R, B, 1]
+    let g = layer_grads(&stepped.twin, &grads);
+    // the directional derivatives at ψ (the copy before its step), along g, summed over each run's twins
+    let jvp = mlp_jvp(&critic.twin, &g, twice(x)).reshape([r, 2, b, 1]).sum_dim(1).reshape([r, b, 1]);
     (jvp * (2.0 * lr / b as f64), outer.detach())
 }
 
@@ -185,7 +182,7 @@ mod tests {
         let q = |rngs: &mut [qpa_core::rng::Rng]| BatchedMlp::new(3, 6, 2, 1, Activation::Relu, Init::TorchDefault, rngs, d);
         let q1 = q(&mut rngs);
         let q2 = q(&mut rngs);
-        Critic { q1, q2 }
+        Critic::from_pair(q1, q2)
     }
 
     fn random(n: usize, seed: u64) -> Vec<f32> {

@@ -227,19 +227,56 @@ impl Actor {
     }
 }
 
-/// Twin Q-networks on `[obs, action]`.
+/// Twin Q-networks on `[obs, action]`, held as one network of `2R` slots: slot `2r + q` is run `r`'s
+/// `Q_{q+1}`. One product per layer serves both critics of every run (half the kernel launches of two
+/// networks, and twice the batch per product), and each run's two slots sit next to each other, so the
+/// per-run helpers of `params.rs` (which reshape a gradient to `[R, -1]`) see a run's twins together.
 #[derive(Module, Debug)]
 pub struct Critic {
-    pub q1: BatchedMlp,
-    pub q2: BatchedMlp,
+    pub twin: BatchedMlp,
 }
 
 impl Critic {
+    /// Interleave two networks of `R` slots (`q1`, `q2`, same shapes) into the `2R`-slot twin.
+    pub fn from_pair(q1: BatchedMlp, q2: BatchedMlp) -> Self {
+        let interleave = |a: Tensor<3>, b: Tensor<3>| {
+            let [r, i, o] = a.dims();
+            Tensor::stack::<4>(vec![a, b], 1).reshape([2 * r, i, o]).detach()
+        };
+        let layers = q1
+            .layers
+            .into_iter()
+            .zip(q2.layers)
+            .map(|(a, b)| BatchedLinear {
+                weight: Param::from_tensor(interleave(a.weight.val(), b.weight.val())),
+                bias: Param::from_tensor(interleave(a.bias.val(), b.bias.val())),
+            })
+            .collect();
+        Critic { twin: BatchedMlp { layers, leaky: q1.leaky, tanh: q1.tanh } }
+    }
+
+    /// Number of runs `R` (half the twin's slots).
+    pub fn runs(&self) -> usize {
+        self.twin.runs() / 2
+    }
+
     /// `[R, B, obs], [R, B, A] -> (Q1, Q2)`, each `[R, B, 1]`.
     pub fn forward(&self, obs: Tensor<3>, act: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
-        let x = Tensor::cat(vec![obs, act], 2); // [R, B, obs + A]
-        (self.q1.forward(x.clone()), self.q2.forward(x))
+        self.forward_x(Tensor::cat(vec![obs, act], 2))
     }
+
+    /// Both critics on `x = [obs, action]` `[R, B, obs + A]`: `(Q1, Q2)`, each `[R, B, 1]`.
+    pub fn forward_x(&self, x: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let [r, b, _] = x.dims();
+        let q = self.twin.forward(twice(x)).reshape([r, 2, b, 1]);
+        (q.clone().narrow(1, 0, 1).reshape([r, b, 1]), q.narrow(1, 1, 1).reshape([r, b, 1]))
+    }
+}
+
+/// `[R, B, D] -> [2R, B, D]`, each run's rows twice in a row (the input of both of its twin slots).
+pub fn twice(x: Tensor<3>) -> Tensor<3> {
+    let [r, b, d] = x.dims();
+    x.unsqueeze_dim::<4>(1).expand([r, 2, b, d]).reshape([2 * r, b, d])
 }
 
 /// The learnable temperature, `log α` per run: `[R, 1, 1]`.
@@ -274,6 +311,24 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_twin_critic_gives_each_run_the_outputs_of_its_two_separate_networks() {
+        use qpa_core::rng::{Stream, stream};
+        let d = Device::flex();
+        let mut rngs: Vec<Rng> = (0..3).map(|s| stream(s, Stream::Init, 0)).collect();
+        let mlp = |rngs: &mut [Rng]| BatchedMlp::new(5, 7, 2, 1, Activation::Relu, Init::TorchDefault, rngs, &d);
+        let (q1, q2) = (mlp(&mut rngs), mlp(&mut rngs));
+        let x = tensor3((0..3 * 4 * 5).map(|i| (i as f32 * 0.61).sin()).collect(), [3, 4, 5], &d);
+        let (want1, want2) = (to_vec(q1.forward(x.clone())), to_vec(q2.forward(x.clone())));
+        let critic = Critic::from_pair(q1, q2);
+        assert_eq!((critic.runs(), critic.twin.runs()), (3, 6));
+        let (got1, got2) = critic.forward_x(x);
+        assert_eq!(got1.dims(), [3, 4, 1]);
+        assert_eq!(to_vec(got1), want1);
+        assert_eq!(to_vec(got2), want2);
+        assert_ne!(want1, want2);
+    }
 
     #[test]
     fn half_precision_matmul_rounds_operands_and_still_differentiates() {

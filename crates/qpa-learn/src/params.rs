@@ -75,7 +75,11 @@ pub fn clip_grad_norm_per_run<M: Module>(module: &M, grads: GradientsParams, run
     };
     // torch: coef = max_norm / (norm + 1e-6), clamped to at most 1.
     let coef = ((sq.sqrt() + 1e-6).recip() * max_norm).clamp_max(1.0).reshape([runs, 1, 1]); // [R, 1, 1]
-    map_grads(module, grads, |g| g * coef.clone())
+    // a parameter of k slots per run ([k R, in, out], a run's slots adjacent) is scaled as [R, k in, out]
+    map_grads(module, grads, |g| {
+        let [s, i, o] = g.dims();
+        (g.reshape([runs, s / runs * i, o]) * coef.clone()).reshape([s, i, o])
+    })
 }
 
 /// Replace each of `module`'s (rank-3) gradients `g` by `f(g)`.
@@ -274,6 +278,25 @@ mod tests {
         assert!((before[0] - 20001.0).abs() < 1e-2 && (before[1] - 3.0).abs() < 1e-5);
         assert!((after[0].sqrt() - 2.0).abs() < 1e-4, "{after:?}");
         assert!((after[1] - 3.0).abs() < 1e-5, "{after:?}");
+    }
+
+    #[test]
+    fn gradient_clipping_scales_a_runs_slots_by_their_joint_norm() {
+        // two slots per run (a twin critic's layout): slots 0, 1 are run 0, slots 2, 3 run 1
+        let d = Device::flex().autodiff();
+        let mut rngs: Vec<_> = (0..4).map(|s| stream(s, Stream::Init, 0)).collect();
+        let layer = BatchedLinear::new(1, 1, Init::TorchDefault, &mut rngs, &d);
+        // d loss / d w of slot s is its input: run 0's slots 3 and 4 (norm 5), run 1's 0.3 and 0.4 (0.5)
+        let x = tensor3(vec![3.0, 4.0, 0.3, 0.4], [4, 1, 1], &d);
+        let grads = GradientsParams::from_grads(layer.forward(x).sum().backward(), &layer);
+        let grads = clip_grad_norm_per_run(&layer, grads, 2, 1.0);
+        let g = to_vec(grads.get::<3>(layer.weight.id).unwrap());
+        // run 0 scaled to norm 1 (bias gradients 1, 1 count too: norm √27), run 1 (norm √2.25) also over 1
+        let (n0, n1) = ((9.0f32 + 16.0 + 2.0).sqrt(), (0.09f32 + 0.16 + 2.0).sqrt());
+        let want = [3.0 / n0, 4.0 / n0, 0.3 / n1, 0.4 / n1];
+        for (a, b) in g.iter().zip(want) {
+            assert!((a - b).abs() < 1e-5, "{g:?} vs {want:?}");
+        }
     }
 
     #[test]

@@ -116,7 +116,7 @@ impl Sac {
             critic_target,
             temperature: Temperature::new(seeds.len(), cfg.init_temperature, device),
             actor_opt: adam(cfg, seeds.len(), cfg.actor_lr),
-            critic_opt: adam(cfg, seeds.len(), cfg.critic_lr),
+            critic_opt: adam(cfg, 2 * seeds.len(), cfg.critic_lr),
             temperature_opt: adam(cfg, seeds.len(), cfg.alpha_lr),
             cfg: cfg.clone(),
             seeds: seeds.to_vec(),
@@ -148,7 +148,7 @@ impl Sac {
         };
         let q1 = q(rngs);
         let q2 = q(rngs);
-        Critic { q1, q2 }
+        Critic::from_pair(q1, q2)
     }
 
     pub fn runs(&self) -> usize {
@@ -170,7 +170,7 @@ impl Sac {
         let mut rngs: Vec<Rng> = self.seeds.iter().map(|&s| stream(s, Stream::Init, self.critic_resets)).collect();
         self.critic = Self::new_critic(&self.cfg, self.obs_dim, self.act_dim, &mut rngs, &self.device);
         self.critic_target = self.critic.clone().no_grad();
-        self.critic_opt = adam(&self.cfg, self.runs(), self.cfg.critic_lr);
+        self.critic_opt = adam(&self.cfg, 2 * self.runs(), self.cfg.critic_lr);
     }
 
     /// Actions for `obs` `[R, n, obs_dim]`: `tanh(μ)` when `noise` is `None` (evaluation), else a sample with
@@ -216,20 +216,27 @@ impl Sac {
         let eps_next = tensor3(noise_next, [r, b, a], d);
         let eps_pi = tensor3(noise_pi, [r, b, a], d);
 
-        // Critic.
+        // Critic. The soft target is a constant of the critic loss: computed off the autodiff graph (no
+        // graph recorded for the actor and target critic), it joins the loss as a plain tensor.
         let alpha = self.temperature.alpha().detach(); // [R, 1, 1]
-        let (mean_n, log_std_n) = self.actor.forward(next_obs.clone());
-        let next = squashed_sample(mean_n, log_std_n, eps_next);
-        let (tq1, tq2) = self.critic_target.forward(next_obs, next.action);
-        let target = soft_td_target(reward.clone(), not_done, self.cfg.discount, tq1, tq2, alpha.clone(), next.log_prob);
+        let target = {
+            let (actor, critic_target) = (self.actor.valid(), self.critic_target.valid());
+            let next_obs = next_obs.inner();
+            let (mean_n, log_std_n) = actor.forward(next_obs.clone());
+            let next = squashed_sample(mean_n, log_std_n, eps_next.inner());
+            let (tq1, tq2) = critic_target.forward(next_obs, next.action);
+            let (reward, not_done) = (reward.clone().inner(), not_done.inner());
+            soft_td_target(reward, not_done, self.cfg.discount, tq1, tq2, alpha.clone().inner(), next.log_prob)
+        };
         let (q1, q2) = self.critic.forward(obs.clone(), act);
         let c_loss = critic_loss(q1, q2, target); // [R]
         let mut grads = loss_grads(c_loss.clone().sum(), &self.critic);
         if self.cfg.grad_clip_norm > 0.0 {
             grads = clip_grad_norm_per_run(&self.critic, grads, r, self.cfg.grad_clip_norm);
         }
+        // the critic's optimizer has a slot per twin network (two per run), the others one per run
+        self.critic = self.critic_opt.step(self.critic.clone(), grads, &vec![true; 2 * r]);
         let all = vec![true; r];
-        self.critic = self.critic_opt.step(self.critic.clone(), grads, &all);
 
         // Actor and temperature, on the updated critic.
         let mut metrics = UpdateMetrics {
@@ -243,7 +250,9 @@ impl Sac {
         if self.updates.is_multiple_of(self.cfg.actor_update_freq) {
             let (mean, log_std) = self.actor.forward(obs.clone());
             let pi = squashed_sample(mean, log_std, eps_pi);
-            let (q1, q2) = self.critic.forward(obs, pi.action);
+            // The actor's loss differentiates through the critic to the action only: a frozen copy (same
+            // values) spares the critic's weight gradients, which PyTorch computes here and discards.
+            let (q1, q2) = self.critic.clone().no_grad().forward(obs, pi.action);
             let a_loss = actor_loss(self.temperature.alpha(), pi.log_prob.clone(), q1, q2); // [R]
             let t_loss = alpha_loss(self.temperature.log_alpha.val(), pi.log_prob.clone(), self.target_entropy);
             let total = if self.cfg.learnable_temperature {
@@ -393,7 +402,7 @@ mod tests {
         let (cfg, batch) = tiny();
         let device = Device::flex().autodiff();
         let mut sac = Sac::new(&cfg, 2, 1, &[0, 1], &device);
-        let w = |c: &Critic| to_vec(c.q1.layers[0].weight.val());
+        let w = |c: &Critic| to_vec(c.twin.layers[0].weight.val());
         let t0 = w(&sac.critic_target);
         sac.update(&batch, vec![0.0; 8], vec![0.0; 8]); // update 0: target moves
         let (t1, c1) = (w(&sac.critic_target), w(&sac.critic));
