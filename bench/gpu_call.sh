@@ -20,14 +20,27 @@
 #          extra args replace the task list. Each task compiles 30-110 s per batch size.
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, iteration, env or train}
+stage=${1:?stage: bench, micro, cache, iteration, env, train or pack-site}
 shift
+if [ "$stage" = pack-site ]; then
+  # (dev machine) the wheels in .gpubuild/whl unpacked as `pip install --target` would lay them out (these
+  # wheels have no .data folders and no entry points), as one xz archive
+  rm -rf .gpubuild/site && mkdir -p .gpubuild/site
+  for w in .gpubuild/whl/*.whl; do unzip -q -o "$w" -d .gpubuild/site; done
+  tar -C .gpubuild/site -cJf .gpubuild/site.tar.xz . && rm -rf .gpubuild/site
+  ls -la .gpubuild/site.tar.xz
+  exit 0
+fi
 OUT=${OUT:?OUT must name the output folder}
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
 export VK_DRIVER_FILES=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
 mkdir -p /tmp/q && tar -C /tmp/q -xf .gpubuild/qpa-gpu.tar.*
-if ls .gpubuild/whl/*.whl > /dev/null 2>&1; then
+# The MuJoCo/MJX wheels: as wheels in whl/, or unpacked and xz-compressed by `bash bench/gpu_call.sh pack-site`
+# on the dev machine (site.tar.xz: 19.6 MB instead of the wheels' 32.6, room in the carry for a kernel cache)
+if [ -f .gpubuild/site.tar.xz ]; then
+  mkdir -p /tmp/site && tar -C /tmp/site -xJf .gpubuild/site.tar.xz
+elif ls .gpubuild/whl/*.whl > /dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpubuild/whl/*.whl
 fi
 export PYTHONPATH=/tmp/q/qpa-gpu:/tmp/site:$PWD/.pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
