@@ -91,6 +91,16 @@ impl CsvLog {
     }
 }
 
+impl CsvLog {
+    /// Reopen a log written by [`CsvLog::create`] and append to it as it is (no header, nothing cut).
+    pub fn append(path: &Path) -> Result<Self> {
+        let file = std::fs::OpenOptions::new().append(true).open(path).with_context(|| format!("cannot reopen {}", path.display()))?;
+        let mut head = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(File::open(path)?), &mut head)?;
+        Ok(CsvLog { out: BufWriter::new(file), columns: head.trim_end().split(',').map(str::to_string).collect() })
+    }
+}
+
 pub fn columns(names: &[&str]) -> Vec<String> {
     names.iter().map(|s| s.to_string()).collect()
 }

@@ -11,6 +11,7 @@ pub mod human;
 pub mod mrn;
 pub mod pref;
 pub mod report;
+pub mod reward_diag;
 pub mod stop;
 pub mod sweep;
 pub mod train;

@@ -20,6 +20,7 @@ use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
 use crate::human::Labellers;
+use crate::reward_diag::RewardDiag;
 
 /// Columns of `sessions.csv`, one row per feedback session of a run.
 pub const SESSION_COLUMNS: &[&str] = &[
@@ -82,6 +83,8 @@ pub struct Prefs {
     episode_len: usize,
     /// RUNE's bonus schedule, where the method is RUNE.
     rune: Option<RuneConfig>,
+    /// `reward.diagnostic_pairs`: r̂'s ranking accuracy after every session, where it is on.
+    diag: Option<RewardDiag>,
 }
 
 impl Prefs {
@@ -90,7 +93,9 @@ impl Prefs {
         for d in dirs {
             logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
         }
-        Ok(Self::build(plans, logs, Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device))
+        let mut p = Self::build(plans, logs, Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
+        p.diag = RewardDiag::new(plans, dirs, false)?;
+        Ok(p)
     }
 
     /// The preference state of a checkpoint, its session logs reopened at their saved length.
@@ -105,6 +110,7 @@ impl Prefs {
     ) -> Result<Self> {
         let mut p = Self::build(plans, vec![], Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
         p.restore(state, dirs)?;
+        p.diag = RewardDiag::new(plans, dirs, true)?;
         Ok(p)
     }
 
@@ -135,6 +141,7 @@ impl Prefs {
             logs,
             label_window: Window { start: (stored_len - seg) / 2, len: seg },
             rune: (cfg.run.method == Method::Rune).then(|| cfg.rune.clone()),
+            diag: None,
             stored_len,
             cfg,
             obs_dim,
@@ -293,7 +300,7 @@ impl Prefs {
 
     /// [`Prefs::session`] for any policy (the log-likelihood diagnostic) and an optional replay buffer to
     /// relabel (on-policy PrefPPO has none).
-    pub fn session_with(&mut self, step: u64, first: bool, policy: &dyn PolicyLogProb, replay: Option<&mut ReplayBuffer>) -> Result<()> {
+    pub fn session_with(&mut self, step: u64, first: bool, policy: &dyn PolicyLogProb, mut replay: Option<&mut ReplayBuffer>) -> Result<()> {
         let runs = self.budgets.len();
         let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
@@ -354,8 +361,11 @@ impl Prefs {
         };
 
         // Relabel every run's whole replay buffer with its ensemble's mean (RUNE: plus the bonus).
-        if let Some(replay) = replay {
+        if let Some(replay) = replay.as_deref_mut() {
             self.relabel(step, replay, &vec![true; runs]);
+        }
+        if let (Some(diag), Some(replay)) = (self.diag.as_mut(), replay.as_deref()) {
+            diag.record(step, &self.budgets, &trained, &self.reward, replay)?;
         }
 
         for r in 0..runs {

@@ -452,6 +452,11 @@ pub struct RewardConfig {
     pub snippet_min: usize,
     /// Longest snippet. Default: 45.
     pub snippet_max: usize,
+    /// Diagnostic, off at 0: after every feedback session, draw this many fresh segment pairs
+    /// (`query.segment_len` steps) from the run's last `qpa.policy_aligned_episodes` episodes and as many
+    /// from its whole replay buffer, and write to `reward_diag.csv` how often r̂ orders them as their true
+    /// returns do. Its own random stream: training is the same with it on. Default: 0.
+    pub diagnostic_pairs: usize,
 }
 
 impl Default for RewardConfig {
@@ -468,6 +473,7 @@ impl Default for RewardConfig {
             snippets: 0,
             snippet_min: 35,
             snippet_max: 45,
+            diagnostic_pairs: 0,
         }
     }
 }

@@ -7,6 +7,7 @@ pub mod error;
 pub mod preference;
 pub mod query;
 pub mod replay;
+pub mod replay_segments;
 pub mod rng;
 pub mod segments;
 pub mod teacher;

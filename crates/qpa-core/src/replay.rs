@@ -187,6 +187,12 @@ impl ReplayBuffer {
         self.true_reward[run * self.capacity + i]
     }
 
+    /// `run`'s stored slots, oldest transition first (the ring's push order).
+    pub fn slots_oldest_first(&self, run: usize) -> impl Iterator<Item = usize> + '_ {
+        let (cap, len, head) = (self.capacity, self.len[run], self.head[run]);
+        (0..len).map(move |p| (head + cap - len + p) % cap)
+    }
+
     /// Episode index of `run`'s transition at slot `i`.
     pub fn episode_of(&self, run: usize, i: usize) -> u64 {
         self.episode[run * self.capacity + i]

@@ -1,0 +1,111 @@
+//! `reward.diagnostic_pairs`: after every feedback session, how well each run's learned reward orders
+//! segment pairs by their true return, on fresh pairs from the run's last `qpa.policy_aligned_episodes`
+//! episodes (what its policy does now) and on pairs drawn uniformly from its whole replay buffer (what
+//! relabelling rewrites). One `reward_diag.csv` per run. The draws come from their own stream (one
+//! sub-stream per session), so a run trains the same with the diagnostic on or off.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+use qpa_core::config::RunPlan;
+use qpa_core::query::Budget;
+use qpa_core::replay::ReplayBuffer;
+use qpa_core::replay_segments::{ReplayEpisodes, ranking_accuracy};
+use qpa_core::rng::{Rng, Stream, stream};
+use qpa_learn::reward::RewardModel;
+
+use crate::csvlog::{CsvLog, columns};
+
+/// Columns of `reward_diag.csv`, one row per feedback session of a run.
+pub const DIAG_COLUMNS: &[&str] =
+    &["session", "step", "labeled_feedback", "recent_accuracy", "recent_pairs", "replay_accuracy", "replay_pairs"];
+
+/// Feedback sub-streams from here on are the diagnostic's, one per session.
+const DIAG_SUBSTREAM: u64 = 0xd1a6_0000;
+
+pub struct RewardDiag {
+    logs: Vec<CsvLog>,
+    seeds: Vec<u64>,
+    pairs: usize,
+    recent: usize,
+    len: usize,
+}
+
+impl RewardDiag {
+    /// The diagnostic of a group, `None` where `reward.diagnostic_pairs` is 0. A resumed group appends to
+    /// the runs' files (sessions after the checkpoint then appear twice; the later row is the resumed run's).
+    pub fn new(plans: &[RunPlan], dirs: &[PathBuf], resumed: bool) -> Result<Option<Self>> {
+        let c = &plans[0].config;
+        if c.reward.diagnostic_pairs == 0 {
+            return Ok(None);
+        }
+        let mut logs = Vec::with_capacity(dirs.len());
+        for d in dirs {
+            let path = d.join("reward_diag.csv");
+            logs.push(if resumed && path.exists() { CsvLog::append(&path)? } else { CsvLog::create(&path, columns(DIAG_COLUMNS))? });
+        }
+        Ok(Some(RewardDiag {
+            logs,
+            seeds: plans.iter().map(|p| p.seed).collect(),
+            pairs: c.reward.diagnostic_pairs,
+            recent: c.qpa.policy_aligned_episodes,
+            len: c.query.segment_len,
+        }))
+    }
+
+    /// One row for every run with `which[r]`, measured on its replay buffer with its current r̂.
+    pub fn record(&mut self, step: u64, budgets: &[Budget], which: &[bool], reward: &RewardModel, replay: &ReplayBuffer) -> Result<()> {
+        let (n, l) = (self.pairs, self.len);
+        // Per run: the slots of n recent pairs then n replay pairs, `[2n, 2, len]`.
+        let slots: Vec<Option<Vec<usize>>> = (0..which.len())
+            .map(|r| {
+                if !which[r] {
+                    return None;
+                }
+                let eps = ReplayEpisodes::new(replay, r);
+                let mut rng: Rng = stream(self.seeds[r], Stream::Feedback, DIAG_SUBSTREAM + budgets[r].sessions);
+                let recent = eps.sample(2 * n, l, Some(self.recent), &mut rng)?;
+                let all = eps.sample(2 * n, l, None, &mut rng)?;
+                Some([recent, all].concat())
+            })
+            .collect();
+        let rows: Vec<Vec<f32>> = slots
+            .iter()
+            .enumerate()
+            .map(|(r, s)| match s {
+                Some(s) => {
+                    let sa = replay.obs_act(r);
+                    let d = sa.len() / replay.len(r);
+                    s.iter().flat_map(|&i| sa[i * d..(i + 1) * d].iter().copied()).collect()
+                }
+                None => vec![],
+            })
+            .collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+        let predicted = reward.predict(&refs); // per run [4n · len]
+        for (r, s) in slots.iter().enumerate() {
+            let Some(s) = s else { continue };
+            let sums = |v: &mut dyn Iterator<Item = f64>| -> Vec<f64> {
+                let v: Vec<f64> = v.collect();
+                v.chunks(l).map(|c| c.iter().sum()).collect()
+            };
+            let pred = sums(&mut predicted[r].iter().map(|&x| x as f64)); // [4n]: recent pairs, then replay pairs
+            let truth = sums(&mut s.iter().map(|&i| replay.true_reward(r, i) as f64));
+            let recent = ranking_accuracy(&pred[..2 * n], &truth[..2 * n]);
+            let all = ranking_accuracy(&pred[2 * n..], &truth[2 * n..]);
+            let b = &budgets[r];
+            self.logs[r].row(&[
+                Some(b.sessions as f64),
+                Some(step as f64),
+                Some(b.labeled as f64),
+                recent.map(|a| a.0),
+                Some(recent.map_or(0, |a| a.1) as f64),
+                all.map(|a| a.0),
+                Some(all.map_or(0, |a| a.1) as f64),
+            ])?;
+            self.logs[r].flush()?;
+        }
+        Ok(())
+    }
+}
