@@ -31,10 +31,11 @@ for (root, arm), dirs in sorted(arms.items()):
     goal = [float(e["final_distance"]) < 1 for e in ev]
     ret = [float(e["true_episode_reward"]) for e in ev]
     print(f"\n{root} {arm}: {len(dirs)} seeds, at goal {sum(goal)}/{len(dirs)}, final return {mean(ret):.1f}")
-    print("session  recent_acc  replay_acc  | recent_acc goal/miss  replay_acc goal/miss | reward iters (mean)")
+    print("session  recent_acc  replay_acc  | recent_acc goal/miss  replay_acc goal/miss | reward iters | query gap")
     for s in range(len(diag[0])):
         g = lambda k, sel=None: [float(d[s][k]) if d[s][k] else float("nan") for d, ok in zip(diag, goal) if sel is None or ok == sel]
         it = [float(x[s]["reward_iterations"]) for x in sess]
+        gap = [float(d[s]["query_return_gap"]) for d in diag if d[s].get("query_return_gap")]
         print(f"{s+1:>7}  {mean(g('recent_accuracy')):10.3f}  {mean(g('replay_accuracy')):10.3f}  | "
               f"{mean(g('recent_accuracy', True)):.3f}/{mean(g('recent_accuracy', False)):.3f}          "
-              f"{mean(g('replay_accuracy', True)):.3f}/{mean(g('replay_accuracy', False)):.3f}       | {mean(it):.1f}")
+              f"{mean(g('replay_accuracy', True)):.3f}/{mean(g('replay_accuracy', False)):.3f}       | {mean(it):12.1f} | {mean(gap):.2f}")

@@ -312,6 +312,7 @@ impl Prefs {
         let mut trained = vec![false; runs];
         let loglik = self.log_likelihood(policy, &selected);
         let mut given = self.labellers.answer(&selected, self.label_window, self.obs_dim, step, &self.budgets)?;
+        let mut gaps = vec![None; runs];
         for r in 0..runs {
             let Some((s0, s1)) = &selected[r] else { continue };
             let seg = self.cfg.query.segment_len;
@@ -321,6 +322,7 @@ impl Prefs {
             };
             self.teachers[r].set_margin(margin, first);
             let (w0, w1) = (self.window_rewards(s0), self.window_rewards(s1));
+            gaps[r] = Some(qpa_core::replay_segments::mean_return_gap(&w0, &w1, seg));
             let answers = match given[r].take() {
                 Some(a) => a,
                 None => self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]),
@@ -365,7 +367,7 @@ impl Prefs {
             self.relabel(step, replay, &vec![true; runs]);
         }
         if let (Some(diag), Some(replay)) = (self.diag.as_mut(), replay.as_deref()) {
-            diag.record(step, &self.budgets, &trained, &self.reward, replay)?;
+            diag.record(step, &self.budgets, &trained, &gaps, &self.reward, replay)?;
         }
 
         for r in 0..runs {

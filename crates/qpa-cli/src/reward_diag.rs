@@ -19,7 +19,7 @@ use crate::csvlog::{CsvLog, columns};
 
 /// Columns of `reward_diag.csv`, one row per feedback session of a run.
 pub const DIAG_COLUMNS: &[&str] =
-    &["session", "step", "labeled_feedback", "recent_accuracy", "recent_pairs", "replay_accuracy", "replay_pairs"];
+    &["session", "step", "labeled_feedback", "query_return_gap", "recent_accuracy", "recent_pairs", "replay_accuracy", "replay_pairs"];
 
 /// Feedback sub-streams from here on are the diagnostic's, one per session.
 const DIAG_SUBSTREAM: u64 = 0xd1a6_0000;
@@ -54,8 +54,17 @@ impl RewardDiag {
         }))
     }
 
-    /// One row for every run with `which[r]`, measured on its replay buffer with its current r̂.
-    pub fn record(&mut self, step: u64, budgets: &[Budget], which: &[bool], reward: &RewardModel, replay: &ReplayBuffer) -> Result<()> {
+    /// One row for every run with `which[r]`, measured on its replay buffer with its current r̂; `gaps[r]` is
+    /// the mean |R(σ0) − R(σ1)| of the session's queries (how far apart in true return the asked pairs were).
+    pub fn record(
+        &mut self,
+        step: u64,
+        budgets: &[Budget],
+        which: &[bool],
+        gaps: &[Option<f64>],
+        reward: &RewardModel,
+        replay: &ReplayBuffer,
+    ) -> Result<()> {
         let (n, l) = (self.pairs, self.len);
         // Per run: the slots of n recent pairs then n replay pairs, `[2n, 2, len]`.
         let slots: Vec<Option<Vec<usize>>> = (0..which.len())
@@ -99,6 +108,7 @@ impl RewardDiag {
                 Some(b.sessions as f64),
                 Some(step as f64),
                 Some(b.labeled as f64),
+                gaps[r],
                 recent.map(|a| a.0),
                 Some(recent.map_or(0, |a| a.1) as f64),
                 all.map(|a| a.0),

@@ -76,6 +76,14 @@ pub fn ranking_accuracy(predicted: &[f64], truth: &[f64]) -> Option<(f64, usize)
     (counted > 0).then(|| (right as f64 / counted as f64, counted))
 }
 
+/// Mean over pairs of |R(σ0) − R(σ1)|, the segments' true returns: `r0`, `r1` are rewards `[n, h]`.
+pub fn mean_return_gap(r0: &[f32], r1: &[f32], h: usize) -> f64 {
+    assert!(h > 0 && r0.len() == r1.len() && r0.len() % h == 0 && !r0.is_empty());
+    let sum = |r: &[f32]| r.iter().map(|&x| x as f64).sum::<f64>();
+    let n = r0.len() / h;
+    (0..n).map(|i| (sum(&r0[i * h..(i + 1) * h]) - sum(&r1[i * h..(i + 1) * h])).abs()).sum::<f64>() / n as f64
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -134,5 +142,11 @@ mod tests {
         let truth = [0.0, 5.0, 0.0, 1.0, 2.0, 2.0, -1.0, -3.0];
         assert_eq!(ranking_accuracy(&pred, &truth), Some((2.0 / 3.0, 3)));
         assert_eq!(ranking_accuracy(&[1.0, 2.0], &[3.0, 3.0]), None);
+    }
+
+    #[test]
+    fn mean_return_gap_averages_the_absolute_return_differences_of_the_pairs() {
+        // pair 0: 1 + 2 vs 0 + 0 -> 3; pair 1: -1 - 1 vs 2 + 0 -> 4; mean 3.5
+        assert_eq!(mean_return_gap(&[1.0, 2.0, -1.0, -1.0], &[0.0, 0.0, 2.0, 0.0], 2), 3.5);
     }
 }
