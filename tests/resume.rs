@@ -9,11 +9,12 @@ use rand::{Rng as _, SeedableRng};
 
 use crate::util::{qpa, write};
 
-/// QPA (preferences, sessions, hybrid replay) and SAC on nav2d, small networks, two seeds each.
+/// QPA (preferences, sessions, hybrid replay, the reward diagnostic) and SAC on nav2d, small networks, two
+/// seeds each.
 fn configs(dir: &Path) -> Vec<String> {
     let common = "--set run.total_steps=4500 --set run.seed_steps=300 --set run.eval_every=900 --set run.seeds=[0,1] \
                   --set sac.hidden_dim=32 --set sac.batch_size=32 --set sac.replay_capacity=5000 --set pebble.unsup_steps=300 \
-                  --set query.every=900";
+                  --set query.every=900 --set reward.diagnostic_pairs=20";
     let sac = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_sac.toml")).unwrap();
     let qpa_cfg = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_qpa.toml")).unwrap();
     let a = write(dir, "a_sac.toml", &sac);
@@ -40,7 +41,7 @@ pub fn logs(dir: &Path) -> Vec<(String, String)> {
     let mut runs: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir() && !p.ends_with(".checkpoints")).collect();
     runs.sort();
     for r in runs {
-        for f in ["train.csv", "eval.csv", "sessions.csv"] {
+        for f in ["train.csv", "eval.csv", "sessions.csv", "reward_diag.csv"] {
             let p = r.join(f);
             if p.exists() {
                 out.push((p.strip_prefix(dir).unwrap().display().to_string(), crate::preferences::without_duration(&std::fs::read_to_string(&p).unwrap())));
@@ -110,7 +111,7 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
     assert!(last.status.success(), "{}", String::from_utf8_lossy(&last.stderr));
 
     let (want, got) = (logs(&clean), logs(&killed));
-    assert_eq!(want.len(), 10, "2 SAC runs x 2 logs + 2 QPA runs x 3 logs");
+    assert_eq!(want.len(), 12, "2 SAC runs x 2 logs + 2 QPA runs x 4 logs");
     assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
     for ((name, a), (_, b)) in want.iter().zip(&got) {
         assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");

@@ -94,7 +94,7 @@ impl Prefs {
             logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
         }
         let mut p = Self::build(plans, logs, Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
-        p.diag = RewardDiag::new(plans, dirs, false)?;
+        p.diag = RewardDiag::new(plans, dirs, None)?;
         Ok(p)
     }
 
@@ -110,7 +110,8 @@ impl Prefs {
     ) -> Result<Self> {
         let mut p = Self::build(plans, vec![], Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
         p.restore(state, dirs)?;
-        p.diag = RewardDiag::new(plans, dirs, true)?;
+        let sessions: Vec<u64> = p.budgets.iter().map(|b| b.sessions).collect();
+        p.diag = RewardDiag::new(plans, dirs, Some(&sessions))?;
         Ok(p)
     }
 

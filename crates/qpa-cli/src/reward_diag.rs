@@ -4,9 +4,9 @@
 //! relabelling rewrites). One `reward_diag.csv` per run. The draws come from their own stream (one
 //! sub-stream per session), so a run trains the same with the diagnostic on or off.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result, anyhow, bail};
 
 use qpa_core::config::RunPlan;
 use qpa_core::query::Budget;
@@ -33,17 +33,29 @@ pub struct RewardDiag {
 }
 
 impl RewardDiag {
-    /// The diagnostic of a group, `None` where `reward.diagnostic_pairs` is 0. A resumed group appends to
-    /// the runs' files (sessions after the checkpoint then appear twice; the later row is the resumed run's).
-    pub fn new(plans: &[RunPlan], dirs: &[PathBuf], resumed: bool) -> Result<Option<Self>> {
+    /// The diagnostic of a group, `None` where `reward.diagnostic_pairs` is 0. A group resumed from a
+    /// checkpoint passes each run's session count there (`resumed_sessions`): the rows of later sessions,
+    /// which the resumed run writes again, are dropped from the runs' files before it appends.
+    pub fn new(plans: &[RunPlan], dirs: &[PathBuf], resumed_sessions: Option<&[u64]>) -> Result<Option<Self>> {
         let c = &plans[0].config;
         if c.reward.diagnostic_pairs == 0 {
             return Ok(None);
         }
         let mut logs = Vec::with_capacity(dirs.len());
-        for d in dirs {
+        for (r, d) in dirs.iter().enumerate() {
             let path = d.join("reward_diag.csv");
-            logs.push(if resumed && path.exists() { CsvLog::append(&path)? } else { CsvLog::create(&path, columns(DIAG_COLUMNS))? });
+            logs.push(match resumed_sessions {
+                Some(sessions) if path.exists() => {
+                    keep_sessions_up_to(&path, sessions[r])?;
+                    CsvLog::append(&path)?
+                }
+                _ => {
+                    // the header on disk at once: a run killed before its first session resumes from it
+                    let mut log = CsvLog::create(&path, columns(DIAG_COLUMNS))?;
+                    log.flush()?;
+                    log
+                }
+            });
         }
         Ok(Some(RewardDiag {
             logs,
@@ -118,4 +130,28 @@ impl RewardDiag {
         }
         Ok(())
     }
+}
+
+/// Rewrite `path` (a `reward_diag.csv`) keeping its header and the rows of sessions `1..=sessions`.
+fn keep_sessions_up_to(path: &Path, sessions: u64) -> Result<()> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {} to resume", path.display()))?;
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default();
+    // (empty: written by a version that had not flushed its header before the run was killed)
+    if !text.is_empty() && header != DIAG_COLUMNS.join(",") {
+        bail!("{}: header `{header}` is not the one this run writes", path.display());
+    }
+    let mut kept = format!("{}\n", DIAG_COLUMNS.join(","));
+    for (i, line) in lines.enumerate() {
+        let first = line.split(',').next().unwrap_or_default();
+        let session: f64 = first.parse().map_err(|_| anyhow!("{}:{}: session `{first}` is not a number", path.display(), i + 2))?;
+        if session <= sessions as f64 {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    let tmp = path.with_extension("csv.tmp");
+    std::fs::write(&tmp, kept).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))?;
+    Ok(())
 }
