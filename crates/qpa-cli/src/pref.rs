@@ -20,6 +20,7 @@ use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
 use crate::human::Labellers;
+use crate::reward_diag::RewardDiag;
 
 /// Columns of `sessions.csv`, one row per feedback session of a run.
 pub const SESSION_COLUMNS: &[&str] = &[
@@ -82,6 +83,8 @@ pub struct Prefs {
     episode_len: usize,
     /// RUNE's bonus schedule, where the method is RUNE.
     rune: Option<RuneConfig>,
+    /// `reward.diagnostic_pairs`: r̂'s ranking accuracy after every session, where it is on.
+    diag: Option<RewardDiag>,
 }
 
 impl Prefs {
@@ -90,7 +93,9 @@ impl Prefs {
         for d in dirs {
             logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
         }
-        Ok(Self::build(plans, logs, Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device))
+        let mut p = Self::build(plans, logs, Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
+        p.diag = RewardDiag::new(plans, dirs, None)?;
+        Ok(p)
     }
 
     /// The preference state of a checkpoint, its session logs reopened at their saved length.
@@ -105,6 +110,8 @@ impl Prefs {
     ) -> Result<Self> {
         let mut p = Self::build(plans, vec![], Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
         p.restore(state, dirs)?;
+        let sessions: Vec<u64> = p.budgets.iter().map(|b| b.sessions).collect();
+        p.diag = RewardDiag::new(plans, dirs, Some(&sessions))?;
         Ok(p)
     }
 
@@ -135,6 +142,7 @@ impl Prefs {
             logs,
             label_window: Window { start: (stored_len - seg) / 2, len: seg },
             rune: (cfg.run.method == Method::Rune).then(|| cfg.rune.clone()),
+            diag: None,
             stored_len,
             cfg,
             obs_dim,
@@ -293,7 +301,7 @@ impl Prefs {
 
     /// [`Prefs::session`] for any policy (the log-likelihood diagnostic) and an optional replay buffer to
     /// relabel (on-policy PrefPPO has none).
-    pub fn session_with(&mut self, step: u64, first: bool, policy: &dyn PolicyLogProb, replay: Option<&mut ReplayBuffer>) -> Result<()> {
+    pub fn session_with(&mut self, step: u64, first: bool, policy: &dyn PolicyLogProb, mut replay: Option<&mut ReplayBuffer>) -> Result<()> {
         let runs = self.budgets.len();
         let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
@@ -305,6 +313,7 @@ impl Prefs {
         let mut trained = vec![false; runs];
         let loglik = self.log_likelihood(policy, &selected);
         let mut given = self.labellers.answer(&selected, self.label_window, self.obs_dim, step, &self.budgets)?;
+        let mut gaps = vec![None; runs];
         for r in 0..runs {
             let Some((s0, s1)) = &selected[r] else { continue };
             let seg = self.cfg.query.segment_len;
@@ -314,6 +323,7 @@ impl Prefs {
             };
             self.teachers[r].set_margin(margin, first);
             let (w0, w1) = (self.window_rewards(s0), self.window_rewards(s1));
+            gaps[r] = Some(qpa_core::replay_segments::mean_return_gap(&w0, &w1, seg));
             let answers = match given[r].take() {
                 Some(a) => a,
                 None => self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]),
@@ -354,8 +364,11 @@ impl Prefs {
         };
 
         // Relabel every run's whole replay buffer with its ensemble's mean (RUNE: plus the bonus).
-        if let Some(replay) = replay {
+        if let Some(replay) = replay.as_deref_mut() {
             self.relabel(step, replay, &vec![true; runs]);
+        }
+        if let (Some(diag), Some(replay)) = (self.diag.as_mut(), replay.as_deref()) {
+            diag.record(step, &self.budgets, &trained, &gaps, &self.reward, replay)?;
         }
 
         for r in 0..runs {
