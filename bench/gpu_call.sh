@@ -14,7 +14,7 @@
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
 #   iteration  (wheels and .pylib carried) `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
-#          whole-iteration row and the projected wall-clock of the 500k-step sweep.
+#          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
 #   env    (wheels and .pylib carried) jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
 #          8192 beside raw mjx.step and dm_control, and the cpu backend serial and on all cores (B = 15 too);
 #          extra args replace the task list. Each task compiles 30-110 s per batch size.
@@ -91,7 +91,8 @@ iteration)
   ;;
 env)
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(quadruped_walk walker_run quadruped_run)
-  timeout "${QPA_ENV_S:-540}" python -m jax_env.bench --tasks "${tasks[@]}" --batches 15 64 1024 8192 --steps 20 \
+  # QPA_ENV_BATCHES="64 1024" narrows the batch sizes when a call has less time left
+  timeout "${QPA_ENV_S:-540}" python -m jax_env.bench --tasks "${tasks[@]}" --batches ${QPA_ENV_BATCHES:-15 64 1024 8192} --steps 20 \
     --cpu-threads 1 0 --cpu-max-batch 1024 --out "$OUT/env.json" 2>&1 | grep -v '^Failed to import' | stamp > "$OUT/env.log"
   ;;
 train)

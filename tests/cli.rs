@@ -167,6 +167,9 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
     let per_step: f64 = cells[5].parse().unwrap();
     assert!(per_step > 0.0, "a positive steady per-step cost: {row}");
     assert!(cells[8].ends_with("min**"), "a projected wall-clock for 5000 steps: {row}");
+    // the projection is the warm-up plus 4790 more steps at the steady cost and more (rounded to 0.1 min)
+    let (warm, projected): (f64, f64) = (cells[3].parse().unwrap(), cells[8].trim_matches('*').trim_end_matches(" min").parse().unwrap());
+    assert!(projected * 60.0 + 3.1 >= warm + 4790.0 * per_step / 1e3, "{row}");
 
     let ppo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");
     let status = Command::new(qpa()).args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--matmul", "16", "--iteration", ppo]).output().unwrap();

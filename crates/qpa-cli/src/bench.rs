@@ -480,34 +480,30 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     }
     let w = crate::train::preference_start(&c);
     let tmp = std::env::temp_dir().join(format!("qpa-bench-iteration-{}", std::process::id()));
-    let mut timings = Vec::new();
-    for (k, steps) in [w + 10, w + 10, w + spec.iteration_steps].into_iter().enumerate() {
-        let mut g = group.clone();
-        for p in g.iter_mut() {
-            p.config.run.total_steps = steps;
-            p.config.run.eval_every = steps; // the final evaluation only, the same in every run
-        }
-        let out = tmp.join(k.to_string());
-        let dirs = crate::train::create_run_dirs(&out, &g)?;
-        let t0 = Instant::now();
-        let s = crate::train_group(&g, &dirs, device, &crate::train::TrainOptions::default());
-        let wall = t0.elapsed().as_secs_f64();
-        let _ = std::fs::remove_dir_all(&tmp);
-        let s = s?;
-        eprintln!("iteration run to step {steps}: {wall:.1} s ({})", s[0].timing.line());
-        timings.push((wall, s[0].timing.clone()));
+    // One training to w + N, its loop's timing marked at w + 10: before the mark are start-up, every
+    // compilation and the first session (the warm-up); after it the steady iteration, then the final
+    // evaluation (the only one: it is timed on its own).
+    let (mark, steps) = (w + 10, w + spec.iteration_steps);
+    let mut g = group.clone();
+    for p in g.iter_mut() {
+        p.config.run.total_steps = steps;
+        p.config.run.eval_every = steps;
     }
-    let ((w_wall, w_t), (b_wall, _), (l_wall, _)) = (&timings[0], &timings[1], &timings[2]);
-    let per_step = (l_wall - b_wall) / (spec.iteration_steps - 10) as f64;
-    if per_step <= 0.0 {
-        anyhow::bail!(
-            "--iteration: {} more steps took no longer than 10 ({l_wall:.2} s vs {b_wall:.2} s): the timing noise is larger than \
-             their cost; raise --iteration-steps",
-            spec.iteration_steps - 10
-        );
-    }
+    let dirs = crate::train::create_run_dirs(&tmp, &g)?;
+    let t0 = Instant::now();
+    let s = crate::train_group(&g, &dirs, device, &crate::train::TrainOptions { mark_step: Some(mark), ..Default::default() });
+    let wall = t0.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&tmp);
+    let s = s?;
+    let (t, m) = (&s[0].timing, s[0].timing_at_mark.as_ref().context("--iteration: the training ended before its mark")?);
+    eprintln!("iteration run to step {steps}, marked at {mark}: {wall:.1} s ({}); at the mark {:.1} s of the loop", t.line(), m.total);
+    // loop seconds after the mark, less the final evaluation (all of t.eval − m.eval comes after it)
+    let eval = t.eval - m.eval;
+    let per_step = (t.total - m.total - eval) / (steps - mark) as f64;
+    // the warm-up: the process's wall-clock up to the mark (everything after it is in the loop's total)
+    let w_wall = wall - (t.total - m.total);
     let evals = c.run.total_steps.div_ceil(c.run.eval_every.max(1));
-    let projected = w_wall + per_step * c.run.total_steps.saturating_sub(w + 10) as f64 + w_t.eval * evals.saturating_sub(1) as f64;
+    let projected = w_wall + per_step * c.run.total_steps.saturating_sub(mark) as f64 + eval * evals as f64;
     writeln!(
         md,
         "| training iteration | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steps/s per run | run-updates/s | projected wall-clock of {} steps |",
@@ -523,7 +519,7 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
         spec.iteration.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "),
         group.len(),
         c.run.envs_per_run,
-        w_t.sessions,
+        m.sessions,
         per_step * 1e3,
         1.0 / per_step,
         group.len() as f64 * c.sac.updates_per_step as f64 / per_step,
@@ -531,9 +527,12 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     )?;
     writeln!(
         md,
-        "The projection: the warm-up run, then the steady per-step cost for the rest of the steps, plus one \
-         evaluation's cost (the warm-up run's) per `run.eval_every`; later preference sessions and their \
-         relabels are not in it (the first one, with its compilation, is in the warm-up run).\n"
+        "One training to step {steps}: the warm-up is its wall-clock up to step {mark} (start-up, every compilation, the \
+         first session); the steady per-step cost is its loop's time from there to the end, less the final \
+         evaluation. The projection: the warm-up, the steady cost for the rest of the steps, and the final \
+         evaluation's cost (which includes its compilation) per `run.eval_every`; later preference sessions and \
+         their relabels are in it only as far as the {} timed steps span them.\n",
+        steps - mark
     )?;
     Ok(())
 }

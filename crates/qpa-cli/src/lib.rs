@@ -126,7 +126,7 @@ fn train_groups(
             }
             None => None,
         };
-        let opts = train::TrainOptions { progress, trace_losses: false, poison: None, checkpoint: checkpoint.clone(), resume: checkpoints.is_some() };
+        let opts = train::TrainOptions { progress, trace_losses: false, poison: None, checkpoint: checkpoint.clone(), mark_step: None, resume: checkpoints.is_some() };
         let s = match train_group(group, &dirs, device, &opts) {
             Ok(s) => s,
             Err(e) if e.is::<stop::Stopped>() => return Err(e),

@@ -51,6 +51,9 @@ pub struct RunSummary {
     pub error: Option<String>,
     /// Wall-clock seconds of the group's loop by phase (the same for every run of a group).
     pub timing: Timing,
+    /// `timing` as it stood when the loop reached [`TrainOptions::mark_step`] (`total` then: the loop's
+    /// seconds so far), where one was asked for and reached.
+    pub timing_at_mark: Option<Timing>,
     /// y of every pair in the run's preference buffer at the end, in labelling order (empty for SAC).
     pub labels: Vec<f32>,
 }
@@ -58,7 +61,17 @@ pub struct RunSummary {
 impl RunSummary {
     /// A run that has not trained yet.
     pub fn new(dir: PathBuf, seed: u64) -> Self {
-        RunSummary { dir, seed, evals: vec![], loss_trace: vec![], nan_resets: 0, error: None, timing: Timing::default(), labels: vec![] }
+        RunSummary {
+            dir,
+            seed,
+            evals: vec![],
+            loss_trace: vec![],
+            nan_resets: 0,
+            error: None,
+            timing: Timing::default(),
+            timing_at_mark: None,
+            labels: vec![],
+        }
     }
 }
 
@@ -124,6 +137,9 @@ pub struct TrainOptions {
     /// Save the group every so many steps (and go on from that file when `resume` and it exists).
     pub checkpoint: Option<CheckpointSpec>,
     pub resume: bool,
+    /// Keep a copy of the loop's timing when it first reaches this step (`qpa bench --iteration`: the
+    /// steady cost per step is what the loop spends after the mark).
+    pub mark_step: Option<u64>,
 }
 
 /// Train runs that share a batch key, each writing into its own directory (which must exist).
@@ -231,7 +247,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
     let mut next_ckpt = if every > 0 { (steps / every + 1) * every } else { u64::MAX };
 
+    let mut timing_at_mark = None;
     while steps < total {
+        if timing_at_mark.is_none() && opts.mark_step.is_some_and(|m| steps >= m) {
+            timing_at_mark = Some(Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() });
+        }
         let t0 = Instant::now();
         let actions = if steps < cfg.run.seed_steps {
             uniform_actions(&mut act_rngs, e * a)
@@ -448,6 +468,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     timing.steps = steps;
     for s in summaries.iter_mut() {
         s.timing = timing.clone();
+        s.timing_at_mark = timing_at_mark.clone();
     }
     if let Some(p) = &prefs {
         summaries.iter_mut().enumerate().for_each(|(r, s)| s.labels = p.labels(r).to_vec());
