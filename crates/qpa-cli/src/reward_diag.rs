@@ -47,7 +47,7 @@ impl RewardDiag {
             logs.push(match resumed_sessions {
                 Some(sessions) if path.exists() => {
                     keep_sessions_up_to(&path, sessions[r])?;
-                    CsvLog::append(&path)?
+                    CsvLog::append(&path, columns(DIAG_COLUMNS))?
                 }
                 _ => {
                     // the header on disk at once: a run killed before its first session resumes from it
