@@ -198,3 +198,48 @@ fn a_damaged_checkpoint_is_refused_by_name_and_the_logs_are_kept() {
     assert!(err.contains("is damaged") && err.contains(&ck.display().to_string()), "{err}");
     assert_eq!(std::fs::read(run.join("train.csv")).unwrap(), before, "a refused resume changes no log");
 }
+
+#[test]
+fn a_prefppo_sweep_killed_after_its_checkpoints_resumes_to_the_uninterrupted_logs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
+    let cfg = vec![
+        "--config".to_string(),
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml").into(),
+        "--set".into(),
+        "run.seeds=[0,1]".into(),
+    ];
+    // 16 envs x 30 steps = 480 steps per rollout: a checkpoint every second rollout, 12 rollouts in all
+    let sweep = |out: &Path| sweep_args(&cfg, 960, out);
+    let out = spawn(&sweep(&clean)).wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+
+    // killed (SIGKILL) twice: once in pretraining or just after its first session, once later
+    let has_checkpoint = |dir: &Path| {
+        std::fs::read_dir(dir.join(".checkpoints")).is_ok_and(|d| d.filter_map(|e| e.ok()).any(|e| e.path().extension().is_some_and(|x| x == "ckpt")))
+    };
+    let mut args = sweep(&killed);
+    for kills in 0..2 {
+        let mut child = spawn(&args);
+        let start = Instant::now();
+        while !has_checkpoint(&killed) && child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // a while past the (first) checkpoint: the kill lands mid-rollout
+        std::thread::sleep(Duration::from_millis(150 + 200 * kills) + start.elapsed() / 4);
+        assert!(child.try_wait().unwrap().is_none(), "the sweep finished before kill {kills}: make it longer");
+        child.kill().unwrap();
+        child.wait().unwrap();
+        args = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+    }
+    let out = spawn(&args).wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resumed 2 runs at step"), "the PrefPPO group went on from its checkpoint: {stderr}");
+    let (want, got) = (logs(&clean), logs(&killed));
+    assert_eq!(want.len(), 6, "2 PrefPPO runs x train, eval, sessions");
+    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    for ((name, a), (_, b)) in want.iter().zip(&got) {
+        assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");
+    }
+}

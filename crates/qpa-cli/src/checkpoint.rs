@@ -13,14 +13,16 @@ use serde::{Deserialize, Serialize};
 use qpa_core::replay::ReplayBuffer;
 use qpa_core::rng::Rng;
 use qpa_learn::entropy::RunningStd;
+use qpa_learn::ppo::{PpoMetrics, PpoState};
 use qpa_learn::sac::{HostMetrics, SacState};
 
 use crate::pref::PrefsState;
 use crate::train::{EvalResult, OpenEpisodes};
+use crate::train_ppo::ObsNorm;
 
 /// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.
 /// 2: the twin critics are one network of 2R slots (`nets::Critic`), its optimizer 2R slots.
-const VERSION: u32 = 2;
+pub(crate) const VERSION: u32 = 2;
 
 /// Where and how often a group saves itself.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,34 +84,103 @@ pub struct CheckpointParts<'a> {
 impl GroupCheckpoint {
     /// Write `parts` atomically, streamed: `path.tmp`, fsync, rename over `path`, fsync the directory.
     pub fn save(parts: &CheckpointParts, path: &Path) -> Result<()> {
-        let tmp = path.with_extension("tmp");
-        {
-            let f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-            let mut out = std::io::BufWriter::new(f);
-            postcard::to_io(&(VERSION, parts), &mut out).with_context(|| format!("cannot write {}", tmp.display()))?;
-            out.flush().with_context(|| format!("cannot write {}", tmp.display()))?;
-            out.get_ref().sync_all()?;
-        }
-        std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
-        if let Some(dir) = path.parent() {
-            if let Ok(d) = std::fs::File::open(dir) {
-                let _ = d.sync_all();
-            }
-        }
-        Ok(())
+        write_atomic(&(VERSION, parts), path)
     }
 
     /// Read a checkpoint made by the group whose run directories are `runs`.
     pub fn load(path: &Path, runs: &[String]) -> Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let ck: GroupCheckpoint =
-            postcard::from_bytes(&bytes).with_context(|| format!("checkpoint {} is damaged or from another qpa version", path.display()))?;
-        if ck.version != VERSION {
-            bail!("checkpoint {} has layout version {}, this qpa reads {VERSION}", path.display(), ck.version);
-        }
-        if ck.runs != runs {
-            bail!("checkpoint {} belongs to runs [{}], not [{}]", path.display(), ck.runs.join(", "), runs.join(", "));
-        }
+        let ck: GroupCheckpoint = read(path)?;
+        check(path, ck.version, &ck.runs, runs)?;
         Ok(ck)
     }
+}
+
+/// PrefPPO's loop state at a rollout boundary (no rollout is in flight there: nothing of one is kept).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PpoLoopState {
+    pub steps: u64,
+    pub next_eval: u64,
+    pub first_done: bool,
+    pub last_session: u64,
+    pub episodes: Vec<u64>,
+    /// The id the next episode of each run gets (its preference recorder's episode ids).
+    pub next_id: Vec<u64>,
+    /// The environments' current observations (raw, before normalisation).
+    pub raw: Vec<f32>,
+    pub ep_reward: Vec<f64>,
+    pub ep_truth: Vec<f64>,
+    pub batch_reward: Vec<f32>,
+    pub last: Option<PpoMetrics>,
+    pub norm: ObsNorm,
+    pub act_rngs: Vec<Rng>,
+    pub mb_rngs: Vec<Rng>,
+    /// Observations of the unsupervised phase (its kNN state entropy's memory).
+    pub unsup_obs: Vec<Vec<f32>>,
+    pub ent_std: RunningStd,
+    pub nan_resets: Vec<u64>,
+    pub errors: Vec<Option<String>>,
+    pub evals: Vec<Vec<EvalResult>>,
+    pub train_csv: Vec<u64>,
+    pub eval_csv: Vec<u64>,
+}
+
+/// A PrefPPO group's checkpoint: the same file, version and guarantees as [`GroupCheckpoint`], with PPO's
+/// learner and loop instead of SAC's and no replay buffer.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PpoCheckpoint {
+    pub version: u32,
+    pub runs: Vec<String>,
+    pub state: PpoLoopState,
+    pub ppo: PpoState,
+    pub env: Vec<u8>,
+    pub eval_env: Vec<u8>,
+    pub prefs: PrefsState,
+}
+
+impl PpoCheckpoint {
+    pub fn save(&self, path: &Path) -> Result<()> {
+        write_atomic(self, path)
+    }
+
+    pub fn load(path: &Path, runs: &[String]) -> Result<Self> {
+        let ck: PpoCheckpoint = read(path)?;
+        check(path, ck.version, &ck.runs, runs)?;
+        Ok(ck)
+    }
+
+}
+
+/// `value` to `path` atomically: `path.tmp`, fsync, rename over `path`, fsync the directory.
+fn write_atomic<T: Serialize>(value: &T, path: &Path) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    {
+        let f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+        let mut out = std::io::BufWriter::new(f);
+        postcard::to_io(value, &mut out).with_context(|| format!("cannot write {}", tmp.display()))?;
+        out.flush().with_context(|| format!("cannot write {}", tmp.display()))?;
+        out.get_ref().sync_all()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+    if let Some(dir) = path.parent() {
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    Ok(())
+}
+
+fn read<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+    postcard::from_bytes(&bytes).with_context(|| format!("checkpoint {} is damaged or from another qpa version", path.display()))
+}
+
+/// A checkpoint of this layout, made by the group whose run directories are `runs`.
+fn check(path: &Path, version: u32, found: &[String], runs: &[String]) -> Result<()> {
+    if version != VERSION {
+        bail!("checkpoint {} has layout version {version}, this qpa reads {VERSION}", path.display());
+    }
+    if found != runs {
+        bail!("checkpoint {} belongs to runs [{}], not [{}]", path.display(), found.join(", "), runs.join(", "));
+    }
+    Ok(())
 }

@@ -86,8 +86,7 @@ impl std::fmt::Display for Stopped {
             Some(p) => write!(f, "; checkpoint written to {}: `qpa sweep --resume` goes on from there", p.display()),
             None => write!(
                 f,
-                "; the logs so far are kept, no checkpoint was made (`qpa train` and PrefPPO make none; `qpa sweep` with \
-                 SAC-based methods does)"
+                "; the logs so far are kept, no checkpoint was made (`qpa train` makes none; `qpa sweep` does)"
             ),
         }
     }

@@ -27,6 +27,7 @@ use qpa_learn::entropy::{RunningStd, knn_distance};
 use qpa_learn::PolicyLogProb;
 use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
+use crate::checkpoint::{PpoCheckpoint, PpoLoopState};
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::pref::Prefs;
 use crate::train::{RunLogs, RunSummary, TrainOptions, close, evaluate, make_envs, normals, progress_bar};
@@ -44,7 +45,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let (o, a) = (spec.obs_dim, spec.act_dim);
 
     let mut ppo = Ppo::new(p, o, a, &seeds, device);
-    let mut prefs = Prefs::new(plans, dirs, o, a, spec.episode_len, device)?;
+    let run_names: Vec<String> = plans.iter().map(|p| p.dir_name()).collect();
+    if opts.checkpoint.is_some() {
+        // find out now, not at the first checkpoint hours later
+        env.save_state().with_context(|| format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task))?;
+    }
+    let resume_from = match &opts.checkpoint {
+        Some(c) if opts.resume && c.path.exists() => Some(PpoCheckpoint::load(&c.path, &run_names)?),
+        _ => None,
+    };
     let mut norm = ObsNorm::new(runs, o, p.normalize_obs);
     let mut act_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Act, 0)).collect();
     let mut mb_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect();
@@ -52,13 +61,21 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut ent_std = RunningStd::new(runs);
 
     let info_cols: Vec<String> = spec.eval_columns();
+    let mut eval_cols = columns(EVAL_COLUMNS);
+    eval_cols.extend(info_cols.iter().cloned());
     let mut train_logs = Vec::with_capacity(runs);
     let mut eval_logs = Vec::with_capacity(runs);
-    for dir in dirs {
-        train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
-        let mut cols = columns(EVAL_COLUMNS);
-        cols.extend(info_cols.iter().cloned());
-        eval_logs.push(CsvLog::create(&dir.join("eval.csv"), cols)?);
+    for (r, dir) in dirs.iter().enumerate() {
+        match &resume_from {
+            Some(ck) => {
+                train_logs.push(CsvLog::resume(&dir.join("train.csv"), columns(TRAIN_COLUMNS), ck.state.train_csv[r])?);
+                eval_logs.push(CsvLog::resume(&dir.join("eval.csv"), eval_cols.clone(), ck.state.eval_csv[r])?);
+            }
+            None => {
+                train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
+                eval_logs.push(CsvLog::create(&dir.join("eval.csv"), eval_cols.clone())?);
+            }
+        }
     }
     let mut summaries: Vec<RunSummary> = plans
         .iter()
@@ -81,12 +98,74 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut batch_reward = vec![f32::NAN; runs];
     let (mut steps, mut next_eval) = (0u64, cfg.run.eval_every);
     let (mut first_done, mut last_session) = (false, 0u64);
+    let mut prefs = match resume_from {
+        None => Prefs::new(plans, dirs, o, a, spec.episode_len, device)?,
+        Some(ck) => {
+            let s = ck.state;
+            ppo.restore(ck.ppo)?;
+            env.load_state(&ck.env)?;
+            eval_env.load_state(&ck.eval_env)?;
+            (steps, next_eval, first_done, last_session) = (s.steps, s.next_eval, s.first_done, s.last_session);
+            (episodes, next_id, raw, ep_reward, ep_truth) = (s.episodes, s.next_id, s.raw, s.ep_reward, s.ep_truth);
+            (batch_reward, last, norm, act_rngs, mb_rngs) = (s.batch_reward, s.last, s.norm, s.act_rngs, s.mb_rngs);
+            (unsup_obs, ent_std) = (s.unsup_obs, s.ent_std);
+            for (r, sm) in summaries.iter_mut().enumerate() {
+                sm.nan_resets = s.nan_resets[r];
+                sm.error = s.errors[r].clone();
+                sm.evals = s.evals[r].clone();
+            }
+            eprintln!("resumed {runs} runs at step {steps}");
+            Prefs::resumed(plans, dirs, o, a, spec.episode_len, device, ck.prefs)?
+        }
+    };
+    let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
+    let mut next_ckpt = if every > 0 { (steps / every + 1) * every } else { u64::MAX };
 
     'rollouts: while steps < total {
-        if let Some(signal) = crate::stop::requested() {
-            // PrefPPO keeps no checkpoint yet: stop between rollouts with the logs written so far
+        // Between rollouts: a checkpoint every `every` steps, and at once on SIGINT/SIGTERM, then stop.
+        let stop = crate::stop::requested();
+        if let Some(c) = opts.checkpoint.as_ref().filter(|_| steps >= next_ckpt || stop.is_some()) {
+            let state = PpoLoopState {
+                steps,
+                next_eval,
+                first_done,
+                last_session,
+                episodes: episodes.clone(),
+                next_id: next_id.clone(),
+                raw: raw.clone(),
+                ep_reward: ep_reward.clone(),
+                ep_truth: ep_truth.clone(),
+                batch_reward: batch_reward.clone(),
+                last: last.clone(),
+                norm: norm.clone(),
+                act_rngs: act_rngs.clone(),
+                mb_rngs: mb_rngs.clone(),
+                unsup_obs: unsup_obs.clone(),
+                ent_std: ent_std.clone(),
+                nan_resets: summaries.iter().map(|s| s.nan_resets).collect(),
+                errors: summaries.iter().map(|s| s.error.clone()).collect(),
+                evals: summaries.iter().map(|s| s.evals.clone()).collect(),
+                train_csv: train_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+                eval_csv: eval_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+            };
+            let ck = PpoCheckpoint {
+                version: crate::checkpoint::VERSION,
+                runs: run_names.clone(),
+                state,
+                ppo: ppo.snapshot(),
+                env: env.save_state()?,
+                eval_env: eval_env.save_state()?,
+                prefs: prefs.snapshot()?,
+            };
+            ck.save(&c.path)?;
+            while next_ckpt <= steps {
+                next_ckpt += every;
+            }
+        }
+        if let Some(signal) = stop {
             close(&bar, &mut train_logs, &mut eval_logs)?;
-            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint: None }.into());
+            let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
+            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint }.into());
         }
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
             prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
@@ -303,7 +382,8 @@ fn stop_diverged_runs(m: &PpoMetrics, step: u64, summaries: &mut [RunSummary]) -
 
 /// Running mean and variance of each run's observations (stable-baselines3's `VecNormalize`: pseudo-count
 /// 1e-4, ε = 1e-8, clipped to ±10), or the identity when off.
-struct ObsNorm {
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ObsNorm {
     on: bool,
     dim: usize,
     mean: Vec<f64>,

@@ -11,14 +11,14 @@
 //! This owns the networks and their Adam state; rollouts, minibatches and noise come from the caller.
 
 use burn::module::{Module, Param};
-use burn::optim::{AdamConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use qpa_core::config::PpoConfig;
 use qpa_core::rng::{Rng, Stream, stream};
 
 use crate::nets::{Activation, BatchedLinear, BatchedMlp, Init, tensor3, to_vec};
-use crate::params::clip_grad_norm_per_run;
+use crate::params::{MaskedAdam, clip_grad_norm_per_run};
+use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
 
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
 /// gSDE's variance floor (sb3's `epsilon`).
@@ -168,7 +168,7 @@ pub struct Minibatch {
 }
 
 /// Per-run diagnostics of one update, on the host.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PpoMetrics {
     pub policy_loss: Vec<f32>,
     pub value_loss: Vec<f32>,
@@ -179,7 +179,8 @@ pub struct PpoMetrics {
 /// The PPO learner of a batch of runs.
 pub struct Ppo {
     pub net: ActorCritic,
-    opt: ModuleOptimizer,
+    /// PyTorch's Adam (β = 0.9, 0.999, sb3's ε), every run stepping at every update.
+    opt: MaskedAdam,
     cfg: PpoConfig,
     seeds: Vec<u64>,
     obs_dim: usize,
@@ -217,7 +218,7 @@ impl Ppo {
         let log_std = Param::from_tensor(Tensor::from_data(TensorData::new(log_std, [seeds.len(), rows, act_dim]), device));
         Ppo {
             net: ActorCritic { pi, action_net, vf, value_net, log_std, sde: cfg.use_sde },
-            opt: AdamConfig::new().with_epsilon(cfg.adam_eps as f32).init(),
+            opt: MaskedAdam::new(seeds.len(), cfg.lr, 0.9, 0.999, cfg.adam_eps),
             cfg: cfg.clone(),
             seeds: seeds.to_vec(),
             obs_dim,
@@ -301,13 +302,35 @@ impl Ppo {
         );
         let grads = crate::params::loss_grads(loss.total.clone().sum(), &self.net);
         let grads = clip_grad_norm_per_run(&self.net, grads, r, self.cfg.max_grad_norm);
-        self.net = self.opt.step(self.cfg.lr, self.net.clone(), grads);
+        self.net = self.opt.step(self.net.clone(), grads, &vec![true; r]);
         PpoMetrics {
             policy_loss: to_vec(loss.policy),
             value_loss: to_vec(loss.value),
             entropy: to_vec(loss.entropy_loss.neg()),
             clip_fraction: to_vec(loss.clip_fraction),
         }
+    }
+}
+
+/// Everything a [`Ppo`] learns and counts, on the host (checkpoints).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PpoState {
+    pub net: Vec<HostTensor>,
+    pub opt: AdamState,
+    pub value_resets: u64,
+}
+
+impl Ppo {
+    pub fn snapshot(&self) -> PpoState {
+        PpoState { net: module_to_host(&self.net), opt: self.opt.state(&self.net), value_resets: self.value_resets }
+    }
+
+    /// Continue from `s` (taken from a learner of the same config and run count).
+    pub fn restore(&mut self, s: PpoState) -> crate::Result<()> {
+        self.net = module_from_host(self.net.clone(), s.net)?;
+        self.opt.load_state(&self.net, s.opt, &self.device)?;
+        self.value_resets = s.value_resets;
+        Ok(())
     }
 }
 
