@@ -180,7 +180,7 @@ pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Res
         bail!("{} of the groups failed: {}; `qpa sweep --resume {}` continues them", failed.len(), failed.join("; "), dir.display());
     }
     if let Some(signal) = stopping {
-        return Err(crate::stop::Stopped { signal, step: None, checkpoint: Some(dir.join(".checkpoints")) }.into());
+        return Err(crate::stop::Stopped { signal, step: None, checkpoint: Some(dir.join(".checkpoints")), labelling: false }.into());
     }
     Ok(())
 }

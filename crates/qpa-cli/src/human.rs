@@ -205,7 +205,12 @@ impl Labellers {
         }
         if !requests.is_empty() {
             let (bind, port) = self.bind[asks[0]];
-            let choices = page(bind, port)?.ask(requests)?;
+            // a SIGINT/SIGTERM while the page waits withdraws the session and stops the run
+            let withdraw = || crate::stop::requested().is_some();
+            let Some(choices) = page(bind, port)?.ask_until(requests, &withdraw)? else {
+                let signal = crate::stop::requested().expect("withdrawn on a stop request");
+                return Err(crate::stop::Stopped { signal, step: Some(step), checkpoint: None, labelling: true }.into());
+            };
             for (r, c) in asks.into_iter().zip(choices) {
                 out[r] = Some(c.into_iter().map(to_answer).collect());
             }

@@ -74,6 +74,8 @@ pub struct Stopped {
     /// The step per run it stopped at (`None`: a pool of group processes, each at its own).
     pub step: Option<u64>,
     pub checkpoint: Option<std::path::PathBuf>,
+    /// It came while a human-labelling session waited for answers (that session was withdrawn).
+    pub labelling: bool,
 }
 
 impl std::fmt::Display for Stopped {
@@ -81,6 +83,13 @@ impl std::fmt::Display for Stopped {
         write!(f, "stopped by {}", self.signal.name())?;
         if let Some(step) = self.step {
             write!(f, " at step {step}")?;
+        }
+        if self.labelling {
+            return write!(
+                f,
+                " during a labelling session, which was withdrawn: the answers given are in the label log, and a \
+                 resumed sweep (from its group's last checkpoint, where it made one) shows only the pairs still open"
+            );
         }
         match &self.checkpoint {
             Some(p) => write!(f, "; checkpoint written to {}: `qpa sweep --resume` goes on from there", p.display()),

@@ -453,7 +453,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         if let Some(signal) = stop.filter(|_| steps < total) {
             close(&bar, &mut train_logs, &mut eval_logs)?;
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
-            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint }.into());
+            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
         }
         if let Some((r, at)) = opts.poison {
             if steps == at {

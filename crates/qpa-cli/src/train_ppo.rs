@@ -165,7 +165,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         if let Some(signal) = stop {
             close(&bar, &mut train_logs, &mut eval_logs)?;
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
-            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint }.into());
+            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
         }
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
             prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;

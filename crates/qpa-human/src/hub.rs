@@ -149,6 +149,14 @@ impl Hub {
     /// Publish every run's session at once and wait until all their pairs are answered; answers per request,
     /// in pair order. Pairs the run's label log already answers are not shown.
     pub fn ask(&self, requests: Vec<SessionRequest>) -> Result<Vec<Vec<Choice>>> {
+        Ok(self.ask_until(requests, &|| false)?.expect("never withdrawn"))
+    }
+
+    /// [`Hub::ask`], looking at `withdraw` a few times a second while it waits: once that says so, the
+    /// sessions are taken off the page (an answer to one of their pairs is refused as unknown from then
+    /// on) and `None` is returned. Answers given before stay in the label log, so asking the same pairs
+    /// again shows only those still open.
+    pub fn ask_until(&self, requests: Vec<SessionRequest>, withdraw: &dyn Fn() -> bool) -> Result<Option<Vec<Vec<Choice>>>> {
         let mut st = self.lock();
         let mut tickets = Vec::with_capacity(requests.len());
         for req in requests {
@@ -180,7 +188,13 @@ impl Hub {
             if done {
                 break;
             }
-            st = self.changed.wait(st).unwrap_or_else(|p| p.into_inner());
+            if withdraw() {
+                st.open.retain(|o| !tickets.contains(&o.ticket));
+                drop(st);
+                self.changed.notify_all();
+                return Ok(None);
+            }
+            st = self.changed.wait_timeout(st, std::time::Duration::from_millis(200)).unwrap_or_else(|p| p.into_inner()).0;
         }
         let mut out = Vec::with_capacity(tickets.len());
         for t in tickets {
@@ -189,7 +203,7 @@ impl Hub {
             st.closed.extend(o.pairs.iter().map(|p| p.id.clone()));
             out.push(o.pairs.iter().map(|p| p.answer.expect("all answered")).collect());
         }
-        Ok(out)
+        Ok(Some(out))
     }
 
     /// Record `choice` for pair `id`: written and flushed to the label log first, then counted.
@@ -346,6 +360,33 @@ mod tests {
         assert_eq!(hub.answer("99-0", Choice::Left).unwrap(), Err(Refusal::UnknownPair));
         assert_eq!(asker.join().unwrap(), vec![given]);
         assert!(hub.view().sessions.is_empty() && hub.view().next.is_none());
+        assert_eq!(LabelStore::read(&dir.path().join("labels.jsonl")).unwrap().records().len(), 3);
+    }
+
+    #[test]
+    fn a_withdrawn_session_leaves_the_page_keeps_its_answers_and_is_asked_again_without_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let hub = Arc::new(Hub::new());
+        let withdraw = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (h, w) = (hub.clone(), withdraw.clone());
+        let req = request(dir.path(), 3, 0.0);
+        let asker = std::thread::spawn(move || h.ask_until(vec![req], &|| w.load(std::sync::atomic::Ordering::SeqCst)).unwrap());
+        let first = wait_for_next(&hub);
+        assert_eq!(hub.answer(&first.id, Choice::Left).unwrap(), Ok(()));
+        let second = wait_for_next(&hub);
+        withdraw.store(true, std::sync::atomic::Ordering::SeqCst);
+        assert_eq!(asker.join().unwrap(), None, "withdrawn, not answered");
+        assert!(hub.view().sessions.is_empty() && hub.view().next.is_none(), "off the page");
+        assert_eq!(hub.answer(&second.id, Choice::Right).unwrap(), Err(Refusal::UnknownPair));
+        // the same session again (a resumed run): the answered pair is not shown, the other two are
+        let h = hub.clone();
+        let req = request(dir.path(), 3, 0.0);
+        let asker = std::thread::spawn(move || h.ask(vec![req]).unwrap());
+        for _ in 0..2 {
+            let p = wait_for_next(&hub);
+            assert_eq!(hub.answer(&p.id, Choice::Right).unwrap(), Ok(()));
+        }
+        assert_eq!(asker.join().unwrap(), vec![vec![Choice::Left, Choice::Right, Choice::Right]]);
         assert_eq!(LabelStore::read(&dir.path().join("labels.jsonl")).unwrap().records().len(), 3);
     }
 
