@@ -8,7 +8,7 @@
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
 #          CPU check at f32) and f16: SAC rows R = 1, 5, 15, 45, the op floor, --micro parts, reward-model
-#          step and 500k relabel; its kernel cache comes back as kernels.tar.xz for the next calls.
+#          step and 500k relabel.
 #   micro  one process: SAC rows at R = 15 and the parts of an update (--micro) in f16 and f32, the device
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
@@ -48,8 +48,13 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable
 export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
 # A kernel cache an earlier call brought back (cubecl's under /tmp/qpa-kernels, the driver's pipelines
 # under ~/.cache/nvidia) starts this call's processes warm; the cache stage clears it for its cold pass.
-export QPA_KERNEL_CACHE=/tmp/qpa-kernels
+# JAX's persistent compilation cache (jax_env/compile_cache.py) the same way: the MJX programs of each task and
+# batch size (30-110 s of compile each on this box) travel in the same archive.
+export QPA_KERNEL_CACHE=/tmp/qpa-kernels QPA_JAX_CACHE=/tmp/qpa-jax
 [ -f .gpubuild/kernels.tar.xz ] && tar -C / -xJf .gpubuild/kernels.tar.xz
+# every stage leaves the caches as they are at its end in $OUT/kernels.tar.xz (carry it as .gpubuild/kernels.tar.xz)
+keep_caches() { XZ_OPT="${XZ_OPT:--T0}" tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels tmp/qpa-jax "${HOME#/}/.cache/nvidia" 2>/dev/null; }
+trap keep_caches EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt"
 stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
 
@@ -58,7 +63,6 @@ bench)
   timeout 110 python bench/torch_sac.py --runs 1 5 15 45 --procs 1 15 --iters 20 --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
   timeout "${QPA_BENCH_S:-420}" python -m qpa bench --device vulkan --runs 1,5,15,45 --iters 10 --precision f32,f16 --micro \
     --row-cap-s 4 --matmul 4096 --check-cpu 300 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
-  tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels "${HOME#/}/.cache/nvidia"
   ;;
 micro)
   printf '[compilation]\nlogger = { level = "basic", file = "%s/compile.log" }\n[autotune]\nlogger = { level = "minimal", file = "%s/autotune.log" }\n' "$OUT" "$OUT" > cubecl.toml
@@ -73,13 +77,12 @@ micro)
 cache)
   # Does a second process at the same precision start fast from the first's kernel cache? A fresh process
   # spent 187-190 s before its first paper-size update (session 4, H100), per precision and new shape.
-  rm -rf /tmp/qpa-kernels "$HOME/.cache/nvidia"
+  rm -rf /tmp/qpa-kernels /tmp/qpa-jax "$HOME/.cache/nvidia"
   for pass in cold warm; do
     /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout "${QPA_PASS_S:-270}" python -m qpa bench --device vulkan \
       --runs 15 --iters 10 --precision f16 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
   done
   du -sh /tmp/qpa-kernels "$HOME/.cache/nvidia" > "$OUT/cache_size.txt" 2>&1
-  tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels "${HOME#/}/.cache/nvidia"
   ;;
 iteration)
   # (wheels and .pylib carried) the whole-iteration row and the walker_walk-100 projection, MJX physics:

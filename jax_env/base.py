@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
+from jax_env import compile_cache
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
@@ -168,6 +170,7 @@ class MjxTask:
     def __init__(self, solver: str = "fast", impl: str = "jax", worlds: int = 1):
         """``impl``: 'jax' (MJX's own) or 'warp' (MuJoCo Warp through MJX, ``warp_impl``); ``worlds``: how
         many environments one batched call steps (Warp sizes its shared contact buffer by it)."""
+        compile_cache.enable()
         xml, assets = dm_control_asset(self.domain)
         xml = self.edit_xml(xml)
         if solver not in ("fast", "dm_control"):
