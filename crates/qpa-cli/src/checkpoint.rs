@@ -17,7 +17,8 @@ use qpa_learn::ppo::{PpoMetrics, PpoState};
 use qpa_learn::sac::{HostMetrics, SacState};
 
 use crate::pref::PrefsState;
-use crate::train::{EvalResult, OpenEpisodes};
+use crate::csvlog::{CsvLog, TRAIN_COLUMNS, columns};
+use crate::train::{EvalResult, OpenEpisodes, RunSummary};
 use crate::train_ppo::ObsNorm;
 
 /// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.
@@ -47,11 +48,59 @@ pub struct LoopState {
     pub replay_rngs: Vec<Rng>,
     pub last: Option<HostMetrics>,
     pub pending: Option<HostMetrics>,
+    pub records: RunRecords,
+}
+
+/// What every run of a group has logged and counted, for either training loop: non-finite resets, why it
+/// stopped (if it did), its evaluations, and the byte length of its `train.csv` and `eval.csv`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunRecords {
     pub nan_resets: Vec<u64>,
     pub errors: Vec<Option<String>>,
     pub evals: Vec<Vec<EvalResult>>,
     pub train_csv: Vec<u64>,
     pub eval_csv: Vec<u64>,
+}
+
+impl RunRecords {
+    /// The group's records now (flushing its logs to measure them).
+    pub fn capture(summaries: &[RunSummary], train: &mut [CsvLog], eval: &mut [CsvLog]) -> Result<Self> {
+        Ok(RunRecords {
+            nan_resets: summaries.iter().map(|s| s.nan_resets).collect(),
+            errors: summaries.iter().map(|s| s.error.clone()).collect(),
+            evals: summaries.iter().map(|s| s.evals.clone()).collect(),
+            train_csv: train.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+            eval_csv: eval.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+        })
+    }
+
+    /// Put the counts back into the runs' summaries (the logs are reopened by [`open_logs`]).
+    pub fn restore(&self, summaries: &mut [RunSummary]) {
+        for (r, s) in summaries.iter_mut().enumerate() {
+            s.nan_resets = self.nan_resets[r];
+            s.error = self.errors[r].clone();
+            s.evals = self.evals[r].clone();
+        }
+    }
+}
+
+/// Each run's `train.csv` and `eval.csv` (with `eval_cols`): created, or for a resumed group reopened and cut
+/// back to the lengths its checkpoint recorded.
+pub fn open_logs(dirs: &[PathBuf], eval_cols: &[String], resumed: Option<&RunRecords>) -> Result<(Vec<CsvLog>, Vec<CsvLog>)> {
+    let (mut train, mut eval) = (Vec::with_capacity(dirs.len()), Vec::with_capacity(dirs.len()));
+    for (r, dir) in dirs.iter().enumerate() {
+        match resumed {
+            Some(rec) => {
+                train.push(CsvLog::resume(&dir.join("train.csv"), columns(TRAIN_COLUMNS), rec.train_csv[r])?);
+                eval.push(CsvLog::resume(&dir.join("eval.csv"), eval_cols.to_vec(), rec.eval_csv[r])?);
+            }
+            None => {
+                train.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
+                eval.push(CsvLog::create(&dir.join("eval.csv"), eval_cols.to_vec())?);
+            }
+        }
+    }
+    Ok((train, eval))
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -117,11 +166,7 @@ pub struct PpoLoopState {
     /// Observations of the unsupervised phase (its kNN state entropy's memory).
     pub unsup_obs: Vec<Vec<f32>>,
     pub ent_std: RunningStd,
-    pub nan_resets: Vec<u64>,
-    pub errors: Vec<Option<String>>,
-    pub evals: Vec<Vec<EvalResult>>,
-    pub train_csv: Vec<u64>,
-    pub eval_csv: Vec<u64>,
+    pub records: RunRecords,
 }
 
 /// A PrefPPO group's checkpoint: the same file, version and guarantees as [`GroupCheckpoint`], with PPO's

@@ -23,8 +23,8 @@ use qpa_learn::sac::{HostMetrics, Sac};
 
 use qpa_learn::entropy::{RunningStd, knn_distance};
 
-use crate::checkpoint::{CheckpointParts, CheckpointSpec, GroupCheckpoint, LoopState};
-use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
+use crate::checkpoint::{CheckpointParts, CheckpointSpec, GroupCheckpoint, LoopState, RunRecords, open_logs};
+use crate::csvlog::{CsvLog, EVAL_COLUMNS, columns};
 use crate::pref::{Prefs, uses_preferences};
 
 /// One finished evaluation of one run.
@@ -173,20 +173,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         Some(c) if opts.resume && c.path.exists() => Some(GroupCheckpoint::load(&c.path, &run_names)?),
         _ => None,
     };
-    let mut train_logs = Vec::with_capacity(runs);
-    let mut eval_logs = Vec::with_capacity(runs);
-    for (r, dir) in dirs.iter().enumerate() {
-        match &resume_from {
-            Some(ck) => {
-                train_logs.push(CsvLog::resume(&dir.join("train.csv"), columns(TRAIN_COLUMNS), ck.state.train_csv[r])?);
-                eval_logs.push(CsvLog::resume(&dir.join("eval.csv"), eval_cols.clone(), ck.state.eval_csv[r])?);
-            }
-            None => {
-                train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
-                eval_logs.push(CsvLog::create(&dir.join("eval.csv"), eval_cols.clone())?);
-            }
-        }
-    }
+    let (mut train_logs, mut eval_logs) = open_logs(dirs, &eval_cols, resume_from.as_ref().map(|ck| &ck.state.records))?;
 
     let total = cfg.run.total_steps;
     let bar = progress_bar(opts.progress, total, runs);
@@ -237,11 +224,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         replay_rngs = s.replay_rngs;
         last = s.last;
         pending = s.pending.as_ref().map(|h| qpa_learn::sac::UpdateMetrics::from_host(h, device));
-        for (r, sm) in summaries.iter_mut().enumerate() {
-            sm.nan_resets = s.nan_resets[r];
-            sm.error = s.errors[r].clone();
-            sm.evals = s.evals[r].clone();
-        }
+        s.records.restore(&mut summaries);
         eprintln!("resumed {} runs at step {steps}", runs);
     }
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
@@ -425,11 +408,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 replay_rngs: replay_rngs.clone(),
                 last: last.clone(),
                 pending: pending.as_ref().map(|m| m.to_host()),
-                nan_resets: summaries.iter().map(|s| s.nan_resets).collect(),
-                errors: summaries.iter().map(|s| s.error.clone()).collect(),
-                evals: summaries.iter().map(|s| s.evals.clone()).collect(),
-                train_csv: train_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
-                eval_csv: eval_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+                records: RunRecords::capture(&summaries, &mut train_logs, &mut eval_logs)?,
             };
             let ps = match prefs.as_mut() {
                 Some(p) => Some(p.snapshot()?),

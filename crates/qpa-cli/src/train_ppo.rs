@@ -27,8 +27,8 @@ use qpa_learn::entropy::{RunningStd, knn_distance};
 use qpa_learn::PolicyLogProb;
 use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
-use crate::checkpoint::{PpoCheckpoint, PpoLoopState};
-use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
+use crate::checkpoint::{PpoCheckpoint, PpoLoopState, RunRecords, open_logs};
+use crate::csvlog::{EVAL_COLUMNS, columns};
 use crate::pref::Prefs;
 use crate::train::{RunLogs, RunSummary, TrainOptions, close, evaluate, make_envs, normals, progress_bar};
 
@@ -63,20 +63,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let info_cols: Vec<String> = spec.eval_columns();
     let mut eval_cols = columns(EVAL_COLUMNS);
     eval_cols.extend(info_cols.iter().cloned());
-    let mut train_logs = Vec::with_capacity(runs);
-    let mut eval_logs = Vec::with_capacity(runs);
-    for (r, dir) in dirs.iter().enumerate() {
-        match &resume_from {
-            Some(ck) => {
-                train_logs.push(CsvLog::resume(&dir.join("train.csv"), columns(TRAIN_COLUMNS), ck.state.train_csv[r])?);
-                eval_logs.push(CsvLog::resume(&dir.join("eval.csv"), eval_cols.clone(), ck.state.eval_csv[r])?);
-            }
-            None => {
-                train_logs.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
-                eval_logs.push(CsvLog::create(&dir.join("eval.csv"), eval_cols.clone())?);
-            }
-        }
-    }
+    let (mut train_logs, mut eval_logs) = open_logs(dirs, &eval_cols, resume_from.as_ref().map(|ck| &ck.state.records))?;
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
@@ -109,11 +96,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             (episodes, next_id, raw, ep_reward, ep_truth) = (s.episodes, s.next_id, s.raw, s.ep_reward, s.ep_truth);
             (batch_reward, last, norm, act_rngs, mb_rngs) = (s.batch_reward, s.last, s.norm, s.act_rngs, s.mb_rngs);
             (unsup_obs, ent_std) = (s.unsup_obs, s.ent_std);
-            for (r, sm) in summaries.iter_mut().enumerate() {
-                sm.nan_resets = s.nan_resets[r];
-                sm.error = s.errors[r].clone();
-                sm.evals = s.evals[r].clone();
-            }
+            s.records.restore(&mut summaries);
             eprintln!("resumed {runs} runs at step {steps}");
             Prefs::resumed(plans, dirs, o, a, spec.episode_len, device, ck.prefs)?
         }
@@ -142,11 +125,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 mb_rngs: mb_rngs.clone(),
                 unsup_obs: unsup_obs.clone(),
                 ent_std: ent_std.clone(),
-                nan_resets: summaries.iter().map(|s| s.nan_resets).collect(),
-                errors: summaries.iter().map(|s| s.error.clone()).collect(),
-                evals: summaries.iter().map(|s| s.evals.clone()).collect(),
-                train_csv: train_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
-                eval_csv: eval_logs.iter_mut().map(|l| l.offset()).collect::<Result<_>>()?,
+                records: RunRecords::capture(&summaries, &mut train_logs, &mut eval_logs)?,
             };
             let ck = PpoCheckpoint {
                 version: crate::checkpoint::VERSION,
