@@ -124,6 +124,12 @@ fn spawn_trainer(cfg: &Path, out: &Path, labels: &Path) -> (Child, SocketAddr) {
 
 /// `cmd` (the `qpa` binary with `--set`s and environment) training `cfg` into `out`.
 fn spawn(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketAddr) {
+    let (child, addr, _) = spawn_keeping_stderr(cmd, cfg, out);
+    (child, addr)
+}
+
+/// [`spawn`], also collecting the child's later stderr lines.
+fn spawn_keeping_stderr(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketAddr, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
     let mut full = Command::new(cmd.get_program());
     full.args(["train", "--quiet", "--config"]).arg(cfg).arg("--out").arg(out).args(cmd.get_args());
     for (k, v) in cmd.get_envs() {
@@ -145,8 +151,10 @@ fn spawn(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketAddr) {
         assert!(!line.starts_with("error"), "{line}");
     };
     // keep draining stderr so the child never blocks on a full pipe
-    std::thread::spawn(move || for _ in lines {});
-    (child, addr)
+    let kept = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let k = kept.clone();
+    std::thread::spawn(move || lines.map_while(|l| l.ok()).for_each(|l| k.lock().unwrap().push(l)));
+    (child, addr, kept)
 }
 
 /// The page's state, once a pair is open.
@@ -161,6 +169,28 @@ fn next_pair(addr: SocketAddr) -> serde_json::Value {
         assert!(start.elapsed() < Duration::from_secs(120), "no pair after 120 s");
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+#[test]
+fn a_sigint_while_the_page_waits_withdraws_the_session_and_stops_the_trainer_keeping_its_answers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write(tmp.path(), "human.toml", HUMAN_NAV2D);
+    let labels = tmp.path().join("labels.jsonl");
+    let mut cmd = Command::new(qpa());
+    cmd.arg("--set").arg(format!("teacher.labels=\"{}\"", labels.display()));
+    let (mut child, addr, stderr) = spawn_keeping_stderr(cmd, &cfg, &tmp.path().join("a"));
+    let v = next_pair(addr);
+    assert_eq!(answer(addr, v["next"]["id"].as_str().unwrap(), "left", None).unwrap().status, 200);
+    let open = next_pair(addr)["next"]["id"].as_str().unwrap().to_string();
+    assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
+    let status = child.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(100)); // the last stderr lines
+    let said = stderr.lock().unwrap().join("\n");
+    assert_eq!(status.code(), Some(128 + 2), "exit code of a SIGINT stop; stderr:\n{said}");
+    assert!(said.contains("stopped by SIGINT at step") && said.contains("during a labelling session"), "{said}");
+    assert_eq!(log_records(&labels).len(), 1, "the answer given is kept");
+    // the page went with the trainer: the open pair can no longer be answered
+    assert!(answer(addr, &open, "right", None).is_err());
 }
 
 #[test]
