@@ -481,13 +481,13 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     let w = crate::train::preference_start(&c);
     let tmp = std::env::temp_dir().join(format!("qpa-bench-iteration-{}", std::process::id()));
     // One training to w + N, its loop's timing marked at w + 10: before the mark are start-up, every
-    // compilation and the first session (the warm-up); after it the steady iteration, then the final
-    // evaluation (the only one: it is timed on its own).
+    // compilation, the first session and a first evaluation (which compiles the evaluation batch) — the
+    // warm-up; after it the steady iteration, then the final evaluation, timed on its own.
     let (mark, steps) = (w + 10, w + spec.iteration_steps);
     let mut g = group.clone();
     for p in g.iter_mut() {
         p.config.run.total_steps = steps;
-        p.config.run.eval_every = steps;
+        p.config.run.eval_every = mark;
     }
     let dirs = crate::train::create_run_dirs(&tmp, &g)?;
     let t0 = Instant::now();
@@ -497,13 +497,14 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     let s = s?;
     let (t, m) = (&s[0].timing, s[0].timing_at_mark.as_ref().context("--iteration: the training ended before its mark")?);
     eprintln!("iteration run to step {steps}, marked at {mark}: {wall:.1} s ({}); at the mark {:.1} s of the loop", t.line(), m.total);
-    // loop seconds after the mark, less the final evaluation (all of t.eval − m.eval comes after it)
-    let eval = t.eval - m.eval;
-    let per_step = (t.total - m.total - eval) / (steps - mark) as f64;
+    // loop seconds after the mark, less its evaluations (the final one, and any other N spans)
+    let evals_after = s[0].evals.iter().filter(|e| e.step > m.steps).count().max(1);
+    let per_step = (t.total - m.total - (t.eval - m.eval)) / (steps - mark) as f64;
+    let eval = (t.eval - m.eval) / evals_after as f64; // one compiled evaluation
     // the warm-up: the process's wall-clock up to the mark (everything after it is in the loop's total)
     let w_wall = wall - (t.total - m.total);
     let evals = c.run.total_steps.div_ceil(c.run.eval_every.max(1));
-    let projected = w_wall + per_step * c.run.total_steps.saturating_sub(mark) as f64 + eval * evals as f64;
+    let projected = w_wall + per_step * c.run.total_steps.saturating_sub(mark) as f64 + eval * evals.saturating_sub(1) as f64;
     writeln!(
         md,
         "| training iteration | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steps/s per run | run-updates/s | projected wall-clock of {} steps |",
@@ -528,10 +529,10 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     writeln!(
         md,
         "One training to step {steps}: the warm-up is its wall-clock up to step {mark} (start-up, every compilation, the \
-         first session); the steady per-step cost is its loop's time from there to the end, less the final \
-         evaluation. The projection: the warm-up, the steady cost for the rest of the steps, and the final \
-         evaluation's cost (which includes its compilation) per `run.eval_every`; later preference sessions and \
-         their relabels are in it only as far as the {} timed steps span them.\n",
+         first session, a first evaluation); the steady per-step cost is its loop's time from there to the end, \
+         less the final evaluation. The projection: the warm-up, the steady cost for the rest of the steps, and the \
+         final (second, compiled) evaluation's cost for each further `run.eval_every`; later preference sessions \
+         and their relabels are in it only as far as the {} timed steps span them.\n",
         steps - mark
     )?;
     Ok(())
