@@ -104,8 +104,12 @@ train)
   if [ -f /tmp/sweep/sweep.toml ]; then
     cmd=(sweep --resume /tmp/sweep)
   else
-    cmd=(sweep --config configs/walker_walk_qpa.toml --checkpoint-every 100000000 --out /tmp/sweep
-         --set 'sweep.query.max_feedback=[100,200,300]' "$@")
+    # QPA_TRAIN_CONFIGS: other configs instead (e.g. issue 10's "configs/walker_walk_qpa.toml
+    # configs/walker_walk_prefppo.toml configs/walker_walk_mrn.toml configs/walker_walk_rune.toml" with no
+    # budget sweep: QPA_TRAIN_SETS=""); each method is its own group, trained one after the other
+    cfgs=(); for c in ${QPA_TRAIN_CONFIGS:-configs/walker_walk_qpa.toml}; do cfgs+=(--config "$c"); done
+    sets=(); [ -n "${QPA_TRAIN_SETS-x}" ] && sets=(--set "${QPA_TRAIN_SETS:-sweep.query.max_feedback=[100,200,300]}")
+    cmd=(sweep "${cfgs[@]}" --checkpoint-every 100000000 --out /tmp/sweep "${sets[@]}" "$@")
   fi
   timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
   # what comes back is at most 8 files: the runs' logs as one archive
