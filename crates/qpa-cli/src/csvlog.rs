@@ -91,20 +91,6 @@ impl CsvLog {
     }
 }
 
-impl CsvLog {
-    /// Reopen a log written by [`CsvLog::create`] with `columns` and append to it as it is (nothing cut).
-    pub fn append(path: &Path, columns: Vec<String>) -> Result<Self> {
-        let mut head = String::new();
-        let read = File::open(path).with_context(|| format!("cannot reopen {}", path.display()))?;
-        std::io::BufRead::read_line(&mut std::io::BufReader::new(read), &mut head)?;
-        if head.trim_end() != columns.join(",") {
-            anyhow::bail!("{}: header `{}` is not the one this run writes", path.display(), head.trim_end());
-        }
-        let file = std::fs::OpenOptions::new().append(true).open(path).with_context(|| format!("cannot reopen {}", path.display()))?;
-        Ok(CsvLog { out: BufWriter::new(file), columns })
-    }
-}
-
 pub fn columns(names: &[&str]) -> Vec<String> {
     names.iter().map(|s| s.to_string()).collect()
 }

@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow, bail};
+use anyhow::{Context, Result, anyhow};
 
 use qpa_core::config::RunPlan;
 use qpa_core::query::Budget;
@@ -45,10 +45,10 @@ impl RewardDiag {
         for (r, d) in dirs.iter().enumerate() {
             let path = d.join("reward_diag.csv");
             logs.push(match resumed_sessions {
-                Some(sessions) if path.exists() => {
-                    keep_sessions_up_to(&path, sessions[r])?;
-                    CsvLog::append(&path, columns(DIAG_COLUMNS))?
+                Some(sessions) if std::fs::metadata(&path).is_ok_and(|m| m.len() > 0) => {
+                    CsvLog::resume(&path, columns(DIAG_COLUMNS), offset_after_session(&path, sessions[r])?)?
                 }
+                // (none, or empty: killed between creating it and writing its header)
                 _ => {
                     // the header on disk at once: a run killed before its first session resumes from it
                     let mut log = CsvLog::create(&path, columns(DIAG_COLUMNS))?;
@@ -132,26 +132,20 @@ impl RewardDiag {
     }
 }
 
-/// Rewrite `path` (a `reward_diag.csv`) keeping its header and the rows of sessions `1..=sessions`.
-fn keep_sessions_up_to(path: &Path, sessions: u64) -> Result<()> {
+/// The byte length of `path`'s (a `reward_diag.csv`) header and its rows of sessions `1..=sessions`: rows
+/// are written in session order, so the rows of later sessions (which a resumed run writes again) follow.
+fn offset_after_session(path: &Path, sessions: u64) -> Result<u64> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {} to resume", path.display()))?;
-    let mut lines = text.lines();
-    let header = lines.next().unwrap_or_default();
-    // (empty: written by a version that had not flushed its header before the run was killed)
-    if !text.is_empty() && header != DIAG_COLUMNS.join(",") {
-        bail!("{}: header `{header}` is not the one this run writes", path.display());
-    }
-    let mut kept = format!("{}\n", DIAG_COLUMNS.join(","));
-    for (i, line) in lines.enumerate() {
-        let first = line.split(',').next().unwrap_or_default();
-        let session: f64 = first.parse().map_err(|_| anyhow!("{}:{}: session `{first}` is not a number", path.display(), i + 2))?;
-        if session <= sessions as f64 {
-            kept.push_str(line);
-            kept.push('\n');
+    let mut offset = 0;
+    for (i, line) in text.split_inclusive('\n').enumerate() {
+        if i > 0 {
+            let first = line.split(',').next().unwrap_or_default();
+            let session: f64 = first.parse().map_err(|_| anyhow!("{}:{}: session `{first}` is not a number", path.display(), i + 1))?;
+            if session > sessions as f64 {
+                break;
+            }
         }
+        offset += line.len() as u64;
     }
-    let tmp = path.with_extension("csv.tmp");
-    std::fs::write(&tmp, kept).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))?;
-    Ok(())
+    Ok(offset)
 }
