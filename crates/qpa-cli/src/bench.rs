@@ -458,14 +458,12 @@ fn memory_gb(device: &Device) -> String {
     }
 }
 
-/// Write the table so far: a bench cut short keeps the rows it measured.
 /// A whole training iteration (env step, act, SAC update, with the method's reward model) of the first
 /// group `spec.iteration` expands to, all its runs batched, and the projected wall-clock of the config's
-/// whole run. The group trains three times in this process into a temporary folder: to `w + 10` steps per
-/// run (paying compilation and every other first-time cost), to `w + 10` again and to
-/// `w + iteration_steps`, where `w` is where preference learning starts (seed steps plus unsupervised
-/// pretraining). The last two differ only by the steps between, so their difference over
-/// `iteration_steps - 10` is the steady per-step cost; the first gives the real start-up.
+/// whole run. The group trains once, into a temporary folder, to `w + iteration_steps` steps per run, where
+/// `w` is where preference learning starts (seed steps plus unsupervised pretraining), with its loop's
+/// timing marked at `w + 10`: up to the mark is the warm-up (start-up, compilation, the first session, a
+/// first evaluation), after it the steady per-step cost.
 fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<()> {
     use qpa_core::config::Method;
     let sources = crate::sweep::read_sources(&spec.iteration)?;
@@ -538,6 +536,7 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     Ok(())
 }
 
+/// Write the table so far: a bench cut short keeps the rows it measured.
 fn save(out: Option<&Path>, md: &str) -> Result<()> {
     if let Some(p) = out {
         std::fs::write(p, md).with_context(|| format!("cannot write {}", p.display()))?;

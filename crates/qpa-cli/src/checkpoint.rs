@@ -17,7 +17,7 @@ use qpa_learn::ppo::{PpoMetrics, PpoState};
 use qpa_learn::sac::{HostMetrics, SacState};
 
 use crate::pref::PrefsState;
-use crate::csvlog::{CsvLog, TRAIN_COLUMNS, columns};
+use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::train::{EvalResult, OpenEpisodes, RunSummary};
 use crate::train_ppo::ObsNorm;
 
@@ -84,19 +84,21 @@ impl RunRecords {
     }
 }
 
-/// Each run's `train.csv` and `eval.csv` (with `eval_cols`): created, or for a resumed group reopened and cut
-/// back to the lengths its checkpoint recorded.
-pub fn open_logs(dirs: &[PathBuf], eval_cols: &[String], resumed: Option<&RunRecords>) -> Result<(Vec<CsvLog>, Vec<CsvLog>)> {
+/// Each run's `train.csv` and `eval.csv` (the task's `final_<info>` columns `info_cols` after the common
+/// ones): created, or for a resumed group reopened and cut back to the lengths its checkpoint recorded.
+pub fn open_logs(dirs: &[PathBuf], info_cols: &[String], resumed: Option<&RunRecords>) -> Result<(Vec<CsvLog>, Vec<CsvLog>)> {
+    let mut eval_cols = columns(EVAL_COLUMNS);
+    eval_cols.extend(info_cols.iter().cloned());
     let (mut train, mut eval) = (Vec::with_capacity(dirs.len()), Vec::with_capacity(dirs.len()));
     for (r, dir) in dirs.iter().enumerate() {
         match resumed {
             Some(rec) => {
                 train.push(CsvLog::resume(&dir.join("train.csv"), columns(TRAIN_COLUMNS), rec.train_csv[r])?);
-                eval.push(CsvLog::resume(&dir.join("eval.csv"), eval_cols.to_vec(), rec.eval_csv[r])?);
+                eval.push(CsvLog::resume(&dir.join("eval.csv"), eval_cols.clone(), rec.eval_csv[r])?);
             }
             None => {
                 train.push(CsvLog::create(&dir.join("train.csv"), columns(TRAIN_COLUMNS))?);
-                eval.push(CsvLog::create(&dir.join("eval.csv"), eval_cols.to_vec())?);
+                eval.push(CsvLog::create(&dir.join("eval.csv"), eval_cols.clone())?);
             }
         }
     }
@@ -192,7 +194,6 @@ impl PpoCheckpoint {
         check(path, ck.version, &ck.runs, runs)?;
         Ok(ck)
     }
-
 }
 
 /// `value` to `path` atomically: `path.tmp`, fsync, rename over `path`, fsync the directory.

@@ -24,7 +24,7 @@ use qpa_learn::sac::{HostMetrics, Sac};
 use qpa_learn::entropy::{RunningStd, knn_distance};
 
 use crate::checkpoint::{CheckpointParts, CheckpointSpec, GroupCheckpoint, LoopState, RunRecords, open_logs};
-use crate::csvlog::{CsvLog, EVAL_COLUMNS, columns};
+use crate::csvlog::CsvLog;
 use crate::pref::{Prefs, uses_preferences};
 
 /// One finished evaluation of one run.
@@ -162,8 +162,6 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut replay_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect();
 
     let info_cols: Vec<String> = spec.eval_columns();
-    let mut eval_cols = columns(EVAL_COLUMNS);
-    eval_cols.extend(info_cols.iter().cloned());
     let run_names: Vec<String> = plans.iter().map(|p| p.dir_name()).collect();
     if opts.checkpoint.is_some() {
         // find out now, not at the first checkpoint hours later
@@ -173,7 +171,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         Some(c) if opts.resume && c.path.exists() => Some(GroupCheckpoint::load(&c.path, &run_names)?),
         _ => None,
     };
-    let (mut train_logs, mut eval_logs) = open_logs(dirs, &eval_cols, resume_from.as_ref().map(|ck| &ck.state.records))?;
+    let (mut train_logs, mut eval_logs) = open_logs(dirs, &info_cols, resume_from.as_ref().map(|ck| &ck.state.records))?;
 
     let total = cfg.run.total_steps;
     let bar = progress_bar(opts.progress, total, runs);

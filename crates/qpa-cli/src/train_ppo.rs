@@ -28,7 +28,6 @@ use qpa_learn::PolicyLogProb;
 use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::checkpoint::{PpoCheckpoint, PpoLoopState, RunRecords, open_logs};
-use crate::csvlog::{EVAL_COLUMNS, columns};
 use crate::pref::Prefs;
 use crate::train::{RunLogs, RunSummary, TrainOptions, close, evaluate, make_envs, normals, progress_bar};
 
@@ -61,9 +60,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut ent_std = RunningStd::new(runs);
 
     let info_cols: Vec<String> = spec.eval_columns();
-    let mut eval_cols = columns(EVAL_COLUMNS);
-    eval_cols.extend(info_cols.iter().cloned());
-    let (mut train_logs, mut eval_logs) = open_logs(dirs, &eval_cols, resume_from.as_ref().map(|ck| &ck.state.records))?;
+    let (mut train_logs, mut eval_logs) = open_logs(dirs, &info_cols, resume_from.as_ref().map(|ck| &ck.state.records))?;
     let mut summaries: Vec<RunSummary> = plans
         .iter()
         .zip(dirs)
