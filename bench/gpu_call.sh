@@ -17,7 +17,8 @@
 #          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
 #   env    (wheels and .pylib carried) jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
 #          8192 beside raw mjx.step and dm_control, and the cpu backend serial and on all cores (B = 15 too);
-#          extra args replace the task list. Each task compiles 30-110 s per batch size.
+#          extra args replace the task list. Each task compiles 30-110 s per batch size: all compile side
+#          by side first (into JAX's persistent cache), then one process measures.
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 set -uo pipefail
 stage=${1:?stage: bench, micro, cache, iteration, env, train or pack-site}
@@ -95,8 +96,18 @@ iteration)
 env)
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(quadruped_walk walker_run quadruped_run)
   # QPA_ENV_BATCHES="64 1024" narrows the batch sizes when a call has less time left
-  timeout "${QPA_ENV_S:-540}" python -m jax_env.bench --tasks "${tasks[@]}" --batches ${QPA_ENV_BATCHES:-15 64 1024 8192} --steps 20 \
-    --cpu-threads 1 0 --cpu-max-batch 1024 --out "$OUT/env.json" 2>&1 | grep -v '^Failed to import' | stamp > "$OUT/env.log"
+  batches=(${QPA_ENV_BATCHES:-15 64 1024 8192})
+  # Compiling is most of this stage (30-110 s per task and batch, one CPU core each): first every task and
+  # batch compiles in its own process side by side into JAX's persistent cache (their compile times, under
+  # that contention, in compile_*.log), then one process measures alone, loading the programs from the cache
+  for t in "${tasks[@]}"; do for b in "${batches[@]}"; do
+    timeout "${QPA_COMPILE_S:-300}" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1 \
+      | grep -v '^Failed to import' > "$OUT/compile_${t}_$b.log" &
+  done; done
+  wait
+  timeout "${QPA_ENV_S:-300}" python -m jax_env.bench --tasks "${tasks[@]}" --batches "${batches[@]}" --steps 20 \
+    --cpu-threads 1 0 --cpu-max-batch 1024 --cpu-serial-max-batch 64 --out "$OUT/env.json" 2>&1 | grep -v '^Failed to import' | stamp > "$OUT/env.log"
+  cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log
   ;;
 train)
   # A warm box keeps /tmp between calls: a later call resumes the sweep where SIGTERM (from `timeout`, well

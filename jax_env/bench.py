@@ -32,7 +32,10 @@ def _time(fn, steps):
     return (time.perf_counter() - t0) / steps
 
 
-def bench_task(name, batches, steps, solver, backend="mjx"):
+def bench_task(name, batches, steps, solver, backend="mjx", compile_only=False):
+    """Our control step and raw ``mjx.step`` per batch size; ``compile_only`` builds and compiles both
+    (filling JAX's persistent compilation cache, jax_env/compile_cache.py) and records only the compile
+    times, so that several processes can compile side by side before one measures alone."""
     import jax
     from mujoco import mjx
 
@@ -48,7 +51,7 @@ def bench_task(name, batches, steps, solver, backend="mjx"):
         env.reset()
         env.step(actions)
         compile_s = time.perf_counter() - t0
-        ours = _time(lambda: env.step(actions), steps)
+        ours = None if compile_only else _time(lambda: env.step(actions), steps)
 
         # raw mjx.step: one physics step on the same batch (the backend's model), outputs left on the device
         data = env._impl.state.data
@@ -56,6 +59,10 @@ def bench_task(name, batches, steps, solver, backend="mjx"):
         t0 = time.perf_counter()
         jax.block_until_ready(raw_step(data))
         raw_compile = time.perf_counter() - t0
+        if compile_only:
+            rows.append(dict(task=name, backend=backend, batch=b, solver=solver, compile_s=compile_s, raw_compile_s=raw_compile))
+            print(json.dumps(rows[-1]), flush=True)
+            continue
 
         def raw():
             jax.block_until_ready(raw_step(data))
@@ -132,6 +139,17 @@ def main():
     ap.add_argument("--dm-steps", type=int, default=2000)
     ap.add_argument("--cpu-threads", nargs="+", type=int, default=[1, 0], help="env.threads of the cpu rows (0 = all cores, 1 = the serial loop)")
     ap.add_argument("--cpu-max-batch", type=int, default=1024, help="largest batch the cpu rows run")
+    ap.add_argument(
+        "--cpu-serial-max-batch",
+        type=int,
+        default=None,
+        help="largest batch of the serial (env.threads = 1) cpu rows (building 1024 dm_control environments in one process takes ~90 s)",
+    )
+    ap.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="build and compile each task and batch (ours and raw mjx.step), print the compile times, measure nothing",
+    )
     ap.add_argument("--skip-mjx", action="store_true", help="only the dm_control and cpu rows")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -139,13 +157,20 @@ def main():
     for name in args.tasks:
         if not args.skip_mjx:
             for backend in args.backends:
-                rows += bench_task(name, args.batches, args.steps, args.solver, backend)
+                rows += bench_task(name, args.batches, args.steps, args.solver, backend, args.compile_only)
+        if args.compile_only:
+            continue
         dm[name] = bench_dm_control(name, args.dm_steps)
         print(json.dumps(dict(task=name, dm_control_cpu_control_steps_per_s=dm[name])), flush=True)
         for b in (b for b in args.batches if b <= args.cpu_max_batch):
             for threads in args.cpu_threads:
+                if threads == 1 and args.cpu_serial_max_batch is not None and b > args.cpu_serial_max_batch:
+                    continue
                 cpu.append(bench_cpu(name, b, threads, args.steps))
                 print(json.dumps(cpu[-1]), flush=True)
+    if args.compile_only:
+        _save(args.out, dict(rows=rows))
+        return
     print(f"\n{len(os.sched_getaffinity(0))} CPU cores\n")
     print("| task | B | cpu backend threads | cpu control steps/s | x one dm_control env | start s | mjx control steps/s (same B) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
