@@ -91,7 +91,7 @@ iteration)
   timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device vulkan --runs 15 --iters 5 --precision "${QPA_PRECISION:-f32}" --no-reward \
     --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
     --iteration-set 'env.backend="mjx"' --iteration-set pebble.unsup_steps=1000 --iteration-steps 300 --out "$OUT/iteration.md" "$@" 2>&1 \
-    | grep -v '^Failed to import' | stamp > "$OUT/iteration.log"
+    | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration.log"
   ;;
 env)
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(quadruped_walk walker_run quadruped_run)
@@ -102,11 +102,11 @@ env)
   # that contention, in compile_*.log), then one process measures alone, loading the programs from the cache
   for t in "${tasks[@]}"; do for b in "${batches[@]}"; do
     timeout "${QPA_COMPILE_S:-300}" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1 \
-      | grep -v '^Failed to import' > "$OUT/compile_${t}_$b.log" &
+      | grep --line-buffered -v '^Failed to import' > "$OUT/compile_${t}_$b.log" &
   done; done
   wait
   timeout "${QPA_ENV_S:-300}" python -m jax_env.bench --tasks "${tasks[@]}" --batches "${batches[@]}" --steps 20 \
-    --cpu-threads 1 0 --cpu-max-batch 1024 --cpu-serial-max-batch 64 --out "$OUT/env.json" 2>&1 | grep -v '^Failed to import' | stamp > "$OUT/env.log"
+    --cpu-threads 1 0 --cpu-max-batch "${QPA_CPU_MAX_BATCH:-1024}" --cpu-serial-max-batch 64 --out "$OUT/env.json" 2>&1 | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/env.log"
   cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log
   ;;
 train)
