@@ -495,10 +495,22 @@ pub(crate) struct RunLogs<'a> {
 
 impl RunLogs<'_> {
     /// One evaluation of every run still going: its `eval.csv` row (both logs flushed) and its summary.
-    pub fn evaluation(&mut self, results: Vec<(f64, Vec<f64>)>, steps: u64, episodes: &[u64], budgets: &[Budget], spec: &EnvSpec) -> Result<()> {
-        for (r, (ret, info)) in results.into_iter().enumerate() {
+    pub fn evaluation(&mut self, results: Vec<Evaluation>, steps: u64, episodes: &[u64], budgets: &[Budget], spec: &EnvSpec) -> Result<()> {
+        for (r, e) in results.into_iter().enumerate() {
             if self.summaries[r].error.is_some() {
                 continue;
+            }
+            let (ret, info) = (e.mean_return, e.mean_info);
+            if e.diverged > 0 {
+                let s = &mut self.summaries[r];
+                s.nan_resets += e.diverged as u64;
+                eprintln!(
+                    "warning: run {} (seed {}): {} evaluation episode(s) at step {steps} diverged (non-finite physics); {}",
+                    s.dir.display(),
+                    s.seed,
+                    e.diverged,
+                    if e.diverged < e.episodes { "left out of the mean return" } else { "every one did: the mean is of the returns up to the divergence" }
+                );
             }
             let fb = budgets[r];
             let mut row = vec![
@@ -559,26 +571,44 @@ fn sac_update(
     metrics
 }
 
+/// One run's evaluation: the mean return and the mean final info values over its episodes that ended,
+/// and how many of its episodes diverged (non-finite physics, reset by the environment mid-episode).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Evaluation {
+    pub mean_return: f64,
+    pub mean_info: Vec<f64>,
+    pub episodes: usize,
+    pub diverged: usize,
+}
+
 /// Run every run's evaluation episodes in parallel with the deterministic actions `policy` gives for
-/// `[R, n, obs]` observations; returns per run the mean return and the mean final info values.
+/// `[R, n, obs]` observations. An episode whose physics went non-finite ends there (the environment reset
+/// it, so it would otherwise run past the time limit) and is left out of its run's means, as the
+/// simulator's failure and not the policy's return; only where every episode of a run diverged do the
+/// means fall back to the returns up to the divergence.
 pub(crate) fn evaluate(
     env: &mut dyn BatchEnv,
     spec: &EnvSpec,
     n: usize,
     runs: usize,
     mut policy: impl FnMut(Vec<f32>) -> Vec<f32>,
-) -> Result<Vec<(f64, Vec<f64>)>> {
+) -> Result<Vec<Evaluation>> {
     let k = spec.info_names.len();
     let mut obs = env.reset();
     let mut ret = vec![0f64; runs * n];
     let mut info = vec![0f64; runs * n * k];
     let mut done = vec![false; runs * n];
+    let mut diverged = vec![false; runs * n];
     let mut guard = 0;
     while !done.iter().all(|d| *d) {
         let actions = policy(obs.clone());
         let res = env.step(&actions)?;
         for i in 0..runs * n {
             if done[i] {
+                continue;
+            }
+            if res.diverged(i) {
+                (done[i], diverged[i]) = (true, true);
                 continue;
             }
             ret[i] += res.reward[i] as f64;
@@ -597,9 +627,16 @@ pub(crate) fn evaluate(
     }
     Ok((0..runs)
         .map(|r| {
-            let mean_ret = ret[r * n..(r + 1) * n].iter().sum::<f64>() / n as f64;
-            let mean_info = (0..k).map(|j| (0..n).map(|t| info[(r * n + t) * k + j]).sum::<f64>() / n as f64).collect();
-            (mean_ret, mean_info)
+            let eps = r * n..(r + 1) * n;
+            let n_div = diverged[eps.clone()].iter().filter(|d| **d).count();
+            let kept: Vec<usize> = if n_div < n { eps.filter(|&i| !diverged[i]).collect() } else { eps.collect() };
+            let mean = |f: &dyn Fn(usize) -> f64| kept.iter().map(|&i| f(i)).sum::<f64>() / kept.len() as f64;
+            Evaluation {
+                mean_return: mean(&|i| ret[i]),
+                mean_info: (0..k).map(|j| mean(&|i| info[i * k + j])).collect(),
+                episodes: n,
+                diverged: n_div,
+            }
         })
         .collect())
 }
@@ -682,4 +719,63 @@ pub fn group_plans(plans: Vec<RunPlan>) -> Vec<Vec<RunPlan>> {
         }
     }
     groups.into_iter().map(|(_, g)| g).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qpa_env::StepResult;
+
+    /// Reward 1 a step, a 5-step time limit; the environments in `diverge_at` (env, step) go non-finite at
+    /// that step of their episode and are reset by the environment (their clock starts again), as jax_env does.
+    struct Diverging {
+        spec: EnvSpec,
+        t: Vec<usize>,
+        diverge_at: Vec<(usize, usize)>,
+    }
+
+    impl BatchEnv for Diverging {
+        fn spec(&self) -> &EnvSpec {
+            &self.spec
+        }
+        fn num_envs(&self) -> usize {
+            self.t.len()
+        }
+        fn reset(&mut self) -> Vec<f32> {
+            self.t.iter_mut().for_each(|t| *t = 0);
+            vec![0.0; self.t.len()]
+        }
+        fn step(&mut self, _actions: &[f32]) -> qpa_env::Result<StepResult> {
+            let n = self.t.len();
+            let mut res = StepResult {
+                next_obs: vec![0.0; n],
+                obs: vec![0.0; n],
+                reward: vec![1.0; n],
+                terminated: vec![false; n],
+                truncated: vec![false; n],
+                info: vec![],
+                nan_reset: vec![false; n],
+            };
+            for i in 0..n {
+                self.t[i] += 1;
+                if self.diverge_at.contains(&(i, self.t[i])) {
+                    (res.nan_reset[i], res.reward[i], self.t[i]) = (true, f32::NAN, 0);
+                } else if self.t[i] == self.spec.episode_len {
+                    (res.truncated[i], self.t[i]) = (true, 0);
+                }
+            }
+            Ok(res)
+        }
+    }
+
+    #[test]
+    fn an_evaluation_episode_whose_physics_diverged_ends_there_and_is_left_out_of_the_mean() {
+        let spec = EnvSpec { name: "diverging".into(), obs_dim: 1, act_dim: 1, episode_len: 5, info_names: vec![] };
+        // run 0: its first episode diverges at step 3; run 1: both of its episodes diverge (steps 2 and 4)
+        let mut env = Diverging { spec: spec.clone(), t: vec![0; 4], diverge_at: vec![(0, 3), (2, 2), (3, 4)] };
+        let out = evaluate(&mut env, &spec, 2, 2, |o| vec![0.0; o.len()]).unwrap();
+        assert_eq!(out[0], Evaluation { mean_return: 5.0, mean_info: vec![], episodes: 2, diverged: 1 });
+        // every episode diverged: the mean of the returns before the divergence, (1 + 3) / 2
+        assert_eq!(out[1], Evaluation { mean_return: 2.0, mean_info: vec![], episodes: 2, diverged: 2 });
+    }
 }
