@@ -13,6 +13,7 @@
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
+#   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min)
 #   iteration  (wheels and .pylib carried) `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
 #          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
 #   env    (wheels and .pylib carried) jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
@@ -21,7 +22,7 @@
 #          by side first (into JAX's persistent cache), then one process measures.
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, iteration, env, train or pack-site}
+stage=${1:?stage: bench, micro, cache, sac, iteration, env, train or pack-site}
 shift
 if [ "$stage" = pack-site ]; then
   # (dev machine) the wheels in .gpubuild/whl unpacked as `pip install --target` would lay them out (these
@@ -84,6 +85,12 @@ cache)
       --runs 15 --iters 10 --precision f16 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
   done
   du -sh /tmp/qpa-kernels "$HOME/.cache/nvidia" > "$OUT/cache_size.txt" 2>&1
+  ;;
+sac)
+  # one short process: the SAC rows alone at QPA_RUNS (default 15) and QPA_PRECISION (default f32), a small
+  # matmul row first; fits a call's last few minutes (a fresh process's first paper-size update: ~190 s)
+  timeout "${QPA_BENCH_S:-300}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters 5 --precision "${QPA_PRECISION:-f32}" \
+    --no-reward --matmul 1024 --row-cap-s 3 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
 iteration)
   # (wheels and .pylib carried) the whole-iteration row and the walker_walk-100 projection, MJX physics:
