@@ -24,9 +24,16 @@ export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 # The labelling page's tests (tests/human.rs, jax_env/tests/test_render.py): MuJoCo renders on the CPU
 # through OSMesa (libosmesa6); Debian's chromium and playwright-core from npm drive the page (never
 # `playwright install`: it downloads its own browser build).
-if [ ! -x /usr/bin/chromium ] || ! command -v npm >/dev/null || ! ldconfig -p | grep libOSMesa >/dev/null; then
+# Only the missing ones are installed: a node/npm from elsewhere (NodeSource) conflicts with Debian's
+# nodejs and npm packages, and asking for them anyway fails the whole install.
+missing=()
+[ -x /usr/bin/chromium ] || missing+=(chromium)
+command -v node >/dev/null || missing+=(nodejs)
+command -v npm >/dev/null || missing+=(npm)
+ldconfig -p | grep libOSMesa >/dev/null || missing+=(libosmesa6)
+if [ ${#missing[@]} -gt 0 ]; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium nodejs npm libosmesa6 >/dev/null
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
   else
     echo "the labelling-page tests need /usr/bin/chromium, node, npm and libOSMesa (Debian: apt-get install chromium nodejs npm libosmesa6)" >&2
     exit 1
