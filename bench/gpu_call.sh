@@ -3,7 +3,7 @@
 # Run on the GPU box from the project root with `.gl/` (Vulkan loader debs), `.gpubuild/` (the packaged
 # extension `qpa-gpu.tar.xz` from crates/qpa-py/package.sh, xz-compressed to fit the carry limit, and for
 # the train stage the MuJoCo/MJX wheels in `whl/`) and, for the train stage, `.pylib/` (dm_control) carried:
-#   bash bench/gpu_call.sh bench|micro|cache|iteration|env|train [extra args]
+#   bash bench/gpu_call.sh bench|micro|cache|sac|iteration|env|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
@@ -17,7 +17,8 @@
 #   iteration  (wheels and .pylib carried) `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
 #          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
 #   env    (wheels and .pylib carried) jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
-#          8192 beside raw mjx.step and dm_control, and the cpu backend serial and on all cores (B = 15 too);
+#          8192 beside raw mjx.step and dm_control, and the cpu backend on all cores to QPA_CPU_MAX_BATCH
+#          (default 1024) and serial to B = 64 (B = 15 too);
 #          extra args replace the task list. Each task compiles 30-110 s per batch size: all compile side
 #          by side first (into JAX's persistent cache), then one process measures.
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
@@ -106,9 +107,11 @@ env)
   batches=(${QPA_ENV_BATCHES:-15 64 1024 8192})
   # Compiling is most of this stage (30-110 s per task and batch, one CPU core each): first every task and
   # batch compiles in its own process side by side into JAX's persistent cache (their compile times, under
-  # that contention, in compile_*.log), then one process measures alone, loading the programs from the cache
+  # that contention, gathered in compile.log, each with its exit status: a compile cut by QPA_COMPILE_S
+  # leaves the measuring process to compile that one cold), then one process measures alone, loading the
+  # programs from the cache
   for t in "${tasks[@]}"; do for b in "${batches[@]}"; do
-    timeout "${QPA_COMPILE_S:-300}" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1 \
+    ( timeout "${QPA_COMPILE_S:-300}" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1; echo "compile $t B=$b: exit $?" ) \
       | grep --line-buffered -v '^Failed to import' > "$OUT/compile_${t}_$b.log" &
   done; done
   wait
