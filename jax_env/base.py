@@ -9,6 +9,7 @@ What this module does not do: batching, auto-reset and time limits (``wrappers.p
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any
 
 import jax
@@ -17,6 +18,21 @@ import mujoco
 from mujoco import mjx
 
 from jax_env import compile_cache
+
+
+def full_precision_matmuls() -> str:
+    """Have JAX compute float32 matrix products in float32 (``highest``); returns the setting in force.
+
+    On Ampere and later NVIDIA GPUs (the H100) JAX's default computes them in TF32, a 10-bit mantissa, so
+    MJX's dynamics and constraint solver drift from float32 MuJoCo there (the CPU, where our parity tests
+    run, is unaffected) and a stiff contact can go non-finite; MuJoCo Playground sets ``highest`` for the same
+    reason. A ``JAX_DEFAULT_MATMUL_PRECISION`` the user set is kept. Process-wide, like JAX's setting itself:
+    it applies to what is traced after it."""
+    chosen = os.environ.get("JAX_DEFAULT_MATMUL_PRECISION")
+    if chosen:
+        return chosen
+    jax.config.update("jax_default_matmul_precision", "highest")
+    return "highest"
 
 
 @jax.tree_util.register_dataclass
@@ -171,6 +187,7 @@ class MjxTask:
         """``impl``: 'jax' (MJX's own) or 'warp' (MuJoCo Warp through MJX, ``warp_impl``); ``worlds``: how
         many environments one batched call steps (Warp sizes its shared contact buffer by it)."""
         compile_cache.enable()
+        full_precision_matmuls()
         xml, assets = dm_control_asset(self.domain)
         xml = self.edit_xml(xml)
         if solver not in ("fast", "dm_control"):

@@ -77,6 +77,7 @@ def bench_task(name, batches, steps, solver, backend="mjx", compile_only=False):
                 batch=b,
                 solver=solver,
                 n_substeps=task.n_substeps,
+                matmul_precision=str(jax.config.jax_default_matmul_precision),
                 control_steps_per_s=control,
                 physics_steps_per_s_ours=control * task.n_substeps,
                 raw_mjx_physics_steps_per_s=physics_raw,
