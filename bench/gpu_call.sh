@@ -22,9 +22,38 @@
 #          extra args replace the task list. Each task compiles 30-110 s per batch size: all compile side
 #          by side first (into JAX's persistent cache), then one process measures.
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
+# On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, sac, iteration, env, train or pack-site}
+stage=${1:?stage: bench, micro, cache, sac, iteration, env, train, or on the dev machine prepare or pack-site}
 shift
+if [ "$stage" = prepare ]; then
+  # (dev machine, once a session: a fresh machine keeps nothing) every ignored folder the stages carry:
+  # .gl (Vulkan loaders) and the MuJoCo/MJX wheels from ../shared/device/prepare.sh, the wheels unpacked
+  # into .gpubuild/site.tar.xz, dm_control and its compiled needs for the box's Python 3.12 in .pylib/
+  # (without the locomotion/dog assets and tests no task here reads: 25 MB instead of 65), and with
+  # `prepare build` the Vulkan extension .gpubuild/qpa-gpu.tar.xz (~16 min cold on 2 cores).
+  set -e
+  bash ../shared/device/prepare.sh
+  grep -qx '/.pylib/' .git/info/exclude || echo '/.pylib/' >> .git/info/exclude
+  grep -qx '/.gpubuild/' .git/info/exclude || echo '/.gpubuild/' >> .git/info/exclude
+  mkdir -p .gpubuild/whl && cp .whl/*.whl .gpubuild/whl/
+  bash bench/gpu_call.sh pack-site
+  pins=$(grep -E '^dm_control==' jax_env/requirements.txt)
+  rm -rf /tmp/qpa-pylib && mkdir -p /tmp/qpa-pylib
+  python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+    --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
+    --platform manylinux2014_x86_64 -d /tmp/qpa-pylib "$pins" dm-env dm-tree labmaze lxml protobuf pyparsing tqdm
+  rm -rf .pylib && mkdir .pylib
+  for w in /tmp/qpa-pylib/*.whl; do unzip -q -o "$w" -d .pylib; done
+  (cd .pylib/dm_control && rm -rf locomotion/soccer locomotion/walkers suite/dog_assets mujoco/testing blender \
+    mjcf/test_assets third_party suite/all_domains.png)
+  find .pylib -name '*_test.py' -delete
+  if [ "${1:-}" = build ]; then
+    PYO3_PYTHON=python3 bash crates/qpa-py/package.sh && cp dist/qpa-gpu.tar.xz .gpubuild/
+  fi
+  du -sh .gl .gpubuild/site.tar.xz .pylib .gpubuild/qpa-gpu.tar.xz 2>/dev/null
+  exit 0
+fi
 if [ "$stage" = pack-site ]; then
   # (dev machine) the wheels in .gpubuild/whl unpacked as `pip install --target` would lay them out (these
   # wheels have no .data folders and no entry points), as one xz archive
