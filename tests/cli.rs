@@ -93,7 +93,7 @@ fn training_writes_bpref_columns_and_the_resolved_config() {
         assert!(rows.iter().all(|r| r.split(',').count() == header.len()));
         let eval = std::fs::read_to_string(dir.join("eval.csv")).unwrap();
         assert_eq!(eval.lines().next().unwrap(),
-            "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,final_distance");
+            "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,diverged_episodes,final_distance");
         assert_eq!(eval.lines().count(), 3, "evaluations at 150 and 300");
         let resolved = std::fs::read_to_string(dir.join("config.toml")).unwrap();
         let back = qpa_core::config::parse(&resolved, &[]).unwrap();

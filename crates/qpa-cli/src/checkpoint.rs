@@ -23,7 +23,8 @@ use crate::train_ppo::ObsNorm;
 
 /// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.
 /// 2: the twin critics are one network of 2R slots (`nets::Critic`), its optimizer 2R slots.
-pub(crate) const VERSION: u32 = 2;
+/// 3: `eval.csv` has a `diverged_episodes` column (a resumed run appends to its file).
+pub(crate) const VERSION: u32 = 3;
 
 /// Where and how often a group saves itself.
 #[derive(Debug, Clone, PartialEq)]

@@ -25,9 +25,10 @@ pub const TRAIN_COLUMNS: &[&str] = &[
     "actor_entropy",
 ];
 
-/// Leading columns of `eval.csv`; the task's `final_<info>` columns follow.
+/// Leading columns of `eval.csv` (B-Pref's, then how many of the evaluation's episodes diverged: left out
+/// of its means); the task's `final_<info>` columns follow.
 pub const EVAL_COLUMNS: &[&str] =
-    &["episode", "step", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback"];
+    &["episode", "step", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback", "diverged_episodes"];
 
 pub struct CsvLog {
     out: BufWriter<File>,

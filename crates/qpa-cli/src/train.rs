@@ -45,7 +45,8 @@ pub struct RunSummary {
     pub evals: Vec<EvalResult>,
     /// Per-run losses of every update, when asked for (tests compare runs alone and in a batch).
     pub loss_trace: Vec<[f32; 2]>,
-    /// Environments reset because their state went non-finite (`env/nan_resets`).
+    /// Environments reset because their state went non-finite (`env/nan_resets`): training environments
+    /// and evaluation episodes (those also in `eval.csv`'s `diverged_episodes`).
     pub nan_resets: u64,
     /// Why the run stopped early (a non-finite loss or parameter), if it did; also in `error.txt`.
     pub error: Option<String>,
@@ -509,7 +510,11 @@ impl RunLogs<'_> {
                     s.dir.display(),
                     s.seed,
                     e.diverged,
-                    if e.diverged < e.episodes { "left out of the mean return" } else { "every one did: the mean is of the returns up to the divergence" }
+                    if e.diverged < e.episodes {
+                        "left out of the means"
+                    } else {
+                        "every one did: the return is the mean of the returns up to the divergence, the final info is empty"
+                    }
                 );
             }
             let fb = budgets[r];
@@ -520,8 +525,10 @@ impl RunLogs<'_> {
                 Some(ret),
                 Some(fb.total as f64),
                 Some(fb.labeled as f64),
+                Some(e.diverged as f64),
             ];
-            row.extend(spec.eval_values(&info).into_iter().map(Some));
+            // no episode reached its end: no final info (an empty cell, not a made-up value)
+            row.extend(spec.eval_values(&info).into_iter().map(|v| v.is_finite().then_some(v)));
             self.eval[r].row(&row)?;
             self.eval[r].flush()?;
             self.train[r].flush()?;
@@ -573,6 +580,8 @@ fn sac_update(
 
 /// One run's evaluation: the mean return and the mean final info values over its episodes that ended,
 /// and how many of its episodes diverged (non-finite physics, reset by the environment mid-episode).
+/// Where every episode diverged, `mean_return` is the mean of the returns up to the divergence and
+/// `mean_info` is NaN (no episode reached a final step).
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Evaluation {
     pub mean_return: f64,
@@ -584,8 +593,8 @@ pub(crate) struct Evaluation {
 /// Run every run's evaluation episodes in parallel with the deterministic actions `policy` gives for
 /// `[R, n, obs]` observations. An episode whose physics went non-finite ends there (the environment reset
 /// it, so it would otherwise run past the time limit) and is left out of its run's means, as the
-/// simulator's failure and not the policy's return; only where every episode of a run diverged do the
-/// means fall back to the returns up to the divergence.
+/// simulator's failure and not the policy's return; only where every episode of a run diverged does the
+/// return fall back to the returns up to the divergence (the final info is then NaN).
 pub(crate) fn evaluate(
     env: &mut dyn BatchEnv,
     spec: &EnvSpec,
@@ -629,11 +638,13 @@ pub(crate) fn evaluate(
         .map(|r| {
             let eps = r * n..(r + 1) * n;
             let n_div = diverged[eps.clone()].iter().filter(|d| **d).count();
-            let kept: Vec<usize> = if n_div < n { eps.filter(|&i| !diverged[i]).collect() } else { eps.collect() };
-            let mean = |f: &dyn Fn(usize) -> f64| kept.iter().map(|&i| f(i)).sum::<f64>() / kept.len() as f64;
+            let ended: Vec<usize> = eps.clone().filter(|&i| !diverged[i]).collect();
+            let mean = |of: &[usize], f: &dyn Fn(usize) -> f64| of.iter().map(|&i| f(i)).sum::<f64>() / of.len() as f64;
+            let all: Vec<usize> = eps.collect();
             Evaluation {
-                mean_return: mean(&|i| ret[i]),
-                mean_info: (0..k).map(|j| mean(&|i| info[i * k + j])).collect(),
+                mean_return: if ended.is_empty() { mean(&all, &|i| ret[i]) } else { mean(&ended, &|i| ret[i]) },
+                // an empty `ended` gives 0 / 0 = NaN: no final info exists
+                mean_info: (0..k).map(|j| mean(&ended, &|i| info[i * k + j])).collect(),
                 episodes: n,
                 diverged: n_div,
             }
@@ -726,8 +737,9 @@ mod tests {
     use super::*;
     use qpa_env::StepResult;
 
-    /// Reward 1 a step, a 5-step time limit; the environments in `diverge_at` (env, step) go non-finite at
-    /// that step of their episode and are reset by the environment (their clock starts again), as jax_env does.
+    /// Reward 1 a step, a 5-step time limit, one info value (the step of the episode); the environments in
+    /// `diverge_at` (env, step) go non-finite at that step of their episode and are reset by the environment
+    /// (their clock starts again), as jax_env does.
     struct Diverging {
         spec: EnvSpec,
         t: Vec<usize>,
@@ -753,13 +765,14 @@ mod tests {
                 reward: vec![1.0; n],
                 terminated: vec![false; n],
                 truncated: vec![false; n],
-                info: vec![],
+                info: vec![0.0; n],
                 nan_reset: vec![false; n],
             };
             for i in 0..n {
                 self.t[i] += 1;
+                res.info[i] = self.t[i] as f32;
                 if self.diverge_at.contains(&(i, self.t[i])) {
-                    (res.nan_reset[i], res.reward[i], self.t[i]) = (true, f32::NAN, 0);
+                    (res.nan_reset[i], res.reward[i], res.info[i], self.t[i]) = (true, f32::NAN, f32::NAN, 0);
                 } else if self.t[i] == self.spec.episode_len {
                     (res.truncated[i], self.t[i]) = (true, 0);
                 }
@@ -769,13 +782,30 @@ mod tests {
     }
 
     #[test]
-    fn an_evaluation_episode_whose_physics_diverged_ends_there_and_is_left_out_of_the_mean() {
-        let spec = EnvSpec { name: "diverging".into(), obs_dim: 1, act_dim: 1, episode_len: 5, info_names: vec![] };
+    fn an_evaluation_episode_whose_physics_diverged_ends_there_and_is_left_out_of_the_means() {
+        let spec = EnvSpec { name: "diverging".into(), obs_dim: 1, act_dim: 1, episode_len: 5, info_names: vec!["t".into()] };
         // run 0: its first episode diverges at step 3; run 1: both of its episodes diverge (steps 2 and 4)
         let mut env = Diverging { spec: spec.clone(), t: vec![0; 4], diverge_at: vec![(0, 3), (2, 2), (3, 4)] };
         let out = evaluate(&mut env, &spec, 2, 2, |o| vec![0.0; o.len()]).unwrap();
-        assert_eq!(out[0], Evaluation { mean_return: 5.0, mean_info: vec![], episodes: 2, diverged: 1 });
-        // every episode diverged: the mean of the returns before the divergence, (1 + 3) / 2
-        assert_eq!(out[1], Evaluation { mean_return: 2.0, mean_info: vec![], episodes: 2, diverged: 2 });
+        assert_eq!(out[0], Evaluation { mean_return: 5.0, mean_info: vec![5.0], episodes: 2, diverged: 1 });
+        // every episode diverged: the return is the mean of the returns before the divergence, (1 + 3) / 2,
+        // and there is no final info
+        assert_eq!((out[1].mean_return, out[1].episodes, out[1].diverged), (2.0, 2, 2));
+        assert!(out[1].mean_info[0].is_nan());
+
+        // eval.csv: the count of diverged episodes, an empty final info where none ended; env/nan_resets
+        let tmp = tempfile::tempdir().unwrap();
+        let dirs: Vec<PathBuf> = (0..2).map(|r| tmp.path().join(format!("run{r}"))).collect();
+        dirs.iter().for_each(|d| std::fs::create_dir(d).unwrap());
+        let (mut train, mut eval) = open_logs(&dirs, &spec.eval_columns(), None).unwrap();
+        let mut summaries: Vec<RunSummary> = dirs.iter().map(|d| RunSummary::new(d.clone(), 0)).collect();
+        summaries[0].nan_resets = 4; // from training
+        let mut logs = RunLogs { train: &mut train, eval: &mut eval, summaries: &mut summaries };
+        logs.evaluation(out, 100, &[7, 8], &[Budget::new(10, 5); 2], &spec).unwrap();
+        let rows: Vec<String> = dirs.iter().map(|d| std::fs::read_to_string(d.join("eval.csv")).unwrap()).collect();
+        assert_eq!(rows[0], "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,diverged_episodes,final_t\n7,100,5,5,0,0,1,5\n");
+        assert_eq!(rows[1].lines().nth(1), Some("8,100,2,2,0,0,2,"));
+        assert_eq!((summaries[0].nan_resets, summaries[1].nan_resets), (5, 2));
+        assert_eq!(summaries[1].evals[0].true_return, 2.0);
     }
 }
