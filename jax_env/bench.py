@@ -154,6 +154,8 @@ def main():
     ap.add_argument("--skip-mjx", action="store_true", help="only the dm_control and cpu rows")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    if args.compile_only and args.skip_mjx:
+        ap.error("--compile-only compiles the MJX programs, which --skip-mjx leaves out: nothing to do")
     rows, dm, cpu = [], {}, []
     for name in args.tasks:
         if not args.skip_mjx:
