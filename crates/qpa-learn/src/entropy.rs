@@ -13,23 +13,37 @@ use crate::nets::{tensor3, to_vec};
 /// Stored observations compared per chunk.
 const CHUNK: usize = 4096;
 
-/// k-th nearest-neighbour distance of each of `obs` (`[R, B, o]`) among `full[r]` (`[N, o]`, the same N
-/// for every run): `[R, B]`.
+/// k-th nearest-neighbour distance of each of `obs` (`[R, B, o]`) among `full[r]` (`[N_r, o]`): `[R, B]`.
+/// Runs may hold different numbers of observations (a diverged environment's transition never enters its
+/// run's buffer); a run's missing rows are padded at an infinite distance.
 pub fn knn_distance(obs: &[f32], full: &[&[f32]], runs: usize, b: usize, o: usize, k: usize, device: &Device) -> Vec<f32> {
-    let n = full[0].len() / o;
-    assert!(full.iter().all(|f| f.len() == n * o), "every run holds the same number of observations");
-    assert!(n > k, "need more than k = {k} stored observations, have {n}");
+    assert_eq!(full.len(), runs, "one set of stored observations per run");
+    let ns: Vec<usize> = full.iter().map(|f| f.len() / o).collect();
+    for (r, &nr) in ns.iter().enumerate() {
+        assert!(nr > k, "run {r}: need more than k = {k} stored observations, have {nr}");
+    }
+    let n = ns.iter().copied().max().unwrap_or(0);
     let q = tensor3(obs.to_vec(), [runs, b, o], device); // [R, B, o]
     let q_sq = q.clone().square().sum_dim(2); // [R, B, 1]
     let mut best: Option<Tensor<3>> = None; // [R, B, k+1] smallest distances so far
     let mut at = 0;
     while at < n {
         let c = CHUNK.min(n - at);
-        let host: Vec<f32> = full.iter().flat_map(|f| f[at * o..(at + c) * o].iter().copied()).collect();
+        let mut host = Vec::with_capacity(runs * c * o);
+        let mut pad = vec![0f32; runs * c]; // +inf where run r has no row `at + j`
+        for (r, f) in full.iter().enumerate() {
+            let (from, have) = (at.min(ns[r]), ns[r].saturating_sub(at).min(c));
+            host.extend_from_slice(&f[from * o..(from + have) * o]);
+            host.resize(host.len() + (c - have) * o, 0.0);
+            pad[r * c + have..(r + 1) * c].fill(f32::INFINITY);
+        }
         let x = tensor3(host, [runs, c, o], device); // [R, c, o]
         let x_sq = x.clone().square().sum_dim(2).swap_dims(1, 2); // [R, 1, c]
         // |q - x|² = |q|² + |x|² - 2 q·x, clamped at 0 against rounding
-        let d2 = (q_sq.clone() + x_sq - q.clone().matmul(x.swap_dims(1, 2)) * 2.0).clamp_min(0.0); // [R, B, c]
+        let mut d2 = (q_sq.clone() + x_sq - q.clone().matmul(x.swap_dims(1, 2)) * 2.0).clamp_min(0.0); // [R, B, c]
+        if pad.iter().any(|p| p.is_infinite()) {
+            d2 = d2 + tensor3(pad, [runs, 1, c], device);
+        }
         let cand = match best.take() {
             Some(prev) => Tensor::cat(vec![prev, d2], 2),
             None => d2,
@@ -97,6 +111,27 @@ mod tests {
         let q: Vec<f32> = [&a[..6], &b[..6]].concat(); // 3 queries per run, dim 2
         let got = knn_distance(&q, &[&a, &b], 2, 3, 2, 5, &d);
         for (r, full) in [&a, &b].iter().enumerate() {
+            for i in 0..3 {
+                let (qx, qy) = (q[r * 6 + 2 * i], q[r * 6 + 2 * i + 1]);
+                let mut ds: Vec<f64> = (0..n)
+                    .map(|j| (((full[2 * j] - qx) as f64).powi(2) + ((full[2 * j + 1] - qy) as f64).powi(2)).sqrt())
+                    .collect();
+                ds.sort_by(f64::total_cmp);
+                assert!((got[r * 3 + i] as f64 - ds[5]).abs() < 1e-3, "run {r} query {i}: {} vs {}", got[r * 3 + i], ds[5]);
+            }
+        }
+    }
+
+    #[test]
+    fn knn_distance_takes_runs_holding_different_numbers_of_observations() {
+        let d = Device::flex();
+        // run 0 crosses a chunk boundary, run 1 ends inside the first chunk (its second chunk is all padding)
+        let (na, nb) = (CHUNK + 37, 97);
+        let a: Vec<f32> = (0..na * 2).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..nb * 2).map(|i| (i as f32 * 0.11).cos() * 3.0).collect();
+        let q: Vec<f32> = [&a[..6], &b[10..16]].concat(); // 3 queries per run, dim 2
+        let got = knn_distance(&q, &[&a, &b], 2, 3, 2, 5, &d);
+        for (r, (full, n)) in [(&a, na), (&b, nb)].into_iter().enumerate() {
             for i in 0..3 {
                 let (qx, qy) = (q[r * 6 + 2 * i], q[r * 6 + 2 * i + 1]);
                 let mut ds: Vec<f64> = (0..n)
