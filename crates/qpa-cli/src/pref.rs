@@ -9,7 +9,7 @@ use burn::tensor::Device;
 
 use qpa_core::config::{Config, Method, QueryMethod, RunPlan, RuneConfig};
 use qpa_core::preference::PreferenceBuffer;
-use qpa_core::query::{Budget, disagreement, entropy, kcenter_greedy, top_k};
+use qpa_core::query::{Budget, disagreement, entropy, kcenter_greedy, state_features, top_k};
 use qpa_core::replay::ReplayBuffer;
 use qpa_core::rng::{Rng, Stream, stream};
 use qpa_core::segments::{EpisodeFifo, EpisodeRecorder, SegRef, Segments, Window};
@@ -35,8 +35,6 @@ pub const SESSION_COLUMNS: &[&str] = &[
     "query_log_likelihood",
 ];
 
-/// SURF keeps at most this many unlabelled pairs per run (its ring buffer holds 5e5).
-const UNLABELED_CAP: usize = 500_000;
 
 /// The preference-learning state of a group of runs.
 /// [`Prefs`]' state on the host (checkpoints).
@@ -404,7 +402,7 @@ impl Prefs {
         };
         let semi = (c.run.method == Method::Surf).then_some(SemiSupervised {
             threshold: c.surf.threshold_u,
-            mu: c.surf.inv_label_ratio,
+            mu: c.surf.mu,
             lambda: c.surf.lambda_u,
             label_window: self.label_window,
         });
@@ -465,7 +463,7 @@ impl Prefs {
             pool.extend_from_slice(&s0.sa[q * w..(q + 1) * w]);
             pool.extend_from_slice(&s1.sa[q * w..(q + 1) * w]);
         }
-        let cap = UNLABELED_CAP * 2 * w;
+        let cap = self.cfg.surf.unlabeled_capacity * 2 * w;
         if pool.len() > cap {
             pool.drain(..pool.len() - cap);
         }
@@ -556,9 +554,10 @@ impl Prefs {
         let l = self.stored_len;
         let p0: Vec<SegRef> = pool.iter().map(|&i| c0[i]).collect();
         let p1: Vec<SegRef> = pool.iter().map(|&i| c1[i]).collect();
+        let (o, a) = (self.obs_dim, self.act_dim);
         let feats = interleave(&self.fifos[r].gather(&p0, l), &self.fifos[r].gather(&p1, l), pool.len());
-        let f = 2 * l * (self.obs_dim + self.act_dim);
-        let picked = kcenter_greedy(&feats, self.prefs[r].pairs(), f, n, &mut self.rngs[r]);
+        // the segments' observations only, of the candidates and of the labelled pairs, as B-Pref
+        let picked = kcenter_greedy(&state_features(&feats, o, a), &state_features(self.prefs[r].pairs(), o, a), 2 * l * o, n, &mut self.rngs[r]);
         picked.into_iter().map(|i| pool[i]).collect()
     }
 }

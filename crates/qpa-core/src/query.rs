@@ -2,8 +2,9 @@
 //!
 //! Candidates are drawn uniformly from the query buffer (see `segments.rs`); the scoring schemes rank them
 //! by the reward ensemble's predictions, given here as probabilities `P_m[σ1 ≻ σ0]` `[members, n]`
-//! computed elsewhere (the learn crate). k-center picks spread-out candidates in (obs, act) space, away
-//! from what is already labelled (B-Pref's `kcenter_sampling`, greedy 2-approximation of Sener & Savarese).
+//! computed elsewhere (the learn crate). k-center picks spread-out candidates in the space of their
+//! segments' observations (B-Pref's `kcenter_sampling` drops the actions: `sa[:, :, :ds]`), away from what
+//! is already labelled (greedy 2-approximation of Sener & Savarese).
 
 use rand::Rng as _;
 
@@ -41,6 +42,12 @@ pub fn entropy(probs: &[f32], members: usize) -> Vec<f32> {
 
 fn row(data: &[f32], f: usize, i: usize) -> &[f32] {
     &data[i * f..(i + 1) * f]
+}
+
+/// The observations of segment steps stored as `[.., obs_dim + act_dim]` rows: `[.., obs_dim]` (k-center's
+/// features).
+pub fn state_features(sa: &[f32], obs_dim: usize, act_dim: usize) -> Vec<f32> {
+    sa.chunks_exact(obs_dim + act_dim).flat_map(|step| step[..obs_dim].iter().copied()).collect()
 }
 
 /// Greedy k-center: pick `k` of the `n` candidate feature rows (`[n, f]`) one by one, each time the one
@@ -142,6 +149,17 @@ mod tests {
         let picks = kcenter_greedy(&c, &[0.0], 1, 2, &mut stream(0, Stream::Feedback, 0));
         // farthest from {0}: 11; then farthest from {0, 11}: 2 (distance 2) beats 10 (distance 1) and 1.
         assert_eq!(picks, vec![4, 2]);
+    }
+
+    #[test]
+    fn kcenter_features_are_the_observations_alone() {
+        // two steps of (obs 2, act 1)
+        assert_eq!(state_features(&[1.0, 2.0, 9.0, 3.0, 4.0, 8.0], 2, 1), vec![1.0, 2.0, 3.0, 4.0]);
+        // candidates whose observations are 0, 5, 6 but whose actions would make the first the farthest:
+        // the picks follow the observations
+        let sa = [0.0, 100.0, 5.0, 0.0, 6.0, 0.0];
+        let picks = kcenter_greedy(&state_features(&sa, 1, 1), &[0.0], 1, 2, &mut stream(0, Stream::Feedback, 0));
+        assert_eq!(picks, vec![2, 1]);
     }
 
     #[test]
