@@ -568,15 +568,31 @@ pub struct SurfConfig {
     pub crop_max: usize,
     /// Confidence above which a prediction becomes a pseudo-label. Default: 0.99.
     pub threshold_u: f64,
-    /// Unlabelled pairs per labelled pair (μ). Default: 4.
+    /// Unlabelled pairs added to the run's pool per query asked (SURF's `inv_label_ratio`: 100 in its DMC
+    /// commands, 10 in its MetaWorld ones and its config's default). A pair of `stored_len` steps takes
+    /// `2 · stored_len · (obs + act) · 4` bytes of host memory (walker: 14 KB). Default: 100.
     pub inv_label_ratio: usize,
+    /// Unlabelled batch ratio μ (seed Table "Additional hyperparameters of SURF"): each reward iteration
+    /// takes `μ · reward.batch_size` unlabelled pairs (fewer at the end of a pass over the pool). Default: 4.
+    pub mu: usize,
     /// Weight of the pseudo-label loss (λ_u). Default: 1.
     pub lambda_u: f64,
+    /// Most unlabelled pairs a run keeps (the oldest go first; SURF's ring buffer holds 5e5). Default: 500000.
+    pub unlabeled_capacity: usize,
 }
 
 impl Default for SurfConfig {
     fn default() -> Self {
-        SurfConfig { stored_len: 60, crop_min: 45, crop_max: 55, threshold_u: 0.99, inv_label_ratio: 4, lambda_u: 1.0 }
+        SurfConfig {
+            stored_len: 60,
+            crop_min: 45,
+            crop_max: 55,
+            threshold_u: 0.99,
+            inv_label_ratio: 100,
+            mu: 4,
+            lambda_u: 1.0,
+            unlabeled_capacity: 500_000,
+        }
     }
 }
 
@@ -1082,6 +1098,8 @@ impl Config {
                 return Err(CoreError::invalid("surf.threshold_u", format!("must be in (0.5, 1] (got {})", s.threshold_u)));
             }
             positive("surf.inv_label_ratio", s.inv_label_ratio as f64)?;
+            positive("surf.mu", s.mu as f64)?;
+            positive("surf.unlabeled_capacity", s.unlabeled_capacity as f64)?;
         }
         match self.run.method {
             Method::Prefppo => self.validate_ppo()?,

@@ -10,7 +10,6 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
-use rand::Rng as _;
 use rand::seq::SliceRandom;
 
 use qpa_core::config::{RewardConfig, RewardSchedule};
@@ -39,7 +38,8 @@ pub struct WindowSpec {
 pub struct SemiSupervised {
     /// Confidence needed for a pseudo-label.
     pub threshold: f64,
-    /// Unlabelled pairs per labelled pair in a minibatch.
+    /// Unlabelled batch ratio: an iteration takes `mu · batch_size` unlabelled pairs per member, walking a
+    /// permutation of the run's pool (SURF's `u_total_batch_index`), fewer at the end of a pass.
     pub mu: usize,
     /// Loss weight λ_u.
     pub lambda: f64,
@@ -237,6 +237,13 @@ impl RewardModel {
             .collect();
         let mut perm: Vec<Vec<usize>> = (0..slots).map(|s| shuffled(n[s / m_n], &mut rngs[s / m_n])).collect();
         let mut pos = vec![0usize; slots];
+        // SURF: each member walks its own permutation of the run's unlabelled pool
+        let pair_w = 2 * len * d;
+        let nu: Vec<usize> = data.iter().map(|x| x.unlabeled.map_or(0, |u| u.len() / pair_w.max(1))).collect();
+        let mut u_walk: Vec<Walk> = match spec.semi {
+            Some(_) => (0..slots).map(|s| Walk::new(nu[s / m_n], &mut rngs[s / m_n])).collect(),
+            None => vec![],
+        };
         let mut correct = vec![0f64; slots];
         let mut seen = vec![0f64; slots];
         let mut stats = TrainStats { accuracy: vec![0.0; r_n], loss: vec![0.0; r_n], iterations: vec![0; r_n] };
@@ -271,7 +278,16 @@ impl RewardModel {
             let w = t2(batch.w, [slots, tau * bmax], &device);
             let mut loss = bradley_terry_loss(s0.clone(), s1.clone(), y.clone(), w.clone()); // [S]
             if let Some(semi) = spec.semi {
-                loss = loss + self.pseudo_label_loss(data, &rows, bmax, len, spec.windows, semi, rngs, &device);
+                let mut u_rows: Vec<Vec<usize>> = vec![vec![]; slots];
+                for s in 0..slots {
+                    let r = s / m_n;
+                    if active[r] && nu[r] > 0 {
+                        u_rows[s] = u_walk[s].next(semi.mu * b, &mut rngs[r]);
+                    }
+                }
+                if u_rows.iter().any(|u| !u.is_empty()) {
+                    loss = loss + self.pseudo_label_loss(data, &u_rows, len, spec.windows, semi, rngs, &device);
+                }
             }
             // accuracy: predicted σ1 ≻ σ0 against y > ½ (a ½ label counts as σ0, as B-Pref's soft training)
             let hit = s1.greater(s0).float().equal(y.greater_elem(0.5).float()).float() * w.clone();
@@ -371,13 +387,13 @@ impl RewardModel {
         out
     }
 
-    /// SURF's unlabelled term: pseudo-labels predicted (no gradient) on the label window, the loss taken
-    /// on cropped windows, `λ_u · mean(CE · confident)` over all unlabelled rows of each slot: `[S]`.
+    /// SURF's unlabelled term on the pool rows `u_rows` of each slot: pseudo-labels predicted (no gradient)
+    /// on the label window, the loss taken on cropped windows, `λ_u · mean(CE · confident)` over all of the
+    /// slot's unlabelled rows: `[S]` (0 for a slot without rows).
     fn pseudo_label_loss(
         &self,
         data: &[RunData],
-        rows: &[Vec<usize>],
-        bmax: usize,
+        u_rows: &[Vec<usize>],
         len: usize,
         windows: WindowSpec,
         semi: SemiSupervised,
@@ -385,23 +401,21 @@ impl RewardModel {
         device: &Device,
     ) -> Tensor<1> {
         let (d, m_n) = (self.dim, self.members);
-        let slots = rows.len();
-        let bu = bmax * semi.mu;
+        let slots = u_rows.len();
+        let bu = u_rows.iter().map(|u| u.len()).max().unwrap_or(0);
         let pair_w = 2 * len * d;
         let mut sa = Vec::with_capacity(slots * bu * pair_w);
         let mut crop = Vec::with_capacity(slots * bu * 2 * len);
         let mut label_mask = Vec::with_capacity(slots * bu * 2 * len);
         let mut w = Vec::with_capacity(slots * bu);
-        for (s, idx) in rows.iter().enumerate() {
+        for (s, idx) in u_rows.iter().enumerate() {
             let r = s / m_n;
             let pool = data[r].unlabeled.unwrap_or(&[]);
-            let nu = pool.len() / pair_w;
-            // this slot's own rows only (bmax is the largest slot's): padding draws nothing
-            let mine = if nu > 0 { idx.len() * semi.mu } else { 0 };
             for q in 0..bu {
-                let live = q < mine;
+                // padding rows (a slot with fewer rows than the largest) draw nothing
+                let live = q < idx.len();
                 if live {
-                    let i = rngs[r].random_range(0..nu);
+                    let i = idx[q];
                     sa.extend_from_slice(&pool[i * pair_w..(i + 1) * pair_w]);
                 } else {
                     sa.extend(std::iter::repeat_n(0.0, pair_w));
@@ -471,6 +485,31 @@ fn t2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(v, shape), device)
 }
 
+/// Batches from a permutation of `0..n`, walked in order (SURF's unlabelled batches): each `next(k)` is the
+/// next `k` indices, fewer where the pass ends, after which a fresh permutation starts.
+struct Walk {
+    perm: Vec<usize>,
+    pos: usize,
+}
+
+impl Walk {
+    fn new(n: usize, rng: &mut Rng) -> Self {
+        Walk { perm: shuffled(n, rng), pos: 0 }
+    }
+
+    fn next(&mut self, k: usize, rng: &mut Rng) -> Vec<usize> {
+        let n = self.perm.len();
+        let take = k.min(n - self.pos);
+        let out = self.perm[self.pos..self.pos + take].to_vec();
+        self.pos += take;
+        if self.pos == n {
+            self.perm = shuffled(n, rng);
+            self.pos = 0;
+        }
+        out
+    }
+}
+
 fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
     let mut p: Vec<usize> = (0..n).collect();
     p.shuffle(rng);
@@ -480,6 +519,20 @@ fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::Rng as _;
+
+    #[test]
+    fn unlabelled_batches_walk_a_permutation_and_end_each_pass_short() {
+        let mut rng = qpa_core::rng::stream(3, qpa_core::rng::Stream::Feedback, 0);
+        let mut walk = Walk::new(10, &mut rng);
+        let sizes: Vec<usize> = (0..6).map(|_| walk.next(4, &mut rng).len()).collect();
+        assert_eq!(sizes, vec![4, 4, 2, 4, 4, 2]);
+        // one pass holds every pool row once
+        let mut walk = Walk::new(10, &mut rng);
+        let mut pass: Vec<usize> = (0..3).flat_map(|_| walk.next(4, &mut rng)).collect();
+        pass.sort();
+        assert_eq!(pass, (0..10).collect::<Vec<_>>());
+    }
     use qpa_core::config::RewardConfig;
 
     /// Pairs of random segments labelled by a known reward r(x) = x₀ − x₁ (perfectly rational teacher).
