@@ -16,8 +16,11 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # jax_env from this checkout
 
 POLICIES = ("uniform", "bang", "sticky", "plus", "minus")
 
@@ -42,7 +45,7 @@ def measure(task: str, backend: str, solver: str, policy: str, batch: int, steps
     rng = np.random.default_rng(seed)
     held = np.zeros((batch, env.act_dim), np.float32)
     resets = 0
-    first = []  # control step of each environment's first divergence in its episode
+    first = []  # the control step (of this measurement) of each divergence
     start = time.perf_counter()
     for t in range(steps):
         out = env.step(actions(policy, rng, t, held, batch, env.act_dim))
@@ -73,8 +76,10 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="JSON lines, one row per measurement")
+    p.add_argument("--out", help="JSON lines, one row per measurement (the file is replaced)")
     args = p.parse_args(argv)
+    if args.out:
+        open(args.out, "w").close()
     rows = []
     for task in args.tasks:
         for backend in args.backends:

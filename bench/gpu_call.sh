@@ -36,7 +36,7 @@ if [ "$stage" = prepare ]; then
   bash ../shared/device/prepare.sh
   grep -qx '/.pylib/' .git/info/exclude || echo '/.pylib/' >> .git/info/exclude
   grep -qx '/.gpubuild/' .git/info/exclude || echo '/.gpubuild/' >> .git/info/exclude
-  mkdir -p .gpubuild/whl && cp .whl/*.whl .gpubuild/whl/
+  rm -rf .gpubuild/whl && mkdir -p .gpubuild/whl && cp .whl/mujoco*.whl .gpubuild/whl/
   bash bench/gpu_call.sh pack-site
   pins=$(grep -E '^dm_control==' jax_env/requirements.txt)
   rm -rf /tmp/qpa-pylib && mkdir -p /tmp/qpa-pylib
@@ -51,7 +51,7 @@ if [ "$stage" = prepare ]; then
   if [ "${1:-}" = build ]; then
     PYO3_PYTHON=python3 bash crates/qpa-py/package.sh && cp dist/qpa-gpu.tar.xz .gpubuild/
   fi
-  du -sh .gl .gpubuild/site.tar.xz .pylib .gpubuild/qpa-gpu.tar.xz 2>/dev/null
+  du -sh .gl .gpubuild/site.tar.xz .pylib .gpubuild/qpa-gpu.tar.xz 2>/dev/null || true
   exit 0
 fi
 if [ "$stage" = pack-site ]; then

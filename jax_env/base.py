@@ -27,10 +27,11 @@ def full_precision_matmuls() -> str:
     MJX's dynamics and constraint solver drift from float32 MuJoCo there (the CPU, where our parity tests
     run, is unaffected) and a stiff contact can go non-finite; MuJoCo Playground sets ``highest`` for the same
     reason. A ``JAX_DEFAULT_MATMUL_PRECISION`` the user set is kept. Process-wide, like JAX's setting itself:
-    it applies to what is traced after it."""
-    chosen = os.environ.get("JAX_DEFAULT_MATMUL_PRECISION")
+    it applies to what is traced after it. A precision already set (the variable, or ``jax.config.update``)
+    is kept."""
+    chosen = os.environ.get("JAX_DEFAULT_MATMUL_PRECISION") or jax.config.jax_default_matmul_precision
     if chosen:
-        return chosen
+        return str(chosen)
     jax.config.update("jax_default_matmul_precision", "highest")
     return "highest"
 

@@ -90,7 +90,8 @@ fn rel_close(a: f64, b: f64, tol: f64) -> bool {
 }
 
 /// Seed 2 trained alone and inside a batch of three: the same losses update by update and the same
-/// evaluations. MRN's bilevel steps and PrefPPO's rollouts draw only from each run's own streams.
+/// evaluations. MRN's bilevel steps, SURF's unlabelled batches and PrefPPO's rollouts draw only from each run's
+/// own streams.
 fn alone_equals_in_a_batch(text: &str, sets: &[&str]) {
     let device = Device::flex().autodiff();
     let opts = TrainOptions { trace_losses: true, ..Default::default() };
@@ -127,4 +128,13 @@ fn prefppo_and_mrn_runs_train_the_same_alone_and_in_a_batch() {
     ]);
     // two sessions (601, 851) and bilevel steps every 25 steps between them
     alone_equals_in_a_batch(SMALL_PREF, &["run.method=\"mrn\"", "run.total_steps=1000", "run.eval_every=1000", "sac.hidden_dim=16"]);
+}
+
+#[test]
+fn surf_runs_train_the_same_alone_and_in_a_batch() {
+    // two sessions; every reward iteration walks each member's permutation of the run's unlabelled pool
+    alone_equals_in_a_batch(SMALL_PREF, &[
+        "run.method=\"surf\"", "run.total_steps=1000", "run.eval_every=1000", "sac.hidden_dim=16", "surf.stored_len=12",
+        "surf.crop_min=9", "surf.crop_max=11", "surf.inv_label_ratio=10", "reward.batch_size=16", "reward.update=20",
+    ]);
 }

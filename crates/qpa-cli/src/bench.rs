@@ -342,6 +342,7 @@ fn random_batch(r: usize, bt: usize, o: usize, a: usize, seed: u64) -> Batch {
         reward: random(r * bt, seed + 2),
         next_obs: random(r * bt * o, seed + 3),
         not_done: vec![1.0; r * bt],
+        bonus: vec![],
     }
 }
 

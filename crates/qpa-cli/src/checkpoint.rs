@@ -23,7 +23,8 @@ use crate::train_ppo::ObsNorm;
 
 /// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.
 /// 2: the twin critics are one network of 2R slots (`nets::Critic`), its optimizer 2R slots.
-/// 3: `eval.csv` has a `diverged_episodes` column (a resumed run appends to its file).
+/// 3: `eval.csv` has a `diverged_episodes` column (a resumed run appends to its file); the replay buffer
+///    keeps RUNE's bonus column.
 pub(crate) const VERSION: u32 = 3;
 
 /// Where and how often a group saves itself.

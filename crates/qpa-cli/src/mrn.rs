@@ -26,7 +26,7 @@ pub fn due(cfg: &Config, steps: u64, envs: u64, pref_start: u64) -> bool {
 
 /// One bilevel reward step of every run with feedback left, on `batch` (the SAC minibatch of this step,
 /// whose rewards are replaced by the updated r̂ for those runs); their replay buffers are relabelled.
-pub fn bilevel_update(sac: &Sac, prefs: &mut Prefs, cfg: &Config, batch: &mut Batch, replay: &mut ReplayBuffer, rngs: &mut [Rng], step: u64) {
+pub fn bilevel_update(sac: &Sac, prefs: &mut Prefs, cfg: &Config, batch: &mut Batch, replay: &mut ReplayBuffer, rngs: &mut [Rng]) {
     let (runs, b) = (batch.runs, batch.batch);
     let per = cfg.query.per_session as usize;
     let active: Vec<bool> = (0..runs).map(|r| !prefs.budgets[r].spent() && !prefs.recent_pairs(r, per).1.is_empty()).collect();
@@ -78,7 +78,7 @@ pub fn bilevel_update(sac: &Sac, prefs: &mut Prefs, cfg: &Config, batch: &mut Ba
             batch.reward[r * b..(r + 1) * b].copy_from_slice(&updated[r]);
         }
     }
-    prefs.relabel(step, replay, &active);
+    prefs.relabel(replay, &active);
 }
 
 #[cfg(test)]

@@ -200,9 +200,10 @@ impl Prefs {
         self.prefs[r].labels()
     }
 
-    /// The agent's reward for every environment's (obs, act) at environment step `step`: r̂, plus RUNE's
-    /// bonus where it applies. `obs` `[R·E, o]`, `act` `[R·E, a]` -> `[R·E]`.
-    pub fn predict_step(&self, step: u64, obs: &[f32], act: &[f32]) -> Vec<f32> {
+    /// r̂ for every environment's (obs, act), `obs` `[R·E, o]`, `act` `[R·E, a]`: the ensemble's mean
+    /// `[R·E]`, and for RUNE the ensemble's std `[R·E]` (the exploration bonus before its weight
+    /// [`Prefs::bonus_weight`], which applies when a batch is sampled).
+    pub fn predict_step(&self, obs: &[f32], act: &[f32]) -> (Vec<f32>, Option<Vec<f32>>) {
         let (o, a, e) = (self.obs_dim, self.act_dim, self.envs_per_run);
         let runs = self.budgets.len();
         let rows: Vec<Vec<f32>> = (0..runs)
@@ -216,27 +217,38 @@ impl Prefs {
             })
             .collect();
         let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
-        self.agent_rewards(step, &refs).concat()
+        let (mean, std) = self.reward_parts(&refs);
+        (mean.concat(), std.map(|s| s.concat()))
     }
 
-    /// What the agent trains on for `rows[r]` (`[n, o + a]`) at environment step `step`: the ensemble's
-    /// mean, or for RUNE mean + β_t · std. The reference applies β_t at update time to a stored std; we
-    /// store the sum, so a transition carries the β_t of when it was stored or last relabelled (at most
-    /// `query.every` steps old while sessions run).
-    fn agent_rewards(&self, step: u64, rows: &[&[f32]]) -> Vec<Vec<f32>> {
+    /// RUNE's β_t at environment step `step` (as the reference, applied to the stored std of every sampled
+    /// transition at update time, so old transitions carry today's weight); `None` for the other methods.
+    pub fn bonus_weight(&self, step: u64) -> Option<f32> {
+        self.rune.as_ref().map(|rune| rune.beta(step) as f32)
+    }
+
+    /// The ensemble's mean for `rows[r]` (`[n, o + a]`), and for RUNE its std.
+    fn reward_parts(&self, rows: &[&[f32]]) -> (Vec<Vec<f32>>, Option<Vec<Vec<f32>>>) {
         match &self.rune {
-            Some(rune) => self.reward.predict_with_bonus(rows, rune.beta(step)),
-            None => self.reward.predict(rows),
+            Some(_) => {
+                let (mean, std) = self.reward.predict_with_std(rows);
+                (mean, Some(std))
+            }
+            None => (self.reward.predict(rows), None),
         }
     }
 
-    /// Relabel the replay buffers of the runs with `which[r]` with the agent's reward at `step`.
-    pub fn relabel(&self, step: u64, replay: &mut ReplayBuffer, which: &[bool]) {
+    /// Relabel the replay buffers of the runs with `which[r]`: r̂'s mean, and for RUNE the bonus (std).
+    pub fn relabel(&self, replay: &mut ReplayBuffer, which: &[bool]) {
         let rows: Vec<Vec<f32>> = (0..which.len()).map(|r| if which[r] { replay.obs_act(r) } else { vec![] }).collect();
         let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
-        for (r, rewards) in self.agent_rewards(step, &refs).into_iter().enumerate() {
+        let (mean, std) = self.reward_parts(&refs);
+        for (r, rewards) in mean.into_iter().enumerate() {
             if which[r] {
                 replay.relabel(r, &rewards);
+                if let Some(std) = &std {
+                    replay.relabel_bonus(r, &std[r]);
+                }
             }
         }
     }
@@ -363,7 +375,7 @@ impl Prefs {
 
         // Relabel every run's whole replay buffer with its ensemble's mean (RUNE: plus the bonus).
         if let Some(replay) = replay.as_deref_mut() {
-            self.relabel(step, replay, &vec![true; runs]);
+            self.relabel(replay, &vec![true; runs]);
         }
         if let (Some(diag), Some(replay)) = (self.diag.as_mut(), replay.as_deref()) {
             diag.record(step, &self.budgets, &trained, &gaps, &self.reward, replay)?;

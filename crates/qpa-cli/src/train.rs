@@ -159,6 +159,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
     let mut sac = Sac::new(&cfg.sac, o, a, &seeds, device);
     let mut replay = ReplayBuffer::new(runs, cfg.sac.replay_capacity, o, a);
+    if cfg.run.method == qpa_core::config::Method::Rune {
+        replay.enable_bonus(); // the ensemble's std, weighted by β_t when sampled
+    }
     let mut act_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Act, 0)).collect();
     let mut replay_rngs: Vec<Rng> = seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect();
 
@@ -246,12 +249,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         timing.env += t1.elapsed().as_secs_f64();
         steps += e as u64;
         // The agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat).
-        let learned = prefs.as_ref().map(|p| p.predict_step(steps, &obs, &actions));
+        let learned = prefs.as_ref().map(|p| p.predict_step(&obs, &actions));
         for r in 0..runs {
             for k in 0..e {
                 let i = r * e + k;
                 let truth = res.reward[i];
-                let reward = learned.as_ref().map_or(truth, |l| l[i]);
+                let reward = learned.as_ref().map_or(truth, |l| l.0[i]);
                 let done = res.terminated[i] || res.truncated[i] || res.diverged(i);
                 if res.diverged(i) {
                     // A non-finite state never enters a buffer; the environment has reset itself, and the
@@ -273,6 +276,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     res.terminated[i],
                     open.id[i],
                 );
+                if let Some((_, Some(std))) = &learned {
+                    replay.set_last_bonus(r, std[i]);
+                }
                 if let Some(p) = prefs.as_mut() {
                     let state = env.states().map_or(&[][..], |(s, k)| &s[i * k..(i + 1) * k]);
                     p.record(i, &obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a], truth, done, open.next_id[r], state);
@@ -353,7 +359,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     last_session = steps;
                     sac.reset_critic();
                     for _ in 0..cfg.pebble.reset_update {
-                        let batch = replay.sample(b, &mut replay_rngs);
+                        let mut batch = replay.sample(b, &mut replay_rngs);
+                        if let Some(beta) = p.bonus_weight(steps) {
+                            batch.add_bonus(beta);
+                        }
                         pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
                     }
                     updates = 0;
@@ -371,8 +380,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     Some((ratio, windows)) => replay.sample_hybrid(b, ratio, windows, &mut replay_rngs),
                     None => replay.sample(b, &mut replay_rngs),
                 };
+                // RUNE: today's β_t on every sampled transition's stored std, as the reference's update
+                if let Some(beta) = prefs.as_ref().and_then(|p| p.bonus_weight(steps)) {
+                    batch.add_bonus(beta);
+                }
                 if let (true, 0, Some(p)) = (meta, u, prefs.as_mut()) {
-                    crate::mrn::bilevel_update(&sac, p, cfg, &mut batch, &mut replay, &mut replay_rngs, steps);
+                    crate::mrn::bilevel_update(&sac, p, cfg, &mut batch, &mut replay, &mut replay_rngs);
                 }
                 pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
             }

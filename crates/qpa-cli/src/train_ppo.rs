@@ -7,7 +7,7 @@
 //! with the first (uniform) session and a fresh value head. After that the agent's reward is r̂ at the time
 //! of the step (an on-policy rollout is never relabelled), and a session follows any step that ends an
 //! episode once `query.every` steps have passed since the last one, while budget is left. The clip range
-//! decays linearly to 0 over `run.total_steps`. Observations are normalised for the networks only: the
+//! decays linearly to 0 over `ppo.clip_decay_steps` (default `run.total_steps`). Observations are normalised for the networks only: the
 //! reward model and the query buffer see the raw ones (B-Pref feeds its reward model the normalised
 //! observations, whose statistics drift under it; the SAC methods here use raw observations too).
 //! Evaluation is the deterministic (mean) policy, as for the SAC methods. `train.csv` keeps the SAC
@@ -168,7 +168,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             let reward = if unsup {
                 state_entropy(&raw, &mut unsup_obs, &mut ent_std, runs, e, o, cfg.pebble.knn_k, device)
             } else {
-                prefs.predict_step(steps, &raw, &clipped)
+                prefs.predict_step(&raw, &clipped).0
             };
             let mut any_done = false;
             for i in 0..n {
@@ -255,7 +255,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             let sum: f64 = (0..t_len).flat_map(|t| (0..e).map(move |k| t * n + r * e + k)).map(|j| r_rew[j] as f64).sum();
             batch_reward[r] = (sum / (t_len * e) as f64) as f32;
         }
-        let clip = p.clip_init * (1.0 - steps as f64 / total as f64);
+        let clip = clip_range(p.clip_init, p.clip_decay_steps, total, steps);
         let epochs = if unsup { p.unsup_epochs } else { p.n_epochs };
         let rows = t_len * e;
         for _ in 0..epochs {
@@ -410,9 +410,24 @@ impl ObsNorm {
     }
 }
 
+/// The clip range at `steps`: `clip_init` decaying linearly to 0 over `decay_steps` (0: the run's `total`),
+/// stable-baselines3's `linear_schedule` of its progress remaining.
+fn clip_range(clip_init: f64, decay_steps: u64, total: u64, steps: u64) -> f64 {
+    let horizon = if decay_steps > 0 { decay_steps } else { total };
+    clip_init * (1.0 - steps as f64 / horizon as f64).max(0.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_clip_range_decays_over_the_named_horizon_else_over_the_run() {
+        assert_eq!(clip_range(0.4, 4_000_000, 500_000, 250_000), 0.4 * (1.0 - 250_000.0 / 4_000_000.0));
+        assert!((clip_range(0.4, 4_000_000, 500_000, 500_000) - 0.35).abs() < 1e-12);
+        assert!((clip_range(0.4, 0, 500_000, 250_000) - 0.2).abs() < 1e-12);
+        assert_eq!(clip_range(0.4, 100, 500_000, 200), 0.0);
+    }
 
     #[test]
     fn observation_statistics_are_kept_per_run() {

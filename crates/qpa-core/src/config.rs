@@ -657,8 +657,13 @@ pub struct PpoConfig {
     pub gamma: f64,
     /// GAE λ. Default: 0.92.
     pub gae_lambda: f64,
-    /// Initial clip range ε of the ratio; it decays linearly to 0 over `run.total_steps`. Default: 0.4.
+    /// Initial clip range ε of the ratio; it decays linearly to 0 over `ppo.clip_decay_steps`. Default: 0.4.
     pub clip_init: f64,
+    /// Environment steps (a run's envs counted) over which the clip range decays to 0, as stable-baselines3's
+    /// linear schedule over its `total_timesteps`; 0 is `run.total_steps`. A run shorter than the
+    /// reference's keeps the reference's schedule by naming its length (B-Pref's PrefPPO walker: 4M).
+    /// Default: 0.
+    pub clip_decay_steps: u64,
     /// Entropy bonus coefficient. Default: 0.
     pub ent_coef: f64,
     /// Value loss coefficient. Default: 0.5.
@@ -694,6 +699,7 @@ impl Default for PpoConfig {
             gamma: 0.99,
             gae_lambda: 0.92,
             clip_init: 0.4,
+            clip_decay_steps: 0,
             ent_coef: 0.0,
             vf_coef: 0.5,
             max_grad_norm: 0.5,

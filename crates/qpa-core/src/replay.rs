@@ -2,8 +2,9 @@
 //!
 //! Each transition also keeps its ground-truth reward beside the reward the agent trains on, so a learned
 //! reward can relabel the buffer without losing the truth, and the run-local index of the episode it
-//! belongs to, so the last N episodes (QPA's policy-aligned buffer) can be found. Sampling takes the run's
-//! own RNG and draws with replacement, as the reference (pytorch_sac) does.
+//! belongs to, so the last N episodes (QPA's policy-aligned buffer) can be found; RUNE's buffers also keep
+//! an exploration bonus per transition (the ensemble's std), weighted at sampling time by the caller.
+//! Sampling takes the run's own RNG and draws with replacement, as the reference (pytorch_sac) does.
 
 use rand::Rng as _;
 
@@ -24,6 +25,8 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     /// `[runs, batch]`: 0 where the episode terminated (no bootstrap), 1 otherwise (time limits bootstrap).
     pub not_done: Vec<f32>,
+    /// `[runs, batch]` bonus of each row where the buffer keeps one (RUNE), else empty.
+    pub bonus: Vec<f32>,
 }
 
 /// Ring buffers for `runs` runs of `capacity` transitions each.
@@ -40,6 +43,9 @@ pub struct ReplayBuffer {
     next_obs: Vec<f32>,
     not_done: Vec<f32>,
     episode: Vec<u64>,
+    /// `[runs, capacity]` once [`ReplayBuffer::enable_bonus`] was called, else empty.
+    #[serde(default)]
+    bonus: Vec<f32>,
     len: Vec<usize>,
     head: Vec<usize>,
 }
@@ -59,6 +65,7 @@ impl ReplayBuffer {
             next_obs: vec![0.0; runs * capacity * obs_dim],
             not_done: vec![0.0; runs * capacity],
             episode: vec![0; runs * capacity],
+            bonus: vec![],
             len: vec![0; runs],
             head: vec![0; runs],
         }
@@ -66,6 +73,19 @@ impl ReplayBuffer {
 
     pub fn runs(&self) -> usize {
         self.runs
+    }
+
+    /// Keep a bonus per transition (0 until set), returned in every batch's `bonus`.
+    pub fn enable_bonus(&mut self) {
+        self.bonus = vec![0.0; self.runs * self.capacity];
+    }
+
+    /// Set the bonus of the transition pushed to `run` last.
+    pub fn set_last_bonus(&mut self, run: usize, bonus: f32) {
+        assert!(!self.bonus.is_empty(), "this buffer keeps no bonus");
+        assert!(self.len[run] > 0, "run {run} has no transition");
+        let slot = run * self.capacity + (self.head[run] + self.capacity - 1) % self.capacity;
+        self.bonus[slot] = bonus;
     }
 
     pub fn capacity(&self) -> usize {
@@ -159,6 +179,7 @@ impl ReplayBuffer {
             reward: Vec::with_capacity(self.runs * batch),
             next_obs: Vec::with_capacity(self.runs * batch * o),
             not_done: Vec::with_capacity(self.runs * batch),
+            bonus: Vec::with_capacity(if self.bonus.is_empty() { 0 } else { self.runs * batch }),
         };
         for (r, idx) in indices.iter().enumerate() {
             assert_eq!(idx.len(), batch, "every run draws the same batch size");
@@ -170,6 +191,9 @@ impl ReplayBuffer {
                 out.act.extend_from_slice(&self.act[slot * a..(slot + 1) * a]);
                 out.reward.push(self.reward[slot]);
                 out.not_done.push(self.not_done[slot]);
+                if !self.bonus.is_empty() {
+                    out.bonus.push(self.bonus[slot]);
+                }
             }
         }
         out
@@ -216,6 +240,22 @@ impl ReplayBuffer {
         let base = run * self.capacity;
         self.reward[base..base + rewards.len()].copy_from_slice(rewards);
     }
+
+    /// Overwrite `run`'s bonuses (slot order, `len(run)` values).
+    pub fn relabel_bonus(&mut self, run: usize, bonus: &[f32]) {
+        assert!(!self.bonus.is_empty(), "this buffer keeps no bonus");
+        assert_eq!(bonus.len(), self.len[run], "relabel needs one bonus per stored transition");
+        let base = run * self.capacity;
+        self.bonus[base..base + bonus.len()].copy_from_slice(bonus);
+    }
+}
+
+impl Batch {
+    /// RUNE's reward at sampling time: each row's reward plus `beta` times its bonus.
+    pub fn add_bonus(&mut self, beta: f32) {
+        assert_eq!(self.bonus.len(), self.reward.len(), "the batch carries no bonus");
+        self.reward.iter_mut().zip(&self.bonus).for_each(|(r, b)| *r += beta * b);
+    }
 }
 
 #[cfg(test)]
@@ -241,6 +281,21 @@ mod tests {
         // slots 0..3 hold t = 5, 6, 7; slots 3, 4 hold t = 3, 4
         assert_eq!(b.true_reward(0, 0), 10.0);
         assert_eq!(b.true_reward(0, 3), 6.0);
+    }
+
+    #[test]
+    fn a_bonus_travels_with_its_transition_and_is_weighted_when_sampled() {
+        let mut b = filled(1, 8, 5);
+        assert!(b.gather(&[vec![0]]).bonus.is_empty(), "no bonus unless enabled");
+        b.enable_bonus();
+        b.relabel_bonus(0, &[0.0, 1.0, 2.0, 3.0, 4.0]);
+        b.push(0, &[9.0, 9.0], &[0.5], 2.0, 2.0, &[9.0, 9.0], false, 1);
+        b.set_last_bonus(0, 10.0);
+        let mut batch = b.gather(&[vec![5, 2]]);
+        assert_eq!(batch.bonus, vec![10.0, 2.0]);
+        let plain = batch.reward.clone();
+        batch.add_bonus(0.5);
+        assert_eq!(batch.reward, vec![plain[0] + 5.0, plain[1] + 1.0]);
     }
 
     #[test]

@@ -26,6 +26,7 @@ fn batch(runs: usize, b: usize) -> Batch {
         reward: v(runs * b),
         next_obs: v(runs * b * OBS),
         not_done: vec![1.0; runs * b],
+        bonus: vec![],
     }
 }
 

@@ -141,16 +141,16 @@ impl RewardModel {
 
     /// r̂ averaged over each run's members for `rows[r]` (`[n_r, dim]`, lengths may differ).
     pub fn predict(&self, rows: &[&[f32]]) -> Vec<Vec<f32>> {
-        self.predict_inner(rows, None)
+        self.predict_inner(rows, false).0
     }
 
-    /// RUNE's reward: the members' mean plus `beta` times their standard deviation (population std, as
-    /// numpy's `np.std` in the reference), per step of `rows[r]`.
-    pub fn predict_with_bonus(&self, rows: &[&[f32]], beta: f64) -> Vec<Vec<f32>> {
-        self.predict_inner(rows, Some(beta))
+    /// The members' mean and their standard deviation (population std, as numpy's `np.std` in RUNE's
+    /// reference: its exploration bonus before the β_t weight), per step of `rows[r]`.
+    pub fn predict_with_std(&self, rows: &[&[f32]]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        self.predict_inner(rows, true)
     }
 
-    fn predict_inner(&self, rows: &[&[f32]], beta: Option<f64>) -> Vec<Vec<f32>> {
+    fn predict_inner(&self, rows: &[&[f32]], with_std: bool) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
         assert_eq!(rows.len(), self.runs);
         let mlp = self.mlp.valid();
         let device = mlp.layers[0].weight.val().device();
@@ -158,6 +158,7 @@ impl RewardModel {
         let lens: Vec<usize> = rows.iter().map(|x| x.len() / d).collect();
         let longest = lens.iter().copied().max().unwrap_or(0);
         let mut out: Vec<Vec<f32>> = lens.iter().map(|&n| Vec::with_capacity(n)).collect();
+        let mut out_std: Vec<Vec<f32>> = lens.iter().map(|&n| Vec::with_capacity(if with_std { n } else { 0 })).collect();
         let mut at = 0;
         while at < longest {
             let c = PREDICT_CHUNK.min(longest - at);
@@ -169,23 +170,21 @@ impl RewardModel {
                 }
             }
             let rew = Self::step_rewards(&mlp, self.per_slot(host, c, &device)).reshape([r, m, c]); // [R, M, c]
-            let mean = rew.clone().mean_dim(1); // [R, 1, c]
-            let mean = match beta {
-                None => to_vec(mean),
-                Some(beta) => {
-                    let std = (rew - mean.clone()).square().mean_dim(1).sqrt(); // [R, 1, c]
-                    to_vec(mean + std * beta)
-                }
-            };
+            let mean_t = rew.clone().mean_dim(1); // [R, 1, c]
+            let std = with_std.then(|| to_vec((rew - mean_t.clone()).square().mean_dim(1).sqrt())); // [R, 1, c]
+            let mean = to_vec(mean_t);
             for k in 0..r {
                 let hi = lens[k].min(at + c);
                 if hi > at {
                     out[k].extend_from_slice(&mean[k * c..k * c + (hi - at)]);
+                    if let Some(std) = &std {
+                        out_std[k].extend_from_slice(&std[k * c..k * c + (hi - at)]);
+                    }
                 }
             }
             at += c;
         }
-        out
+        (out, out_std)
     }
 
     /// One optimizer step of the runs with `active[r]` on `Σ_j c_j r̂(x_j)`, r̂ the members' mean, for
@@ -241,7 +240,8 @@ impl RewardModel {
         let pair_w = 2 * len * d;
         let nu: Vec<usize> = data.iter().map(|x| x.unlabeled.map_or(0, |u| u.len() / pair_w.max(1))).collect();
         let mut u_walk: Vec<Walk> = match spec.semi {
-            Some(_) => (0..slots).map(|s| Walk::new(nu[s / m_n], &mut rngs[s / m_n])).collect(),
+            // a run that does not train now draws nothing (its stream must not depend on the batch)
+            Some(_) => (0..slots).map(|s| Walk::new(if active[s / m_n] { nu[s / m_n] } else { 0 }, &mut rngs[s / m_n])).collect(),
             None => vec![],
         };
         let mut correct = vec![0f64; slots];
@@ -623,12 +623,13 @@ mod tests {
     }
 
     #[test]
-    fn rune_bonus_adds_beta_times_the_members_population_std() {
+    fn rune_bonus_is_the_members_population_std() {
         let device = Device::flex().autodiff();
         let model = RewardModel::new(&cfg(3), 2, &[4], &device);
         let x = vec![0.3f32, -0.8, 0.9, 0.1];
         let mean = model.predict(&[&x]);
-        let bonus = model.predict_with_bonus(&[&x], 0.5);
+        let (mean2, std) = model.predict_with_std(&[&x]);
+        assert_eq!(mean, mean2);
         // the members one by one, their std written out (ddof 0)
         let mlp = model.mlp.valid();
         let d = mlp.layers[0].weight.val().device();
@@ -639,7 +640,7 @@ mod tests {
             let sd = (each.iter().map(|v| (v - mu).powi(2)).sum::<f64>() / 3.0).sqrt();
             assert!(sd > 1e-3, "members disagree at init");
             assert!((mean[0][row] as f64 - mu).abs() < 1e-6);
-            assert!((bonus[0][row] as f64 - (mu + 0.5 * sd)).abs() < 1e-5, "{} vs {}", bonus[0][row], mu + 0.5 * sd);
+            assert!((std[0][row] as f64 - sd).abs() < 1e-5, "{} vs {sd}", std[0][row]);
         }
     }
 

@@ -355,6 +355,7 @@ mod tests {
             reward: vec![1.0; 8],
             next_obs: (0..16).map(|i| (i as f32 * 0.2).cos()).collect(),
             not_done: vec![1.0; 8],
+            bonus: vec![],
         };
         (cfg, batch)
     }
