@@ -102,15 +102,15 @@ mod tests {
         assert!((got[0] - 3.0).abs() < 1e-5 && (got[1] - 5.0).abs() < 1e-5, "{got:?}");
     }
 
-    #[test]
-    fn knn_distance_runs_are_independent_and_chunks_do_not_matter() {
+    /// Two runs of 2-D points (`na` and `nb` of them), 3 queries each taken from `a` and from `b[10..16]`,
+    /// k = 5: `knn_distance` against a float64 brute force.
+    fn check_two_runs_against_brute_force(na: usize, nb: usize) {
         let d = Device::flex();
-        let n = CHUNK + 37;
-        let a: Vec<f32> = (0..n * 2).map(|i| (i as f32 * 0.37).sin()).collect();
-        let b: Vec<f32> = (0..n * 2).map(|i| (i as f32 * 0.11).cos() * 3.0).collect();
-        let q: Vec<f32> = [&a[..6], &b[..6]].concat(); // 3 queries per run, dim 2
+        let a: Vec<f32> = (0..na * 2).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..nb * 2).map(|i| (i as f32 * 0.11).cos() * 3.0).collect();
+        let q: Vec<f32> = [&a[..6], &b[10..16]].concat();
         let got = knn_distance(&q, &[&a, &b], 2, 3, 2, 5, &d);
-        for (r, full) in [&a, &b].iter().enumerate() {
+        for (r, (full, n)) in [(&a, na), (&b, nb)].into_iter().enumerate() {
             for i in 0..3 {
                 let (qx, qy) = (q[r * 6 + 2 * i], q[r * 6 + 2 * i + 1]);
                 let mut ds: Vec<f64> = (0..n)
@@ -123,24 +123,14 @@ mod tests {
     }
 
     #[test]
+    fn knn_distance_runs_are_independent_and_chunks_do_not_matter() {
+        check_two_runs_against_brute_force(CHUNK + 37, CHUNK + 37);
+    }
+
+    #[test]
     fn knn_distance_takes_runs_holding_different_numbers_of_observations() {
-        let d = Device::flex();
         // run 0 crosses a chunk boundary, run 1 ends inside the first chunk (its second chunk is all padding)
-        let (na, nb) = (CHUNK + 37, 97);
-        let a: Vec<f32> = (0..na * 2).map(|i| (i as f32 * 0.37).sin()).collect();
-        let b: Vec<f32> = (0..nb * 2).map(|i| (i as f32 * 0.11).cos() * 3.0).collect();
-        let q: Vec<f32> = [&a[..6], &b[10..16]].concat(); // 3 queries per run, dim 2
-        let got = knn_distance(&q, &[&a, &b], 2, 3, 2, 5, &d);
-        for (r, (full, n)) in [(&a, na), (&b, nb)].into_iter().enumerate() {
-            for i in 0..3 {
-                let (qx, qy) = (q[r * 6 + 2 * i], q[r * 6 + 2 * i + 1]);
-                let mut ds: Vec<f64> = (0..n)
-                    .map(|j| (((full[2 * j] - qx) as f64).powi(2) + ((full[2 * j + 1] - qy) as f64).powi(2)).sqrt())
-                    .collect();
-                ds.sort_by(f64::total_cmp);
-                assert!((got[r * 3 + i] as f64 - ds[5]).abs() < 1e-3, "run {r} query {i}: {} vs {}", got[r * 3 + i], ds[5]);
-            }
-        }
+        check_two_runs_against_brute_force(CHUNK + 37, 97);
     }
 
     #[test]
