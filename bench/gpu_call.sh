@@ -3,7 +3,7 @@
 # Run on the GPU box from the project root with `.gl/` (Vulkan loader debs), `.gpubuild/` (the packaged
 # extension `qpa-gpu.tar.xz` from crates/qpa-py/package.sh, xz-compressed to fit the carry limit, and for
 # the train stage the MuJoCo/MJX wheels in `whl/`) and, for the train stage, `.pylib/` (dm_control) carried:
-#   bash bench/gpu_call.sh bench|micro|cache|sac|iteration|env|train [extra args]
+#   bash bench/gpu_call.sh bench|micro|cache|sac|iteration|env|precision|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
@@ -21,10 +21,12 @@
 #          (default 1024) and serial to B = 64 (B = 15 too);
 #          extra args replace the task list. Each task compiles 30-110 s per batch size: all compile side
 #          by side first (into JAX's persistent cache), then one process measures.
+#   precision  (wheels and .pylib carried) MJX env rows and the walker's divergences at TF32 (JAX's default
+#          on the H100) and at `highest` (jax_env's setting), side by side in one call (~7 min).
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, sac, iteration, env, train, or on the dev machine prepare or pack-site}
+stage=${1:?stage: bench, micro, cache, sac, iteration, env, precision, train, or on the dev machine prepare or pack-site}
 shift
 if [ "$stage" = prepare ]; then
   # (dev machine, once a session: a fresh machine keeps nothing) every ignored folder the stages carry:
@@ -147,6 +149,28 @@ env)
   timeout "${QPA_ENV_S:-300}" python -m jax_env.bench --tasks "${tasks[@]}" --batches "${batches[@]}" --steps 20 \
     --cpu-threads 1 0 --cpu-max-batch "${QPA_CPU_MAX_BATCH:-1024}" --cpu-serial-max-batch 64 --out "$OUT/env.json" 2>&1 | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/env.log"
   cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log
+  ;;
+precision)
+  # (wheels and .pylib carried; ~7 min) MJX at JAX's default matmul precision (TF32 on the H100: every GPU
+  # env row before session 7) against `highest` (jax_env's setting since): env rows of the tasks (default
+  # walker_walk, cheetah_run) at QPA_ENV_BATCHES (default 64 1024 8192), then the walker's divergences
+  # (bench/divergence.py, B = 1024, five action policies, 1000 steps) at each precision, one after another
+  tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(walker_walk cheetah_run)
+  batches=(${QPA_ENV_BATCHES:-64 1024 8192})
+  for prec in highest default; do for t in "${tasks[@]}"; do for b in "${batches[@]}"; do
+    ( JAX_DEFAULT_MATMUL_PRECISION=$prec timeout "${QPA_COMPILE_S:-200}" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1
+      echo "compile $prec $t B=$b: exit $?" ) | grep --line-buffered -v '^Failed to import' > "$OUT/compile_${prec}_${t}_$b.log" &
+  done; done; done
+  wait
+  cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log
+  for prec in highest default; do
+    JAX_DEFAULT_MATMUL_PRECISION=$prec timeout "${QPA_ENV_S:-90}" python -m jax_env.bench --tasks "${tasks[@]}" --batches "${batches[@]}" \
+      --steps 20 --cpu-max-batch 0 --out "$OUT/env_$prec.json" 2>&1 | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/env_$prec.log"
+  done
+  for prec in highest default; do
+    JAX_DEFAULT_MATMUL_PRECISION=$prec timeout "${QPA_DIV_S:-110}" python bench/divergence.py --tasks walker_walk --solvers fast \
+      --batch 1024 --steps 1000 --out "$OUT/divergence_$prec.jsonl" > "$OUT/divergence_$prec.log" 2>&1
+  done
   ;;
 train)
   # A warm box keeps /tmp between calls: a later call resumes the sweep where SIGTERM (from `timeout`, well
