@@ -14,6 +14,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import mujoco
 from mujoco import mjx
 
@@ -152,14 +153,47 @@ def contact_at(mx: mjx.Model, qpos: jax.Array) -> jax.Array:
 
 
 def physics_step(mx: mjx.Model, data: mjx.Data, action: jax.Array, n_substeps: int) -> mjx.Data:
-    """Apply ``action`` as controls (clipped to the control range, as MuJoCo does) for ``n_substeps``."""
+    """Apply ``action`` as controls (clipped to the control range, as MuJoCo does) for ``n_substeps``,
+    then bring positions, velocities and their sensors up to the new state (:func:`step1`)."""
     data = data.replace(ctrl=action)
 
     def body(d, _):
         return mjx.step(mx, d), None
 
     data, _ = jax.lax.scan(body, data, None, length=n_substeps)
-    return data
+    return step1(mx, data)
+
+
+def acc_sensor_index(mx: mjx.Model) -> np.ndarray:
+    """``sensordata`` entries of the sensors computed at the acceleration stage (accelerometer, force,
+    torque, touch, ...)."""
+    acc = int(mujoco.mjtStage.mjSTAGE_ACC)
+    parts = [np.arange(a, a + n) for a, n, st in zip(mx.sensor_adr, mx.sensor_dim, mx.sensor_needstage) if int(st) == acc]
+    return np.concatenate(parts).astype(np.int32) if parts else np.zeros(0, np.int32)
+
+
+def step1(mx: mjx.Model, data: mjx.Data) -> mjx.Data:
+    """What dm_control's legacy step ends with (``mj_step1``): kinematics, centres of mass, tendons and the
+    position and velocity sensors at the state ``mjx.step`` integrated to (MJX's step computes them
+    before integrating, so after it ``xpos``, ``xmat`` and ``sensordata`` describe the previous substep).
+    The acceleration-stage sensors keep the values of the last substep, as in dm_control. Dynamics are
+    untouched: the next ``mjx.step`` recomputes everything from qpos and qvel."""
+    if mx.impl == mjx.Impl.WARP:
+        # MuJoCo Warp has no stage-by-stage entry points here: a whole forward pass, then the
+        # acceleration sensors put back
+        acc = acc_sensor_index(mx)
+        kept = data.sensordata[acc]
+        data = mjx.forward(mx, data)
+        return data.replace(sensordata=data.sensordata.at[acc].set(kept))
+    d = mjx.kinematics(mx, data)
+    d = mjx.com_pos(mx, d)
+    d = mjx.camlight(mx, d)
+    d = mjx.tendon(mx, d)
+    d = mjx.transmission(mx, d)
+    d = mjx.sensor_pos(mx, d)
+    d = d.tree_replace({"_impl.actuator_velocity": d._impl.actuator_moment @ d.qvel, "_impl.ten_velocity": d._impl.ten_J @ d.qvel})
+    d = mjx.com_vel(mx, d)
+    return mjx.sensor_vel(mx, d)
 
 
 def make_data(mx: mjx.Model, qpos: jax.Array, qvel: jax.Array | None = None, blank: mjx.Data | None = None) -> mjx.Data:

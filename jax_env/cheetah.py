@@ -30,9 +30,23 @@ class Cheetah(MjxTask):
         lo, hi = jnp.asarray(m.jnt_range[:, 0]), jnp.asarray(m.jnt_range[:, 1])
         draw = jax.random.uniform(key, (m.njnt,), minval=lo, maxval=hi)
         # every cheetah joint is a hinge or slide with one qpos (dm_control asserts nq == njnt)
-        qpos = jnp.where(limited, draw, jnp.asarray(m.qpos0))
-        data = self.data_at(qpos)
-        data = physics_step(self.mx, data, jnp.zeros(m.nu), SETTLE_STEPS)
+        return self.settle(jnp.where(limited, draw, jnp.asarray(m.qpos0)))
+
+    def settle(self, qpos: jax.Array) -> mjx.Data:
+        """dm_control's cheetah reset from its randomised ``qpos``: 200 physics steps at zero control."""
+        m = self.mj_model
+        zero = jnp.zeros(m.nu)
+        if self.impl == "jax":
+            # dm_control's reset: a forward pass at qpos0, then the task writes qpos without one, so the first
+            # of its 200 settling steps (`mj_step2`) integrates from the random qpos with qpos0's dynamics
+            at0 = self.data_at(jnp.asarray(m.qpos0))
+            data = mjx.euler(self.mx, at0.replace(qpos=qpos, ctrl=zero))
+            data = physics_step(self.mx, data, zero, SETTLE_STEPS - 1)
+        else:
+            # MuJoCo Warp has no separate integration step here: 200 whole steps from the random qpos
+            data = physics_step(self.mx, self.data_at(qpos), zero, SETTLE_STEPS)
+        # and reset_context's closing forward pass
+        data = mjx.forward(self.mx, data)
         return data.replace(time=jnp.zeros_like(data.time))
 
     def observe(self, data: mjx.Data) -> jax.Array:

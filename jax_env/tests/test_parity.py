@@ -89,3 +89,51 @@ def test_short_rollout_stays_close_to_dm_control(name):
         assert abs(float(state.reward) - ts.reward) < 5e-2
     print(f"{name}: max relative |obs drift| per step {np.round(drift, 5).tolist()}")
     assert max(drift) < 2e-2, drift
+
+
+@pytest.mark.parametrize("name", sorted(DM_CONTROL_NAMES))
+def test_one_control_step_gives_dm_controls_observation_and_reward(name):
+    """From the same state, one control step with the same action: the observation and reward dm_control
+    returns (its legacy step ends with ``mj_step1``: positions, velocities and their sensors are those of
+    the new state) equal ours, float32 MJX against float64 MuJoCo."""
+    task = make_task(name, solver="dm_control")
+    env = _dm_env(name)
+    step = jax.jit(task.step)
+    rng = np.random.default_rng(4)
+    for qpos, qvel in _random_states(env, 3, seed=5):
+        _dm_obs_reward(env, qpos, qvel)
+        a = rng.uniform(-1, 1, size=task.act_dim)
+        ts = env.step(a)
+        state = task.reset(jax.random.PRNGKey(0))
+        state = state.__class__(
+            data=make_data(task.mx, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)),
+            obs=state.obs, reward=state.reward, done=state.done, t=state.t,
+        )
+        state = step(state, jnp.asarray(a, jnp.float32))
+        want = _flat(ts.observation)
+        err = np.abs(np.asarray(state.obs, np.float64) - want)
+        worst = int(np.argmax(err / (1e-3 + 1e-3 * np.abs(want))))
+        print(f"{name}: max |obs error| {err.max():.2e} (entry {worst}), |reward error| {abs(float(state.reward) - ts.reward):.2e}")
+        np.testing.assert_allclose(np.asarray(state.obs), want, atol=1e-3, rtol=1e-3)
+        assert abs(float(state.reward) - ts.reward) <= 1e-3, (float(state.reward), ts.reward)
+
+
+def test_cheetahs_settled_reset_state_is_dm_controls():
+    """dm_control's cheetah reset (random limited joints, then 200 steps at zero control whose first one
+    integrates with the dynamics of qpos0) from the same random joints: the same state."""
+    from jax_env.cheetah import Cheetah
+
+    task = Cheetah(solver="dm_control")
+    settle = jax.jit(task.settle)
+    m = task.mj_model
+    limited = m.jnt_limited == 1
+    for seed in (7, 8):
+        qpos = m.qpos0.copy()
+        qpos[limited] = np.random.RandomState(seed).uniform(*m.jnt_range[limited].T)
+        env = _dm_env("cheetah_run", seed)
+        env.reset()
+        d = settle(jnp.asarray(qpos, jnp.float32))
+        err_q = np.max(np.abs(np.asarray(d.qpos) - env.physics.data.qpos))
+        err_v = np.max(np.abs(np.asarray(d.qvel) - env.physics.data.qvel))
+        print(f"seed {seed}: max |qpos error| {err_q:.2e}, max |qvel error| {err_v:.2e}")
+        assert err_q < 1e-3 and err_v < 1e-2, (err_q, err_v)
