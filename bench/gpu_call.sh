@@ -91,6 +91,19 @@ keep_caches() { XZ_OPT="${XZ_OPT:--T0}" tar -C / -cJf "$OUT/kernels.tar.xz" --ig
 trap keep_caches EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt"
 stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
+# start_compiles LIMIT_S PRECISION TASK... -- BATCH...: each task and batch compiles its MJX programs in its
+# own background process into JAX's persistent cache (PRECISION: JAX_DEFAULT_MATMUL_PRECISION, empty for
+# jax_env's own); gather_compiles waits for all of them and puts their compile times and exit statuses in
+# $OUT/compile.log (a compile cut by the limit leaves the measuring process to compile that one cold)
+start_compiles() {
+  local limit=$1 prec=$2 t b; shift 2
+  local ts=(); while [ "$1" != -- ]; do ts+=("$1"); shift; done; shift
+  for t in "${ts[@]}"; do for b in "$@"; do
+    ( env ${prec:+JAX_DEFAULT_MATMUL_PRECISION=$prec} timeout "$limit" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1
+      echo "compile ${prec:+$prec }$t B=$b: exit $?" ) | grep --line-buffered -v '^Failed to import' > "$OUT/compile_${prec}_${t}_$b.log" &
+  done; done
+}
+gather_compiles() { wait; cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log; }
 
 case "$stage" in
 bench)
@@ -141,14 +154,10 @@ env)
   # that contention, gathered in compile.log, each with its exit status: a compile cut by QPA_COMPILE_S
   # leaves the measuring process to compile that one cold), then one process measures alone, loading the
   # programs from the cache
-  for t in "${tasks[@]}"; do for b in "${batches[@]}"; do
-    ( timeout "${QPA_COMPILE_S:-300}" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1; echo "compile $t B=$b: exit $?" ) \
-      | grep --line-buffered -v '^Failed to import' > "$OUT/compile_${t}_$b.log" &
-  done; done
-  wait
+  start_compiles "${QPA_COMPILE_S:-300}" "" "${tasks[@]}" -- "${batches[@]}"
+  gather_compiles
   timeout "${QPA_ENV_S:-300}" python -m jax_env.bench --tasks "${tasks[@]}" --batches "${batches[@]}" --steps 20 \
     --cpu-threads 1 0 --cpu-max-batch "${QPA_CPU_MAX_BATCH:-1024}" --cpu-serial-max-batch 64 --out "$OUT/env.json" 2>&1 | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/env.log"
-  cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log
   ;;
 precision)
   # (wheels and .pylib carried; ~7 min) MJX at JAX's default matmul precision (TF32 on the H100: every GPU
@@ -157,12 +166,8 @@ precision)
   # (bench/divergence.py, B = 1024, five action policies, 1000 steps) at each precision, one after another
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(walker_walk cheetah_run)
   batches=(${QPA_ENV_BATCHES:-64 1024 8192})
-  for prec in highest default; do for t in "${tasks[@]}"; do for b in "${batches[@]}"; do
-    ( JAX_DEFAULT_MATMUL_PRECISION=$prec timeout "${QPA_COMPILE_S:-200}" python -m jax_env.bench --compile-only --tasks "$t" --batches "$b" 2>&1
-      echo "compile $prec $t B=$b: exit $?" ) | grep --line-buffered -v '^Failed to import' > "$OUT/compile_${prec}_${t}_$b.log" &
-  done; done; done
-  wait
-  cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log
+  for prec in highest default; do start_compiles "${QPA_COMPILE_S:-200}" $prec "${tasks[@]}" -- "${batches[@]}"; done
+  gather_compiles
   for prec in highest default; do
     JAX_DEFAULT_MATMUL_PRECISION=$prec timeout "${QPA_ENV_S:-90}" python -m jax_env.bench --tasks "${tasks[@]}" --batches "${batches[@]}" \
       --steps 20 --cpu-max-batch 0 --out "$OUT/env_$prec.json" 2>&1 | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/env_$prec.log"

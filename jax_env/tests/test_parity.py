@@ -47,6 +47,13 @@ def _dm_obs_reward(env, qpos, qvel):
     return _flat(env.task.get_observation(p)), float(env.task.get_reward(p))
 
 
+def _state_at(task, qpos, qvel):
+    """A task state whose physics is (qpos, qvel), forwarded."""
+    state = task.reset(jax.random.PRNGKey(0))
+    data = make_data(task.mx, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
+    return state.__class__(data=data, obs=state.obs, reward=state.reward, done=state.done, t=state.t)
+
+
 @pytest.mark.parametrize("name", sorted(DM_CONTROL_NAMES))
 def test_observation_and_reward_match_dm_control(name):
     task = make_task(name, solver="dm_control")
@@ -72,11 +79,7 @@ def test_short_rollout_stays_close_to_dm_control(name):
     step = jax.jit(task.step)
     (qpos, qvel), = _random_states(env, 1, seed=2)
     _dm_obs_reward(env, qpos, qvel)
-    state = task.reset(jax.random.PRNGKey(0))
-    state = state.__class__(
-        data=make_data(task.mx, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)),
-        obs=state.obs, reward=state.reward, done=state.done, t=state.t,
-    )
+    state = _state_at(task, qpos, qvel)
     rng = np.random.default_rng(3)
     drift = []
     for _ in range(10):
@@ -104,12 +107,7 @@ def test_one_control_step_gives_dm_controls_observation_and_reward(name):
         _dm_obs_reward(env, qpos, qvel)
         a = rng.uniform(-1, 1, size=task.act_dim)
         ts = env.step(a)
-        state = task.reset(jax.random.PRNGKey(0))
-        state = state.__class__(
-            data=make_data(task.mx, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)),
-            obs=state.obs, reward=state.reward, done=state.done, t=state.t,
-        )
-        state = step(state, jnp.asarray(a, jnp.float32))
+        state = step(_state_at(task, qpos, qvel), jnp.asarray(a, jnp.float32))
         want = _flat(ts.observation)
         err = np.abs(np.asarray(state.obs, np.float64) - want)
         worst = int(np.argmax(err / (1e-3 + 1e-3 * np.abs(want))))

@@ -10,7 +10,7 @@ use burn::tensor::Device;
 use qpa_core::config::{Config, Method, QueryMethod, RunPlan, RuneConfig};
 use qpa_core::preference::PreferenceBuffer;
 use qpa_core::query::{Budget, disagreement, entropy, kcenter_greedy, state_features, top_k};
-use qpa_core::replay::ReplayBuffer;
+use qpa_core::replay::{Batch, ReplayBuffer};
 use qpa_core::rng::{Rng, Stream, stream};
 use qpa_core::segments::{EpisodeFifo, EpisodeRecorder, SegRef, Segments, Window};
 use qpa_core::teacher::{Answer, Teacher};
@@ -201,8 +201,8 @@ impl Prefs {
     }
 
     /// r̂ for every environment's (obs, act), `obs` `[R·E, o]`, `act` `[R·E, a]`: the ensemble's mean
-    /// `[R·E]`, and for RUNE the ensemble's std `[R·E]` (the exploration bonus before its weight
-    /// [`Prefs::bonus_weight`], which applies when a batch is sampled).
+    /// `[R·E]`, and for RUNE the ensemble's std `[R·E]` (the exploration bonus before its weight, which
+    /// [`Prefs::weight_bonus`] applies when a batch is sampled).
     pub fn predict_step(&self, obs: &[f32], act: &[f32]) -> (Vec<f32>, Option<Vec<f32>>) {
         let (o, a, e) = (self.obs_dim, self.act_dim, self.envs_per_run);
         let runs = self.budgets.len();
@@ -221,10 +221,12 @@ impl Prefs {
         (mean.concat(), std.map(|s| s.concat()))
     }
 
-    /// RUNE's β_t at environment step `step` (as the reference, applied to the stored std of every sampled
-    /// transition at update time, so old transitions carry today's weight); `None` for the other methods.
-    pub fn bonus_weight(&self, step: u64) -> Option<f32> {
-        self.rune.as_ref().map(|rune| rune.beta(step) as f32)
+    /// RUNE: a sampled batch's reward becomes mean + β_t · std with the β_t of environment step `step` (as
+    /// the reference's update, so old transitions carry today's weight); nothing for the other methods.
+    pub fn weight_bonus(&self, batch: &mut Batch, step: u64) {
+        if let Some(rune) = &self.rune {
+            batch.add_bonus(rune.beta(step) as f32);
+        }
     }
 
     /// The ensemble's mean for `rows[r]` (`[n, o + a]`), and for RUNE its std.

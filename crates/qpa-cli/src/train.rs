@@ -360,9 +360,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     sac.reset_critic();
                     for _ in 0..cfg.pebble.reset_update {
                         let mut batch = replay.sample(b, &mut replay_rngs);
-                        if let Some(beta) = p.bonus_weight(steps) {
-                            batch.add_bonus(beta);
-                        }
+                        p.weight_bonus(&mut batch, steps);
                         pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
                     }
                     updates = 0;
@@ -380,9 +378,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     Some((ratio, windows)) => replay.sample_hybrid(b, ratio, windows, &mut replay_rngs),
                     None => replay.sample(b, &mut replay_rngs),
                 };
-                // RUNE: today's β_t on every sampled transition's stored std, as the reference's update
-                if let Some(beta) = prefs.as_ref().and_then(|p| p.bonus_weight(steps)) {
-                    batch.add_bonus(beta);
+                if let Some(p) = prefs.as_ref() {
+                    p.weight_bonus(&mut batch, steps);
                 }
                 if let (true, 0, Some(p)) = (meta, u, prefs.as_mut()) {
                     crate::mrn::bilevel_update(&sac, p, cfg, &mut batch, &mut replay, &mut replay_rngs);
@@ -650,16 +647,15 @@ pub(crate) fn evaluate(
     Ok((0..runs)
         .map(|r| {
             let eps = r * n..(r + 1) * n;
-            let n_div = diverged[eps.clone()].iter().filter(|d| **d).count();
             let ended: Vec<usize> = eps.clone().filter(|&i| !diverged[i]).collect();
             let mean = |of: &[usize], f: &dyn Fn(usize) -> f64| of.iter().map(|&i| f(i)).sum::<f64>() / of.len() as f64;
-            let all: Vec<usize> = eps.collect();
+            let returned = if ended.is_empty() { eps.collect() } else { ended.clone() };
             Evaluation {
-                mean_return: if ended.is_empty() { mean(&all, &|i| ret[i]) } else { mean(&ended, &|i| ret[i]) },
+                mean_return: mean(&returned, &|i| ret[i]),
                 // an empty `ended` gives 0 / 0 = NaN: no final info exists
                 mean_info: (0..k).map(|j| mean(&ended, &|i| info[i * k + j])).collect(),
                 episodes: n,
-                diverged: n_div,
+                diverged: n - ended.len(),
             }
         })
         .collect())
