@@ -88,7 +88,15 @@ export QPA_KERNEL_CACHE=/tmp/qpa-kernels QPA_JAX_CACHE=/tmp/qpa-jax
 [ -f .gpubuild/kernels.tar.xz ] && tar -C / -xJf .gpubuild/kernels.tar.xz
 # every stage leaves the caches as they are at its end in $OUT/kernels.tar.xz (carry it as .gpubuild/kernels.tar.xz)
 keep_caches() { XZ_OPT="${XZ_OPT:--T0}" tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels tmp/qpa-jax "${HOME#/}/.cache/nvidia" 2>/dev/null; }
-trap keep_caches EXIT
+# A call brings back at most 8 files from $OUT (the rest are left out by count): at the end every stage's
+# numbers and logs go into one archive, results.tar.gz, beside the kernel cache
+pack_results() {
+  keep_caches
+  (cd "$OUT" && ls -la . > listing.txt && find . -maxdepth 1 -type f ! -name kernels.tar.xz ! -name results.tar.gz -printf '%P\n' \
+    | tar -czf results.tar.gz -T - --remove-files)
+  ls -la "$OUT"
+}
+trap pack_results EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt"
 stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
 # start_compiles LIMIT_S PRECISION TASK... -- BATCH...: each task and batch compiles its MJX programs in its
@@ -196,4 +204,3 @@ train)
   ;;
 *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
-ls -la "$OUT"
