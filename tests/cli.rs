@@ -103,6 +103,19 @@ fn training_writes_bpref_columns_and_the_resolved_config() {
 }
 
 #[test]
+fn training_logged_to_a_file_reports_its_progress_every_evaluation() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write(tmp.path(), "c.toml", TINY_NAV2D);
+    let out = Command::new(qpa()).args(["train", "--config"]).arg(&cfg).arg("--out").arg(tmp.path().join("runs")).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("step ")).collect();
+    assert_eq!(lines.len(), 2, "one line at each evaluation (150, 300): {err}");
+    assert!(lines[0].starts_with("step 150/300: 150 steps per run in ") && lines[1].starts_with("step 300/300: "), "{err}");
+    assert!(lines.iter().all(|l| l.contains("updates") && l.contains("eval")), "{err}");
+}
+
+#[test]
 fn existing_run_directory_is_not_overwritten() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = write(tmp.path(), "c.toml", TINY_NAV2D);
@@ -158,7 +171,10 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
         cmd.args(["--iteration-set", s]);
     }
     let status = cmd.output().unwrap();
-    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let err = String::from_utf8_lossy(&status.stderr);
+    assert!(status.status.success(), "{err}");
+    // a cut-off call's log still says how far the training got
+    assert!(err.contains("step 250/500: 250 steps per run in ") && err.contains("step 500/500: "), "{err}");
     let md = std::fs::read_to_string(&out).unwrap();
     let row = md.lines().find(|l| l.starts_with("| nav2d qpa")).unwrap_or_else(|| panic!("no iteration row: {md}"));
     let cells: Vec<&str> = row.split('|').map(str::trim).collect();

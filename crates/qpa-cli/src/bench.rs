@@ -490,7 +490,7 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     }
     let dirs = crate::train::create_run_dirs(&tmp, &g)?;
     let t0 = Instant::now();
-    let s = crate::train_group(&g, &dirs, device, &crate::train::TrainOptions { mark_step: Some(mark), ..Default::default() });
+    let s = crate::train_group(&g, &dirs, device, &crate::train::TrainOptions { mark_step: Some(mark), report_every: Some(250), ..Default::default() });
     let wall = t0.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&tmp);
     let s = s?;

@@ -17,6 +17,7 @@ pub mod sweep;
 pub mod train;
 pub mod train_ppo;
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
@@ -126,7 +127,17 @@ fn train_groups(
             }
             None => None,
         };
-        let opts = train::TrainOptions { progress, trace_losses: false, poison: None, checkpoint: checkpoint.clone(), mark_step: None, resume: checkpoints.is_some() };
+        // a log file shows no progress bar: it gets a line of the loop's timing every evaluation instead
+        let report_every = (progress && !std::io::stderr().is_terminal()).then_some(group[0].config.run.eval_every);
+        let opts = train::TrainOptions {
+            progress,
+            trace_losses: false,
+            poison: None,
+            checkpoint: checkpoint.clone(),
+            mark_step: None,
+            resume: checkpoints.is_some(),
+            report_every,
+        };
         let s = match train_group(group, &dirs, device, &opts) {
             Ok(s) => s,
             Err(e) if e.is::<stop::Stopped>() => return Err(e),

@@ -141,6 +141,9 @@ pub struct TrainOptions {
     /// Keep a copy of the loop's timing when it first reaches this step (`qpa bench --iteration`: the
     /// steady cost per step is what the loop spends after the mark).
     pub mark_step: Option<u64>,
+    /// Print the loop's timing so far to stderr every so many steps (a log that is not a terminal shows no
+    /// progress bar: `qpa bench --iteration` reports this way, so a cut-off call still says how far it got).
+    pub report_every: Option<u64>,
 }
 
 /// Train runs that share a batch key, each writing into its own directory (which must exist).
@@ -448,6 +451,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 let n = replay.len(r);
                 replay.relabel(r, &vec![f32::NAN; n]);
             }
+        }
+        if opts.report_every.is_some_and(|k| k > 0 && steps / k != (steps - e as u64) / k) {
+            let so_far = Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() };
+            eprintln!("step {steps}/{total}: {}", so_far.line());
         }
         bar.set_position(steps.min(total));
     }
