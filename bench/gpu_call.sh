@@ -147,10 +147,13 @@ sac)
   ;;
 iteration)
   # (wheels and .pylib carried) the whole-iteration row and the walker_walk-100 projection, MJX physics:
-  # 3 budgets x 5 seeds batched; unsupervised pretraining shortened so the warm-up run fits the call
+  # 3 budgets x 5 seeds batched, the networks at QPA_PRECISION (f32, f16, bf16); seed steps and unsupervised
+  # pretraining shortened so the warm-up run fits the call (session 8, H200: seed 1000 + unsupervised 1000 +
+  # 300 steps did not fit 535 s on a cold box; 500 + 500 + 100 took 229 s on a warm one)
   timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device vulkan --runs 15 --iters 5 --precision "${QPA_PRECISION:-f32}" --no-reward \
     --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
-    --iteration-set 'env.backend="mjx"' --iteration-set pebble.unsup_steps=1000 --iteration-steps 300 --out "$OUT/iteration.md" "$@" 2>&1 \
+    --iteration-set 'env.backend="mjx"' --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 \
+    --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration.md" "$@" 2>&1 \
     | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration.log"
   ;;
 env)

@@ -178,13 +178,19 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
     let md = std::fs::read_to_string(&out).unwrap();
     let row = md.lines().find(|l| l.starts_with("| nav2d qpa")).unwrap_or_else(|| panic!("no iteration row: {md}"));
     let cells: Vec<&str> = row.split('|').map(str::trim).collect();
-    assert_eq!(cells[2], "2 × 1", "the group's runs batched: {row}");
+    assert_eq!(cells[2], "f32", "the networks' matmul precision: {row}");
+    assert_eq!(cells[3], "2 × 1", "the group's runs batched: {row}");
+    // the steady steps' time split into its parts, none counted twice (the rest is the loop's own work)
+    let split: Vec<f64> = cells[7].split(", ").map(|p| p.split(' ').nth(1).unwrap().parse().unwrap()).collect();
+    assert_eq!(split.len(), 5, "{row}");
+    assert!(split.iter().all(|&p| p >= 0.0), "no part of a steady step is negative or counted twice: {row}");
+    assert!(split[2] > 50.0, "a steady step of this small network is mostly its update: {row}");
     assert!(md.contains("warm-up run to step 210 s"), "warm-up to seed + unsupervised steps + 10: {md}");
-    let per_step: f64 = cells[5].parse().unwrap();
+    let per_step: f64 = cells[6].parse().unwrap();
     assert!(per_step > 0.0, "a positive steady per-step cost: {row}");
-    assert!(cells[8].ends_with("min**"), "a projected wall-clock for 5000 steps: {row}");
+    assert!(cells[10].ends_with("min**"), "a projected wall-clock for 5000 steps: {row}");
     // the projection is the warm-up plus 4790 more steps at the steady cost and more (rounded to 0.1 min)
-    let (warm, projected): (f64, f64) = (cells[3].parse().unwrap(), cells[8].trim_matches('*').trim_end_matches(" min").parse().unwrap());
+    let (warm, projected): (f64, f64) = (cells[4].parse().unwrap(), cells[10].trim_matches('*').trim_end_matches(" min").parse().unwrap());
     assert!(projected * 60.0 + 3.1 >= warm + 4790.0 * per_step / 1e3, "{row}");
 
     let ppo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");

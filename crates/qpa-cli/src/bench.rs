@@ -121,6 +121,8 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     }
 
     if !spec.iteration.is_empty() {
+        // the training's networks at the first precision asked for
+        set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
         iteration_row(spec, &device, &mut md)?;
         save(out, &md)?;
     }
@@ -504,19 +506,32 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     let w_wall = wall - (t.total - m.total);
     let evals = c.run.total_steps.div_ceil(c.run.eval_every.max(1));
     let projected = w_wall + per_step * c.run.total_steps.saturating_sub(mark) as f64 + eval * evals.saturating_sub(1) as f64;
+    // where the steady steps' time went (the loop's parts after the mark, evaluations left out)
+    let steady = t.total - m.total - (t.eval - m.eval);
+    let pct = |after: f64, at: f64| 100.0 * (after - at) / steady.max(1e-9);
+    let parts = [pct(t.env, m.env), pct(t.act, m.act), pct(t.updates, m.updates), pct(t.sessions, m.sessions)];
+    let split = format!(
+        "env {:.0} %, act {:.0} %, updates {:.0} %, sessions {:.0} %, other {:.0} %",
+        parts[0],
+        parts[1],
+        parts[2],
+        parts[3],
+        100.0 - parts.iter().sum::<f64>()
+    );
     writeln!(
         md,
-        "| training iteration | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steps/s per run | run-updates/s | projected wall-clock of {} steps |",
+        "| training iteration | matmul | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steady split | steps/s per run | run-updates/s | projected wall-clock of {} steps |",
         w + 10,
         c.run.total_steps
     )?;
-    writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---:|")?;
+    writeln!(md, "|---|---|---:|---:|---:|---:|---|---:|---:|---:|")?;
     writeln!(
         md,
-        "| {} {} ({}) | {} × {} | {w_wall:.1} | {:.1} | {:.2} | {:.1} | {:.0} | **{}** |\n",
+        "| {} {} ({}) | {} | {} × {} | {w_wall:.1} | {:.1} | {:.2} | {split} | {:.1} | {:.0} | **{}** |\n",
         c.run.task,
         c.run.method.name(),
         spec.iteration.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "),
+        qpa_learn::nets::matmul_precision().name(),
         group.len(),
         c.run.envs_per_run,
         m.sessions,
@@ -531,7 +546,8 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
          first session, a first evaluation); the steady per-step cost is its loop's time from there to the end, \
          less the final evaluation. The projection: the warm-up, the steady cost for the rest of the steps, and the \
          final (second, compiled) evaluation's cost for each further `run.eval_every`; later preference sessions \
-         and their relabels are in it only as far as the {} timed steps span them.\n",
+         and their relabels are in it only as far as the {} timed steps span them. The steady split is of the steady \
+         steps' time (other: the loop's own work, buffers and replay sampling included; a GPU computes asynchronously: the next read-back, usually `act`, absorbs queued update work).\n",
         steps - mark
     )?;
     Ok(())
