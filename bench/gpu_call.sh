@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
 # One device call's worth of GPU measurements, by stage; each stage leaves its numbers under $OUT.
-# Run on the GPU box from the project root with `.gl/` (Vulkan loader debs), `.gpubuild/` (the packaged
-# extension `qpa-gpu.tar.xz` from crates/qpa-py/package.sh, xz-compressed to fit the carry limit, and for
-# the train stage the MuJoCo/MJX wheels in `whl/`) and, for the train stage, `.pylib/` (dm_control) carried:
+# Run on the GPU box from the project root with `.gl/` (Vulkan loader debs) and `.gpubuild/` files carried:
+# `qpa-gpu.tar.xz` (the packaged extension from crates/qpa-py/package.sh), `site.tar.xz` (the MuJoCo/MJX
+# wheels unpacked), `pylib.tar.xz` (dm_control for Python 3.12) and, when there is room, `kernels.tar.xz`
+# (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
+# Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
+# ".gpubuild/kernels.tar.xz"] (49 MiB with the repo, plus the kernel cache's ~13).
 #   bash bench/gpu_call.sh bench|micro|cache|sac|iteration|env|precision|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
@@ -14,14 +17,14 @@
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min)
-#   iteration  (wheels and .pylib carried) `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
+#   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
 #          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
-#   env    (wheels and .pylib carried) jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
+#   env    jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
 #          8192 beside raw mjx.step and dm_control, and the cpu backend on all cores to QPA_CPU_MAX_BATCH
 #          (default 1024) and serial to B = 64 (B = 15 too);
 #          extra args replace the task list. Each task compiles 30-110 s per batch size: all compile side
 #          by side first (into JAX's persistent cache), then one process measures.
-#   precision  (wheels and .pylib carried) MJX env rows and the walker's divergences at TF32 (JAX's default
+#   precision  MJX env rows and the walker's divergences at TF32 (JAX's default
 #          on the H100) and at `highest` (jax_env's setting), side by side in one call (~7 min).
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
@@ -50,10 +53,12 @@ if [ "$stage" = prepare ]; then
   (cd .pylib/dm_control && rm -rf locomotion/soccer locomotion/walkers suite/dog_assets mujoco/testing blender \
     mjcf/test_assets third_party suite/all_domains.png)
   find .pylib -name '*_test.py' -delete
+  # carried as one xz archive: 10 MB instead of the folder's 25, room in the 64 MiB carry for kernels.tar.xz
+  XZ_OPT=-9 tar -C .pylib -cJf .gpubuild/pylib.tar.xz .
   if [ "${1:-}" = build ]; then
     PYO3_PYTHON=python3 bash crates/qpa-py/package.sh && cp dist/qpa-gpu.tar.xz .gpubuild/
   fi
-  du -sh .gl .gpubuild/site.tar.xz .pylib .gpubuild/qpa-gpu.tar.xz 2>/dev/null || true
+  du -sh .gl .gpubuild/site.tar.xz .gpubuild/pylib.tar.xz .gpubuild/qpa-gpu.tar.xz 2>/dev/null || true
   exit 0
 fi
 if [ "$stage" = pack-site ]; then
@@ -77,7 +82,12 @@ if [ -f .gpubuild/site.tar.xz ]; then
 elif ls .gpubuild/whl/*.whl > /dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpubuild/whl/*.whl
 fi
-export PYTHONPATH=/tmp/q/qpa-gpu:/tmp/site:$PWD/.pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
+# dm_control and its needs: .gpubuild/pylib.tar.xz (from `prepare`), or the .pylib folder itself
+pylib=$PWD/.pylib
+if [ -f .gpubuild/pylib.tar.xz ]; then
+  pylib=/tmp/pylib && mkdir -p $pylib && tar -C $pylib -xJf .gpubuild/pylib.tar.xz
+fi
+export PYTHONPATH=/tmp/q/qpa-gpu:/tmp/site:$pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
 export XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable
 export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
 # A kernel cache an earlier call brought back (cubecl's under /tmp/qpa-kernels, the driver's pipelines
@@ -146,7 +156,7 @@ sac)
     --no-reward --matmul 1024 --row-cap-s 3 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
 iteration)
-  # (wheels and .pylib carried) the whole-iteration row and the walker_walk-100 projection, MJX physics:
+  # the whole-iteration row and the walker_walk-100 projection, MJX physics:
   # 3 budgets x 5 seeds batched, the networks at QPA_PRECISION (f32, f16, bf16); seed steps and unsupervised
   # pretraining shortened so the warm-up run fits the call (session 8, H200: seed 1000 + unsupervised 1000 +
   # 300 steps did not fit 535 s on a cold box; 500 + 500 + 100 took 229 s on a warm one)
@@ -171,7 +181,7 @@ env)
     --cpu-threads 1 0 --cpu-max-batch "${QPA_CPU_MAX_BATCH:-1024}" --cpu-serial-max-batch 64 --out "$OUT/env.json" 2>&1 | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/env.log"
   ;;
 precision)
-  # (wheels and .pylib carried; ~7 min) MJX at JAX's default matmul precision (TF32 on the H100: every GPU
+  # (~7 min) MJX at JAX's default matmul precision (TF32 on the H100: every GPU
   # env row before session 7) against `highest` (jax_env's setting since): env rows of the tasks (default
   # walker_walk, cheetah_run) at QPA_ENV_BATCHES (default 64 1024 8192), then the walker's divergences
   # (bench/divergence.py, B = 1024, five action policies, 1000 steps) at each precision, one after another
