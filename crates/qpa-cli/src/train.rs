@@ -452,10 +452,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 replay.relabel(r, &vec![f32::NAN; n]);
             }
         }
-        if opts.report_every.is_some_and(|k| k > 0 && steps / k != (steps - e as u64) / k) {
-            let so_far = Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() };
-            eprintln!("step {steps}/{total}: {}", so_far.line());
-        }
+        report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() }.line());
         bar.set_position(steps.min(total));
     }
     close(&bar, &mut train_logs, &mut eval_logs)?;
@@ -702,6 +699,13 @@ pub(crate) fn close(bar: &ProgressBar, train_logs: &mut [CsvLog], eval_logs: &mu
         log.flush()?;
     }
     Ok(())
+}
+
+/// [`TrainOptions::report_every`]'s line, when `steps` (just advanced by `e`) crossed a multiple of it.
+pub(crate) fn report(opts: &TrainOptions, steps: u64, e: usize, total: u64, line: impl FnOnce() -> String) {
+    if opts.report_every.is_some_and(|k| k > 0 && steps / k != steps.saturating_sub(e as u64) / k) {
+        eprintln!("step {steps}/{total}: {}", line());
+    }
 }
 
 pub(crate) fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {

@@ -29,7 +29,7 @@ use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::checkpoint::{PpoCheckpoint, PpoLoopState, RunRecords, open_logs};
 use crate::pref::Prefs;
-use crate::train::{RunLogs, RunSummary, TrainOptions, close, evaluate, make_envs, normals, progress_bar};
+use crate::train::{RunLogs, RunSummary, TrainOptions, close, evaluate, make_envs, normals, progress_bar, report};
 
 /// Train a group of PrefPPO runs that share a batch key, each writing into its own directory.
 pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
@@ -69,6 +69,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
     let total = cfg.run.total_steps;
     let bar = progress_bar(opts.progress, total, runs);
+    let t_start = Instant::now();
     let (t_len, n) = (p.n_steps, runs * e);
     let noise_len = ppo.noise_per_env();
     let mut raw = env.reset();
@@ -242,6 +243,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     next_eval += cfg.run.eval_every;
                 }
             }
+            report(opts, steps, e, total, || {
+                let s = t_start.elapsed().as_secs_f64();
+                format!("{steps} steps per run in {s:.1} s ({:.0} steps/s per run)", steps as f64 / s.max(1e-9))
+            });
             bar.set_position(steps.min(total));
             if steps >= total {
                 break 'rollouts;
