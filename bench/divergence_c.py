@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -52,7 +53,7 @@ def measure(solver: str, policy: str, batch: int, steps: int, seed: int, substep
             d.qpos[m.jnt_qposadr[j]] = rng.uniform(*m.jnt_range[j])
         mujoco.mj_forward(m, d)
         mujoco.mj_getState(m, d, state[b], spec)
-    datas = [mujoco.MjData(m) for _ in range(max(1, __import__("os").cpu_count() or 1))]
+    datas = [mujoco.MjData(m) for _ in range(os.cpu_count() or 1)]
     held = np.zeros((batch, m.nu), np.float32)
     resets, first = 0, []
     start = time.perf_counter()

@@ -498,18 +498,20 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     let s = s?;
     let (t, m) = (&s[0].timing, s[0].timing_at_mark.as_ref().context("--iteration: the training ended before its mark")?);
     eprintln!("iteration run to step {steps}, marked at {mark}: {wall:.1} s ({}); at the mark {:.1} s of the loop", t.line(), m.total);
-    // loop seconds after the mark, less its evaluations (the final one, and any other N spans)
+    // the loop after the mark; its steady steps are that less its evaluations (the final one, and any
+    // other N spans)
+    let after = t.since(m);
     let evals_after = s[0].evals.iter().filter(|e| e.step > m.steps).count().max(1);
-    let per_step = (t.total - m.total - (t.eval - m.eval)) / (steps - mark) as f64;
-    let eval = (t.eval - m.eval) / evals_after as f64; // one compiled evaluation
+    let steady = after.total - after.eval;
+    let per_step = steady / (steps - mark) as f64;
+    let eval = after.eval / evals_after as f64; // one compiled evaluation
     // the warm-up: the process's wall-clock up to the mark (everything after it is in the loop's total)
-    let w_wall = wall - (t.total - m.total);
+    let w_wall = wall - after.total;
     let evals = c.run.total_steps.div_ceil(c.run.eval_every.max(1));
     let projected = w_wall + per_step * c.run.total_steps.saturating_sub(mark) as f64 + eval * evals.saturating_sub(1) as f64;
-    // where the steady steps' time went (the loop's parts after the mark, evaluations left out)
-    let steady = t.total - m.total - (t.eval - m.eval);
-    let pct = |after: f64, at: f64| 100.0 * (after - at) / steady.max(1e-9);
-    let parts = [pct(t.env, m.env), pct(t.act, m.act), pct(t.updates, m.updates), pct(t.sessions, m.sessions)];
+    // where the steady steps' time went
+    let pct = |x: f64| 100.0 * x / steady.max(1e-9);
+    let parts = [pct(after.env), pct(after.act), pct(after.updates), pct(after.sessions)];
     let split = format!(
         "env {:.0} %, act {:.0} %, updates {:.0} %, sessions {:.0} %, other {:.0} %",
         parts[0],

@@ -111,6 +111,19 @@ pub struct Timing {
 }
 
 impl Timing {
+    /// What the loop spent after `earlier` (a copy of this timing taken sooner), part by part.
+    pub fn since(&self, earlier: &Timing) -> Timing {
+        Timing {
+            env: self.env - earlier.env,
+            act: self.act - earlier.act,
+            updates: self.updates - earlier.updates,
+            sessions: self.sessions - earlier.sessions,
+            eval: self.eval - earlier.eval,
+            total: self.total - earlier.total,
+            steps: self.steps - earlier.steps,
+        }
+    }
+
     pub fn line(&self) -> String {
         let pct = |x: f64| 100.0 * x / self.total.max(1e-9);
         format!(
