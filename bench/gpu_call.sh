@@ -156,15 +156,19 @@ sac)
     --no-reward --matmul 1024 --row-cap-s 3 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
 iteration)
-  # the whole-iteration row and the walker_walk-100 projection, MJX physics:
-  # 3 budgets x 5 seeds batched, the networks at QPA_PRECISION (f32, f16, bf16); seed steps and unsupervised
-  # pretraining shortened so the warm-up run fits the call (session 8, H200: seed 1000 + unsupervised 1000 +
-  # 300 steps did not fit 535 s on a cold box; 500 + 500 + 100 took 229 s on a warm one)
-  timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device vulkan --runs 15 --iters 5 --precision "${QPA_PRECISION:-f32}" --no-reward \
-    --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
-    --iteration-set 'env.backend="mjx"' --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 \
-    --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration.md" "$@" 2>&1 \
-    | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration.log"
+  # the whole-iteration row and the walker_walk-100 projection: 3 budgets x 5 seeds batched, physics on
+  # QPA_ENV_BACKEND (default auto: the cpu backend on every core at 15 environments; session 8 measured mjx),
+  # the networks at each of QPA_PRECISION (f32, f16, bf16; several one after another, each in its own
+  # process with QPA_BENCH_S); seed steps and unsupervised pretraining shortened so the warm-up run fits
+  # the call (session 8, H200, mjx: seed 1000 + unsupervised 1000 + 300 steps did not fit 535 s on a cold
+  # box; 500 + 500 + 100 took 229 s on a warm one)
+  for prec in ${QPA_PRECISION:-f32}; do
+    timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device vulkan --runs 15 --iters 5 --precision "$prec" --no-reward \
+      --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
+      --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 \
+      --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration_$prec.md" "$@" 2>&1 \
+      | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration_$prec.log"
+  done
   ;;
 env)
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(quadruped_walk walker_run quadruped_run)

@@ -73,8 +73,8 @@ class BatchEnv:
 
 
 class _DmControl:
-    """dm_control's suite, stepped one environment after another; ``threads`` != 1 (0 = all cores) hands
-    the batch to worker processes that each run this serial loop on a slice (``jax_env.cpu_pool``)."""
+    """dm_control's suite, stepped one environment after another; ``threads`` != 1 (0 = one per core on 8 or
+    more) hands the batch to worker processes that each run this serial loop on a slice (``jax_env.cpu_pool``)."""
 
     def __init__(self, task, seeds, episode_len, threads=1):
         from jax_env.cpu_pool import CpuPool, resolve_workers

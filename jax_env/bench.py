@@ -1,7 +1,7 @@
 """Environment throughput: our batched control step (jitted, with the copy of every output to host numpy,
 as the Rust trainer receives it) beside raw ``mjx.step`` on the same batch, compile times, dm_control's
 own CPU stepping (one environment, one thread), and the ``cpu`` backend's batch on ``--cpu-threads`` cores
-(``env.threads``; 0 = all) at the same batch sizes up to ``--cpu-max-batch``: where MJX overtakes it is
+(``env.threads``; 0 = one per core on 8 or more) at the same batch sizes up to ``--cpu-max-batch``: where MJX overtakes it is
 the crossover ``env.mjx_min_batch`` stands for. ``--backends`` picks ``mjx`` and/or ``warp`` (MuJoCo Warp
 through MJX, whose raw step is then ``mjx.step`` on the Warp model).
 
@@ -138,7 +138,7 @@ def main():
     ap.add_argument("--solver", default="fast")
     ap.add_argument("--backends", nargs="+", default=["mjx"], choices=["mjx", "warp"])
     ap.add_argument("--dm-steps", type=int, default=2000)
-    ap.add_argument("--cpu-threads", nargs="+", type=int, default=[1, 0], help="env.threads of the cpu rows (0 = all cores, 1 = the serial loop)")
+    ap.add_argument("--cpu-threads", nargs="+", type=int, default=[1, 0], help="env.threads of the cpu rows (0 = one per core on a machine with 8 or more, 1 = the serial loop)")
     ap.add_argument("--cpu-max-batch", type=int, default=1024, help="largest batch the cpu rows run")
     ap.add_argument(
         "--cpu-serial-max-batch",

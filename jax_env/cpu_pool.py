@@ -27,13 +27,22 @@ from multiprocessing.connection import Connection
 import numpy as np
 
 
-def resolve_workers(threads: int, n_envs: int) -> int:
-    """Worker processes for ``n_envs`` environments: ``threads`` (0 = one per CPU core this process may
-    use), never more than the environments."""
+# ``env.threads = 0`` (the default) uses every core from this many on; below, the batch steps in the
+# trainer's process: 15 workers stepped 15 walker_run environments 2.9x faster than one on a 16-core box
+# (bench/results/2026-12-12-h100-session6.md), while 2 workers on a shared 2-core machine were slower than
+# one (bench/results/2026-12-12-devbox-cpu-backend-threads.md).
+AUTO_MIN_CORES = 8
+
+
+def resolve_workers(threads: int, n_envs: int, cores: int | None = None) -> int:
+    """Worker processes for ``n_envs`` environments: ``threads``, or for 0 one per CPU core this process
+    may use when it may use at least ``AUTO_MIN_CORES`` (else 1); never more than the environments."""
     if threads < 0:
-        raise ValueError(f"env.threads must be >= 0 (0 = all cores), got {threads}")
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(threads or cores, n_envs))
+        raise ValueError(f"env.threads must be >= 0 (0 = one per core on {AUTO_MIN_CORES} cores or more), got {threads}")
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    auto = cores if cores >= AUTO_MIN_CORES else 1
+    return max(1, min(threads or auto, n_envs))
 
 
 def _python() -> str:

@@ -24,7 +24,9 @@ fn run_alone_equals_run_in_a_batch_of_eight() {
     let batch = train_group(&batch, &dirs, &device, &opts).unwrap();
     let inside = batch.iter().find(|s| s.seed == 3).unwrap();
 
-    assert_eq!(alone.loss_trace.len(), 200, "one update per step after the 100 seed steps");
+    // B-Pref's order, update then environment step: one update at each of steps 101..299 of the 300 (once
+    // more than the 100 seed transitions are stored), none after the last transition
+    assert_eq!(alone.loss_trace.len(), 199, "one update per step after the 100 seed steps, before the step");
     assert_eq!(alone.loss_trace.len(), inside.loss_trace.len());
     for (u, (x, y)) in alone.loss_trace.iter().zip(&inside.loss_trace).enumerate() {
         for k in 0..2 {

@@ -218,3 +218,21 @@ fn bench_writes_a_table_with_every_workload() {
     assert_eq!(md.matches("| reward minibatch").count(), 2);
     assert_eq!(md.matches("| relabel 10 transitions per run").count(), 2);
 }
+
+#[test]
+fn bench_without_the_sac_rows_times_the_reward_model_and_relabel_alone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("bench.md");
+    let status = Command::new(qpa())
+        .args(["bench", "--runs", "1,2", "--iters", "1", "--relabel", "10", "--matmul", "16", "--no-sac", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let md = std::fs::read_to_string(&out).unwrap();
+    assert_eq!(md.matches("SAC update").count(), 0, "{md}");
+    assert_eq!(md.matches("| reward minibatch").count(), 2, "{md}");
+    assert_eq!(md.matches("| relabel 10 transitions per run").count(), 2, "{md}");
+    let both = Command::new(qpa()).args(["bench", "--no-sac", "--no-reward"]).output().unwrap();
+    assert!(!both.status.success() && String::from_utf8_lossy(&both.stderr).contains("--no-reward"));
+}

@@ -52,3 +52,10 @@ def test_a_negative_thread_count_is_refused_by_name():
         resolve_workers(-1, 4)
     assert resolve_workers(8, 3) == 3, "never more workers than environments"
     assert resolve_workers(0, 10**6) >= 1
+
+
+def test_the_default_thread_count_uses_every_core_only_on_a_many_core_machine():
+    assert resolve_workers(0, 15, cores=16) == 15, "one worker per environment up to the cores"
+    assert resolve_workers(0, 64, cores=16) == 16
+    assert resolve_workers(0, 15, cores=2) == 1, "a small machine steps the batch in the trainer's process"
+    assert resolve_workers(2, 15, cores=2) == 2, "an explicit count is kept"

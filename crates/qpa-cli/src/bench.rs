@@ -38,6 +38,8 @@ pub struct BenchSpec {
     pub check_cpu: usize,
     /// Skip the reward-model and relabel rows.
     pub no_reward: bool,
+    /// Skip the SAC rows (and `micro`): the matmul peak, then the reward-model and relabel rows.
+    pub no_sac: bool,
     /// Also time the SAC update's parts (matmuls in each layout, one layer and one Q-network forward and
     /// backward, the critic step alone) at the largest R, to see where an update's time goes.
     pub micro: bool,
@@ -149,12 +151,13 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         eprintln!("matmul peak {} {tf:.1} TFLOP/s", p.name());
         save(out, &md)?;
     }
-    writeln!(md, "% of peak below is against the first f32 row (or the first precision timed).\n")?;
-
-    // SAC updates.
-    writeln!(md, "| workload | matmul | R | first call s | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
-    writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
-    for &p in &spec.precisions {
+    if !spec.no_sac {
+        writeln!(md, "% of peak below is against the first f32 row (or the first precision timed).\n")?;
+        // SAC updates.
+        writeln!(md, "| workload | matmul | R | first call s | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
+        writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
+    }
+    for &p in spec.precisions.iter().filter(|_| !spec.no_sac) {
         set_matmul_precision(p);
         let mut shapes: Vec<(usize, usize, usize)> = spec.runs.iter().map(|&r| (r, spec.hidden, spec.batch)).collect();
         if p == spec.precisions[0] && (spec.hidden > 64 || spec.batch > 64) {
@@ -193,7 +196,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             save(out, &md)?;
         }
     }
-    if spec.micro {
+    if spec.micro && !spec.no_sac {
         micro_rows(spec, &device, &plain, &mut md, out)?;
     }
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));

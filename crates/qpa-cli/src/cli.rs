@@ -129,6 +129,9 @@ enum Command {
         /// Skip the reward-model and relabel rows.
         #[arg(long)]
         no_reward: bool,
+        /// Skip the SAC rows (and --micro): the matmul peak, then the reward-model and relabel rows.
+        #[arg(long, conflicts_with = "no_reward")]
+        no_sac: bool,
         /// Also time the parts of an update at the largest R (matmul layouts, one layer, one Q-network,
         /// the critic step alone).
         #[arg(long)]
@@ -247,7 +250,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 }
             })()
         }
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, micro, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
+        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
             let spec = crate::bench::BenchSpec {
                 runs,
                 obs,
@@ -260,6 +263,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 precisions: precision,
                 check_cpu,
                 no_reward,
+                no_sac,
                 micro,
                 row_cap_s,
                 iteration,

@@ -259,13 +259,89 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         } else {
             sac.act(obs.clone(), e, Some(normals(&mut act_rngs, e * a)))
         };
+        timing.act += t0.elapsed().as_secs_f64();
+
+        // B-Pref's order: the action is chosen, then the updates on the buffer as it is (`steps` transitions
+        // a run, counted before this step), then the environment steps and the transition is stored. So the
+        // queued GPU update runs while the environment steps, and the next action waits for it. Updates
+        // start once more than `seed_steps` transitions are stored.
+        // The agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat).
+        let predict = |p: &Prefs| p.predict_step(&obs, &actions);
+        let mut learned = None;
+        let t_upd = Instant::now();
+        let mut t_sessions = 0.0;
+        if steps > cfg.run.seed_steps {
+            let b = cfg.sac.batch_size;
+            let mut updates = e * cfg.sac.updates_per_step;
+            let mut hybrid = None;
+            if let Some(p) = prefs.as_mut() {
+                if steps <= pref_start {
+                    // Unsupervised pretraining on the kNN state-entropy reward.
+                    for _ in 0..updates {
+                        let mut batch = replay.sample(b, &mut replay_rngs);
+                        let full: Vec<&[f32]> = (0..runs).map(|r| replay.observations(r)).collect();
+                        let dist = knn_distance(&batch.obs, &full, runs, b, o, cfg.pebble.knn_k, device);
+                        for r in 0..runs {
+                            ent_std.update(r, &dist[r * b..(r + 1) * b]);
+                            let sd = ent_std.std(r).max(1e-8);
+                            for j in 0..b {
+                                batch.reward[r * b + j] = (dist[r * b + j] as f64 / sd) as f32;
+                            }
+                        }
+                        pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
+                    }
+                    updates = 0;
+                } else if !first_done {
+                    // First session, relabel, reset the critic, `reset_update` uniform updates (B-Pref's
+                    // `update_after_reset`); no regular update at this step.
+                    let ts = Instant::now();
+                    p.session(steps, true, &sac, &mut replay)?;
+                    t_sessions += ts.elapsed().as_secs_f64();
+                    first_done = true;
+                    last_session = steps;
+                    sac.reset_critic();
+                    for _ in 0..cfg.pebble.reset_update {
+                        let mut batch = replay.sample(b, &mut replay_rngs);
+                        p.weight_bonus(&mut batch, steps);
+                        pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
+                    }
+                    updates = 0;
+                } else if p.any_budget_left() && steps - last_session >= cfg.query.every {
+                    let ts = Instant::now();
+                    p.session(steps, false, &sac, &mut replay)?;
+                    t_sessions += ts.elapsed().as_secs_f64();
+                    last_session = steps;
+                }
+                hybrid = Some(p.hybrid());
+            }
+            let meta = crate::mrn::due(cfg, steps, e as u64, pref_start);
+            for u in 0..updates {
+                let mut batch = match &hybrid {
+                    Some((ratio, windows)) => replay.sample_hybrid(b, ratio, windows, &mut replay_rngs),
+                    None => replay.sample(b, &mut replay_rngs),
+                };
+                if let Some(p) = prefs.as_ref() {
+                    p.weight_bonus(&mut batch, steps);
+                }
+                if let (true, 0, Some(p)) = (meta, u, prefs.as_mut()) {
+                    crate::mrn::bilevel_update(&sac, p, cfg, &mut batch, &mut replay, &mut replay_rngs);
+                }
+                if u == 0 {
+                    // r̂ of this step's transition once the reward model's work of this step is done and
+                    // before the SAC update is queued: its read-back does not wait for the update
+                    learned = prefs.as_ref().map(predict);
+                }
+                pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
+            }
+        }
+        let learned = learned.or_else(|| prefs.as_ref().map(predict));
+        timing.sessions += t_sessions;
+        timing.updates += t_upd.elapsed().as_secs_f64() - t_sessions;
+
         let t1 = Instant::now();
-        timing.act += (t1 - t0).as_secs_f64();
         let res = env.step(&actions)?;
         timing.env += t1.elapsed().as_secs_f64();
         steps += e as u64;
-        // The agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat).
-        let learned = prefs.as_ref().map(|p| p.predict_step(&obs, &actions));
         for r in 0..runs {
             for k in 0..e {
                 let i = r * e + k;
@@ -341,70 +417,6 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         }
         obs = res.obs;
 
-        // B-Pref updates from the step after the seed steps on: `seed_steps` transitions are stored first.
-        let t_upd = Instant::now();
-        let mut t_sessions = 0.0;
-        if steps > cfg.run.seed_steps {
-            let b = cfg.sac.batch_size;
-            let mut updates = e * cfg.sac.updates_per_step;
-            let mut hybrid = None;
-            if let Some(p) = prefs.as_mut() {
-                if steps <= pref_start {
-                    // Unsupervised pretraining on the kNN state-entropy reward.
-                    for _ in 0..updates {
-                        let mut batch = replay.sample(b, &mut replay_rngs);
-                        let full: Vec<&[f32]> = (0..runs).map(|r| replay.observations(r)).collect();
-                        let dist = knn_distance(&batch.obs, &full, runs, b, o, cfg.pebble.knn_k, device);
-                        for r in 0..runs {
-                            ent_std.update(r, &dist[r * b..(r + 1) * b]);
-                            let sd = ent_std.std(r).max(1e-8);
-                            for j in 0..b {
-                                batch.reward[r * b + j] = (dist[r * b + j] as f64 / sd) as f32;
-                            }
-                        }
-                        pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
-                    }
-                    updates = 0;
-                } else if !first_done {
-                    // First session, relabel, reset the critic, `reset_update` uniform updates (B-Pref's
-                    // `update_after_reset`); no regular update at this step.
-                    let ts = Instant::now();
-                    p.session(steps, true, &sac, &mut replay)?;
-                    t_sessions += ts.elapsed().as_secs_f64();
-                    first_done = true;
-                    last_session = steps;
-                    sac.reset_critic();
-                    for _ in 0..cfg.pebble.reset_update {
-                        let mut batch = replay.sample(b, &mut replay_rngs);
-                        p.weight_bonus(&mut batch, steps);
-                        pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
-                    }
-                    updates = 0;
-                } else if p.any_budget_left() && steps - last_session >= cfg.query.every {
-                    let ts = Instant::now();
-                    p.session(steps, false, &sac, &mut replay)?;
-                    t_sessions += ts.elapsed().as_secs_f64();
-                    last_session = steps;
-                }
-                hybrid = Some(p.hybrid());
-            }
-            let meta = crate::mrn::due(cfg, steps, e as u64, pref_start);
-            for u in 0..updates {
-                let mut batch = match &hybrid {
-                    Some((ratio, windows)) => replay.sample_hybrid(b, ratio, windows, &mut replay_rngs),
-                    None => replay.sample(b, &mut replay_rngs),
-                };
-                if let Some(p) = prefs.as_ref() {
-                    p.weight_bonus(&mut batch, steps);
-                }
-                if let (true, 0, Some(p)) = (meta, u, prefs.as_mut()) {
-                    crate::mrn::bilevel_update(&sac, p, cfg, &mut batch, &mut replay, &mut replay_rngs);
-                }
-                pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
-            }
-        }
-        timing.sessions += t_sessions;
-        timing.updates += t_upd.elapsed().as_secs_f64() - t_sessions;
 
         if steps >= next_eval || steps >= total {
             let t_eval = Instant::now();

@@ -185,11 +185,12 @@ pub struct EnvConfig {
     /// Keyword arguments of `gymnasium.make` for `run.task = "gym"`. Default: none.
     pub gym_kwargs: toml::Table,
     /// Cores the `cpu` backend steps one environment batch on (this process and `threads - 1` worker
-    /// processes, each owning a slice of the batch); 0 is one per CPU core, never more than one per
-    /// environment; 1 steps the batch one environment after another in this process. Every value gives
-    /// the same steps bit for bit. Default: 1 (on a loaded 2-core machine 0 was slower than 1 at 15
-    /// environments and adds 3–4 s of worker start-up: bench/results/2026-12-12-devbox-cpu-backend-threads.md;
-    /// the many-core default waits for a measurement on such a machine).
+    /// processes, each owning a slice of the batch), never more than one per environment; 1 steps the
+    /// batch one environment after another in this process. 0 is one per CPU core on a machine with 8 or
+    /// more, else 1: 15 workers stepped 15 walker_run environments 2.9× faster than one on a 16-core box
+    /// (bench/results/2026-12-12-h100-session6.md), while on a loaded 2-core machine 2 were slower than 1
+    /// and added 3–4 s of start-up (bench/results/2026-12-12-devbox-cpu-backend-threads.md). Every value
+    /// gives the same steps bit for bit. Default: 0.
     pub threads: usize,
     /// Environments in one run batch (`runs × run.envs_per_run`) from which `env.backend = "auto"` runs
     /// the DMC tasks on `mjx` (if JAX has a GPU); below it, and without a GPU, on `cpu`. 0 is `mjx`
@@ -211,7 +212,7 @@ impl Default for EnvConfig {
             workers: 0,
             worker_timeout: 60.0,
             gym_kwargs: toml::Table::new(),
-            threads: 1,
+            threads: 0,
             mjx_min_batch: 1024,
         }
     }

@@ -128,7 +128,7 @@ pub struct EnvOptions<'a> {
     pub backend: &'a str,
     pub solver: &'a str,
     pub episode_len: usize,
-    /// Cores the `cpu` backend steps the batch on (`env.threads`; 0 = all, 1 = this process alone).
+    /// Cores the `cpu` backend steps the batch on (`env.threads`; 0 = one per core on 8 or more, 1 = this process alone).
     pub threads: usize,
     /// Where `jax_env/` is importable from (prepended to Python's `sys.path`), and where `host_env/` is.
     pub python_path: &'a str,
