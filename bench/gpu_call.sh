@@ -6,7 +6,7 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels.tar.xz"] (49 MiB with the repo, plus the kernel cache's ~13).
-#   bash bench/gpu_call.sh bench|micro|cache|sac|iteration|env|precision|train [extra args]
+#   bash bench/gpu_call.sh bench|micro|cache|reward|sac|iteration|env|precision|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
@@ -16,6 +16,7 @@
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
+#   reward the reward-model and relabel rows (f32, f16) alone, then a long f16 SAC row at R = 15 (~9 min)
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min)
 #   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
 #          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
@@ -29,7 +30,7 @@
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, sac, iteration, env, precision, train, or on the dev machine prepare or pack-site}
+stage=${1:?stage: bench, micro, cache, reward, sac, iteration, env, precision, train, or on the dev machine prepare or pack-site}
 shift
 if [ "$stage" = prepare ]; then
   # (dev machine, once a session: a fresh machine keeps nothing) every ignored folder the stages carry:
@@ -148,6 +149,18 @@ cache)
       --runs 15 --iters 10 --precision f16 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
   done
   du -sh /tmp/qpa-kernels "$HOME/.cache/nvidia" > "$OUT/cache_size.txt" 2>&1
+  ;;
+reward)
+  # the reward-model minibatch and whole-buffer relabel (500k transitions per run) rows alone (no SAC rows),
+  # R = 1, 5, 15, at each of QPA_PRECISION (default f32 f16); then the f16 SAC row at R = 15 timed over
+  # QPA_SAC_ITERS calls (session 9: 5 calls gave 41.5 ms, where a whole training step of the same 15 runs
+  # took 19.6 ms)
+  for prec in ${QPA_PRECISION:-f32 f16}; do
+    timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device vulkan --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
+      --matmul 1024 --out "$OUT/reward_$prec.md" 2>&1 | stamp > "$OUT/reward_$prec.log"
+  done
+  timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs 15 --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
+    --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
   ;;
 sac)
   # one short process: the SAC rows alone at QPA_RUNS (default 15) and QPA_PRECISION (default f32), a small
