@@ -165,8 +165,8 @@ reward)
 sac)
   # one short process: the SAC rows alone at QPA_RUNS (default 15) and QPA_PRECISION (default f32), a small
   # matmul row first; fits a call's last few minutes (a fresh process's first paper-size update: ~190 s)
-  timeout "${QPA_BENCH_S:-300}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters 5 --precision "${QPA_PRECISION:-f32}" \
-    --no-reward --matmul 1024 --row-cap-s 3 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
+  timeout "${QPA_BENCH_S:-300}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-5}" --precision "${QPA_PRECISION:-f32}" \
+    --no-reward --matmul 1024 --row-cap-s "${QPA_ROW_CAP_S:-3}" --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
 iteration)
   # the whole-iteration row and the walker_walk-100 projection: 3 budgets x 5 seeds batched, physics on

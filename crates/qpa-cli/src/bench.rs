@@ -86,15 +86,32 @@ struct Timed {
     calls: usize,
 }
 
+/// The first call (reported on its own: compilation), then warm-up calls until one is no longer 20 %
+/// faster than the one before (at most 8, or `max(10 · cap_s, 30 s)`): on a GPU the calls after the first
+/// still compile (burn's fusion builds a fused kernel once an op stream has repeated) and autotune, and
+/// timing from the second call on mixed that in (session 9, H200: 5 calls of the f16 R = 15 SAC update gave
+/// 41.5 ms, 60 gave 17.7). Then up to `iters` timed calls within `cap_s`; none when a warm call takes
+/// longer than the cap.
 fn time_capped<F: FnMut()>(iters: usize, cap_s: f64, mut f: F) -> Timed {
-    let t0 = Instant::now();
-    f();
-    let first_s = t0.elapsed().as_secs_f64();
-    let t1 = Instant::now();
-    f();
-    if t1.elapsed().as_secs_f64() > cap_s {
+    let mut call = || {
+        let t = Instant::now();
+        f();
+        t.elapsed().as_secs_f64()
+    };
+    let first_s = call();
+    let (w0, mut prev) = (Instant::now(), first_s);
+    for _ in 0..8 {
+        let t = call();
+        let faster = t < prev / 1.2;
+        prev = t;
+        if !faster || w0.elapsed().as_secs_f64() > (10.0 * cap_s).max(30.0) {
+            break;
+        }
+    }
+    if prev > cap_s {
         return Timed { first_s, per_call_s: None, calls: 0 };
     }
+    let mut f = call;
     let t0 = Instant::now();
     let mut calls = 0;
     while calls < iters && (calls == 0 || t0.elapsed().as_secs_f64() < cap_s) {
@@ -209,8 +226,8 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         println!("{md}");
         return save(out, &md);
     }
-    writeln!(md, "\n| workload | R | ms per call | per second |")?;
-    writeln!(md, "|---|---:|---:|---:|")?;
+    writeln!(md, "\n| workload | R | first call s | ms per call | per second |")?;
+    writeln!(md, "|---|---:|---:|---:|---:|")?;
 
     // Reward model: one minibatch (128 pairs of 50 steps, QPA's 20 snippets) and a whole-buffer relabel.
     let d = spec.obs + spec.act;
@@ -233,22 +250,38 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
             semi: None,
         };
         let mut rngs: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
+        // As many warm-up minibatches as timed ones: on a GPU the first calls of new shapes compile, and
+        // fused kernels are built only once an op stream has repeated (session 9, H200: after 2 warm-up
+        // minibatches R = 1 still took 90 ms a minibatch where R = 5 then took 18)
         eprintln!("reward R={r}: warm-up");
-        model.train(&data, &TrainSpec { update: 2, ..train_spec.clone() }, &mut rngs);
+        let t0 = Instant::now();
+        model.train(&data, &TrainSpec { update: k, ..train_spec.clone() }, &mut rngs);
+        let first = t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
         model.train(&data, &train_spec, &mut rngs);
         eprintln!("reward R={r}: {k} minibatches timed");
         let t = t0.elapsed().as_secs_f64() / k as f64;
-        writeln!(md, "| reward minibatch (128 pairs x 50 steps, 20 snippets, 3x256) | {r} | {:.2} | {:.0} run-minibatches |", t * 1e3, r as f64 / t)?;
+        writeln!(
+            md,
+            "| reward minibatch (128 pairs x 50 steps, 20 snippets, 3x256) | {r} | {first:.1} ({k} warm-up minibatches) | {:.2} | {:.0} run-minibatches |",
+            t * 1e3,
+            r as f64 / t
+        )?;
         save(out, &md)?;
 
+        // the same relabel twice, the second timed (the first compiles its chunk shapes: 24.8 s at R = 1 on
+        // a fresh H200)
         eprintln!("relabel R={r}");
         let rows = random(spec.relabel.min(2_000_000) * d, 9);
         let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
         let t0 = Instant::now();
         let relabelled = model.predict(&refs)[0].len();
+        let first = t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        let again = model.predict(&refs)[0].len();
         let t = t0.elapsed().as_secs_f64();
-        writeln!(md, "| relabel {relabelled} transitions per run | {r} | {:.1} | {:.2} M transitions |", t * 1e3, (r * relabelled) as f64 / t / 1e6)?;
+        assert_eq!(relabelled, again);
+        writeln!(md, "| relabel {relabelled} transitions per run | {r} | {first:.1} | {:.1} | {:.2} M transitions |", t * 1e3, (r * relabelled) as f64 / t / 1e6)?;
         eprintln!("reward R={r} done");
         save(out, &md)?;
     }
@@ -564,4 +597,31 @@ fn save(out: Option<&Path>, md: &str) -> Result<()> {
         std::fs::write(p, md).with_context(|| format!("cannot write {}", p.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timing_leaves_out_the_calls_that_are_still_getting_faster() {
+        // a first call that compiles, then two that still speed up (fusion, autotune), then steady ones
+        let slow = [0.2, 0.08, 0.04];
+        let mut n = 0;
+        let t = time_capped(5, 10.0, || {
+            std::thread::sleep(std::time::Duration::from_secs_f64(slow.get(n).copied().unwrap_or(0.002)));
+            n += 1;
+        });
+        assert!(t.first_s >= 0.2);
+        let per_call = t.per_call_s.unwrap();
+        assert!(per_call < 0.03, "the warm-up calls are not in the timing: {per_call}");
+        assert_eq!(t.calls, 5);
+        assert!(n >= 3 + 1 + 5, "first, the warm-up until no longer faster, then the timed calls: {n}");
+    }
+
+    #[test]
+    fn a_row_whose_warm_call_is_over_the_cap_is_not_timed() {
+        let t = time_capped(5, 0.01, || std::thread::sleep(std::time::Duration::from_millis(20)));
+        assert_eq!((t.per_call_s, t.calls), (None, 0));
+    }
 }
