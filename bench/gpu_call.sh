@@ -218,6 +218,10 @@ precision)
 train)
   # A warm box keeps /tmp between calls: a later call resumes the sweep where SIGTERM (from `timeout`, well
   # inside the call's limit) checkpointed it. Extra args go to a new sweep (e.g. --set env.backend=mjx).
+  # QPA_TRAIN_WORKERS=3: three groups (e.g. the three methods of issue 7) train side by side in their own
+  # processes on the one GPU, so each reaches the same step; QPA_PRECISION: the networks' matmul operands
+  par=(); [ -n "${QPA_TRAIN_WORKERS:-}" ] && par=(--workers "$QPA_TRAIN_WORKERS")
+  par+=(--matmul-precision "${QPA_PRECISION:-f32}")
   if [ -f /tmp/sweep/sweep.toml ]; then
     cmd=(sweep --resume /tmp/sweep)
   else
@@ -228,7 +232,7 @@ train)
     sets=(); [ -n "${QPA_TRAIN_SETS-x}" ] && sets=(--set "${QPA_TRAIN_SETS:-sweep.query.max_feedback=[100,200,300]}")
     cmd=(sweep "${cfgs[@]}" --checkpoint-every 100000000 --out /tmp/sweep "${sets[@]}" "$@")
   fi
-  timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
+  timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
   # what comes back is at most 8 files: the runs' logs as one archive
   (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz" --exclude=.checkpoints --exclude='*.ckpt' -- */*.csv */config.toml sweep.toml)
   ;;

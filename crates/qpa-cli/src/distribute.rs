@@ -98,11 +98,18 @@ impl Slots {
     }
 }
 
+/// How to start this qpa again from its executable `exe`: the binary itself, or, under the Python package
+/// (`python -m qpa`, whose executable is the interpreter), the interpreter with `-m qpa`.
+fn relaunch(exe: &Path) -> (PathBuf, Vec<&'static str>) {
+    let python = exe.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("python"));
+    (exe.to_path_buf(), if python { vec!["-m", "qpa"] } else { vec![] })
+}
+
 /// The command line of the process that trains `group` of the sweep in `dir`.
 fn group_command(dir: &Path, group: usize, device: &str, precision: &str) -> Result<Command> {
-    let exe = std::env::current_exe().context("cannot find the qpa binary")?;
+    let (exe, prefix) = relaunch(&std::env::current_exe().context("cannot find the qpa binary")?);
     let mut cmd = Command::new(exe);
-    cmd.args(["sweep", "--quiet", "--resume"]).arg(dir).args(["--group", &group.to_string(), "--device", device, "--matmul-precision", precision]);
+    cmd.args(prefix).args(["sweep", "--quiet", "--resume"]).arg(dir).args(["--group", &group.to_string(), "--device", device, "--matmul-precision", precision]);
     Ok(cmd)
 }
 
@@ -202,6 +209,9 @@ pub struct RaySpec {
 /// unfinished group. `dir` and this binary must be at the same paths on every node (shared storage).
 pub fn run_ray(dir: &Path, spec: &RaySpec, device: &str, precision: &str) -> Result<()> {
     let exe = std::env::current_exe().context("cannot find the qpa binary")?;
+    if !relaunch(&exe).1.is_empty() {
+        bail!("--ray starts the qpa binary on every node, and this is `python -m qpa` ({}): run the sweep with the binary", exe.display());
+    }
     let dir = std::path::absolute(dir).with_context(|| format!("cannot resolve {}", dir.display()))?;
     let status = Command::new(&spec.python)
         .arg("-c")
@@ -242,5 +252,13 @@ mod tests {
         assert_eq!(parse_gpus("0,1, 3"), Ok(vec![0, 1, 3]));
         assert!(parse_gpus("0,0").unwrap_err().contains("twice"));
         assert!(parse_gpus("0,gpu1").unwrap_err().contains("`0,gpu1`"));
+    }
+
+    #[test]
+    fn a_pool_under_the_python_package_starts_its_groups_with_python_m_qpa() {
+        let (exe, prefix) = relaunch(Path::new("/usr/bin/python3.12"));
+        assert_eq!((exe.as_path(), prefix), (Path::new("/usr/bin/python3.12"), vec!["-m", "qpa"]));
+        let (exe, prefix) = relaunch(Path::new("/opt/qpa/bin/qpa"));
+        assert_eq!((exe.as_path(), prefix), (Path::new("/opt/qpa/bin/qpa"), Vec::<&str>::new()));
     }
 }
