@@ -2,10 +2,10 @@
 # One device call's worth of GPU measurements, by stage; each stage leaves its numbers under $OUT.
 # Run on the GPU box from the project root with `.gl/` (Vulkan loader debs) and `.gpubuild/` files carried:
 # `qpa-gpu.tar.xz` (the packaged extension from crates/qpa-py/package.sh), `site.tar.xz` (the MuJoCo/MJX
-# wheels unpacked), `pylib.tar.xz` (dm_control for Python 3.12) and, when there is room, `kernels.tar.xz`
+# wheels unpacked), `pylib.tar.xz` (dm_control for Python 3.12) and, when there is room, `kernels-*.tar.xz`
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
-# ".gpubuild/kernels.tar.xz"] (49 MiB with the repo, plus the kernel cache's ~13).
+# ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
 #   bash bench/gpu_call.sh bench|micro|cache|reward|sac|iteration|env|precision|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
@@ -54,7 +54,7 @@ if [ "$stage" = prepare ]; then
   (cd .pylib/dm_control && rm -rf locomotion/soccer locomotion/walkers suite/dog_assets mujoco/testing blender \
     mjcf/test_assets third_party suite/all_domains.png)
   find .pylib -name '*_test.py' -delete
-  # carried as one xz archive: 10 MB instead of the folder's 25, room in the 64 MiB carry for kernels.tar.xz
+  # carried as one xz archive: 10 MB instead of the folder's 25, room in the 64 MiB carry for the kernel caches
   XZ_OPT=-9 tar -C .pylib -cJf .gpubuild/pylib.tar.xz .
   if [ "${1:-}" = build ]; then
     PYO3_PYTHON=python3 bash crates/qpa-py/package.sh && cp dist/qpa-gpu.tar.xz .gpubuild/
@@ -96,14 +96,25 @@ export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
 # JAX's persistent compilation cache (jax_env/compile_cache.py) the same way: the MJX programs of each task and
 # batch size (30-110 s of compile each on this box) travel in the same archive.
 export QPA_KERNEL_CACHE=/tmp/qpa-kernels QPA_JAX_CACHE=/tmp/qpa-jax
-[ -f .gpubuild/kernels.tar.xz ] && tar -C / -xJf .gpubuild/kernels.tar.xz
-# every stage leaves the caches as they are at its end in $OUT/kernels.tar.xz (carry it as .gpubuild/kernels.tar.xz)
-keep_caches() { XZ_OPT="${XZ_OPT:--T0}" tar -C / -cJf "$OUT/kernels.tar.xz" --ignore-failed-read tmp/qpa-kernels tmp/qpa-jax "${HOME#/}/.cache/nvidia" 2>/dev/null; }
+for k in .gpubuild/kernels*.tar.xz; do [ -f "$k" ] && tar -C / -xJf "$k"; done
+# every stage leaves the caches as they are at its end in $OUT, one archive each (a returned file may have at
+# most 16 MiB; session 9's single archive of all three was 19-26 MB and did not come back): kernels-cubecl
+# (burn's compiled kernels and autotune results), kernels-nvidia (the driver's pipeline cache), kernels-jax
+# (JAX's persistent compilation cache: the MJX programs). Carry as .gpubuild/kernels-*.tar.xz what fits the
+# 64 MiB beside the four files above (49 MiB).
+keep_caches() {
+  local name dir
+  for name in cubecl:tmp/qpa-kernels nvidia:${HOME#/}/.cache/nvidia jax:tmp/qpa-jax; do
+    dir=${name#*:}
+    [ -d "/$dir" ] && XZ_OPT="${XZ_OPT:--T0 -9}" tar -C / -cJf "$OUT/kernels-${name%%:*}.tar.xz" "$dir" 2>/dev/null
+  done
+  du -sh /tmp/qpa-kernels /tmp/qpa-jax "$HOME/.cache/nvidia" "$OUT"/kernels-*.tar.xz > "$OUT/cache_sizes.txt" 2>&1
+}
 # A call brings back at most 8 files from $OUT (the rest are left out by count): at the end every stage's
 # numbers and logs go into one archive, results.tar.gz, beside the kernel cache
 pack_results() {
   keep_caches
-  (cd "$OUT" && ls -la . > listing.txt && find . -maxdepth 1 -type f ! -name kernels.tar.xz ! -name results.tar.gz -printf '%P\n' \
+  (cd "$OUT" && ls -la . > listing.txt && find . -maxdepth 1 -type f ! -name 'kernels-*.tar.xz' ! -name results.tar.gz -printf '%P\n' \
     | tar -czf results.tar.gz -T - --remove-files)
   ls -la "$OUT"
 }
