@@ -192,6 +192,11 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
     // the projection is the warm-up plus 4790 more steps at the steady cost and more (rounded to 0.1 min)
     let (warm, projected): (f64, f64) = (cells[4].parse().unwrap(), cells[10].trim_matches('*').trim_end_matches(" min").parse().unwrap());
     assert!(projected * 60.0 + 3.1 >= warm + 4790.0 * per_step / 1e3, "{row}");
+    // the later sessions (2..8 of the budget of 8, one label each, every 500 steps from step 200) bounded
+    // by their minibatches at a timed minibatch's cost, and added to the projection
+    assert!(cells[11].starts_with("≤ 550 minibatches × ") && cells[11].ends_with(" min"), "{row}");
+    let with: f64 = cells[12].trim_end_matches(" min").parse().unwrap();
+    assert!(with >= projected, "{row}");
 
     let ppo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");
     let status = Command::new(qpa()).args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--matmul", "16", "--iteration", ppo]).output().unwrap();

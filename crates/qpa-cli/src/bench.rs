@@ -232,35 +232,11 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     // Reward model: one minibatch (128 pairs of 50 steps, QPA's 20 snippets) and a whole-buffer relabel.
     let d = spec.obs + spec.act;
     for &r in spec.runs.iter().filter(|&&r| r <= 15) {
-        let seeds: Vec<u64> = (0..r as u64).collect();
-        let mut model = RewardModel::new(&RewardConfig { ensemble: 1, ..Default::default() }, d, &seeds, &device);
-        let mut prefs = PreferenceBuffer::new(50, d);
-        for i in 0..128 {
-            prefs.push(&random(50 * d, 100 + i), &random(50 * d, 300 + i), (i % 2) as f32);
-        }
-        let data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &prefs, labeled: 128, unlabeled: None, train: true }).collect();
-        // ceil(update · 128 / 128) = `update` minibatches; never stops early
         let k = spec.iters as u64;
-        let train_spec = TrainSpec {
-            schedule: RewardSchedule::Iterations,
-            update: k,
-            batch_size: 128,
-            early_stop: 1.01,
-            windows: WindowSpec { rounds: 20, min_len: 35, max_len: 45 },
-            semi: None,
-        };
-        let mut rngs: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
-        // As many warm-up minibatches as timed ones: on a GPU the first calls of new shapes compile, and
-        // fused kernels are built only once an op stream has repeated (session 9, H200: after 2 warm-up
-        // minibatches R = 1 still took 90 ms a minibatch where R = 5 then took 18)
+        let rc = RewardConfig { ensemble: 1, ..Default::default() };
         eprintln!("reward R={r}: warm-up");
-        let t0 = Instant::now();
-        model.train(&data, &TrainSpec { update: k, ..train_spec.clone() }, &mut rngs);
-        let first = t0.elapsed().as_secs_f64();
-        let t0 = Instant::now();
-        model.train(&data, &train_spec, &mut rngs);
+        let (first, t, model) = time_reward_minibatches(&rc, d, r, 50, WindowSpec { rounds: 20, min_len: 35, max_len: 45 }, k, &device);
         eprintln!("reward R={r}: {k} minibatches timed");
-        let t = t0.elapsed().as_secs_f64() / k as f64;
         writeln!(
             md,
             "| reward minibatch (128 pairs x 50 steps, 20 snippets, 3x256) | {r} | {first:.1} ({k} warm-up minibatches) | {:.2} | {:.0} run-minibatches |",
@@ -545,6 +521,20 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     let w_wall = wall - after.total;
     let evals = c.run.total_steps.div_ceil(c.run.eval_every.max(1));
     let projected = w_wall + per_step * c.run.total_steps.saturating_sub(mark) as f64 + eval * evals.saturating_sub(1) as f64;
+    // The later sessions' reward training, which the timed steps do not reach: their minibatches (an upper
+    // bound: no early stop) at the cost of one minibatch of this config's reward model for these runs
+    // (random pairs, the bench's --obs/--act dimensions; SURF's unlabelled pairs are not in it)
+    let configs: Vec<&qpa_core::config::Config> = group.iter().map(|p| &p.config).collect();
+    let later = if crate::pref::uses_preferences(&c) { later_session_minibatches(&configs, w) } else { 0 };
+    let (later_cell, later_s) = if later > 0 {
+        let (len, windows) = crate::pref::segment_windows(&c);
+        let k = spec.iters.max(2) as u64;
+        let (_, t_mb, _) = time_reward_minibatches(&c.reward, spec.obs + spec.act, group.len(), len, windows, k, device);
+        let s = later as f64 * t_mb;
+        (format!("≤ {later} minibatches × {:.2} ms = {}", t_mb * 1e3, clock(s)), s)
+    } else {
+        ("none".to_string(), 0.0)
+    };
     // where the steady steps' time went
     let pct = |x: f64| 100.0 * x / steady.max(1e-9);
     let parts = [pct(after.env), pct(after.act), pct(after.updates), pct(after.sessions)];
@@ -558,14 +548,14 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     );
     writeln!(
         md,
-        "| training iteration | matmul | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steady split | steps/s per run | run-updates/s | projected wall-clock of {} steps |",
+        "| training iteration | matmul | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steady split | steps/s per run | run-updates/s | projected wall-clock of {} steps | later sessions' reward training | projected with it (at most) |",
         w + 10,
         c.run.total_steps
     )?;
-    writeln!(md, "|---|---|---:|---:|---:|---:|---|---:|---:|---:|")?;
+    writeln!(md, "|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|")?;
     writeln!(
         md,
-        "| {} {} ({}) | {} | {} × {} | {w_wall:.1} | {:.1} | {:.2} | {split} | {:.1} | {:.0} | **{}** |\n",
+        "| {} {} ({}) | {} | {} × {} | {w_wall:.1} | {:.1} | {:.2} | {split} | {:.1} | {:.0} | **{}** | {later_cell} | {} |\n",
         c.run.task,
         c.run.method.name(),
         spec.iteration.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" "),
@@ -576,7 +566,8 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
         per_step * 1e3,
         1.0 / per_step,
         group.len() as f64 * c.sac.updates_per_step as f64 / per_step,
-        if projected < 7200.0 { format!("{:.1} min", projected / 60.0) } else { format!("{:.1} h", projected / 3600.0) }
+        clock(projected),
+        clock(projected + later_s)
     )?;
     writeln!(
         md,
@@ -584,11 +575,74 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
          first session, a first evaluation); the steady per-step cost is its loop's time from there to the end, \
          less the final evaluation. The projection: the warm-up, the steady cost for the rest of the steps, and the \
          final (second, compiled) evaluation's cost for each further `run.eval_every`; later preference sessions \
-         and their relabels are in it only as far as the {} timed steps span them. The steady split is of the steady \
+         are in it only as far as the {} timed steps span them, and the next column bounds their reward training \
+         (every session's minibatches with no early stop, at the cost of one minibatch of this reward model timed \
+         after the training; relabels are left out: 0.6 s for 15 runs × 500k transitions on an H200). The steady split is of the steady \
          steps' time (other: the loop's own work, buffers and replay sampling included; a GPU computes asynchronously: the next read-back, usually `act`, absorbs queued update work).\n",
         steps - mark
     )?;
     Ok(())
+}
+
+/// Time `k` reward-model minibatches of 128 labelled pairs of `len` steps (random data) for `runs` runs at
+/// `rc`'s sizes, after as many warm-up minibatches (on a GPU the first calls of new shapes compile, and
+/// fused kernels are built only once an op stream has repeated: session 9, H200, after 2 warm-up
+/// minibatches R = 1 still took 90 ms a minibatch where R = 5 then took 18). Gives the warm-up's seconds,
+/// the seconds per timed minibatch, and the trained model.
+fn time_reward_minibatches(rc: &RewardConfig, d: usize, runs: usize, len: usize, windows: WindowSpec, k: u64, device: &Device) -> (f64, f64, RewardModel) {
+    let seeds: Vec<u64> = (0..runs as u64).collect();
+    let mut model = RewardModel::new(rc, d, &seeds, device);
+    let mut prefs = PreferenceBuffer::new(len, d);
+    for i in 0..128 {
+        prefs.push(&random(len * d, 100 + i), &random(len * d, 300 + i), (i % 2) as f32);
+    }
+    let data: Vec<RunData> = (0..runs).map(|_| RunData { prefs: &prefs, labeled: 128, unlabeled: None, train: true }).collect();
+    // ceil(update · 128 / 128) = `update` minibatches; never stops early
+    let train_spec = TrainSpec { schedule: RewardSchedule::Iterations, update: k, batch_size: 128, early_stop: 1.01, windows, semi: None };
+    let mut rngs: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
+    let t0 = Instant::now();
+    model.train(&data, &train_spec, &mut rngs);
+    let first = t0.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    model.train(&data, &train_spec, &mut rngs);
+    (first, t0.elapsed().as_secs_f64() / k as f64, model)
+}
+
+/// Reward-model minibatches of the sessions after the first of a group's run, `configs` one per run (their
+/// budgets may differ), the first session at step `start`: an upper bound, each session's whole schedule
+/// with no early stop (`Iterations`: ceil(update · labelled / batch); `Epochs`: update · ceil(labelled /
+/// batch)). A session comes every `query.every` steps while a run's budget is left and adds
+/// `query.per_session` labels; the runs train in lockstep, so a session costs its largest run's count.
+pub(crate) fn later_session_minibatches(configs: &[&qpa_core::config::Config], start: u64) -> u64 {
+    let c = configs[0];
+    let (q, every) = (c.query.per_session.max(1), c.query.every.max(1));
+    let mut total = 0;
+    for k in 2u64.. {
+        if start + (k - 1) * every >= c.run.total_steps {
+            break;
+        }
+        let session = configs
+            .iter()
+            .filter(|x| (k - 1) * q < x.query.max_feedback)
+            .map(|x| {
+                let (labelled, b) = ((k * q).min(x.query.max_feedback), x.reward.batch_size.max(1) as u64);
+                match x.reward.schedule {
+                    RewardSchedule::Iterations => (x.reward.update * labelled).div_ceil(b),
+                    RewardSchedule::Epochs => x.reward.update * labelled.div_ceil(b),
+                }
+            })
+            .max();
+        match session {
+            Some(m) => total += m,
+            None => break,
+        }
+    }
+    total
+}
+
+/// Seconds as minutes below two hours, else hours.
+fn clock(s: f64) -> String {
+    if s < 7200.0 { format!("{:.1} min", s / 60.0) } else { format!("{:.1} h", s / 3600.0) }
 }
 
 /// Write the table so far: a bench cut short keeps the rows it measured.
@@ -617,6 +671,35 @@ mod tests {
         assert!(per_call < 0.03, "the warm-up calls are not in the timing: {per_call}");
         assert_eq!(t.calls, 5);
         assert!(n >= 3 + 1 + 5, "first, the warm-up until no longer faster, then the timed calls: {n}");
+    }
+
+    #[test]
+    fn later_sessions_count_every_minibatch_of_the_largest_budget_left() {
+        let base = qpa_core::config::parse(
+            "[run]\ntask = \"nav2d\"\nmethod = \"qpa\"\ntotal_steps = 5000\n[query]\nmax_feedback = 8\nper_session = 1\nevery = 500\n\
+             [reward]\nschedule = \"iterations\"\nupdate = 2000\nbatch_size = 128\n",
+            &[],
+        )
+        .unwrap();
+        // sessions 2..8 at steps 700..3700 (< 5000), labelled 2..8: ceil(2000 · L / 128) each
+        let by_hand: u64 = (2..=8u64).map(|l| (2000 * l).div_ceil(128)).sum();
+        assert_eq!(by_hand, 32 + 47 + 63 + 79 + 94 + 110 + 125);
+        assert_eq!(later_session_minibatches(&[&base], 200), by_hand);
+        // a run with budget 3 beside it adds nothing (its sessions are never the largest), and alone its
+        // sessions end when its budget is spent
+        let mut small = base.clone();
+        small.query.max_feedback = 3;
+        assert_eq!(later_session_minibatches(&[&small, &base], 200), by_hand);
+        assert_eq!(later_session_minibatches(&[&small], 200), 32 + 47);
+        // the run ends before the third session: only the second counts
+        let mut short = base.clone();
+        short.run.total_steps = 1200;
+        assert_eq!(later_session_minibatches(&[&short], 200), 32);
+        // epochs: update · ceil(labelled / batch)
+        let mut epochs = small.clone();
+        epochs.reward.schedule = RewardSchedule::Epochs;
+        epochs.reward.update = 50;
+        assert_eq!(later_session_minibatches(&[&epochs], 200), 50 + 50);
     }
 
     #[test]

@@ -117,9 +117,8 @@ impl Prefs {
         let cfg = plans[0].config.clone();
         let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
         let dim = obs_dim + act_dim;
-        let surf = cfg.run.method == Method::Surf;
         let seg = cfg.query.segment_len;
-        let stored_len = if surf { cfg.surf.stored_len } else { seg };
+        let stored_len = segment_windows(&cfg).0;
         let e = cfg.run.envs_per_run;
         let first_ids: Vec<u64> = (0..plans.len() * e).map(|i| (i % e) as u64).collect();
         Prefs {
@@ -406,14 +405,7 @@ impl Prefs {
 
     fn train_spec(&self) -> TrainSpec {
         let c = &self.cfg;
-        let l = self.stored_len;
-        let windows = match c.run.method {
-            Method::Surf => WindowSpec { rounds: 1, min_len: c.surf.crop_min, max_len: c.surf.crop_max },
-            _ if c.reward.snippets > 0 => {
-                WindowSpec { rounds: c.reward.snippets, min_len: c.reward.snippet_min, max_len: c.reward.snippet_max }
-            }
-            _ => WindowSpec { rounds: 1, min_len: l, max_len: l },
-        };
+        let windows = segment_windows(c).1;
         let semi = (c.run.method == Method::Surf).then_some(SemiSupervised {
             threshold: c.surf.threshold_u,
             mu: c.surf.mu,
@@ -591,4 +583,15 @@ fn interleave(s0: &Segments, s1: &Segments, rows: usize) -> Vec<f32> {
 /// Whether a config's method learns from preferences.
 pub fn uses_preferences(c: &Config) -> bool {
     c.run.method != Method::Sac
+}
+
+/// The stored length of a queried segment and the windows the reward model trains on: SURF's temporal
+/// crops of its longer stored segments, QPA's `reward.snippets` snippets, else the whole segment (PEBBLE).
+pub(crate) fn segment_windows(c: &Config) -> (usize, WindowSpec) {
+    let seg = c.query.segment_len;
+    match c.run.method {
+        Method::Surf => (c.surf.stored_len, WindowSpec { rounds: 1, min_len: c.surf.crop_min, max_len: c.surf.crop_max }),
+        _ if c.reward.snippets > 0 => (seg, WindowSpec { rounds: c.reward.snippets, min_len: c.reward.snippet_min, max_len: c.reward.snippet_max }),
+        _ => (seg, WindowSpec { rounds: 1, min_len: seg, max_len: seg }),
+    }
 }
