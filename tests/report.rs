@@ -143,3 +143,25 @@ fn a_directory_without_runs_is_an_error() {
     let e = qpa_cli::report::report(&[tmp.path().to_path_buf()], &tmp.path().join("rep"), 10).unwrap_err().to_string();
     assert!(e.starts_with("no run directory"), "{e}");
 }
+
+#[test]
+fn up_to_compares_every_run_as_it_was_at_that_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    synthetic(tmp.path());
+    let out = Command::new(qpa())
+        .arg("report")
+        .arg(tmp.path())
+        .args(["--last", "2", "--up-to", "500", "--out"])
+        .arg(tmp.path().join("rep"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = std::fs::read_to_string(tmp.path().join("rep").join("table.md")).unwrap();
+    assert!(table.starts_with("Every run as it was at step 500 (`--up-to 500`)"), "{table}");
+    // evaluations at 400 and 500 only: QPA 2, 3 and 12, 13 → 7.5 ± √(101/3) = 5.80; PEBBLE 4, 4 and 2, 2 →
+    // 3 ± √(4/3) = 1.15; every run is cut before its end (†)
+    assert!(table.contains("| toy-4 | 100.00 ± 0.00† | 3.00 ± 1.15† | **7.50 ± 5.80**† |"), "{table}");
+    assert!(table.contains("| toy | 4 | QPA | 2 | 2 | 500 | 7.50 ± 5.80 | unfinished: 2 of 2 runs |"), "{table}");
+    let zero = Command::new(qpa()).arg("report").arg(tmp.path()).args(["--up-to", "0", "--out"]).arg(tmp.path().join("r0")).output().unwrap();
+    assert!(!zero.status.success() && String::from_utf8_lossy(&zero.stderr).contains("--up-to"));
+}

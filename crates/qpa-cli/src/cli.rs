@@ -169,6 +169,10 @@ enum Command {
         /// also write `comparison.md`, our cells beside the paper's.
         #[arg(long)]
         paper: Option<PathBuf>,
+        /// Compare every run as it was at this step (evaluations and sessions after it are left out):
+        /// for runs that got to different steps, e.g. methods trained side by side for the same time.
+        #[arg(long, value_name = "STEP")]
+        up_to: Option<u64>,
     },
 }
 
@@ -275,7 +279,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 .map_err(anyhow::Error::from)
                 .and_then(|d| crate::bench::run(d, &spec, out.as_deref()))
         }
-        Command::Report { runs, out, last, paper } => crate::report::report_against(&runs, &out, last, paper.as_deref()).map(|table| {
+        Command::Report { runs, out, last, paper, up_to } => crate::report::report_against(&runs, &out, last, paper.as_deref(), up_to).map(|table| {
             println!("{table}");
             eprintln!("wrote {}", out.display());
         }),

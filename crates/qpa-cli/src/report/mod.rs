@@ -56,6 +56,12 @@ impl Run {
     pub fn finished(&self) -> bool {
         self.stopped.is_none() && self.step_reached() >= self.total_steps as f64
     }
+
+    /// The run as it was at `step`: its evaluations and sessions after it dropped.
+    pub fn truncate(&mut self, step: f64) {
+        self.evals.retain(|e| e.0 <= step);
+        self.sessions.retain(|s| s.0 <= step);
+    }
 }
 
 /// Runs whose settings agree: one curve, one table cell.
@@ -329,20 +335,30 @@ fn title(p: &Panel) -> String {
 
 /// Write the figures and `table.md` into `out`; returns the table's markdown.
 pub fn report(paths: &[PathBuf], out: &Path, last: usize) -> Result<String> {
-    report_against(paths, out, last, None)
+    report_against(paths, out, last, None, None)
 }
 
 /// [`report`], and with `paper` (a CSV of the seed paper's table, [`paper::read`]) our cells beside the
-/// paper's in `comparison.md`, appended to the returned text.
-pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<&Path>) -> Result<String> {
+/// paper's in `comparison.md`, appended to the returned text. With `up_to`, every run as it was at that
+/// step (evaluations and sessions after it left out), so that methods whose runs got to different steps
+/// are compared at one.
+pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<&Path>, up_to: Option<u64>) -> Result<String> {
     if last == 0 {
         bail!("--last: must be >= 1 (got 0)");
+    }
+    if up_to == Some(0) {
+        bail!("--up-to: must be a step >= 1 (got 0)");
     }
     let paper = match paper {
         Some(p) => Some((p, paper::read(p)?)),
         None => None,
     };
-    let runs = find_run_dirs(paths)?.iter().map(|d| load_run(d)).collect::<Result<Vec<_>>>()?;
+    let mut runs = find_run_dirs(paths)?.iter().map(|d| load_run(d)).collect::<Result<Vec<_>>>()?;
+    if let Some(n) = up_to {
+        for r in runs.iter_mut() {
+            r.truncate(n as f64);
+        }
+    }
     let groups = group_runs(runs);
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let panels = panels(&groups);
@@ -394,6 +410,9 @@ pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<
         }
     }
     let mut table = table_markdown(&panels, last, &groups);
+    if let Some(n) = up_to {
+        table.insert_str(0, &format!("Every run as it was at step {n} (`--up-to {n}`): later evaluations and sessions are left out.\n\n"));
+    }
     std::fs::write(out.join("table.md"), &table).with_context(|| format!("cannot write {}/table.md", out.display()))?;
     if let Some((source, cells)) = paper {
         let ours: Vec<(String, u64, String, CellStats)> = panels
