@@ -246,7 +246,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         eprintln!("resumed {} runs at step {steps}", runs);
     }
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
-    let mut next_ckpt = if every > 0 { (steps / every + 1) * every } else { u64::MAX };
+    let mut next_ckpt = steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every);
 
     let mut timing_at_mark = None;
     while steps < total {
@@ -471,11 +471,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
             return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
         }
-        if let Some((r, at)) = opts.poison {
-            if steps == at {
-                let n = replay.len(r);
-                replay.relabel(r, &vec![f32::NAN; n]);
-            }
+        if let Some((r, at)) = opts.poison
+            && steps == at
+        {
+            let n = replay.len(r);
+            replay.relabel(r, &vec![f32::NAN; n]);
         }
         report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() }.line());
         bar.set_position(steps.min(total));

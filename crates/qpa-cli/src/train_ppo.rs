@@ -100,7 +100,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         }
     };
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
-    let mut next_ckpt = if every > 0 { (steps / every + 1) * every } else { u64::MAX };
+    let mut next_ckpt = steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every);
 
     'rollouts: while steps < total {
         // Between rollouts: a checkpoint every `every` steps, and at once on SIGINT/SIGTERM, then stop.

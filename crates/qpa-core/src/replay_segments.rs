@@ -63,7 +63,7 @@ impl ReplayEpisodes {
 /// pair ties.
 pub fn ranking_accuracy(predicted: &[f64], truth: &[f64]) -> Option<(f64, usize)> {
     assert_eq!(predicted.len(), truth.len());
-    assert!(truth.len() % 2 == 0, "pairs are [n, 2]");
+    assert!(truth.len().is_multiple_of(2), "pairs are [n, 2]");
     let (mut right, mut counted) = (0usize, 0usize);
     for (p, t) in predicted.chunks(2).zip(truth.chunks(2)) {
         let dt = t[1] - t[0];
@@ -78,7 +78,7 @@ pub fn ranking_accuracy(predicted: &[f64], truth: &[f64]) -> Option<(f64, usize)
 
 /// Mean over pairs of |R(σ0) − R(σ1)|, the segments' true returns: `r0`, `r1` are rewards `[n, h]`.
 pub fn mean_return_gap(r0: &[f32], r1: &[f32], h: usize) -> f64 {
-    assert!(h > 0 && r0.len() == r1.len() && r0.len() % h == 0 && !r0.is_empty());
+    assert!(h > 0 && r0.len() == r1.len() && r0.len().is_multiple_of(h) && !r0.is_empty());
     let sum = |r: &[f32]| r.iter().map(|&x| x as f64).sum::<f64>();
     let n = r0.len() / h;
     (0..n).map(|i| (sum(&r0[i * h..(i + 1) * h]) - sum(&r1[i * h..(i + 1) * h])).abs()).sum::<f64>() / n as f64

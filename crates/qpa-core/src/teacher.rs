@@ -54,7 +54,7 @@ impl Teacher {
     /// Answer `n` queries; `r0` and `r1` are the pairs' ground-truth rewards `[n, h]`.
     pub fn answer(&self, r0: &[f32], r1: &[f32], h: usize, rng: &mut Rng) -> Vec<Answer> {
         assert_eq!(r0.len(), r1.len());
-        assert!(h > 0 && r0.len() % h == 0);
+        assert!(h > 0 && r0.len().is_multiple_of(h));
         let n = r0.len() / h;
         (0..n).map(|i| self.answer_one(&r0[i * h..(i + 1) * h], &r1[i * h..(i + 1) * h], rng)).collect()
     }

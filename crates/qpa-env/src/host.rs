@@ -105,10 +105,10 @@ impl HostTask {
             return opts.python.clone();
         }
         if self.kind == "metaworld" {
-            if let Ok(p) = std::env::var("QPA_METAWORLD_PYTHON") {
-                if !p.is_empty() {
-                    return p;
-                }
+            if let Ok(p) = std::env::var("QPA_METAWORLD_PYTHON")
+                && !p.is_empty()
+            {
+                return p;
             }
             let home = std::env::var("HOME").unwrap_or_default();
             return format!("{home}/{METAWORLD_VENV}/bin/python");

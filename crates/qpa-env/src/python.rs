@@ -12,7 +12,7 @@ use crate::{BatchEnv, EnvError, EnvOptions, EnvSpec, Result, StepResult};
 fn py_err(e: PyErr) -> EnvError {
     Python::attach(|py| {
         let tb = e.traceback(py).and_then(|t| t.format().ok()).unwrap_or_default();
-        let last = tb.lines().filter(|l| !l.trim().is_empty()).last().unwrap_or("").trim().to_string();
+        let last = tb.lines().rfind(|l| !l.trim().is_empty()).unwrap_or("").trim().to_string();
         EnvError::Python(if last.is_empty() { e.to_string() } else { format!("{e} (at {last})") })
     })
 }
