@@ -275,6 +275,7 @@ impl RewardModel {
             let rew = Self::step_rewards(&self.mlp, tensor3(batch.sa, [slots, bmax * 2 * len, d], &device));
             let (s0, s1) = windowed_sums(rew, batch.mask, slots, tau * bmax, len, &device);
             let y = t2(batch.y, [slots, tau * bmax], &device);
+            let weights = batch.w.clone();
             let w = t2(batch.w, [slots, tau * bmax], &device);
             let mut loss = bradley_terry_loss(s0.clone(), s1.clone(), y.clone(), w.clone()); // [S]
             if let Some(semi) = spec.semi {
@@ -290,13 +291,15 @@ impl RewardModel {
                 }
             }
             // accuracy: predicted σ1 ≻ σ0 against y > ½ (a ½ label counts as σ0, as B-Pref's soft training)
-            let hit = s1.greater(s0).float().equal(y.greater_elem(0.5).float()).float() * w.clone();
-            let hits = to_vec(hit.sum_dim(1));
-            let counts = to_vec(w.sum_dim(1));
+            let hit = s1.greater(s0).float().equal(y.greater_elem(0.5).float()).float() * w;
             let grads = crate::params::loss_grads(loss.clone().sum(), &self.mlp);
             let slot_active: Vec<bool> = (0..slots).map(|s| active[s / m_n]).collect();
             self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
-            let losses = to_vec(loss);
+            // one read-back a minibatch, after the step is queued: each slot's hits and loss (`[S, 2]`); the
+            // pairs counted are the host's 0/1 weights
+            let hit_loss = to_vec(Tensor::cat(vec![hit.sum_dim(1).detach(), loss.detach().reshape([slots, 1])], 1));
+            let (hits, losses): (Vec<f32>, Vec<f32>) = hit_loss.chunks(2).map(|x| (x[0], x[1])).unzip();
+            let counts: Vec<f32> = weights.chunks(tau * bmax).map(|c| c.iter().sum()).collect();
 
             for r in 0..r_n {
                 if !active[r] {
