@@ -18,7 +18,7 @@ use qpa_core::replay::Batch;
 use qpa_core::rng::{Stream, stream};
 use qpa_learn::device::{DeviceChoice, describe, select};
 use qpa_learn::nets::{MatmulPrecision, set_matmul_precision, to_vec};
-use qpa_learn::reward::{RewardModel, RunData, TrainSpec, WindowSpec};
+use qpa_learn::reward::{RewardModel, RunData, TrainSpec, WindowSpec, planned_minibatches};
 use qpa_learn::sac::Sac;
 
 /// What to time.
@@ -111,11 +111,10 @@ fn time_capped<F: FnMut()>(iters: usize, cap_s: f64, mut f: F) -> Timed {
     if prev > cap_s {
         return Timed { first_s, per_call_s: None, calls: 0 };
     }
-    let mut f = call;
     let t0 = Instant::now();
     let mut calls = 0;
     while calls < iters && (calls == 0 || t0.elapsed().as_secs_f64() < cap_s) {
-        f();
+        call();
         calls += 1;
     }
     Timed { first_s, per_call_s: Some(t0.elapsed().as_secs_f64() / calls as f64), calls }
@@ -169,52 +168,10 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         save(out, &md)?;
     }
     if !spec.no_sac {
-        writeln!(md, "% of peak below is against the first f32 row (or the first precision timed).\n")?;
-        // SAC updates.
-        writeln!(md, "| workload | matmul | R | first call s | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
-        writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
-    }
-    for &p in spec.precisions.iter().filter(|_| !spec.no_sac) {
-        set_matmul_precision(p);
-        let mut shapes: Vec<(usize, usize, usize)> = spec.runs.iter().map(|&r| (r, spec.hidden, spec.batch)).collect();
-        if p == spec.precisions[0] && (spec.hidden > 64 || spec.batch > 64) {
-            // The op-overhead floor: tiny networks and batches, where arithmetic is negligible.
-            for &r in [1, *spec.runs.iter().max().unwrap_or(&1)].iter() {
-                shapes.push((r, 64, 64));
-            }
+        sac_rows(spec, &device, peak, &mut md, out)?;
+        if spec.micro {
+            micro_rows(spec, &device, &plain, &mut md, out)?;
         }
-        for (r, hidden, bt) in shapes {
-            let cfg = SacConfig { hidden_dim: hidden, batch_size: bt, ..Default::default() };
-            device.memory_cleanup();
-            let timed = time_sac_capped(spec, &cfg, r, &device);
-            let mem = memory_gb(&device);
-            let label = format!(
-                "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | {:.1} |",
-                spec.obs,
-                spec.act,
-                p.name(),
-                timed.first_s
-            );
-            let Some(t) = timed.per_call_s else {
-                writeln!(md, "{label} warm-up call over the {} s cap | – | – | – | {mem} |", spec.row_cap_s)?;
-                save(out, &md)?;
-                continue;
-            };
-            let flops = sac_update_flops(spec.obs, spec.act, hidden, 2, bt);
-            let tflops = flops * r as f64 / t / 1e12;
-            writeln!(
-                md,
-                "{label} {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |",
-                t * 1e3,
-                r as f64 / t,
-                100.0 * tflops / peak
-            )?;
-            eprintln!("sac {} R={r} hidden={hidden} batch={bt}: first call {:.1} s, then {:.2} ms", p.name(), timed.first_s, t * 1e3);
-            save(out, &md)?;
-        }
-    }
-    if spec.micro && !spec.no_sac {
-        micro_rows(spec, &device, &plain, &mut md, out)?;
     }
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
     if spec.check_cpu > 0 {
@@ -263,6 +220,54 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     }
     println!("{md}");
     save(out, &md)
+}
+
+/// The SAC update rows at every precision and run count (and the op-overhead floor at the first
+/// precision), their achieved TFLOP/s against `peak`.
+fn sac_rows(spec: &BenchSpec, device: &Device, peak: f64, md: &mut String, out: Option<&Path>) -> Result<()> {
+    writeln!(md, "% of peak below is against the first f32 row (or the first precision timed).\n")?;
+    writeln!(md, "| workload | matmul | R | first call s | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
+    writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
+    for &p in &spec.precisions {
+        set_matmul_precision(p);
+        let mut shapes: Vec<(usize, usize, usize)> = spec.runs.iter().map(|&r| (r, spec.hidden, spec.batch)).collect();
+        if p == spec.precisions[0] && (spec.hidden > 64 || spec.batch > 64) {
+            // The op-overhead floor: tiny networks and batches, where arithmetic is negligible.
+            for &r in [1, *spec.runs.iter().max().unwrap_or(&1)].iter() {
+                shapes.push((r, 64, 64));
+            }
+        }
+        for (r, hidden, bt) in shapes {
+            let cfg = SacConfig { hidden_dim: hidden, batch_size: bt, ..Default::default() };
+            device.memory_cleanup();
+            let timed = time_sac_capped(spec, &cfg, r, device);
+            let mem = memory_gb(device);
+            let label = format!(
+                "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | {:.1} |",
+                spec.obs,
+                spec.act,
+                p.name(),
+                timed.first_s
+            );
+            let Some(t) = timed.per_call_s else {
+                writeln!(md, "{label} warm-up call over the {} s cap | – | – | – | {mem} |", spec.row_cap_s)?;
+                save(out, md)?;
+                continue;
+            };
+            let flops = sac_update_flops(spec.obs, spec.act, hidden, 2, bt);
+            let tflops = flops * r as f64 / t / 1e12;
+            writeln!(
+                md,
+                "{label} {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |",
+                t * 1e3,
+                r as f64 / t,
+                100.0 * tflops / peak
+            )?;
+            eprintln!("sac {} R={r} hidden={hidden} batch={bt}: first call {:.1} s, then {:.2} ms", p.name(), timed.first_s, t * 1e3);
+            save(out, md)?;
+        }
+    }
+    Ok(())
 }
 
 /// The parts of one SAC update at the largest R, per precision: the three matmul layouts an MLP layer's
@@ -625,11 +630,9 @@ pub(crate) fn later_session_minibatches(configs: &[&qpa_core::config::Config], s
             .iter()
             .filter(|x| (k - 1) * q < x.query.max_feedback)
             .map(|x| {
-                let (labelled, b) = ((k * q).min(x.query.max_feedback), x.reward.batch_size.max(1) as u64);
-                match x.reward.schedule {
-                    RewardSchedule::Iterations => (x.reward.update * labelled).div_ceil(b),
-                    RewardSchedule::Epochs => x.reward.update * labelled.div_ceil(b),
-                }
+                // every pair asked so far is stored and labelled
+                let labelled = (k * q).min(x.query.max_feedback);
+                planned_minibatches(x.reward.schedule, x.reward.update, labelled, labelled, x.reward.batch_size.max(1) as u64)
             })
             .max();
         match session {

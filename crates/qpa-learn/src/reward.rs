@@ -82,6 +82,16 @@ pub struct TrainStats {
     pub iterations: Vec<u64>,
 }
 
+/// Minibatches a reward update of one run plans (it may stop earlier on its accuracy): `Epochs`, `update`
+/// passes over its `pairs` stored pairs; `Iterations`, ceil(update · labelled / batch) (the references' two
+/// schedules).
+pub fn planned_minibatches(schedule: RewardSchedule, update: u64, pairs: u64, labelled: u64, batch: u64) -> u64 {
+    match schedule {
+        RewardSchedule::Epochs => update * pairs.div_ceil(batch),
+        RewardSchedule::Iterations => (update * labelled).div_ceil(batch),
+    }
+}
+
 /// The reward ensembles of a batch of runs.
 pub struct RewardModel {
     pub mlp: BatchedMlp,
@@ -228,12 +238,7 @@ impl RewardModel {
 
         // Per-run plans and per-slot permutations.
         let mut active: Vec<bool> = (0..r_n).map(|r| data[r].train && n[r] > 0).collect();
-        let planned: Vec<u64> = (0..r_n)
-            .map(|r| match spec.schedule {
-                RewardSchedule::Epochs => spec.update * n[r].div_ceil(b) as u64,
-                RewardSchedule::Iterations => (spec.update * data[r].labeled).div_ceil(b as u64),
-            })
-            .collect();
+        let planned: Vec<u64> = (0..r_n).map(|r| planned_minibatches(spec.schedule, spec.update, n[r] as u64, data[r].labeled, b as u64)).collect();
         let mut perm: Vec<Vec<usize>> = (0..slots).map(|s| shuffled(n[s / m_n], &mut rngs[s / m_n])).collect();
         let mut pos = vec![0usize; slots];
         // SURF: each member walks its own permutation of the run's unlabelled pool
@@ -275,7 +280,8 @@ impl RewardModel {
             let rew = Self::step_rewards(&self.mlp, tensor3(batch.sa, [slots, bmax * 2 * len, d], &device));
             let (s0, s1) = windowed_sums(rew, batch.mask, slots, tau * bmax, len, &device);
             let y = t2(batch.y, [slots, tau * bmax], &device);
-            let weights = batch.w.clone();
+            // the pairs each slot counts: the host's 0/1 weights
+            let counts: Vec<f32> = batch.w.chunks(tau * bmax).map(|c| c.iter().sum()).collect();
             let w = t2(batch.w, [slots, tau * bmax], &device);
             let mut loss = bradley_terry_loss(s0.clone(), s1.clone(), y.clone(), w.clone()); // [S]
             if let Some(semi) = spec.semi {
@@ -295,11 +301,9 @@ impl RewardModel {
             let grads = crate::params::loss_grads(loss.clone().sum(), &self.mlp);
             let slot_active: Vec<bool> = (0..slots).map(|s| active[s / m_n]).collect();
             self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
-            // one read-back a minibatch, after the step is queued: each slot's hits and loss (`[S, 2]`); the
-            // pairs counted are the host's 0/1 weights
+            // one read-back a minibatch, after the step is queued: each slot's hits and loss (`[S, 2]`)
             let hit_loss = to_vec(Tensor::cat(vec![hit.sum_dim(1).detach(), loss.detach().reshape([slots, 1])], 1));
             let (hits, losses): (Vec<f32>, Vec<f32>) = hit_loss.chunks(2).map(|x| (x[0], x[1])).unzip();
-            let counts: Vec<f32> = weights.chunks(tau * bmax).map(|c| c.iter().sum()).collect();
 
             for r in 0..r_n {
                 if !active[r] {
