@@ -98,16 +98,35 @@ impl Slots {
     }
 }
 
-/// How to start this qpa again from its executable `exe`: the binary itself, or, under the Python package
-/// (`python -m qpa`, whose executable is the interpreter), the interpreter with `-m qpa`.
-fn relaunch(exe: &Path) -> (PathBuf, Vec<&'static str>) {
+/// The interpreter of the Python package (`python -m qpa`), as Python names it (`sys.executable`), set by
+/// the extension before it runs the command line. The process's own executable is no substitute: it is
+/// the venv's symlink resolved, the base interpreter, which does not see the venv's packages (jax).
+static PYTHON: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+
+/// Under the Python package: start groups with `python` (its `sys.executable`) `-m qpa`.
+pub fn set_python_interpreter(python: PathBuf) {
+    let _ = PYTHON.set(python);
+}
+
+/// How to start this qpa again: under the Python package the interpreter it runs in with `-m qpa`, else
+/// its executable `exe`, the binary itself (or an interpreter, if the package did not name one).
+fn relaunch(python: Option<&Path>, exe: &Path) -> (PathBuf, Vec<&'static str>) {
+    if let Some(python) = python {
+        return (python.to_path_buf(), vec!["-m", "qpa"]);
+    }
     let python = exe.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("python"));
     (exe.to_path_buf(), if python { vec!["-m", "qpa"] } else { vec![] })
 }
 
+/// [`relaunch`] for this process.
+fn this_qpa() -> Result<(PathBuf, Vec<&'static str>)> {
+    let exe = std::env::current_exe().context("cannot find the qpa binary")?;
+    Ok(relaunch(PYTHON.get().map(PathBuf::as_path), &exe))
+}
+
 /// The command line of the process that trains `group` of the sweep in `dir`.
 fn group_command(dir: &Path, group: usize, device: &str, precision: &str) -> Result<Command> {
-    let (exe, prefix) = relaunch(&std::env::current_exe().context("cannot find the qpa binary")?);
+    let (exe, prefix) = this_qpa()?;
     let mut cmd = Command::new(exe);
     cmd.args(prefix).args(["sweep", "--quiet", "--resume"]).arg(dir).args(["--group", &group.to_string(), "--device", device, "--matmul-precision", precision]);
     Ok(cmd)
@@ -208,8 +227,8 @@ pub struct RaySpec {
 /// `qpa sweep --ray ADDRESS`: hand the sweep in `dir` to the Ray driver, which submits one task per
 /// unfinished group. `dir` and this binary must be at the same paths on every node (shared storage).
 pub fn run_ray(dir: &Path, spec: &RaySpec, device: &str, precision: &str) -> Result<()> {
-    let exe = std::env::current_exe().context("cannot find the qpa binary")?;
-    if !relaunch(&exe).1.is_empty() {
+    let (exe, prefix) = this_qpa()?;
+    if !prefix.is_empty() {
         bail!("--ray starts the qpa binary on every node, and this is `python -m qpa` ({}): run the sweep with the binary", exe.display());
     }
     let dir = std::path::absolute(dir).with_context(|| format!("cannot resolve {}", dir.display()))?;
@@ -256,9 +275,13 @@ mod tests {
 
     #[test]
     fn a_pool_under_the_python_package_starts_its_groups_with_python_m_qpa() {
-        let (exe, prefix) = relaunch(Path::new("/usr/bin/python3.12"));
+        // a venv's interpreter as Python names it, though the process's executable is the base one
+        let venv = Path::new("/opt/venv/bin/python");
+        let (exe, prefix) = relaunch(Some(venv), Path::new("/usr/bin/python3.12"));
+        assert_eq!((exe.as_path(), prefix), (venv, vec!["-m", "qpa"]));
+        let (exe, prefix) = relaunch(None, Path::new("/usr/bin/python3.12"));
         assert_eq!((exe.as_path(), prefix), (Path::new("/usr/bin/python3.12"), vec!["-m", "qpa"]));
-        let (exe, prefix) = relaunch(Path::new("/opt/qpa/bin/qpa"));
+        let (exe, prefix) = relaunch(None, Path::new("/opt/qpa/bin/qpa"));
         assert_eq!((exe.as_path(), prefix), (Path::new("/opt/qpa/bin/qpa"), Vec::<&str>::new()));
     }
 }

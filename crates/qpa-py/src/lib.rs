@@ -6,8 +6,13 @@ use pyo3::prelude::*;
 
 /// Run `qpa` with `argv` (program name first); returns the exit code.
 #[pyfunction]
-fn main(py: Python<'_>, argv: Vec<String>) -> i32 {
-    py.detach(|| qpa_cli::cli::run(argv))
+fn main(py: Python<'_>, argv: Vec<String>) -> PyResult<i32> {
+    // a sweep's worker processes start as this interpreter with `-m qpa`: the venv's, as Python names it
+    let python: Option<String> = py.import("sys")?.getattr("executable")?.extract()?;
+    if let Some(python) = python.filter(|p| !p.is_empty()) {
+        qpa_cli::distribute::set_python_interpreter(python.into());
+    }
+    Ok(py.detach(|| qpa_cli::cli::run(argv)))
 }
 
 #[pymodule]
