@@ -254,11 +254,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             timing_at_mark = Some(Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() });
         }
         let t0 = Instant::now();
-        let actions = if steps < cfg.run.seed_steps {
+        let mut actions = if steps < cfg.run.seed_steps {
             uniform_actions(&mut act_rngs, e * a)
         } else {
             sac.act(obs.clone(), e, Some(normals(&mut act_rngs, e * a)))
         };
+        contain_non_finite_actions(&mut actions, e * a, steps, &mut summaries)?;
         timing.act += t0.elapsed().as_secs_f64();
 
         // B-Pref's order: the action is chosen, then the updates on the buffer as it is (`steps` transitions
@@ -586,10 +587,46 @@ fn stop_diverged_runs(m: &HostMetrics, step: u64, summaries: &mut [RunSummary]) 
         }
         let checks = [("critic_loss", &m.critic_loss), ("actor_loss", &m.actor_loss), ("alpha_value", &m.alpha_value)];
         if let Some((name, v)) = checks.iter().find(|(_, v)| v.get(r).is_some_and(|x| !x.is_finite())) {
-            let msg = format!("run {} (seed {}): non-finite {name} ({}) by step {step}; run stopped", s.dir.display(), s.seed, v[r]);
-            std::fs::write(s.dir.join("error.txt"), format!("{msg}\n")).with_context(|| format!("cannot write {}/error.txt", s.dir.display()))?;
-            eprintln!("error: {msg}");
-            s.error = Some(msg);
+            stop_run(s, format!("non-finite {name} ({}) by step {step}", v[r]))?;
+        }
+    }
+    Ok(())
+}
+
+/// Stop run `s` because of `why`: the reason goes to its summary, `error.txt` and stderr; it logs nothing
+/// more, and its slot keeps computing, contained to itself.
+pub(crate) fn stop_run(s: &mut RunSummary, why: String) -> Result<()> {
+    let msg = format!("run {} (seed {}): {why}; run stopped", s.dir.display(), s.seed);
+    std::fs::write(s.dir.join("error.txt"), format!("{msg}\n")).with_context(|| format!("cannot write {}/error.txt", s.dir.display()))?;
+    eprintln!("error: {msg}");
+    s.error = Some(msg);
+    Ok(())
+}
+
+/// Set every non-finite value of `actions` (`per_run` values a run, run-major) to 0 and return the runs
+/// that had one. A diverged run's actor gives NaN actions, and a physics engine given a NaN control
+/// raises (dm_control's `PhysicsError`), which would end every run of the group.
+pub(crate) fn zero_non_finite_actions(actions: &mut [f32], per_run: usize) -> Vec<usize> {
+    let mut runs = Vec::new();
+    for (r, chunk) in actions.chunks_mut(per_run).enumerate() {
+        let mut bad = false;
+        for x in chunk.iter_mut().filter(|x| !x.is_finite()) {
+            *x = 0.0;
+            bad = true;
+        }
+        if bad {
+            runs.push(r);
+        }
+    }
+    runs
+}
+
+/// [`zero_non_finite_actions`] in a training loop: a run with a non-finite action that is still going
+/// stops (its actor diverged before its losses were read back, at its episode's end).
+pub(crate) fn contain_non_finite_actions(actions: &mut [f32], per_run: usize, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
+    for r in zero_non_finite_actions(actions, per_run) {
+        if summaries[r].error.is_none() {
+            stop_run(&mut summaries[r], format!("non-finite action at step {step} (its networks diverged)"))?;
         }
     }
     Ok(())
@@ -649,7 +686,10 @@ pub(crate) fn evaluate(
     let mut diverged = vec![false; runs * n];
     let mut guard = 0;
     while !done.iter().all(|d| *d) {
-        let actions = policy(obs.clone());
+        let mut actions = policy(obs.clone());
+        // a stopped (diverged) run's NaN actions would make the physics raise
+        let per_run = actions.len() / runs.max(1);
+        zero_non_finite_actions(&mut actions, per_run);
         let res = env.step(&actions)?;
         for i in 0..runs * n {
             if done[i] {
@@ -802,7 +842,11 @@ mod tests {
             self.t.iter_mut().for_each(|t| *t = 0);
             vec![0.0; self.t.len()]
         }
-        fn step(&mut self, _actions: &[f32]) -> qpa_env::Result<StepResult> {
+        fn step(&mut self, actions: &[f32]) -> qpa_env::Result<StepResult> {
+            // as dm_control's physics: a non-finite control raises
+            if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
+                return Err(qpa_env::EnvError::Python(format!("PhysicsError: non-finite control of env {i}")));
+            }
             let n = self.t.len();
             let mut res = StepResult {
                 next_obs: vec![0.0; n],
@@ -852,5 +896,34 @@ mod tests {
         assert_eq!(rows[1].lines().nth(1), Some("8,100,2,2,0,0,2,"));
         assert_eq!((summaries[0].nan_resets, summaries[1].nan_resets), (5, 2));
         assert_eq!(summaries[1].evals[0].true_return, 2.0);
+    }
+
+    #[test]
+    fn a_diverged_runs_nan_actions_step_the_physics_as_zeros_and_stop_that_run_alone() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut summaries: Vec<RunSummary> = (0..3)
+            .map(|r| {
+                let d = tmp.path().join(format!("run{r}"));
+                std::fs::create_dir(&d).unwrap();
+                RunSummary::new(d, r as u64)
+            })
+            .collect();
+        // 2 values a run; run 1's actor diverged, run 2 had stopped before
+        summaries[2].error = Some("stopped earlier".into());
+        let mut actions = vec![0.5, -0.25, f32::NAN, 0.75, f32::INFINITY, f32::NAN];
+        contain_non_finite_actions(&mut actions, 2, 1234, &mut summaries).unwrap();
+        assert_eq!(actions, vec![0.5, -0.25, 0.0, 0.75, 0.0, 0.0]);
+        assert!(summaries[0].error.is_none());
+        let why = summaries[1].error.clone().unwrap();
+        assert!(why.contains("non-finite action at step 1234") && why.contains("seed 1"), "{why}");
+        assert_eq!(std::fs::read_to_string(summaries[1].dir.join("error.txt")).unwrap(), format!("{why}\n"));
+        assert_eq!(summaries[2].error.as_deref(), Some("stopped earlier"));
+        assert!(!summaries[2].dir.join("error.txt").exists());
+
+        // an evaluation of the batch goes on where one run's policy gives NaN (the physics raises on NaN)
+        let spec = EnvSpec { name: "diverging".into(), obs_dim: 1, act_dim: 1, episode_len: 5, info_names: vec!["t".into()] };
+        let mut env = Diverging { spec: spec.clone(), t: vec![0; 4], diverge_at: vec![] };
+        let out = evaluate(&mut env, &spec, 2, 2, |o| vec![0.1, 0.2, f32::NAN, f32::NAN][..o.len()].to_vec()).unwrap();
+        assert_eq!((out[0].mean_return, out[1].mean_return), (5.0, 5.0));
     }
 }

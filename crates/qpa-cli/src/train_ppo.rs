@@ -163,7 +163,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
             let nobs = norm.normalize(&raw, e);
             let acted = ppo.act(nobs.clone(), e, Some(&noise));
-            let clipped: Vec<f32> = acted.action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+            let mut clipped: Vec<f32> = acted.action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+            crate::train::contain_non_finite_actions(&mut clipped, e * a, steps, &mut summaries)?;
             let res = env.step(&clipped)?;
             steps += e as u64;
             let reward = if unsup {
@@ -352,10 +353,7 @@ fn stop_diverged_runs(m: &PpoMetrics, step: u64, summaries: &mut [RunSummary]) -
         }
         let checks = [("value_loss", &m.value_loss), ("policy_loss", &m.policy_loss)];
         if let Some((name, v)) = checks.iter().find(|(_, v)| !v[r].is_finite()) {
-            let msg = format!("run {} (seed {}): non-finite {name} ({}) by step {step}; run stopped", s.dir.display(), s.seed, v[r]);
-            std::fs::write(s.dir.join("error.txt"), format!("{msg}\n")).with_context(|| format!("cannot write {}/error.txt", s.dir.display()))?;
-            eprintln!("error: {msg}");
-            s.error = Some(msg);
+            crate::train::stop_run(s, format!("non-finite {name} ({}) by step {step}", v[r]))?;
         }
     }
     Ok(())

@@ -5,6 +5,7 @@
 //! keeps the parameter-wide helpers in `params.rs` simple. Initial values come from the host (see
 //! `init.rs`) with each run's own generator.
 
+use std::cell::Cell;
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use burn::module::{Module, Param};
@@ -110,11 +111,35 @@ pub fn set_matmul_precision(p: MatmulPrecision) {
     PRECISION.store(p as u8, Ordering::Relaxed);
 }
 
+thread_local! {
+    /// A [`PrecisionScope`]'s precision, over the process's while the scope lives.
+    static SCOPED: Cell<Option<MatmulPrecision>> = const { Cell::new(None) };
+}
+
+/// The matmul precision of this thread: a live [`PrecisionScope`]'s, else the process's.
 pub fn matmul_precision() -> MatmulPrecision {
-    match PRECISION.load(Ordering::Relaxed) {
+    SCOPED.with(Cell::get).unwrap_or(match PRECISION.load(Ordering::Relaxed) {
         1 => MatmulPrecision::Bf16,
         2 => MatmulPrecision::F16,
         _ => MatmulPrecision::F32,
+    })
+}
+
+/// While it lives, the networks built or run on this thread use `p` (and its [`loss_scale`]), whatever the
+/// process's precision; the one before comes back when it drops. A network's backward follows the
+/// precision of its forward (the casts are recorded there).
+#[must_use = "the precision holds only while the scope lives"]
+pub struct PrecisionScope(Option<MatmulPrecision>);
+
+impl PrecisionScope {
+    pub fn enter(p: MatmulPrecision) -> Self {
+        PrecisionScope(SCOPED.with(|s| s.replace(Some(p))))
+    }
+}
+
+impl Drop for PrecisionScope {
+    fn drop(&mut self) {
+        SCOPED.with(|s| s.set(self.0));
     }
 }
 

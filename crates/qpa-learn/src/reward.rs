@@ -18,7 +18,7 @@ use qpa_core::rng::{Rng, Stream, stream};
 use qpa_core::segments::{Window, paired_windows};
 
 use crate::losses::{bradley_terry_ce, bradley_terry_loss};
-use crate::nets::{Activation, BatchedMlp, Init, tensor3, to_vec};
+use crate::nets::{Activation, BatchedMlp, Init, MatmulPrecision, PrecisionScope, tensor3, to_vec};
 use crate::params::MaskedAdam;
 
 /// Rows per chunk when predicting over a whole replay buffer.
@@ -92,7 +92,12 @@ pub fn planned_minibatches(schedule: RewardSchedule, update: u64, pairs: u64, la
     }
 }
 
-/// The reward ensembles of a batch of runs.
+/// The reward ensembles of a batch of runs. Their matmuls keep f32 operands whatever the process's
+/// precision (`--matmul-precision` is for SAC's and PPO's networks). On an H100 with f16 operands
+/// (session 10), PrefPPO's reward loss went NaN in its fifth session, and every SAC-family walker_walk
+/// group failed within an episode of a session. Our guess is that a weight gradient summed over a
+/// minibatch's tens of thousands of steps left f16's range. The CPU backend's f16 did not reproduce it, so
+/// the cause is inferred, not shown. Sessions are a small share of a run's time.
 pub struct RewardModel {
     pub mlp: BatchedMlp,
     runs: usize,
@@ -161,6 +166,7 @@ impl RewardModel {
     }
 
     fn predict_inner(&self, rows: &[&[f32]], with_std: bool) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
         assert_eq!(rows.len(), self.runs);
         let mlp = self.mlp.valid();
         let device = mlp.layers[0].weight.val().device();
@@ -201,6 +207,7 @@ impl RewardModel {
     /// `rows` `[R, n, dim]` and fixed weights `c` `[R, n]` (MRN's outer gradient, see `mrn.rs`). Uses the
     /// same Adam state as [`RewardModel::train`], as the reference steps `reward_model.opt`.
     pub fn step_weighted(&mut self, rows: Vec<f32>, c: Vec<f32>, n: usize, active: &[bool]) {
+        let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
         let (r, m) = (self.runs, self.members);
         assert_eq!(active.len(), r);
         let device = self.mlp.layers[0].weight.val().device();
@@ -215,6 +222,7 @@ impl RewardModel {
     /// P_m[σ1 ≻ σ0] of every member for each run's `n` candidate pairs `pairs[r]` (`[n, 2, len, dim]`):
     /// returns per run `[M, n]`.
     pub fn preference_probs(&self, pairs: &[Vec<f32>], n: usize, len: usize) -> Vec<Vec<f32>> {
+        let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
         let mlp = self.mlp.valid();
         let device = mlp.layers[0].weight.val().device();
         let (r, m) = (self.runs, self.members);
@@ -228,6 +236,7 @@ impl RewardModel {
 
     /// One reward update of every run with `data[r].train`. `rngs[r]` is run r's feedback stream.
     pub fn train(&mut self, data: &[RunData], spec: &TrainSpec, rngs: &mut [Rng]) -> TrainStats {
+        let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
         let (r_n, m_n, d) = (self.runs, self.members, self.dim);
         assert_eq!(data.len(), r_n);
         let slots = r_n * m_n;
@@ -606,6 +615,32 @@ mod tests {
         // run 2 did not train: its two member slots are exactly as initialised
         assert_eq!(&wb[4 * per_slot..], &idle_before[4 * per_slot..]);
         assert_eq!(sb.iterations[2], 0);
+    }
+
+    #[test]
+    fn the_reward_model_keeps_f32_operands_when_the_networks_use_f16() {
+        let device = Device::flex().autodiff();
+        let prefs = synthetic(24, 4, 2, 6);
+        let spec = spec(RewardSchedule::Iterations, 20, 1.01, WindowSpec { rounds: 2, min_len: 3, max_len: 4 });
+        let test = synthetic(10, 4, 2, 7);
+        let trained = |f16: bool| {
+            let _scope = f16.then(|| PrecisionScope::enter(MatmulPrecision::F16));
+            assert_eq!(crate::nets::matmul_precision(), if f16 { MatmulPrecision::F16 } else { MatmulPrecision::F32 });
+            let mut model = RewardModel::new(&cfg(2), 2, &[3], &device);
+            let data = [RunData { prefs: &prefs, labeled: 24, unlabeled: None, train: true }];
+            let stats = model.train(&data, &spec, &mut [stream(3, Stream::Feedback, 0)]);
+            let rows = test.pairs().to_vec();
+            (stats.loss, model.predict(&[&rows]), model.preference_probs(&[rows.clone()], 10, 4), to_vec(model.mlp.layers[0].weight.val()))
+        };
+        let (plain, under_f16) = (trained(false), trained(true));
+        assert_eq!(plain, under_f16, "the same numbers, bit for bit");
+        // the scope ended with the closure: this thread is back at the process's precision
+        assert_eq!(crate::nets::matmul_precision(), MatmulPrecision::F32);
+        // and under an f16 scope a network's matmul does round its operands (so the equality above means something)
+        let _f16 = PrecisionScope::enter(MatmulPrecision::F16);
+        let a = Tensor::<2>::from_data(TensorData::new(vec![1.0f32 + 1e-4, 3.0, 0.1, 7.0], [2, 2]), &device);
+        let exact = to_vec(crate::nets::matmul_at(a.clone(), a.clone(), MatmulPrecision::F32));
+        assert_ne!(to_vec(crate::nets::matmul(a.clone(), a)), exact);
     }
 
     /// Minibatches one member trains on `n` synthetic labelled pairs (4 steps, dim 2) without early stop.
