@@ -244,8 +244,11 @@ train)
     cmd=(sweep "${cfgs[@]}" --checkpoint-every 100000000 --out /tmp/sweep "${sets[@]}" "$@")
   fi
   timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
-  # what comes back is at most 8 files: the runs' logs as one archive
-  (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz" --exclude=.checkpoints --exclude='*.ckpt' -- */*.csv */config.toml sweep.toml)
+  # what comes back is at most 8 files: the runs' logs as one archive, with each group's log (the last
+  # 200 lines: why a group failed; session 10's first sweep lost that) and any run's error.txt
+  mkdir -p /tmp/sweep-logs && for g in /tmp/sweep/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "/tmp/sweep-logs/$(basename "$g")"; done
+  (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz" --exclude=.checkpoints --exclude='*.ckpt' */*.csv */config.toml sweep.toml \
+    $(ls */error.txt 2>/dev/null) -C /tmp/sweep-logs .)
   ;;
 *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac

@@ -85,15 +85,17 @@ fn paper_puts_our_cells_beside_the_seed_tables_and_names_a_bad_line() {
     let tmp = tempfile::tempdir().unwrap();
     synthetic(&tmp.path().join("runs"));
     let csv = tmp.path().join("seed.csv");
-    std::fs::write(&csv, "# a comment\ntask,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,4,SURF,3,1\nother,4,QPA,1,1\n").unwrap();
+    std::fs::write(&csv, "# a comment\ntask,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,4,SURF,3,1\nother,4,QPA,1,1\ntoy,4,PEBBLE,3,1\n").unwrap();
     let out_dir = tmp.path().join("rep");
     let out = Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).arg("--out").arg(&out_dir).arg("--paper").arg(&csv).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let cmp = std::fs::read_to_string(out_dir.join("comparison.md")).unwrap();
     // ours: QPA 10.50 ± 5.92 over 2 seeds at step 1200 (see the test above); paper 12 ± 1
     assert!(cmp.contains("| toy-4 | QPA | 10.50 ± 5.92 | 2 | 1200 | 12.00 ± 1.00 | -1.50 | 0.88 |"), "{cmp}");
+    // our PEBBLE with uniform queries beside the paper's PEBBLE, which has no variant named
+    assert!(cmp.contains("| toy-4 | PEBBLE (uniform) | 3.33 ± 0.98 | 2 | 500–1200 | 3.00 ± 1.00 | +0.33 | 1.11 |"), "{cmp}");
     assert!(!cmp.contains("| SURF |") && !cmp.contains("other-4"), "only cells both have: {cmp}");
-    assert!(cmp.contains("1 of our 3 cells have a paper value; the paper file has 3 cells."), "{cmp}");
+    assert!(cmp.contains("2 of our 3 cells have a paper value; the paper file has 4 cells."), "{cmp}");
     assert!(String::from_utf8_lossy(&out.stdout).contains(&cmp), "printed after the table");
 
     std::fs::write(&csv, "task,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,four,QPA,1,1\n").unwrap();

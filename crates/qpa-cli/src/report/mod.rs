@@ -216,6 +216,7 @@ pub fn base_label(method: &str, query: &str) -> String {
         "sac" => "SAC".into(),
         "qpa" if query == "policy_aligned" => "QPA".into(),
         "surf" if query == "disagreement" => "SURF".into(),
+        "prefppo" => format!("PrefPPO ({query})"),
         m => format!("{} ({query})", m.to_uppercase()),
     }
 }

@@ -53,7 +53,10 @@ pub fn comparison_markdown(ours: &[(String, u64, String, CellStats)], paper: &[P
     let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- | --- |");
     let mut matched = 0;
     for (task, feedback, label, s) in ours {
-        let Some(p) = paper.iter().find(|p| p.task == *task && p.feedback == *feedback && p.method == *label) else { continue };
+        // "PEBBLE (disagreement)" is the paper's "PEBBLE" where the paper has no row of that variant
+        let base = label.split(" (").next().unwrap_or(label);
+        let cell = |m: &str| paper.iter().find(|p| p.task == *task && p.feedback == *feedback && p.method == m);
+        let Some(p) = cell(label).or_else(|| cell(base)) else { continue };
         matched += 1;
         let ratio = if p.mean != 0.0 { format!("{:.2}", s.mean / p.mean) } else { "–".into() };
         let _ = writeln!(
