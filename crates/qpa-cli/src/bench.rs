@@ -186,7 +186,8 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     writeln!(md, "\n| workload | R | first call s | ms per call | per second |")?;
     writeln!(md, "|---|---:|---:|---:|---:|")?;
 
-    // Reward model: one minibatch (128 pairs of 50 steps, QPA's 20 snippets) and a whole-buffer relabel.
+    // Reward model: one minibatch (128 pairs of 50 steps, QPA's 20 snippets) and a whole-buffer relabel,
+    // at f32 operands whatever the precision (see `RewardModel`)
     let d = spec.obs + spec.act;
     for &r in spec.runs.iter().filter(|&&r| r <= 15) {
         let k = spec.iters as u64;
@@ -388,7 +389,8 @@ fn params_host<M: burn::module::Module>(m: &M) -> Vec<f32> {
 /// Same start, same minibatches, same noise on `device` and on the CPU backend: the largest relative
 /// difference of the per-update losses, and of the parameters after the last update. SAC at obs 24, act 6,
 /// 256x2, batch 256, R = 3; the reward model (3 members, 3x256) over as many minibatches. The device's
-/// matmuls run at `precision`, the CPU's at f32: with a half precision this is the drift it costs.
+/// SAC matmuls run at `precision`, the CPU's at f32: with a half precision this is the drift it costs (the
+/// reward model keeps f32 operands at every precision).
 pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPrecision, md: &mut String) -> Result<()> {
     /// `f` with the process's matmul precision set to `p` (and back after it: the rows after this check
     /// run at the bench's first precision whether or not it ran).
