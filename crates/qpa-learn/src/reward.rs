@@ -630,7 +630,7 @@ mod tests {
             let data = [RunData { prefs: &prefs, labeled: 24, unlabeled: None, train: true }];
             let stats = model.train(&data, &spec, &mut [stream(3, Stream::Feedback, 0)]);
             let rows = test.pairs().to_vec();
-            (stats.loss, model.predict(&[&rows]), model.preference_probs(&[rows.clone()], 10, 4), to_vec(model.mlp.layers[0].weight.val()))
+            (stats.loss, model.predict(&[&rows]), model.preference_probs(std::slice::from_ref(&rows), 10, 4), to_vec(model.mlp.layers[0].weight.val()))
         };
         let (plain, under_f16) = (trained(false), trained(true));
         assert_eq!(plain, under_f16, "the same numbers, bit for bit");
