@@ -54,7 +54,8 @@ fn a_diverging_run_stops_alone_and_leaves_its_batch_untouched() {
     let hit = train_group(&runs, &dirs, &device, &opts).unwrap();
 
     let err = hit[1].error.as_deref().expect("run 1 stops");
-    assert!(err.contains("seed 1") && err.contains("non-finite critic_loss") && err.contains("by step 210"), "{err}");
+    // its actor's first NaN action (step 201) stops it, before its losses are read at the episode's end (210)
+    assert!(err.contains("seed 1") && err.contains("non-finite action at step 201"), "{err}");
     assert_eq!(std::fs::read_to_string(dirs[1].join("error.txt")).unwrap().trim(), err);
     // its logs end where it stopped: episodes up to step 180 and the evaluation at 150
     let train = std::fs::read_to_string(dirs[1].join("train.csv")).unwrap();
