@@ -306,13 +306,20 @@ impl Prefs {
 
     /// One feedback session of every run with budget left: select, label, train the reward models, relabel
     /// the replay buffers. `first` is PEBBLE's first session (uniform queries, thresholds with ε once).
-    pub fn session(&mut self, step: u64, first: bool, sac: &Sac, replay: &mut ReplayBuffer) -> Result<()> {
+    /// Returns the runs whose reward model diverged in it, with why (see [`diverged_reward_models`]).
+    pub fn session(&mut self, step: u64, first: bool, sac: &Sac, replay: &mut ReplayBuffer) -> Result<Vec<(usize, String)>> {
         self.session_with(step, first, sac, Some(replay))
     }
 
     /// [`Prefs::session`] for any policy (the log-likelihood diagnostic) and an optional replay buffer to
     /// relabel (on-policy PrefPPO has none).
-    pub fn session_with(&mut self, step: u64, first: bool, policy: &dyn PolicyLogProb, mut replay: Option<&mut ReplayBuffer>) -> Result<()> {
+    pub fn session_with(
+        &mut self,
+        step: u64,
+        first: bool,
+        policy: &dyn PolicyLogProb,
+        mut replay: Option<&mut ReplayBuffer>,
+    ) -> Result<Vec<(usize, String)>> {
         let runs = self.budgets.len();
         let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
@@ -357,7 +364,7 @@ impl Prefs {
             }
         }
         if !trained.iter().any(|t| *t) {
-            return Ok(());
+            return Ok(vec![]);
         }
 
         // Train every run's ensemble that has labels and asked something now, in one batch.
@@ -400,7 +407,8 @@ impl Prefs {
             ])?;
             self.logs[r].flush()?;
         }
-        Ok(())
+        let sessions: Vec<u64> = self.budgets.iter().map(|b| b.sessions).collect();
+        Ok(diverged_reward_models(&stats.loss, &trained, &sessions, step))
     }
 
     fn train_spec(&self) -> TrainSpec {
@@ -593,5 +601,34 @@ pub(crate) fn segment_windows(c: &Config) -> (usize, WindowSpec) {
         Method::Surf => (c.surf.stored_len, WindowSpec { rounds: 1, min_len: c.surf.crop_min, max_len: c.surf.crop_max }),
         _ if c.reward.snippets > 0 => (seg, WindowSpec { rounds: c.reward.snippets, min_len: c.reward.snippet_min, max_len: c.reward.snippet_max }),
         _ => (seg, WindowSpec { rounds: 1, min_len: seg, max_len: seg }),
+    }
+}
+
+/// The runs trained in a session whose reward loss is not finite, with why. Such a run's reward model
+/// has NaN weights: every r̂ it gives is NaN, so the run stops now, naming the session, rather than once
+/// its SAC losses or actions go NaN too.
+pub fn diverged_reward_models(loss: &[f64], trained: &[bool], sessions: &[u64], step: u64) -> Vec<(usize, String)> {
+    (0..loss.len())
+        .filter(|&r| trained[r] && !loss[r].is_finite())
+        .map(|r| (r, format!("non-finite reward loss ({}) in feedback session {} at step {step}", loss[r], sessions[r])))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_whose_reward_loss_is_not_finite_is_named_with_its_session() {
+        let loss = [0.05, f64::NAN, f64::INFINITY, f64::NAN];
+        // run 3 did not train this session: its loss is no news
+        let out = diverged_reward_models(&loss, &[true, true, true, false], &[2, 2, 1, 2], 10_001);
+        assert_eq!(
+            out,
+            vec![
+                (1, "non-finite reward loss (NaN) in feedback session 2 at step 10001".to_string()),
+                (2, "non-finite reward loss (inf) in feedback session 1 at step 10001".to_string()),
+            ]
+        );
     }
 }

@@ -296,7 +296,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     // First session, relabel, reset the critic, `reset_update` uniform updates (B-Pref's
                     // `update_after_reset`); no regular update at this step.
                     let ts = Instant::now();
-                    p.session(steps, true, &sac, &mut replay)?;
+                    let diverged = p.session(steps, true, &sac, &mut replay)?;
+                    stop_runs(diverged, &mut summaries)?;
                     t_sessions += ts.elapsed().as_secs_f64();
                     first_done = true;
                     last_session = steps;
@@ -309,7 +310,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     updates = 0;
                 } else if p.any_budget_left() && steps - last_session >= cfg.query.every {
                     let ts = Instant::now();
-                    p.session(steps, false, &sac, &mut replay)?;
+                    let diverged = p.session(steps, false, &sac, &mut replay)?;
+                    stop_runs(diverged, &mut summaries)?;
                     t_sessions += ts.elapsed().as_secs_f64();
                     last_session = steps;
                 }
@@ -593,6 +595,16 @@ fn stop_diverged_runs(m: &HostMetrics, step: u64, summaries: &mut [RunSummary]) 
     Ok(())
 }
 
+/// [`stop_run`] for each `(run, why)` whose run is still going.
+pub(crate) fn stop_runs(which: Vec<(usize, String)>, summaries: &mut [RunSummary]) -> Result<()> {
+    for (r, why) in which {
+        if summaries[r].error.is_none() {
+            stop_run(&mut summaries[r], why)?;
+        }
+    }
+    Ok(())
+}
+
 /// Stop run `s` because of `why`: the reason goes to its summary, `error.txt` and stderr; it logs nothing
 /// more, and its slot keeps computing, contained to itself.
 pub(crate) fn stop_run(s: &mut RunSummary, why: String) -> Result<()> {
@@ -624,12 +636,8 @@ pub(crate) fn zero_non_finite_actions(actions: &mut [f32], per_run: usize) -> Ve
 /// [`zero_non_finite_actions`] in a training loop: a run with a non-finite action that is still going
 /// stops (its actor diverged before its losses were read back, at its episode's end).
 pub(crate) fn contain_non_finite_actions(actions: &mut [f32], per_run: usize, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
-    for r in zero_non_finite_actions(actions, per_run) {
-        if summaries[r].error.is_none() {
-            stop_run(&mut summaries[r], format!("non-finite action at step {step} (its networks diverged)"))?;
-        }
-    }
-    Ok(())
+    let bad = zero_non_finite_actions(actions, per_run);
+    stop_runs(bad.into_iter().map(|r| (r, format!("non-finite action at step {step} (its networks diverged)"))).collect(), summaries)
 }
 
 /// One SAC update with fresh policy noise from the runs' replay streams; records losses when tracing.

@@ -145,7 +145,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
         }
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
-            prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
+            let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
+            crate::train::stop_runs(diverged, &mut summaries)?;
             (first_done, last_session) = (true, steps);
             ppo.reset_value();
         }
@@ -227,10 +228,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
             if any_done {
                 if !first_done && p.unsup_steps == 0 {
-                    prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
+                    let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
+            crate::train::stop_runs(diverged, &mut summaries)?;
                     (first_done, last_session) = (true, steps);
                 } else if first_done && prefs.any_budget_left() && steps - last_session >= cfg.query.every {
-                    prefs.session_with(steps, false, &Normalized(&ppo, &norm), None)?;
+                    let diverged = prefs.session_with(steps, false, &Normalized(&ppo, &norm), None)?;
+                    crate::train::stop_runs(diverged, &mut summaries)?;
                     last_session = steps;
                 }
             }
