@@ -16,7 +16,8 @@
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
-#   reward the reward-model and relabel rows (f32, f16) alone, then a long f16 SAC row at R = 15 (~9 min)
+#   reward the reward-model and relabel rows (f32, f16) alone beside their PyTorch baseline (bench/torch_reward.py),
+#          then a long f16 SAC row at R = 15 (~9 min)
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min)
 #   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
 #          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
@@ -138,6 +139,7 @@ gather_compiles() { wait; cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f
 case "$stage" in
 bench)
   timeout 110 python bench/torch_sac.py --runs 1 5 15 45 --procs 1 15 --iters 20 --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
+  timeout 90 python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
   timeout "${QPA_BENCH_S:-420}" python -m qpa bench --device vulkan --runs 1,5,15,45 --iters 10 --precision f32,f16 --micro \
     --row-cap-s 4 --matmul 4096 --check-cpu 300 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
@@ -166,7 +168,10 @@ reward)
   # R = 1, 5, 15, at each of QPA_PRECISION (default f32 f16); then the f16 SAC row at R = 15 timed over
   # QPA_SAC_ITERS calls (session 9: 5 calls gave 41.5 ms, where a whole training step of the same 15 runs
   # took 19.6 ms)
-  for prec in ${QPA_PRECISION:-f32 f16}; do
+  # the PyTorch baseline of the same two workloads first (batched bmm and the reference's loop over runs)
+  timeout "${QPA_TORCH_REWARD_S:-120}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
+  # (the reward model keeps f32 operands at every precision since session 10: one pass is enough)
+  for prec in ${QPA_PRECISION:-f32}; do
     timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device vulkan --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
       --matmul 1024 --out "$OUT/reward_$prec.md" 2>&1 | stamp > "$OUT/reward_$prec.log"
   done
