@@ -5,10 +5,15 @@
   the Bradley-Terry cross-entropy on the snippets' summed rewards, one Adam step (lr 3e-4);
 - a whole-buffer relabel: r-hat of 500k transitions per run, in chunks of 16,384 rows, read back to the host.
 
-Each is timed for R runs batched (bmm over a leading run dimension, as qpa batches) and, for the minibatch,
-as the reference trains its runs: one nn.Sequential per run, stepped one after another in one process.
-Snippets of a minibatch are zero-padded to the longest and masked, as qpa pads them. Every timed call
-synchronises the device (the relabel's read-back does).
+The minibatch is timed three ways:
+- `batched_per_step`: R runs batched (bmm over a leading run dimension), r-hat once for every step of the
+  stored segments and each snippet's sum taken as a window of them. This is qpa's arithmetic: the same loss
+  and gradients, with ~1/18 of the network work at 20 snippets of 35-45 steps.
+- `batched_per_snippet`: batched, r-hat of every snippet step (the snippets copied out, zero-padded, masked).
+- `reference_loop`: as the reference trains its runs, one nn.Sequential per run stepped one after another in
+  one process, per snippet.
+
+Every timed call synchronises the device (the relabel's read-back does).
 
     python bench/torch_reward.py --runs 1 5 15 --out torch_reward.json           # a CUDA GPU
     python bench/torch_reward.py --device cpu --runs 1 2 --pairs 8 --relabel 2000 --iters 2   # a quick check
@@ -50,27 +55,43 @@ def reference_net(dim, hidden, layers, device):
 
 
 def snippets(pairs, dim, gen, device):
-    """One minibatch's snippets of random segments: x [pairs*SNIPPETS, 2, MAX_LEN, dim] zero-padded, the
-    step mask [pairs*SNIPPETS, 1, MAX_LEN, 1], labels [pairs*SNIPPETS] (each pair's label for its snippets)."""
+    """One minibatch of random segments and their snippets. Returns the segments [pairs, 2, SEG, dim]; the
+    snippets copied out and zero-padded, x [pairs*SNIPPETS, 2, MAX_LEN, dim] with their step mask
+    [pairs*SNIPPETS, 2, MAX_LEN, 1]; the same snippets as windows of the segments, [pairs*SNIPPETS, 2, SEG]
+    0/1; and the labels [pairs*SNIPPETS] (each pair's label for its snippets)."""
     seg = torch.randn(pairs, 2, SEG, dim, generator=gen)
     labels = torch.randint(0, 2, (pairs,), generator=gen)
     n = pairs * SNIPPETS
     x = torch.zeros(n, 2, MAX_LEN, dim)
-    mask = torch.zeros(n, 1, MAX_LEN, 1)
+    mask = torch.zeros(n, 2, MAX_LEN, 1)
+    windows = torch.zeros(n, 2, SEG)
     lens = torch.randint(MIN_LEN, MAX_LEN + 1, (n,), generator=gen)
     for k in range(n):
         p, length = k // SNIPPETS, int(lens[k])
         for side in range(2):
             start = int(torch.randint(0, SEG - length + 1, (1,), generator=gen))
             x[k, side, :length] = seg[p, side, start : start + length]
-        mask[k, 0, :length] = 1
-    return x.to(device), mask.to(device), labels.repeat_interleave(SNIPPETS).to(device)
+            mask[k, side, :length] = 1
+            windows[k, side, start : start + length] = 1
+    to = lambda t: t.to(device)
+    return to(seg), to(x), to(mask), to(windows), to(labels.repeat_interleave(SNIPPETS))
 
 
-def bt_loss(step_rewards, mask, labels):
-    """Bradley-Terry cross-entropy of summed snippet rewards: step_rewards [..., n, 2, L, 1]."""
-    logits = (step_rewards * mask).sum((-2, -1))  # [..., n, 2]
+def bt_loss(logits, labels):
+    """Bradley-Terry cross-entropy of summed snippet rewards, logits [..., n, 2] (mean over all)."""
     return F.cross_entropy(logits.reshape(-1, 2), labels.repeat(logits.numel() // (2 * labels.numel())), reduction="mean")
+
+
+def snippet_logits(step_rewards, mask):
+    """Per-snippet sums of r-hat over copied-out snippets: step_rewards [..., n, 2, L, 1] -> [..., n, 2]."""
+    return (step_rewards * mask).sum((-2, -1))
+
+
+def window_logits(segment_rewards, windows):
+    """Per-snippet sums of r-hat as windows of the segments (r-hat once a stored step, qpa's arithmetic):
+    segment_rewards [..., pairs, 2, SEG, 1], windows [n, 2, SEG] -> [..., n, 2]."""
+    per_snippet = segment_rewards.squeeze(-1).repeat_interleave(SNIPPETS, dim=-3)  # [..., n, 2, SEG]
+    return (per_snippet * windows).sum(-1)
 
 
 def sync(device):
@@ -96,15 +117,19 @@ def time_calls(fn, iters, device):
     return (time.perf_counter() - t0) / iters
 
 
-def minibatch_batched(r, dim, a, gen, device):
+def minibatch_batched(r, dim, a, gen, device, per_step):
+    """R runs batched. `per_step`: r-hat once a step of the stored segments and snippets as windows of them
+    (qpa's arithmetic, ~1/18 of the network work at 20 snippets); else r-hat of every snippet step."""
     ps = batched_params(r, [dim] + [a.hidden] * a.layers + [1], device)
     opt = torch.optim.Adam(ps, lr=3e-4)
-    x, mask, labels = snippets(a.pairs, dim, gen, device)
-    xr = x.unsqueeze(0).expand(r, *x.shape).reshape(r, -1, dim)  # every run the same data: the same arithmetic
+    seg, x, mask, windows, labels = snippets(a.pairs, dim, gen, device)
+    src = seg if per_step else x
+    xr = src.unsqueeze(0).expand(r, *src.shape).reshape(r, -1, dim)  # every run the same data: the same arithmetic
 
     def step():
-        rew = batched_reward(ps, xr).reshape(r, *x.shape[:-1], 1)  # [R, n, 2, L, 1]
-        loss = bt_loss(rew, mask, labels) * r  # the sum over runs of each run's mean, as qpa's
+        rew = batched_reward(ps, xr).reshape(r, *src.shape[:-1], 1)
+        logits = window_logits(rew, windows) if per_step else snippet_logits(rew, mask)
+        loss = bt_loss(logits, labels) * r  # the sum over runs of each run's mean, as qpa's
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -114,13 +139,15 @@ def minibatch_batched(r, dim, a, gen, device):
 
 
 def minibatch_reference(r, dim, a, gen, device):
+    """As the reference trains: one network per run, each run's step after the other, r-hat of every
+    snippet step."""
     nets = [reference_net(dim, a.hidden, a.layers, device) for _ in range(r)]
     opts = [torch.optim.Adam(n.parameters(), lr=3e-4) for n in nets]
-    x, mask, labels = snippets(a.pairs, dim, gen, device)
+    _, x, mask, _, labels = snippets(a.pairs, dim, gen, device)
 
     def step():
         for net, opt in zip(nets, opts):
-            loss = bt_loss(net(x), mask, labels)
+            loss = bt_loss(snippet_logits(net(x), mask), labels)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -163,8 +190,13 @@ def main():
     gen = torch.Generator().manual_seed(0)
     rows = []
     for r in a.runs:
-        for kind, make in (("batched", minibatch_batched), ("reference_loop", minibatch_reference)):
-            t = time_calls(make(r, dim, a, gen, a.device), a.iters, a.device)
+        kinds = (
+            ("batched_per_step", lambda: minibatch_batched(r, dim, a, gen, a.device, True)),
+            ("batched_per_snippet", lambda: minibatch_batched(r, dim, a, gen, a.device, False)),
+            ("reference_loop", lambda: minibatch_reference(r, dim, a, gen, a.device)),
+        )
+        for kind, make in kinds:
+            t = time_calls(make(), a.iters, a.device)
             rows.append(dict(workload="reward_minibatch", kind=kind, runs=r, ms=t * 1e3, run_minibatches_per_s=r / t))
             print(json.dumps(rows[-1]), flush=True)
         t = time_calls(relabel_batched(r, dim, a, gen, a.device), max(1, a.iters // 5), a.device)
