@@ -156,6 +156,11 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
             .map_err(|e| err(&e))?
             .label(&c.label)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3)));
+        // a method evaluated once so far has no line and no band to see: a marker and its interval
+        if let [p] = c.points.as_slice() {
+            chart.draw_series(std::iter::once(PathElement::new(vec![(p.x, p.lo), (p.x, p.hi)], color.stroke_width(2)))).map_err(|e| err(&e))?;
+            chart.draw_series(std::iter::once(Circle::new((p.x, p.mean), 5, color.filled()))).map_err(|e| err(&e))?;
+        }
     }
     for (i, &x) in fig.vlines.iter().enumerate() {
         let s = chart
