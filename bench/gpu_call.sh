@@ -16,7 +16,7 @@
 #          vs CPU drift at f16, cubecl's compile and autotune logs sampled every 2 s (compile-time timeline).
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
-#   reward the reward-model and relabel rows (f32, f16) alone beside their PyTorch baseline (bench/torch_reward.py),
+#   reward the reward-model and relabel rows (f32) alone beside their PyTorch baseline (bench/torch_reward.py),
 #          then a long f16 SAC row at R = 15 (~9 min)
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min)
 #   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
@@ -165,7 +165,7 @@ cache)
   ;;
 reward)
   # the reward-model minibatch and whole-buffer relabel (500k transitions per run) rows alone (no SAC rows),
-  # R = 1, 5, 15, at each of QPA_PRECISION (default f32 f16); then the f16 SAC row at R = 15 timed over
+  # R = 1, 5, 15, at each of QPA_PRECISION (default f32); then the f16 SAC row at R = 15 timed over
   # QPA_SAC_ITERS calls (session 9: 5 calls gave 41.5 ms, where a whole training step of the same 15 runs
   # took 19.6 ms)
   # the PyTorch baseline of the same two workloads first (batched bmm and the reference's loop over runs)

@@ -583,16 +583,18 @@ impl RunLogs<'_> {
 /// Stop every run whose latest update produced a non-finite loss or temperature: record why in its
 /// summary and `error.txt`. Runs share no arithmetic, so the others go on unaffected.
 fn stop_diverged_runs(m: &HostMetrics, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
-    for (r, s) in summaries.iter_mut().enumerate() {
-        if s.error.is_some() {
-            continue;
-        }
-        let checks = [("critic_loss", &m.critic_loss), ("actor_loss", &m.actor_loss), ("alpha_value", &m.alpha_value)];
-        if let Some((name, v)) = checks.iter().find(|(_, v)| v.get(r).is_some_and(|x| !x.is_finite())) {
-            stop_run(s, format!("non-finite {name} ({}) by step {step}", v[r]))?;
-        }
-    }
-    Ok(())
+    stop_non_finite(&[("critic_loss", &m.critic_loss), ("actor_loss", &m.actor_loss), ("alpha_value", &m.alpha_value)], step, summaries)
+}
+
+/// Stop every run whose value in one of the named per-run `checks` is not finite, naming the first such.
+pub(crate) fn stop_non_finite(checks: &[(&str, &[f32])], step: u64, summaries: &mut [RunSummary]) -> Result<()> {
+    let bad = (0..summaries.len())
+        .filter_map(|r| {
+            let (name, v) = checks.iter().find(|(_, v)| v.get(r).is_some_and(|x| !x.is_finite()))?;
+            Some((r, format!("non-finite {name} ({}) by step {step}", v[r])))
+        })
+        .collect();
+    stop_runs(bad, summaries)
 }
 
 /// [`stop_run`] for each `(run, why)` whose run is still going.

@@ -229,7 +229,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             if any_done {
                 if !first_done && p.unsup_steps == 0 {
                     let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
-            crate::train::stop_runs(diverged, &mut summaries)?;
+                    crate::train::stop_runs(diverged, &mut summaries)?;
                     (first_done, last_session) = (true, steps);
                 } else if first_done && prefs.any_budget_left() && steps - last_session >= cfg.query.every {
                     let diverged = prefs.session_with(steps, false, &Normalized(&ppo, &norm), None)?;
@@ -350,16 +350,7 @@ fn state_entropy(obs: &[f32], seen: &mut [Vec<f32>], stats: &mut RunningStd, run
 
 /// Stop every run whose last update produced a non-finite loss; record why in `error.txt`.
 fn stop_diverged_runs(m: &PpoMetrics, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
-    for (r, s) in summaries.iter_mut().enumerate() {
-        if s.error.is_some() {
-            continue;
-        }
-        let checks = [("value_loss", &m.value_loss), ("policy_loss", &m.policy_loss)];
-        if let Some((name, v)) = checks.iter().find(|(_, v)| !v[r].is_finite()) {
-            crate::train::stop_run(s, format!("non-finite {name} ({}) by step {step}", v[r]))?;
-        }
-    }
-    Ok(())
+    crate::train::stop_non_finite(&[("value_loss", &m.value_loss), ("policy_loss", &m.policy_loss)], step, summaries)
 }
 
 /// Running mean and variance of each run's observations (stable-baselines3's `VecNormalize`: pseudo-count
