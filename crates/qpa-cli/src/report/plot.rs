@@ -112,6 +112,7 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let x_max = fig.curves.iter().flat_map(|c| c.points.iter().map(|p| p.x)).chain(fig.vlines.iter().copied()).fold(1.0, f64::max);
     let (y0, y1) = y_range(fig);
+    let (y1, legend_at) = legend_layout(fig, x_max * 1.02, (y0, y1));
     let mut chart = ChartBuilder::on(&root)
         .caption(&fig.title, ("sans-serif", 28))
         .margin(20)
@@ -174,7 +175,7 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
     }
     chart
         .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
+        .position(legend_at)
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK.mix(0.3))
         .label_font(("sans-serif", 18))
@@ -184,9 +185,133 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Where the legend goes, and the top of the y range that leaves room for it: the emptiest corner (see
+/// [`legend_corner`]); where every corner has something drawn in it, the y range grows upwards by the
+/// legend's height and the legend sits in the room made above the curves.
+fn legend_layout(fig: &Figure, x_max: f64, (y0, y1): (f64, f64)) -> (f64, SeriesLabelPosition) {
+    let entries = fig.curves.len() + usize::from(!fig.vlines.is_empty() && !fig.vline_label.is_empty());
+    let longest = fig.curves.iter().map(|c| c.label.chars().count()).chain([fig.vline_label.chars().count()]).max().unwrap_or(0);
+    // the plotting area of `draw`'s layout (SIZE less margins, axis labels and caption), and plotters'
+    // legend at 18 px: ~10 px a character, a 24 px sample and margins across, ~24 px an entry down
+    let (area_w, area_h) = ((SIZE.0 - 2 * 20 - 90) as f64, (SIZE.1 - 2 * 20 - 60 - 40) as f64);
+    let size = (((64 + 10 * longest) as f64 / area_w).min(1.0), ((12 + 24 * entries) as f64 / area_h).min(0.9));
+    let (covered, at) = legend_corner(fig, (0.0, x_max), (y0, y1), size);
+    if covered == 0 {
+        return (y1, at);
+    }
+    (y0 + (y1 - y0) / (1.0 - size.1), SeriesLabelPosition::UpperRight)
+}
+
+/// The corner of the plot whose legend box (`size`: width and height as fractions of the plotting area)
+/// covers the fewest drawn points, and how many: each curve's means and band edges, and its lines sampled between
+/// evaluations. Ties go in the order lower right, upper right, upper left, lower left.
+fn legend_corner(fig: &Figure, xs: (f64, f64), ys: (f64, f64), size: (f64, f64)) -> (usize, SeriesLabelPosition) {
+    let (w, h) = (size.0.clamp(0.0, 1.0), size.1.clamp(0.0, 1.0));
+    let to_unit = |x: f64, y: f64| ((x - xs.0) / (xs.1 - xs.0).max(1e-12), (y - ys.0) / (ys.1 - ys.0).max(1e-12));
+    let mut drawn: Vec<(f64, f64)> = Vec::new();
+    for c in &fig.curves {
+        for pair in c.points.windows(2) {
+            for k in 0..16 {
+                let t = k as f64 / 16.0;
+                let lerp = |a: f64, b: f64| a + (b - a) * t;
+                let x = lerp(pair[0].x, pair[1].x);
+                for (a, b) in [(pair[0].mean, pair[1].mean), (pair[0].lo, pair[1].lo), (pair[0].hi, pair[1].hi)] {
+                    drawn.push(to_unit(x, lerp(a, b)));
+                }
+            }
+        }
+        for p in &c.points {
+            drawn.extend([to_unit(p.x, p.mean), to_unit(p.x, p.lo), to_unit(p.x, p.hi)]);
+        }
+    }
+    // (position, x range, y range) in unit coordinates, y up
+    let corners = [
+        (SeriesLabelPosition::LowerRight, (1.0 - w, 1.0), (0.0, h)),
+        (SeriesLabelPosition::UpperRight, (1.0 - w, 1.0), (1.0 - h, 1.0)),
+        (SeriesLabelPosition::UpperLeft, (0.0, w), (1.0 - h, 1.0)),
+        (SeriesLabelPosition::LowerLeft, (0.0, w), (0.0, h)),
+    ];
+    let covered = |(x0, x1): (f64, f64), (y0, y1): (f64, f64)| {
+        drawn.iter().filter(|(x, y)| y.is_finite() && (x0..=x1).contains(x) && (y0..=y1).contains(y)).count()
+    };
+    let mut best = (usize::MAX, SeriesLabelPosition::LowerRight);
+    for (pos, xr, yr) in corners {
+        let n = covered(xr, yr);
+        if n < best.0 {
+            best = (n, pos);
+        }
+    }
+    best
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn figure(curves: Vec<Vec<(f64, f64)>>) -> Figure {
+        Figure {
+            title: String::new(),
+            x_desc: String::new(),
+            y_desc: String::new(),
+            curves: curves
+                .into_iter()
+                .map(|pts| Curve {
+                    label: "m".into(),
+                    color: QPA,
+                    points: pts.into_iter().map(|(x, y)| Point { x, mean: y, lo: y - 1.0, hi: y + 1.0 }).collect(),
+                })
+                .collect(),
+            vlines: vec![],
+            vline_label: String::new(),
+        }
+    }
+
+    fn corner_name(p: SeriesLabelPosition) -> &'static str {
+        match p {
+            SeriesLabelPosition::LowerRight => "lower right",
+            SeriesLabelPosition::UpperRight => "upper right",
+            SeriesLabelPosition::UpperLeft => "upper left",
+            SeriesLabelPosition::LowerLeft => "lower left",
+            _ => "elsewhere",
+        }
+    }
+
+    #[test]
+    fn the_legend_goes_to_the_corner_the_curves_leave_empty() {
+        let size = (0.3, 0.3);
+        // a rising curve fills the lower left and the upper right: the legend goes lower right
+        let rising = figure(vec![(0..=10).map(|i| (i as f64 * 10.0, i as f64 * 10.0)).collect()]);
+        assert_eq!(corner_name(legend_corner(&rising, (0.0, 100.0), (0.0, 100.0), size).1), "lower right");
+        // session 10's figure: a low curve reaching the lower right, others up left: the legend goes upper right
+        let session10 = figure(vec![
+            (1..=17).map(|i| (i as f64 * 10.0, 10.0 + i as f64 * 0.5)).collect(),
+            vec![(10.0, 95.0), (20.0, 90.0), (30.0, 92.0)],
+        ]);
+        assert_eq!(corner_name(legend_corner(&session10, (0.0, 175.0), (0.0, 100.0), size).1), "upper right");
+        // curves along the top and the bottom of the right half: the legend goes to the left side's free corner
+        let right = figure(vec![
+            (5..=10).map(|i| (i as f64 * 10.0, 95.0)).collect(),
+            (5..=10).map(|i| (i as f64 * 10.0, 5.0)).collect(),
+            vec![(0.0, 5.0), (40.0, 5.0)],
+        ]);
+        assert_eq!(corner_name(legend_corner(&right, (0.0, 100.0), (0.0, 100.0), size).1), "upper left");
+    }
+
+    #[test]
+    fn where_every_corner_is_drawn_on_the_y_range_grows_to_make_room_above_the_curves() {
+        // a band over the whole plot: no corner is free
+        let full: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64 * 10.0, 50.0)).collect();
+        let mut fig = figure(vec![full]);
+        fig.curves[0].points.iter_mut().for_each(|p| (p.lo, p.hi) = (0.0, 100.0));
+        let (top, at) = legend_layout(&fig, 100.0, (0.0, 100.0));
+        assert_eq!(corner_name(at), "upper right");
+        // the legend's box, measured from the new top, ends above every drawn point
+        let h = (12.0 + 24.0) / (SIZE.1 - 2 * 20 - 60 - 40) as f64; // one entry's legend, as a fraction
+        assert!(top > 100.0 && top - top * h >= 100.0 - 1e-9, "top {top}");
+        // nothing moves where a corner is free
+        let rising = figure(vec![(0..=10).map(|i| (i as f64 * 10.0, i as f64 * 10.0)).collect()]);
+        assert_eq!(legend_layout(&rising, 100.0, (0.0, 100.0)).0, 100.0);
+    }
 
     #[test]
     fn step_labels_use_k_and_m() {
