@@ -6,7 +6,7 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
-#   bash bench/gpu_call.sh bench|micro|cache|reward|sac|iteration|env|precision|train [extra args]
+#   bash bench/gpu_call.sh bench|micro|cache|reward|sac|autotune|iteration|env|precision|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
@@ -19,6 +19,8 @@
 #   reward the reward-model and relabel rows (f32) alone beside their PyTorch baseline (bench/torch_reward.py),
 #          then a long f16 SAC row at R = 15 (~9 min)
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min)
+#   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
+#          "minimal balanced"), a fresh process and kernel cache each (~8 min)
 #   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
 #          whole-iteration row and the projected wall-clock of the 500k-step sweep (one training: ~7 min).
 #   env    jax_env.bench for the tasks not yet measured on a GPU, B = 64, 1024,
@@ -31,7 +33,7 @@
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, reward, sac, iteration, env, precision, train, or on the dev machine prepare or pack-site}
+stage=${1:?stage: bench, micro, cache, reward, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
 shift
 if [ "$stage" = prepare ]; then
   # (dev machine, once a session: a fresh machine keeps nothing) every ignored folder the stages carry:
@@ -183,6 +185,19 @@ sac)
   # matmul row first; fits a call's last few minutes (a fresh process's first paper-size update: ~190 s)
   timeout "${QPA_BENCH_S:-300}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-5}" --precision "${QPA_PRECISION:-f32}" \
     --no-reward --matmul 1024 --row-cap-s "${QPA_ROW_CAP_S:-3}" --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
+  ;;
+autotune)
+  # cubecl's autotune level: the f16 SAC row at R = 15 under each of QPA_AUTOTUNE_LEVELS (default "minimal
+  # balanced"), one fresh process each, with a kernel cache and a driver pipeline cache of its own (neither
+  # reads the other's tuning nor a carried cache). Every other stage runs at `minimal` to keep first calls
+  # short, and session 4's 4096² f16 matmul ran 24 TFLOP/s there against 116 at cubecl's default.
+  for level in ${QPA_AUTOTUNE_LEVELS:-minimal balanced}; do
+    t0=$(date +%s)
+    CUBECL_AUTOTUNE_LEVEL=$level QPA_KERNEL_CACHE=/tmp/qpa-kernels-$level __GL_SHADER_DISK_CACHE_PATH=/tmp/nv-cache-$level \
+      timeout "${QPA_BENCH_S:-250}" python -m qpa bench --device vulkan --runs 15 --iters "${QPA_SAC_ITERS:-30}" --precision f16 \
+      --no-reward --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-10}" --out "$OUT/autotune_$level.md" "$@" 2>&1 | stamp > "$OUT/autotune_$level.log"
+    echo "$level: $(( $(date +%s) - t0 )) s wall" >> "$OUT/autotune_wall.txt"
+  done
   ;;
 iteration)
   # the whole-iteration row and the walker_walk-100 projection: 3 budgets x 5 seeds batched, physics on
