@@ -263,12 +263,21 @@ train)
     sets=(); [ -n "${QPA_TRAIN_SETS-x}" ] && sets=(--set "${QPA_TRAIN_SETS:-sweep.query.max_feedback=[100,200,300]}")
     cmd=(sweep "${cfgs[@]}" --checkpoint-every 100000000 --out /tmp/sweep "${sets[@]}" "$@")
   fi
-  timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
   # what comes back is at most 8 files: the runs' logs as one archive, with each group's log (the last
-  # 200 lines: why a group failed; session 10's first sweep lost that) and any run's error.txt
-  mkdir -p /tmp/sweep-logs && for g in /tmp/sweep/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "/tmp/sweep-logs/$(basename "$g")"; done
-  (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz" --exclude=.checkpoints --exclude='*.ckpt' */*.csv */config.toml sweep.toml \
-    $(ls */error.txt 2>/dev/null) -C /tmp/sweep-logs .)
+  # 200 lines: why a group failed; session 10's first sweep lost that) and any run's error.txt. It is
+  # rewritten every minute while the sweep trains, so a call killed at its limit (no exit trap runs then)
+  # still brings back the runs as they were a minute before.
+  snapshot_runs() {
+    [ -f /tmp/sweep/sweep.toml ] || return 0
+    mkdir -p /tmp/sweep-logs && for g in /tmp/sweep/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "/tmp/sweep-logs/$(basename "$g")"; done
+    (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz.part" --exclude=.checkpoints --exclude='*.ckpt' $(ls */*.csv */config.toml 2>/dev/null) sweep.toml \
+      $(ls */error.txt 2>/dev/null) -C /tmp/sweep-logs .) && mv "$OUT/runs.tar.gz.part" "$OUT/runs.tar.gz"
+  }
+  (while sleep 60; do snapshot_runs; done) &
+  snapshots=$!
+  timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
+  kill $snapshots 2>/dev/null; wait $snapshots 2>/dev/null
+  snapshot_runs
   ;;
 *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
