@@ -203,8 +203,9 @@ fn legend_layout(fig: &Figure, x_max: f64, (y0, y1): (f64, f64)) -> (f64, Series
 }
 
 /// The corner of the plot whose legend box (`size`: width and height as fractions of the plotting area)
-/// covers the fewest drawn points, and how many: each curve's means and band edges, and its lines sampled between
-/// evaluations. Ties go in the order lower right, upper right, upper left, lower left.
+/// covers the fewest drawn points, and how many: each curve's means and band edges, and its lines sampled
+/// between evaluations (not the dashed vertical lines: they span every height). Ties go in the order lower
+/// right, upper right, upper left, lower left.
 fn legend_corner(fig: &Figure, xs: (f64, f64), ys: (f64, f64), size: (f64, f64)) -> (usize, SeriesLabelPosition) {
     let (w, h) = (size.0.clamp(0.0, 1.0), size.1.clamp(0.0, 1.0));
     let to_unit = |x: f64, y: f64| ((x - xs.0) / (xs.1 - xs.0).max(1e-12), (y - ys.0) / (ys.1 - ys.0).max(1e-12));
