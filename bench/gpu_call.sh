@@ -189,7 +189,8 @@ sac)
 autotune)
   # cubecl's autotune level: the f16 SAC row at R = 15 under each of QPA_AUTOTUNE_LEVELS (default "minimal
   # balanced"), one fresh process each, with a kernel cache and a driver pipeline cache of its own (neither
-  # reads the other's tuning nor a carried cache). Every other stage runs at `minimal` to keep first calls
+  # reads the other's tuning nor a carried cache; that NVIDIA's Vulkan driver honours
+  # __GL_SHADER_DISK_CACHE_PATH is assumed, not checked: it matters to the first-call times only). Every other stage runs at `minimal` to keep first calls
   # short, and session 4's 4096² f16 matmul ran 24 TFLOP/s there against 116 at cubecl's default.
   for level in ${QPA_AUTOTUNE_LEVELS:-minimal balanced}; do
     t0=$(date +%s)
