@@ -167,3 +167,36 @@ fn up_to_compares_every_run_as_it_was_at_that_step() {
     let zero = Command::new(qpa()).arg("report").arg(tmp.path()).args(["--up-to", "0", "--out"]).arg(tmp.path().join("r0")).output().unwrap();
     assert!(!zero.status.success() && String::from_utf8_lossy(&zero.stderr).contains("--up-to"));
 }
+
+#[test]
+fn up_to_common_cuts_each_task_at_the_last_evaluation_all_its_runs_reached() {
+    let tmp = tempfile::tempdir().unwrap();
+    synthetic(tmp.path());
+    let report = |up_to: &str, out: &str| {
+        Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).args(["--last", "2", "--up-to", up_to, "--out"]).arg(tmp.path().join(out)).output().unwrap()
+    };
+    std::fs::create_dir_all(tmp.path().join("runs")).unwrap();
+    for d in ["toy__qpa__4__0", "toy__qpa__4__1", "toy__pebble__4__0", "toy__pebble__4__1", "toy__pebble__4__2", "toy__sac__0__0"] {
+        std::fs::rename(tmp.path().join(d), tmp.path().join("runs").join(d)).unwrap();
+    }
+    // PEBBLE seed 2 has no evaluation: no step is common to every run, and the error names the run
+    let out = report("common", "none");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("toy__pebble__4__2 has no evaluation yet"), "{err}");
+    assert!(!tmp.path().join("none").exists(), "nothing is written");
+    // without it, PEBBLE seed 1's last evaluation (step 500) is the common step: the same table as --up-to 500
+    std::fs::remove_dir_all(tmp.path().join("runs").join("toy__pebble__4__2")).unwrap();
+    for (arg, dir) in [("common", "common"), ("500", "at500")] {
+        let out = report(arg, dir);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let common = std::fs::read_to_string(tmp.path().join("common").join("table.md")).unwrap();
+    let at500 = std::fs::read_to_string(tmp.path().join("at500").join("table.md")).unwrap();
+    let (note, body) = common.split_once("\n\n").unwrap();
+    assert_eq!(note, "Every run as it was at the last evaluation all runs of its task reached (`--up-to common`): toy at step 500. Later evaluations and sessions are left out.");
+    assert_eq!(body, at500.split_once("\n\n").unwrap().1);
+    // a value that is neither is refused with the option's name
+    let bad = report("latest", "bad");
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("neither a step"), "{}", String::from_utf8_lossy(&bad.stderr));
+}

@@ -171,8 +171,9 @@ enum Command {
         paper: Option<PathBuf>,
         /// Compare every run as it was at this step (evaluations and sessions after it are left out):
         /// for runs that got to different steps, e.g. methods trained side by side for the same time.
-        #[arg(long, value_name = "STEP")]
-        up_to: Option<u64>,
+        /// `common`: per task, the last evaluation step every run of the task reached.
+        #[arg(long, value_name = "STEP|common")]
+        up_to: Option<crate::report::UpTo>,
     },
 }
 

@@ -339,15 +339,51 @@ pub fn report(paths: &[PathBuf], out: &Path, last: usize) -> Result<String> {
     report_against(paths, out, last, None, None)
 }
 
+/// `--up-to`: compare every run as it was at one step, or at the last evaluation every run of its task got to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UpTo {
+    Step(u64),
+    /// Per task, the last evaluation step that every run of the task reached.
+    Common,
+}
+
+impl std::str::FromStr for UpTo {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "common" => Ok(UpTo::Common),
+            _ => match s.parse::<u64>() {
+                Ok(0) => Err("must be a step >= 1 (got 0) or `common`".into()),
+                Ok(n) => Ok(UpTo::Step(n)),
+                Err(_) => Err(format!("`{s}` is neither a step (a whole number >= 1) nor `common`")),
+            },
+        }
+    }
+}
+
+/// The step each task's runs are cut at for `--up-to common`: the smallest last evaluation step over the
+/// task's runs. A run with no evaluation yet is an error naming it (there is nothing to compare it at).
+fn common_steps(runs: &[Run]) -> Result<BTreeMap<String, u64>> {
+    let mut steps: BTreeMap<String, u64> = BTreeMap::new();
+    for r in runs {
+        let Some(&(last, _)) = r.evals.last() else {
+            bail!("--up-to common: {} has no evaluation yet, so its task has no step every run reached", r.dir.display());
+        };
+        let e = steps.entry(r.task.clone()).or_insert(u64::MAX);
+        *e = (*e).min(last as u64);
+    }
+    Ok(steps)
+}
+
 /// [`report`], and with `paper` (a CSV of the seed paper's table, [`paper::read`]) our cells beside the
 /// paper's in `comparison.md`, appended to the returned text. With `up_to`, every run as it was at that
 /// step (evaluations and sessions after it left out), so that methods whose runs got to different steps
-/// are compared at one.
-pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<&Path>, up_to: Option<u64>) -> Result<String> {
+/// are compared at one; [`UpTo::Common`] picks that step per task.
+pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<&Path>, up_to: Option<UpTo>) -> Result<String> {
     if last == 0 {
         bail!("--last: must be >= 1 (got 0)");
     }
-    if up_to == Some(0) {
+    if up_to == Some(UpTo::Step(0)) {
         bail!("--up-to: must be a step >= 1 (got 0)");
     }
     let paper = match paper {
@@ -355,11 +391,22 @@ pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<
         None => None,
     };
     let mut runs = find_run_dirs(paths)?.iter().map(|d| load_run(d)).collect::<Result<Vec<_>>>()?;
-    if let Some(n) = up_to {
-        for r in runs.iter_mut() {
-            r.truncate(n as f64);
+    let cut_note = match up_to {
+        None => None,
+        Some(UpTo::Step(n)) => {
+            runs.iter_mut().for_each(|r| r.truncate(n as f64));
+            Some(format!("Every run as it was at step {n} (`--up-to {n}`): later evaluations and sessions are left out.\n\n"))
         }
-    }
+        Some(UpTo::Common) => {
+            let steps = common_steps(&runs)?;
+            runs.iter_mut().for_each(|r| r.truncate(steps[&r.task] as f64));
+            let at: Vec<String> = steps.iter().map(|(t, n)| format!("{t} at step {n}")).collect();
+            Some(format!(
+                "Every run as it was at the last evaluation all runs of its task reached (`--up-to common`): {}. Later evaluations and sessions are left out.\n\n",
+                at.join(", ")
+            ))
+        }
+    };
     let groups = group_runs(runs);
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let panels = panels(&groups);
@@ -411,8 +458,8 @@ pub fn report_against(paths: &[PathBuf], out: &Path, last: usize, paper: Option<
         }
     }
     let mut table = table_markdown(&panels, last, &groups);
-    if let Some(n) = up_to {
-        table.insert_str(0, &format!("Every run as it was at step {n} (`--up-to {n}`): later evaluations and sessions are left out.\n\n"));
+    if let Some(note) = cut_note {
+        table.insert_str(0, &note);
     }
     std::fs::write(out.join("table.md"), &table).with_context(|| format!("cannot write {}/table.md", out.display()))?;
     if let Some((source, cells)) = paper {
