@@ -72,6 +72,12 @@ fn prefppo_reaches_the_nav2d_goal_from_60_preferences() {
         "query.every=480", "query.segment_len=10", "reward.hidden_dim=32", "ppo.hidden_dim=32",
     ]);
     assert_eq!(out[0].evals.last().unwrap().step, 4800);
+    // the group's timing is PPO's own, as `qpa train` prints it (it used to print 0 steps in 0.0 s)
+    let t = &out[0].timing;
+    assert_eq!(t.steps, 4800);
+    let parts = t.env + t.act + t.updates + t.sessions + t.eval;
+    assert!(t.env > 0.0 && t.act > 0.0 && t.updates > 0.0 && t.sessions > 0.0 && t.eval > 0.0, "{t:?}");
+    assert!(parts <= t.total && parts > 0.5 * t.total, "the parts cover most of the loop: {t:?}");
     assert_reaches_the_goal(&out);
 }
 

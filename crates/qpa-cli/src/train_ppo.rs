@@ -29,7 +29,7 @@ use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::checkpoint::{PpoCheckpoint, PpoLoopState, RunRecords, open_logs};
 use crate::pref::Prefs;
-use crate::train::{RunLogs, RunSummary, TrainOptions, close, evaluate, make_envs, normals, progress_bar, report};
+use crate::train::{RunLogs, RunSummary, Timing, TrainOptions, close, evaluate, make_envs, normals, progress_bar, report};
 
 /// Train a group of PrefPPO runs that share a batch key, each writing into its own directory.
 pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
@@ -70,6 +70,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let total = cfg.run.total_steps;
     let bar = progress_bar(opts.progress, total, runs);
     let t_start = Instant::now();
+    let mut timing = Timing::default();
     let (t_len, n) = (p.n_steps, runs * e);
     let noise_len = ppo.noise_per_env();
     let mut raw = env.reset();
@@ -145,10 +146,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
         }
         if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
+            let ts = Instant::now();
             let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
             crate::train::stop_runs(diverged, &mut summaries)?;
             (first_done, last_session) = (true, steps);
             ppo.reset_value();
+            timing.sessions += ts.elapsed().as_secs_f64();
         }
         let unsup = steps < p.unsup_steps;
         // the rollout, rows [t, R·E]
@@ -162,17 +165,24 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             if !p.use_sde || t % p.sde_freq == 0 {
                 noise = normals(&mut act_rngs, e * noise_len);
             }
+            let t0 = Instant::now();
             let nobs = norm.normalize(&raw, e);
             let acted = ppo.act(nobs.clone(), e, Some(&noise));
             let mut clipped: Vec<f32> = acted.action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
             crate::train::contain_non_finite_actions(&mut clipped, e * a, steps, &mut summaries)?;
+            let t1 = Instant::now();
+            timing.act += (t1 - t0).as_secs_f64();
             let res = env.step(&clipped)?;
             steps += e as u64;
+            let t2 = Instant::now();
+            timing.env += (t2 - t1).as_secs_f64();
+            // the agent's reward (state entropy, or r̂) counts as update work, as in the SAC loop
             let reward = if unsup {
                 state_entropy(&raw, &mut unsup_obs, &mut ent_std, runs, e, o, cfg.pebble.knn_k, device)
             } else {
                 prefs.predict_step(&raw, &clipped).0
             };
+            timing.updates += t2.elapsed().as_secs_f64();
             let mut any_done = false;
             for i in 0..n {
                 let r = i / e;
@@ -226,6 +236,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             raw = res.obs;
             norm.update(&raw, e);
 
+            let ts = Instant::now();
             if any_done {
                 if !first_done && p.unsup_steps == 0 {
                     let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
@@ -237,7 +248,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     last_session = steps;
                 }
             }
+            timing.sessions += ts.elapsed().as_secs_f64();
             if steps >= next_eval || steps >= total {
+                let t_eval = Instant::now();
                 let results = evaluate(eval_env.as_mut(), &spec, n_eval, runs, |o| {
                     ppo.act(norm.normalize(&o, n_eval), n_eval, None).action.iter().map(|x| x.clamp(-1.0, 1.0)).collect()
                 })?;
@@ -246,11 +259,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 while next_eval <= steps {
                     next_eval += cfg.run.eval_every;
                 }
+                timing.eval += t_eval.elapsed().as_secs_f64();
             }
-            report(opts, steps, e, total, || {
-                let s = t_start.elapsed().as_secs_f64();
-                format!("{steps} steps per run in {s:.1} s ({:.0} steps/s per run)", steps as f64 / s.max(1e-9))
-            });
+            report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() }.line());
             bar.set_position(steps.min(total));
             if steps >= total {
                 break 'rollouts;
@@ -258,6 +269,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         }
 
         // Advantages, then `epochs` passes of per-run shuffled minibatches.
+        let t_upd = Instant::now();
         let last_values = ppo.values(norm.normalize(&raw, e), e);
         let (adv, ret) = gae(&r_rew, &r_val, &r_done, &last_values, n, p.gamma, p.gae_lambda);
         for r in 0..runs {
@@ -311,8 +323,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         if let Some(m) = &last {
             stop_diverged_runs(m, steps, &mut summaries)?;
         }
+        timing.updates += t_upd.elapsed().as_secs_f64();
     }
     close(&bar, &mut train_logs, &mut eval_logs)?;
+    timing.total = t_start.elapsed().as_secs_f64();
+    timing.steps = steps;
+    summaries.iter_mut().for_each(|s| s.timing = timing.clone());
     Ok(summaries)
 }
 
