@@ -156,6 +156,10 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("resumed 2 runs at step"), "the QPA group went on from the signal's checkpoint: {stderr}");
+    // its timing counts the steps this process trained, from the checkpoint's step to the end (4500)
+    let from: u64 = stderr.split("resumed 2 runs at step ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();
+    let timing = stderr.lines().find(|l| l.contains(" timing: ")).unwrap_or_else(|| panic!("no timing line: {stderr}"));
+    assert!(timing.contains(&format!(" timing: {} steps per run in ", 4500 - from)), "{timing} (resumed at {from})");
     let (want, got) = (logs(&clean), logs(&stopped));
     assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
     for ((name, a), (_, b)) in want.iter().zip(&got) {

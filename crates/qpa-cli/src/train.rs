@@ -106,7 +106,7 @@ pub struct Timing {
     pub sessions: f64,
     pub eval: f64,
     pub total: f64,
-    /// Environment steps per run.
+    /// Environment steps per run this process trained (a resumed group counts from its checkpoint's step).
     pub steps: u64,
 }
 
@@ -245,13 +245,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         s.records.restore(&mut summaries);
         eprintln!("resumed {} runs at step {steps}", runs);
     }
+    // the timing counts the steps this process trains (a resumed group's start at its checkpoint's step)
+    let steps_from = steps;
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
     let mut next_ckpt = steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every);
 
     let mut timing_at_mark = None;
     while steps < total {
         if timing_at_mark.is_none() && opts.mark_step.is_some_and(|m| steps >= m) {
-            timing_at_mark = Some(Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() });
+            timing_at_mark = Some(Timing { total: t_start.elapsed().as_secs_f64(), steps: steps - steps_from, ..timing.clone() });
         }
         let t0 = Instant::now();
         let mut actions = if steps < cfg.run.seed_steps {
@@ -480,12 +482,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             let n = replay.len(r);
             replay.relabel(r, &vec![f32::NAN; n]);
         }
-        report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() }.line());
+        report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps: steps - steps_from, ..timing.clone() }.line());
         bar.set_position(steps.min(total));
     }
     close(&bar, &mut train_logs, &mut eval_logs)?;
     timing.total = t_start.elapsed().as_secs_f64();
-    timing.steps = steps;
+    timing.steps = steps - steps_from;
     for s in summaries.iter_mut() {
         s.timing = timing.clone();
         s.timing_at_mark = timing_at_mark.clone();

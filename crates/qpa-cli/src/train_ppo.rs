@@ -100,6 +100,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             Prefs::resumed(plans, dirs, o, a, spec.episode_len, device, ck.prefs)?
         }
     };
+    // the timing counts the steps this process trains (a resumed group's start at its checkpoint's step)
+    let steps_from = steps;
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
     let mut next_ckpt = steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every);
 
@@ -261,7 +263,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 }
                 timing.eval += t_eval.elapsed().as_secs_f64();
             }
-            report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps, ..timing.clone() }.line());
+            report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps: steps - steps_from, ..timing.clone() }.line());
             bar.set_position(steps.min(total));
             if steps >= total {
                 break 'rollouts;
@@ -327,7 +329,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     }
     close(&bar, &mut train_logs, &mut eval_logs)?;
     timing.total = t_start.elapsed().as_secs_f64();
-    timing.steps = steps;
+    timing.steps = steps - steps_from;
     summaries.iter_mut().for_each(|s| s.timing = timing.clone());
     Ok(summaries)
 }
