@@ -111,6 +111,11 @@ pub struct Timing {
 }
 
 impl Timing {
+    /// This timing with the loop's wall-clock since `start` and the `steps` per run it trained.
+    pub fn so_far(&self, start: Instant, steps: u64) -> Timing {
+        Timing { total: start.elapsed().as_secs_f64(), steps, ..self.clone() }
+    }
+
     /// What the loop spent after `earlier` (a copy of this timing taken sooner), part by part.
     pub fn since(&self, earlier: &Timing) -> Timing {
         Timing {
@@ -253,7 +258,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut timing_at_mark = None;
     while steps < total {
         if timing_at_mark.is_none() && opts.mark_step.is_some_and(|m| steps >= m) {
-            timing_at_mark = Some(Timing { total: t_start.elapsed().as_secs_f64(), steps: steps - steps_from, ..timing.clone() });
+            timing_at_mark = Some(timing.so_far(t_start, steps - steps_from));
         }
         let t0 = Instant::now();
         let mut actions = if steps < cfg.run.seed_steps {
@@ -482,12 +487,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             let n = replay.len(r);
             replay.relabel(r, &vec![f32::NAN; n]);
         }
-        report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps: steps - steps_from, ..timing.clone() }.line());
+        report(opts, steps, e, total, || timing.so_far(t_start, steps - steps_from).line());
         bar.set_position(steps.min(total));
     }
     close(&bar, &mut train_logs, &mut eval_logs)?;
-    timing.total = t_start.elapsed().as_secs_f64();
-    timing.steps = steps - steps_from;
+    let timing = timing.so_far(t_start, steps - steps_from);
     for s in summaries.iter_mut() {
         s.timing = timing.clone();
         s.timing_at_mark = timing_at_mark.clone();

@@ -263,7 +263,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 }
                 timing.eval += t_eval.elapsed().as_secs_f64();
             }
-            report(opts, steps, e, total, || Timing { total: t_start.elapsed().as_secs_f64(), steps: steps - steps_from, ..timing.clone() }.line());
+            report(opts, steps, e, total, || timing.so_far(t_start, steps - steps_from).line());
             bar.set_position(steps.min(total));
             if steps >= total {
                 break 'rollouts;
@@ -328,8 +328,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         timing.updates += t_upd.elapsed().as_secs_f64();
     }
     close(&bar, &mut train_logs, &mut eval_logs)?;
-    timing.total = t_start.elapsed().as_secs_f64();
-    timing.steps = steps - steps_from;
+    let timing = timing.so_far(t_start, steps - steps_from);
     summaries.iter_mut().for_each(|s| s.timing = timing.clone());
     Ok(summaries)
 }
