@@ -190,8 +190,9 @@ autotune)
   # cubecl's autotune level: the f16 SAC row at R = 15 under each of QPA_AUTOTUNE_LEVELS (default "minimal
   # balanced"), one fresh process each, with a kernel cache and a driver pipeline cache of its own (neither
   # reads the other's tuning nor a carried cache; that NVIDIA's Vulkan driver honours
-  # __GL_SHADER_DISK_CACHE_PATH is assumed, not checked: it matters to the first-call times only). Every other stage runs at `minimal` to keep first calls
-  # short, and session 4's 4096² f16 matmul ran 24 TFLOP/s there against 116 at cubecl's default.
+  # __GL_SHADER_DISK_CACHE_PATH is assumed, not checked: it matters to the first-call times only). Every
+  # other stage runs at `minimal` to keep first calls short, and session 4's 4096² f16 matmul ran
+  # 24 TFLOP/s there against 116 at cubecl's default.
   for level in ${QPA_AUTOTUNE_LEVELS:-minimal balanced}; do
     t0=$(date +%s)
     CUBECL_AUTOTUNE_LEVEL=$level QPA_KERNEL_CACHE=/tmp/qpa-kernels-$level __GL_SHADER_DISK_CACHE_PATH=/tmp/nv-cache-$level \
@@ -274,10 +275,12 @@ train)
     (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz.part" --exclude=.checkpoints --exclude='*.ckpt' $(ls */*.csv */config.toml 2>/dev/null) sweep.toml \
       $(ls */error.txt 2>/dev/null) -C /tmp/sweep-logs .) && mv "$OUT/runs.tar.gz.part" "$OUT/runs.tar.gz"
   }
-  (while sleep 60; do snapshot_runs; done) &
+  # (stopped by a flag file, not a kill: a snapshot in flight finishes before the last one starts)
+  rm -f /tmp/snapshots.stop
+  (n=0; until [ -f /tmp/snapshots.stop ]; do sleep 1; n=$((n + 1)); [ $((n % 60)) -eq 0 ] && snapshot_runs; done) &
   snapshots=$!
   timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
-  kill $snapshots 2>/dev/null; wait $snapshots 2>/dev/null
+  touch /tmp/snapshots.stop; wait $snapshots
   snapshot_runs
   ;;
 *) echo "unknown stage $stage" >&2; exit 2 ;;
