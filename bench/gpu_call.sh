@@ -18,7 +18,8 @@
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
 #   reward the reward-model and relabel rows (f32) alone beside their PyTorch baseline (bench/torch_reward.py),
 #          then a long f16 SAC row at R = 15 (~9 min)
-#   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min)
+#   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min); `sac --kernels` also
+#          lists the kernels of one update at the largest R (launches, device time each, the device's idle time)
 #   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
 #          "minimal balanced"), a fresh process and kernel cache each (~8 min)
 #   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the

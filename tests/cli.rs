@@ -241,3 +241,13 @@ fn bench_without_the_sac_rows_times_the_reward_model_and_relabel_alone() {
     let both = Command::new(qpa()).args(["bench", "--no-sac", "--no-reward"]).output().unwrap();
     assert!(!both.status.success() && String::from_utf8_lossy(&both.stderr).contains("--no-reward"));
 }
+
+#[test]
+fn bench_refuses_to_list_kernels_on_the_cpu_before_timing_anything() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("bench.md");
+    let status = Command::new(qpa()).args(["bench", "--kernels", "--device", "cpu", "--out"]).arg(&out).output().unwrap();
+    let err = String::from_utf8_lossy(&status.stderr);
+    assert!(!status.status.success() && err.contains("--kernels") && err.contains("vulkan"), "{err}");
+    assert!(!out.exists(), "nothing timed, nothing written");
+}

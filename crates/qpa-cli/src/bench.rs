@@ -43,6 +43,9 @@ pub struct BenchSpec {
     /// Also time the SAC update's parts (matmuls in each layout, one layer and one Q-network forward and
     /// backward, the critic step alone) at the largest R, to see where an update's time goes.
     pub micro: bool,
+    /// Also list the kernels of one SAC update at the largest R (paper sizes and the op-overhead floor's):
+    /// launches, device time per kernel, and the device's idle time between them (GPU builds only).
+    pub kernels: bool,
     /// Seconds any one row may spend timing (after its first call, which is always reported).
     pub row_cap_s: f64,
     /// Training configs (with `iteration_sets`) whose first group times a whole training iteration.
@@ -127,6 +130,9 @@ fn random(n: usize, seed: u64) -> Vec<f32> {
 
 /// Run the workloads and write the table.
 pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result<()> {
+    if spec.kernels && (choice == DeviceChoice::Cpu || !cfg!(any(feature = "wgpu", feature = "vulkan"))) {
+        anyhow::bail!("--kernels lists the GPU kernels of an update: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
+    }
     let device = select(choice, false)?;
     let name = describe(&device);
     let mut md = String::new();
@@ -171,6 +177,9 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         sac_rows(spec, &device, peak, &mut md, out)?;
         if spec.micro {
             micro_rows(spec, &device, &plain, &mut md, out)?;
+        }
+        if spec.kernels {
+            kernel_rows(spec, &device, &mut md, out)?;
         }
     }
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
@@ -342,15 +351,80 @@ fn micro_rows(spec: &BenchSpec, device: &Device, plain: &Device, md: &mut String
 }
 
 fn time_sac_capped(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> Timed {
+    time_capped(spec.iters, spec.row_cap_s, sac_update_call(spec, cfg, r, device))
+}
+
+/// One SAC update of `r` runs on a fixed random batch, ending with a read-back of the critic loss.
+fn sac_update_call(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> impl FnMut() + use<> {
     let seeds: Vec<u64> = (0..r as u64).collect();
     let mut sac = Sac::new(cfg, spec.obs, spec.act, &seeds, device);
     let batch = random_batch(r, cfg.batch_size, spec.obs, spec.act, 3);
     let mut rng = stream(7, Stream::Act, 0);
     let noise: Vec<f32> = (0..r * cfg.batch_size * spec.act).map(|_| StandardNormal.sample(&mut rng)).collect();
-    time_capped(spec.iters, spec.row_cap_s, || {
+    move || {
         let m = sac.update(&batch, noise.clone(), noise.clone());
         let _ = to_vec(m.critic_loss);
-    })
+    }
+}
+
+/// Updates the kernel table observes, after the warm-up.
+const OBSERVED_UPDATES: usize = 5;
+/// Kernels the table lists by name; the rest are one line.
+const LISTED_KERNELS: usize = 15;
+
+/// The kernels of one SAC update at the largest R, per precision, at paper sizes and at the op-overhead
+/// floor's (hidden 64, batch 64): after the warm-up (which also times the update unobserved),
+/// [`OBSERVED_UPDATES`] updates are watched, and each kernel's launches and device time are given per update.
+/// Busy time is the union of the kernels' device windows; the rest of the wall-clock is the device waiting
+/// for the host (launch cost), the part fewer, fused kernels would win back.
+fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&Path>) -> Result<()> {
+    use qpa_learn::kernel_profile::{profile, summarize};
+    let r = *spec.runs.iter().max().unwrap_or(&1);
+    for &p in &spec.precisions {
+        set_matmul_precision(p);
+        for (h, bt) in [(spec.hidden, spec.batch), (64, 64)] {
+            let cfg = SacConfig { hidden_dim: h, batch_size: bt, ..Default::default() };
+            let mut call = sac_update_call(spec, &cfg, r, device);
+            let timed = time_capped(spec.iters, spec.row_cap_s, &mut call);
+            writeln!(md, "\n### Kernels of one SAC update (R = {r}, hidden {h}, batch {bt}, {} operands)\n", p.name())?;
+            let Some(wall) = timed.per_call_s else {
+                writeln!(md, "warm-up call over the {} s cap: not observed", spec.row_cap_s)?;
+                save(out, md)?;
+                continue;
+            };
+            let ((), launches) = profile(|| (0..OBSERVED_UPDATES).for_each(|_| call()))?;
+            let s = summarize(&launches);
+            let per = |x: f64| x / OBSERVED_UPDATES as f64;
+            writeln!(
+                md,
+                "Unobserved: **{:.2} ms** per update. Observed ({OBSERVED_UPDATES} updates, each launch timed on the device): \
+                 **{:.0} launches** per update, {} of {} with a device window; device busy **{:.2} ms** per update \
+                 ({:.0} % of the unobserved wall-clock), span {:.2} ms.\n",
+                wall * 1e3,
+                per(s.launches as f64),
+                s.timed,
+                s.launches,
+                per(s.busy_s) * 1e3,
+                100.0 * per(s.busy_s) / wall,
+                per(s.span_s) * 1e3
+            )?;
+            writeln!(md, "| kernel | launches per update | device ms per update | share of kernel time |")?;
+            writeln!(md, "|---|---:|---:|---:|")?;
+            let total: f64 = s.kernels.iter().map(|k| k.device_s).sum::<f64>().max(f64::MIN_POSITIVE);
+            for k in s.kernels.iter().take(LISTED_KERNELS) {
+                let name = k.kernel.replace('|', "\\|");
+                writeln!(md, "| `{name}` | {:.1} | {:.3} | {:.1} % |", per(k.launches as f64), per(k.device_s) * 1e3, 100.0 * k.device_s / total)?;
+            }
+            let rest = &s.kernels[s.kernels.len().min(LISTED_KERNELS)..];
+            if !rest.is_empty() {
+                let (n, t): (usize, f64) = rest.iter().fold((0, 0.0), |(n, t), k| (n + k.launches, t + k.device_s));
+                writeln!(md, "| {} other kernels | {:.1} | {:.3} | {:.1} % |", rest.len(), per(n as f64), per(t) * 1e3, 100.0 * t / total)?;
+            }
+            eprintln!("kernels {} R={r} hidden={h}: {:.0} launches, busy {:.2} ms of {:.2} ms", p.name(), per(s.launches as f64), per(s.busy_s) * 1e3, wall * 1e3);
+            save(out, md)?;
+        }
+    }
+    Ok(())
 }
 
 fn random_batch(r: usize, bt: usize, o: usize, a: usize, seed: u64) -> Batch {

@@ -136,6 +136,10 @@ enum Command {
         /// the critic step alone).
         #[arg(long)]
         micro: bool,
+        /// Also list the kernels of one SAC update at the largest R (paper sizes and hidden 64, batch 64):
+        /// launches, device time per kernel, the device's idle time between them. GPU builds only.
+        #[arg(long, conflicts_with = "no_sac")]
+        kernels: bool,
         /// Seconds any one row may spend timing after its first call.
         #[arg(long, default_value_t = 20.0)]
         row_cap_s: f64,
@@ -255,7 +259,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 }
             })()
         }
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
+        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, kernels, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
             let spec = crate::bench::BenchSpec {
                 runs,
                 obs,
@@ -270,6 +274,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 no_reward,
                 no_sac,
                 micro,
+                kernels,
                 row_cap_s,
                 iteration,
                 iteration_sets: iteration_set,

@@ -31,9 +31,14 @@ impl std::str::FromStr for DeviceChoice {
 
 const SOFTWARE_ADAPTERS: &[&str] = &["llvmpipe", "lavapipe", "swiftshader", "software"];
 
-/// An autodiff-enabled device for `choice`, checked. `allow_software` lets tests run the GPU code path on
-/// a software rasteriser on purpose.
+/// Set (to anything) to let `--device wgpu|vulkan` run on a software adapter: checking the GPU code path on
+/// a machine without a GPU (Mesa's lavapipe), slowly.
+pub const ALLOW_SOFTWARE_VAR: &str = "QPA_ALLOW_SOFTWARE_ADAPTER";
+
+/// An autodiff-enabled device for `choice`, checked. `allow_software` (or [`ALLOW_SOFTWARE_VAR`] set) lets
+/// the GPU code path run on a software rasteriser on purpose.
 pub fn select(choice: DeviceChoice, allow_software: bool) -> Result<Device> {
+    let allow_software = allow_software || std::env::var_os(ALLOW_SOFTWARE_VAR).is_some();
     let device = match choice {
         DeviceChoice::Cpu => return Ok(Device::flex().autodiff()),
         DeviceChoice::Wgpu => gpu_device(false)?,
@@ -44,7 +49,7 @@ pub fn select(choice: DeviceChoice, allow_software: bool) -> Result<Device> {
     if !allow_software && SOFTWARE_ADAPTERS.iter().any(|s| lower.contains(s)) {
         return Err(LearnError::Device(format!(
             "the {choice:?} adapter is a software renderer ({name}): install the GPU's Vulkan loader \
-             (see README, GPU install) or pass --device cpu"
+             (see README, GPU install) or pass --device cpu ({ALLOW_SOFTWARE_VAR}=1 runs it anyway)"
         )));
     }
     Ok(device.autodiff())

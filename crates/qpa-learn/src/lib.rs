@@ -6,6 +6,7 @@ pub mod device;
 pub mod entropy;
 pub mod error;
 pub mod init;
+pub mod kernel_profile;
 pub mod losses;
 pub mod mrn;
 pub mod nets;
