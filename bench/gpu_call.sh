@@ -283,6 +283,12 @@ train)
   timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
   touch /tmp/snapshots.stop; wait $snapshots
   snapshot_runs
+  # QPA_KERNELS_S: then, for that many seconds, the kernels of one f16 SAC update at R = 5, the groups'
+  # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels)
+  if [ -n "${QPA_KERNELS_S:-}" ]; then
+    timeout "$QPA_KERNELS_S" python -m qpa bench --device vulkan --runs 5 --iters 10 --precision f16 --no-reward --kernels \
+      --matmul 1024 --row-cap-s 5 --out "$OUT/kernels.md" 2>&1 | stamp > "$OUT/kernels.log"
+  fi
   ;;
 *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac

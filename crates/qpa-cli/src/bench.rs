@@ -174,12 +174,14 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         save(out, &md)?;
     }
     if !spec.no_sac {
+        // (first: a call cut short by its time limit still brings back the kernel lists, which the rows
+        // written so far are saved with)
+        if spec.kernels {
+            kernel_rows(spec, &device, &mut md, out)?;
+        }
         sac_rows(spec, &device, peak, &mut md, out)?;
         if spec.micro {
             micro_rows(spec, &device, &plain, &mut md, out)?;
-        }
-        if spec.kernels {
-            kernel_rows(spec, &device, &mut md, out)?;
         }
     }
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
