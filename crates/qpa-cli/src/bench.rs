@@ -390,7 +390,7 @@ fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&
             let timed = time_capped(spec.iters, spec.row_cap_s, &mut call);
             writeln!(md, "\n### Kernels of one SAC update (R = {r}, hidden {h}, batch {bt}, {} operands)\n", p.name())?;
             let Some(wall) = timed.per_call_s else {
-                writeln!(md, "warm-up call over the {} s cap: not observed", spec.row_cap_s)?;
+                writeln!(md, "First call {:.1} s; a warm-up call over the {} s cap: not observed", timed.first_s, spec.row_cap_s)?;
                 save(out, md)?;
                 continue;
             };
@@ -399,9 +399,10 @@ fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&
             let per = |x: f64| x / OBSERVED_UPDATES as f64;
             writeln!(
                 md,
-                "Unobserved: **{:.2} ms** per update. Observed ({OBSERVED_UPDATES} updates, each launch timed on the device): \
+                "First call {:.1} s (compilation, tuning). Unobserved: **{:.2} ms** per update. Observed ({OBSERVED_UPDATES} updates, each launch timed on the device): \
                  **{:.0} launches** per update, {} of {} with a device window; device busy **{:.2} ms** per update \
                  ({:.0} % of the unobserved wall-clock), span {:.2} ms.\n",
+                timed.first_s,
                 wall * 1e3,
                 per(s.launches as f64),
                 s.timed,
