@@ -380,7 +380,7 @@ const LISTED_KERNELS: usize = 15;
 /// Busy time is the union of the kernels' device windows; the rest of the wall-clock is the device waiting
 /// for the host (launch cost), the part fewer, fused kernels would win back.
 fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&Path>) -> Result<()> {
-    use qpa_learn::kernel_profile::{profile, summarize};
+    use qpa_learn::kernel_profile::{by_phase, profile, summarize};
     let r = *spec.runs.iter().max().unwrap_or(&1);
     for &p in &spec.precisions {
         set_matmul_precision(p);
@@ -394,7 +394,7 @@ fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&
                 save(out, md)?;
                 continue;
             };
-            let ((), launches) = profile(|| (0..OBSERVED_UPDATES).for_each(|_| call()))?;
+            let ((), launches) = profile(false, || (0..OBSERVED_UPDATES).for_each(|_| call()))?;
             let s = summarize(&launches);
             let per = |x: f64| x / OBSERVED_UPDATES as f64;
             writeln!(
@@ -422,6 +422,20 @@ fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&
             if !rest.is_empty() {
                 let (n, t): (usize, f64) = rest.iter().fold((0, 0.0), |(n, t), k| (n + k.launches, t + k.device_s));
                 writeln!(md, "| {} other kernels | {:.1} | {:.3} | {:.1} % |", rest.len(), per(n as f64), per(t) * 1e3, 100.0 * t / total)?;
+            }
+            // the same updates again, with the update's phases marked (`Sac::update`)
+            let ((), marked) = profile(true, || (0..OBSERVED_UPDATES).for_each(|_| call()))?;
+            writeln!(
+                md,
+                "\nBy phase of the update (another {OBSERVED_UPDATES} observed updates, the device flushed at each phase's start, \
+                 which splits fused kernels: {:.0} launches per update here):\n",
+                per(marked.len() as f64)
+            )?;
+            writeln!(md, "| phase | launches per update | device ms per update |")?;
+            writeln!(md, "|---|---:|---:|")?;
+            for ph in by_phase(&marked) {
+                let name = if ph.phase.is_empty() { "(before the first mark)" } else { ph.phase };
+                writeln!(md, "| {name} | {:.1} | {:.3} |", per(ph.launches as f64), per(ph.device_s) * 1e3)?;
             }
             eprintln!("kernels {} R={r} hidden={h}: {:.0} launches, busy {:.2} ms of {:.2} ms", p.name(), per(s.launches as f64), per(s.busy_s) * 1e3, wall * 1e3);
             save(out, md)?;

@@ -8,13 +8,57 @@
 //! [`summarize`] is the arithmetic, on plain records.
 
 use std::collections::HashMap;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
 
-/// One launch: its kernel's name and, where the backend timed it on the device, its window in seconds
-/// on one clock (any origin).
+/// One launch: its kernel's name, the [`phase`] it was launched in (`""` outside any), and, where the
+/// backend timed it on the device, its window in seconds on one clock (any origin).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Launch {
     pub kernel: String,
+    pub phase: &'static str,
     pub window: Option<(f64, f64)>,
+}
+
+/// Whether a [`profile`] with phases is running; [`phase`] does nothing otherwise.
+static MARKING: AtomicBool = AtomicBool::new(false);
+/// The phase the launches issued now belong to.
+static CURRENT_PHASE: Mutex<&'static str> = Mutex::new("");
+
+/// Mark the start of a named part of a pass (e.g. "critic backward") for a [`profile`] run with
+/// `phases`: the device's pending work is flushed first, so the kernels of what came before are counted
+/// in the phase before. Flushing splits fused kernels at the marks, so a marked pass launches somewhat more
+/// kernels than an unmarked one. Outside such a profile: one atomic load, nothing else.
+pub fn phase(name: &'static str, device: &burn::tensor::Device) {
+    if MARKING.load(Ordering::Relaxed) {
+        let _ = device.sync();
+        *CURRENT_PHASE.lock().unwrap() = name;
+    }
+}
+
+/// One phase's share of a pass, in the order the phases first launched.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhaseShare {
+    pub phase: &'static str,
+    pub launches: usize,
+    pub device_s: f64,
+}
+
+/// Launches and device time per phase, in the order each phase first launched.
+pub fn by_phase(launches: &[Launch]) -> Vec<PhaseShare> {
+    let mut out: Vec<PhaseShare> = Vec::new();
+    for l in launches {
+        let i = match out.iter().position(|p| p.phase == l.phase) {
+            Some(i) => i,
+            None => {
+                out.push(PhaseShare { phase: l.phase, launches: 0, device_s: 0.0 });
+                out.len() - 1
+            }
+        };
+        out[i].launches += 1;
+        out[i].device_s += l.window.map_or(0.0, |(s, t)| t - s);
+    }
+    out
 }
 
 /// One kernel name's share of a pass.
@@ -78,22 +122,24 @@ pub fn summarize(launches: &[Launch]) -> KernelSummary {
     KernelSummary { launches: launches.len(), timed: windows.len(), span_s: span, busy_s: busy, kernels }
 }
 
-/// Run `pass`, recording every kernel it launches with its device window. `pass` must end with a read-back
-/// (so its kernels have run when it returns). Timing each launch costs the issuing thread a round trip, so
-/// time the same pass unobserved for its wall-clock.
+/// Run `pass`, recording every kernel it launches with its device window (and, with `phases`, the
+/// [`phase`] each was launched in). `pass` must end with a read-back (so its kernels have run when it
+/// returns). Timing each launch costs the issuing thread a round trip, so time the same pass unobserved for
+/// its wall-clock.
 #[cfg(any(feature = "wgpu", feature = "vulkan"))]
-pub fn profile<T>(pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
+pub fn profile<T>(phases: bool, pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
     use cubecl_runtime::logging::{LaunchObservation, LaunchObserver, ProfileDuration, TimingMethod, TimingRequest};
-    use std::sync::{Arc, Mutex};
+    use std::sync::Arc;
 
     #[derive(Default)]
     struct Collector {
-        /// In launch order: the kernel, then its measurement once it arrives.
-        launches: Mutex<Vec<(&'static str, Option<ProfileDuration>)>>,
+        /// In launch order: the kernel, its phase, then its measurement once it arrives.
+        launches: Mutex<Vec<(&'static str, &'static str, Option<ProfileDuration>)>>,
     }
     impl LaunchObserver for Collector {
         fn launched(&self, kernel: &'static str) {
-            self.launches.lock().unwrap().push((kernel, None));
+            let phase = *CURRENT_PHASE.lock().unwrap();
+            self.launches.lock().unwrap().push((kernel, phase, None));
         }
         fn timing(&self) -> TimingRequest {
             TimingRequest::Deferred
@@ -101,8 +147,8 @@ pub fn profile<T>(pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
         fn profiled(&self, kernel: &'static str, profile: ProfileDuration) {
             // the measurement of the latest launch of this kernel still without one
             let mut l = self.launches.lock().unwrap();
-            if let Some(slot) = l.iter_mut().rev().find(|(k, p)| *k == kernel && p.is_none()) {
-                slot.1 = Some(profile);
+            if let Some(slot) = l.iter_mut().rev().find(|(k, _, p)| *k == kernel && p.is_none()) {
+                slot.2 = Some(profile);
             }
         }
         fn timed(&self, _kernel: &'static str, _d: cubecl_runtime::logging::Duration, _m: TimingMethod) {
@@ -111,20 +157,24 @@ pub fn profile<T>(pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
     }
 
     let collector = Arc::new(Collector::default());
+    *CURRENT_PHASE.lock().unwrap() = "";
+    MARKING.store(phases, Ordering::Relaxed);
     let out = {
         let _watching = LaunchObservation::new(collector.clone());
         pass()
     };
+    MARKING.store(false, Ordering::Relaxed);
+    *CURRENT_PHASE.lock().unwrap() = "";
     let epoch = std::time::Instant::now() - std::time::Duration::from_secs(3600);
     let recorded = std::mem::take(&mut *collector.launches.lock().unwrap());
     let launches = recorded
         .into_iter()
-        .map(|(kernel, p)| {
+        .map(|(kernel, phase, p)| {
             let window = p.filter(|p| matches!(p.timing_method(), TimingMethod::Device)).and_then(|p| block_on(p.resolve())).map(|t| {
                 let s = t.start_duration_since(epoch).as_secs_f64();
                 (s, s + t.duration().as_secs_f64())
             });
-            Launch { kernel: short_name(kernel), window }
+            Launch { kernel: short_name(kernel), phase, window }
         })
         .collect();
     Ok((out, launches))
@@ -132,7 +182,7 @@ pub fn profile<T>(pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
 
 /// A CPU-only build launches no cubecl kernel: an error, and `pass` does not run.
 #[cfg(not(any(feature = "wgpu", feature = "vulkan")))]
-pub fn profile<T>(_pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
+pub fn profile<T>(_phases: bool, _pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
     Err(crate::LearnError::Device("kernel profiles need a GPU build (cargo feature wgpu or vulkan)".into()))
 }
 
@@ -180,13 +230,13 @@ mod tests {
     use super::*;
 
     fn at(kernel: &str, s: f64, t: f64) -> Launch {
-        Launch { kernel: kernel.into(), window: Some((s, t)) }
+        Launch { kernel: kernel.into(), phase: "", window: Some((s, t)) }
     }
 
     #[test]
     fn overlapping_kernels_count_once_towards_busy_time_and_gaps_not_at_all() {
         // matmul 0–3 and an overlapping add 2–4, a gap, add again 6–7; one launch with no window
-        let launches = [at("matmul", 0.0, 3.0), at("add", 2.0, 4.0), at("add", 6.0, 7.0), Launch { kernel: "copy".into(), window: None }];
+        let launches = [at("matmul", 0.0, 3.0), at("add", 2.0, 4.0), at("add", 6.0, 7.0), Launch { kernel: "copy".into(), phase: "", window: None }];
         let s = summarize(&launches);
         assert_eq!((s.launches, s.timed), (4, 3));
         assert!((s.span_s - 7.0).abs() < 1e-12, "{}", s.span_s);
@@ -197,9 +247,23 @@ mod tests {
 
     #[test]
     fn a_pass_with_no_timed_launch_has_no_span() {
-        let s = summarize(&[Launch { kernel: "k".into(), window: None }]);
+        let s = summarize(&[Launch { kernel: "k".into(), phase: "", window: None }]);
         assert_eq!((s.span_s, s.busy_s, s.timed), (0.0, 0.0, 0));
         assert!(summarize(&[]).kernels.is_empty());
+    }
+
+    #[test]
+    fn phases_add_up_in_the_order_they_first_launched() {
+        let l = |phase, w| Launch { kernel: "k".into(), phase, window: w };
+        let launches = [l("critic", Some((0.0, 2.0))), l("adam", Some((2.0, 2.5))), l("critic", None), l("adam", Some((3.0, 4.0)))];
+        let p = by_phase(&launches);
+        assert_eq!(p, vec![PhaseShare { phase: "critic", launches: 2, device_s: 2.0 }, PhaseShare { phase: "adam", launches: 2, device_s: 1.5 }]);
+    }
+
+    #[test]
+    fn a_phase_mark_outside_a_profile_changes_nothing() {
+        phase("anything", &burn::tensor::Device::flex());
+        assert_eq!(*CURRENT_PHASE.lock().unwrap(), "");
     }
 
     #[test]

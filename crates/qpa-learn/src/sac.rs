@@ -17,6 +17,7 @@ use qpa_core::rng::{Rng, Stream, stream};
 
 use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
 use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, loss_scale, tensor3, to_vec};
+use crate::kernel_profile::phase;
 use crate::params::{MaskedAdam, clip_grad_norm_per_run, loss_grads, polyak_update, unscale};
 use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
 
@@ -208,6 +209,7 @@ impl Sac {
         assert_eq!(r, self.runs(), "batch has {r} runs, the learner {}", self.runs());
         let d = &self.device;
         let (o, a) = (self.obs_dim, self.act_dim);
+        phase("upload batch", d);
         let obs = tensor3(batch.obs.clone(), [r, b, o], d);
         let act = tensor3(batch.act.clone(), [r, b, a], d);
         let reward = tensor3(batch.reward.clone(), [r, b, 1], d);
@@ -218,6 +220,7 @@ impl Sac {
 
         // Critic. The soft target is a constant of the critic loss: computed off the autodiff graph (no
         // graph recorded for the actor and target critic), it joins the loss as a plain tensor.
+        phase("critic: soft target (actor and target critic forward)", d);
         let alpha = self.temperature.alpha().detach(); // [R, 1, 1]
         let target = {
             let (actor, critic_target) = (self.actor.valid(), self.critic_target.valid());
@@ -228,9 +231,11 @@ impl Sac {
             let (reward, not_done) = (reward.clone().inner(), not_done.inner());
             soft_td_target(reward, not_done, self.cfg.discount, tq1, tq2, alpha.clone().inner(), next.log_prob)
         };
+        phase("critic: forward and backward", d);
         let (q1, q2) = self.critic.forward(obs.clone(), act);
         let c_loss = critic_loss(q1, q2, target); // [R]
         let mut grads = loss_grads(c_loss.clone().sum(), &self.critic);
+        phase("critic: gradient clipping and Adam", d);
         if self.cfg.grad_clip_norm > 0.0 {
             grads = clip_grad_norm_per_run(&self.critic, grads, r, self.cfg.grad_clip_norm);
         }
@@ -248,6 +253,7 @@ impl Sac {
             batch_reward: reward.mean_dims(&[1, 2]).flatten(0, 2),
         };
         if self.updates.is_multiple_of(self.cfg.actor_update_freq) {
+            phase("actor and temperature: forward and backward", d);
             let (mean, log_std) = self.actor.forward(obs.clone());
             let pi = squashed_sample(mean, log_std, eps_pi);
             // The actor's loss differentiates through the critic to the action only: a frozen copy (same
@@ -263,6 +269,7 @@ impl Sac {
             // one backward for the actor and the temperature: loss_grads' scaling by hand
             let scale = loss_scale();
             let mut raw = (total * scale).backward();
+            phase("actor and temperature: unscale, clipping and Adam", d);
             let mut actor_grads = unscale(&self.actor, GradientsParams::from_module(&mut raw, &self.actor), scale);
             if self.cfg.grad_clip_norm > 0.0 {
                 actor_grads = clip_grad_norm_per_run(&self.actor, actor_grads, r, self.cfg.grad_clip_norm);
@@ -278,9 +285,11 @@ impl Sac {
         }
 
         if self.updates.is_multiple_of(self.cfg.critic_target_update_freq) {
+            phase("target critic: Polyak average", d);
             self.critic_target = polyak_update(self.critic_target.clone(), &self.critic, self.cfg.critic_tau);
         }
         self.updates += 1;
+        phase("metrics (the caller's read-back)", d);
         metrics
     }
 }
