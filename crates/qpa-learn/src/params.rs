@@ -164,7 +164,15 @@ impl MaskedAdam {
     }
 
     /// One step of the slots with `active[s]`; the others are left exactly as they are.
-    pub fn step<M: Module>(&mut self, module: M, mut grads: GradientsParams, active: &[bool]) -> M {
+    pub fn step<M: Module>(&mut self, module: M, grads: GradientsParams, active: &[bool]) -> M {
+        self.step_unscaling(module, grads, active, 1.0)
+    }
+
+    /// [`MaskedAdam::step`] on gradients computed under loss scale `scale` (see [`crate::nets::loss_scale`]):
+    /// each gradient is divided by `scale` inside the update's own element-wise chain instead of in a pass
+    /// of its own (one kernel launch fewer per parameter on a GPU). For a power-of-two `scale` the result is
+    /// bit for bit [`unscale`] followed by [`MaskedAdam::step`].
+    pub fn step_unscaling<M: Module>(&mut self, module: M, mut grads: GradientsParams, active: &[bool], scale: f64) -> M {
         assert_eq!(active.len(), self.steps.len());
         let slots = active.len();
         let mut lr_t = Vec::with_capacity(slots);
@@ -183,7 +191,7 @@ impl MaskedAdam {
             mask.push(if active[s] { 1.0f32 } else { 0.0 });
         }
         let all_active = active.iter().all(|a| *a);
-        let mut mapper = AdamMapper { adam: self, grads: &mut grads, lr_t, eps_t, mask, all_active, cols: None };
+        let mut mapper = AdamMapper { adam: self, grads: &mut grads, lr_t, eps_t, mask, all_active, scale, cols: None };
         module.map(&mut mapper)
     }
 }
@@ -195,6 +203,8 @@ struct AdamMapper<'a> {
     eps_t: Vec<f32>,
     mask: Vec<f32>,
     all_active: bool,
+    /// The loss scale the gradients carry (1: none).
+    scale: f64,
     /// (mask, lr_t, eps_t) as `[slots, 1, 1]` tensors, uploaded once per step.
     cols: Option<(Tensor<3>, Tensor<3>, Tensor<3>)>,
 }
@@ -212,6 +222,7 @@ impl ModuleMapper for AdamMapper<'_> {
         let (mask, lr_t, eps_t) = self.cols.get_or_insert_with(|| (col(&self.mask), col(&self.lr_t), col(&self.eps_t))).clone();
         let (b1, b2) = (self.adam.beta1, self.adam.beta2);
         let grad = rank3(grad.detach());
+        let grad = if self.scale == 1.0 { grad } else { grad / self.scale };
         let (m, v) = self
             .adam
             .moments
@@ -323,6 +334,29 @@ mod tests {
         let scaled = weight_grad(MatmulPrecision::F16, 1024.0);
         for (g, e) in scaled.iter().zip(&exact) {
             assert!((g - e).abs() <= 2e-2 * e.abs(), "{g} vs {e}");
+        }
+    }
+
+    #[test]
+    fn adam_unscaling_inside_its_step_equals_unscaling_first() {
+        let d = Device::flex().autodiff();
+        let mk = || {
+            let mut rngs = vec![stream(0, Stream::Init, 0), stream(1, Stream::Init, 0)];
+            BatchedLinear::new(3, 2, Init::TorchDefault, &mut rngs, &d)
+        };
+        let x = tensor3((0..12).map(|i| i as f32 * 0.3 - 1.0).collect(), [2, 2, 3], &d);
+        let loss = |l: &BatchedLinear| l.forward(x.clone()).square().sum();
+        for scale in [1024.0, 3.0] {
+            let (mut a, mut b) = (mk(), mk());
+            let (mut oa, mut ob) = (MaskedAdam::new(2, 0.01, 0.9, 0.999, 1e-8), MaskedAdam::new(2, 0.01, 0.9, 0.999, 1e-8));
+            for _ in 0..4 {
+                let g = GradientsParams::from_grads((loss(&a) * scale).backward(), &a);
+                a = oa.step(a.clone(), unscale(&a, g, scale), &[true, false]);
+                let g = GradientsParams::from_grads((loss(&b) * scale).backward(), &b);
+                b = ob.step_unscaling(b.clone(), g, &[true, false], scale);
+            }
+            assert_eq!(to_vec(a.weight.val()), to_vec(b.weight.val()), "scale {scale}");
+            assert_eq!(to_vec(a.bias.val()), to_vec(b.bias.val()), "scale {scale}");
         }
     }
 

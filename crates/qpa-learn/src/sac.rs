@@ -18,7 +18,7 @@ use qpa_core::rng::{Rng, Stream, stream};
 use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
 use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, loss_scale, tensor3, to_vec};
 use crate::kernel_profile::phase;
-use crate::params::{MaskedAdam, clip_grad_norm_per_run, loss_grads, polyak_update, unscale};
+use crate::params::{MaskedAdam, clip_grad_norm_per_run, polyak_update, unscale};
 use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
 
 /// Per-run diagnostics of one update, still on the device: read them with [`UpdateMetrics::to_host`].
@@ -234,13 +234,12 @@ impl Sac {
         phase("critic: forward and backward", d);
         let (q1, q2) = self.critic.forward(obs.clone(), act);
         let c_loss = critic_loss(q1, q2, target); // [R]
-        let mut grads = loss_grads(c_loss.clone().sum(), &self.critic);
+        let scale = loss_scale();
+        let grads = GradientsParams::from_grads((c_loss.clone().sum() * scale).backward(), &self.critic);
         phase("critic: gradient clipping and Adam", d);
-        if self.cfg.grad_clip_norm > 0.0 {
-            grads = clip_grad_norm_per_run(&self.critic, grads, r, self.cfg.grad_clip_norm);
-        }
         // the critic's optimizer has a slot per twin network (two per run), the others one per run
-        self.critic = self.critic_opt.step(self.critic.clone(), grads, &vec![true; 2 * r]);
+        let clip = self.cfg.grad_clip_norm;
+        self.critic = adam_step(&mut self.critic_opt, self.critic.clone(), grads, &vec![true; 2 * r], scale, clip, r);
         let all = vec![true; r];
 
         // Actor and temperature, on the updated critic.
@@ -266,18 +265,14 @@ impl Sac {
             } else {
                 a_loss.clone().sum()
             };
-            // one backward for the actor and the temperature: loss_grads' scaling by hand
-            let scale = loss_scale();
+            // one backward for the actor and the temperature
             let mut raw = (total * scale).backward();
-            phase("actor and temperature: unscale, clipping and Adam", d);
-            let mut actor_grads = unscale(&self.actor, GradientsParams::from_module(&mut raw, &self.actor), scale);
-            if self.cfg.grad_clip_norm > 0.0 {
-                actor_grads = clip_grad_norm_per_run(&self.actor, actor_grads, r, self.cfg.grad_clip_norm);
-            }
-            self.actor = self.actor_opt.step(self.actor.clone(), actor_grads, &all);
+            phase("actor and temperature: clipping and Adam", d);
+            let actor_grads = GradientsParams::from_module(&mut raw, &self.actor);
+            self.actor = adam_step(&mut self.actor_opt, self.actor.clone(), actor_grads, &all, scale, clip, r);
             if self.cfg.learnable_temperature {
-                let t_grads = unscale(&self.temperature, GradientsParams::from_module(&mut raw, &self.temperature), scale);
-                self.temperature = self.temperature_opt.step(self.temperature.clone(), t_grads, &all);
+                let t_grads = GradientsParams::from_module(&mut raw, &self.temperature);
+                self.temperature = adam_step(&mut self.temperature_opt, self.temperature.clone(), t_grads, &all, scale, 0.0, r);
             }
             metrics.actor_loss = Some(a_loss.detach());
             metrics.alpha_loss = Some(t_loss.detach());
@@ -291,6 +286,18 @@ impl Sac {
         self.updates += 1;
         phase("metrics (the caller's read-back)", d);
         metrics
+    }
+}
+
+/// `opt`'s step of `module` on `grads` computed under loss scale `scale`: unscaled, clipped per run to
+/// `clip` (0: no clipping) and stepped; without clipping the unscaling happens inside Adam's own element-wise
+/// chain (the same values, a kernel launch fewer per parameter on a GPU).
+fn adam_step<M: burn::module::Module>(opt: &mut MaskedAdam, module: M, grads: GradientsParams, active: &[bool], scale: f64, clip: f64, runs: usize) -> M {
+    if clip > 0.0 {
+        let grads = clip_grad_norm_per_run(&module, unscale(&module, grads, scale), runs, clip);
+        opt.step(module, grads, active)
+    } else {
+        opt.step_unscaling(module, grads, active, scale)
     }
 }
 
