@@ -423,6 +423,7 @@ fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&
                 let (n, t): (usize, f64) = rest.iter().fold((0, 0.0), |(n, t), k| (n + k.launches, t + k.device_s));
                 writeln!(md, "| {} other kernels | {:.1} | {:.3} | {:.1} % |", rest.len(), per(n as f64), per(t) * 1e3, 100.0 * t / total)?;
             }
+            save(out, md)?;
             // the same updates again, with the update's phases marked (`Sac::update`)
             let ((), marked) = profile(true, || (0..OBSERVED_UPDATES).for_each(|_| call()))?;
             writeln!(
