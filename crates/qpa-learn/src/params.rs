@@ -170,8 +170,8 @@ impl MaskedAdam {
 
     /// [`MaskedAdam::step`] on gradients computed under loss scale `scale` (see [`crate::nets::loss_scale`]):
     /// each gradient is divided by `scale` inside the update's own element-wise chain instead of in a pass
-    /// of its own (one kernel launch fewer per parameter on a GPU). For a power-of-two `scale` the result is
-    /// bit for bit [`unscale`] followed by [`MaskedAdam::step`].
+    /// of its own, where a GPU's kernel fusion can take it into the update's kernel. The division is
+    /// [`unscale`]'s, so the result is bit for bit [`unscale`] followed by [`MaskedAdam::step`], at any scale.
     pub fn step_unscaling<M: Module>(&mut self, module: M, mut grads: GradientsParams, active: &[bool], scale: f64) -> M {
         assert_eq!(active.len(), self.steps.len());
         let slots = active.len();

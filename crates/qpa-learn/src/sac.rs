@@ -291,7 +291,7 @@ impl Sac {
 
 /// `opt`'s step of `module` on `grads` computed under loss scale `scale`: unscaled, clipped per run to
 /// `clip` (0: no clipping) and stepped; without clipping the unscaling happens inside Adam's own element-wise
-/// chain (the same values, a kernel launch fewer per parameter on a GPU).
+/// chain (the same values; whether that saves a GPU kernel launch is for burn's fusion to decide).
 fn adam_step<M: burn::module::Module>(opt: &mut MaskedAdam, module: M, grads: GradientsParams, active: &[bool], scale: f64, clip: f64, runs: usize) -> M {
     if clip > 0.0 {
         let grads = clip_grad_norm_per_run(&module, unscale(&module, grads, scale), runs, clip);
