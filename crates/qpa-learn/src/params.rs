@@ -337,13 +337,16 @@ mod tests {
         }
     }
 
+    /// A 3 → 2 layer of two slots, the same values at every call.
+    fn two_slot_layer(d: &Device) -> BatchedLinear {
+        let mut rngs = vec![stream(0, Stream::Init, 0), stream(1, Stream::Init, 0)];
+        BatchedLinear::new(3, 2, Init::TorchDefault, &mut rngs, d)
+    }
+
     #[test]
     fn adam_unscaling_inside_its_step_equals_unscaling_first() {
         let d = Device::flex().autodiff();
-        let mk = || {
-            let mut rngs = vec![stream(0, Stream::Init, 0), stream(1, Stream::Init, 0)];
-            BatchedLinear::new(3, 2, Init::TorchDefault, &mut rngs, &d)
-        };
+        let mk = || two_slot_layer(&d);
         let x = tensor3((0..12).map(|i| i as f32 * 0.3 - 1.0).collect(), [2, 2, 3], &d);
         let loss = |l: &BatchedLinear| l.forward(x.clone()).square().sum();
         for scale in [1024.0, 3.0] {
@@ -364,10 +367,7 @@ mod tests {
     fn masked_adam_matches_burn_adam_on_active_slots_and_freezes_the_rest() {
         use burn::optim::AdamConfig;
         let d = Device::flex().autodiff();
-        let mk = || {
-            let mut rngs = vec![stream(0, Stream::Init, 0), stream(1, Stream::Init, 0)];
-            BatchedLinear::new(3, 2, Init::TorchDefault, &mut rngs, &d)
-        };
+        let mk = || two_slot_layer(&d);
         let x = tensor3((0..12).map(|i| i as f32 * 0.1 - 0.5).collect(), [2, 2, 3], &d);
         let loss = |l: &BatchedLinear| l.forward(x.clone()).square().sum();
         let (mut ours, mut theirs) = (mk(), mk());
