@@ -284,9 +284,10 @@ train)
   touch /tmp/snapshots.stop; wait $snapshots
   snapshot_runs
   # QPA_KERNELS_S: then, for that many seconds, the kernels of one f16 SAC update at R = 5, the groups'
-  # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels)
+  # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels);
+  # QPA_KERNELS_ARGS adds arguments (e.g. --adam-kernel: the Adam kernel's check and timings first)
   if [ -n "${QPA_KERNELS_S:-}" ]; then
-    timeout "$QPA_KERNELS_S" python -m qpa bench --device vulkan --runs 5 --iters 10 --precision f16 --no-reward --kernels \
+    timeout "$QPA_KERNELS_S" python -m qpa bench --device vulkan --runs 5 --iters 10 --precision f16 --no-reward --kernels ${QPA_KERNELS_ARGS:-} \
       --matmul 1024 --row-cap-s 5 --out "$OUT/kernels.md" 2>&1 | stamp > "$OUT/kernels.log"
   fi
   ;;

@@ -46,6 +46,9 @@ pub struct BenchSpec {
     /// Also list the kernels of one SAC update at the largest R (paper sizes and the op-overhead floor's):
     /// launches, device time per kernel, and the device's idle time between them (GPU builds only).
     pub kernels: bool,
+    /// Also run the hand-written Adam kernel (`kernels/`) beside the generic ops at the largest R: their
+    /// difference after a few masked steps, and a layer step and the SAC update timed each way (GPU builds only).
+    pub adam_kernel: bool,
     /// Seconds any one row may spend timing (after its first call, which is always reported).
     pub row_cap_s: f64,
     /// Training configs (with `iteration_sets`) whose first group times a whole training iteration.
@@ -133,6 +136,9 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     if spec.kernels && (choice == DeviceChoice::Cpu || !cfg!(any(feature = "wgpu", feature = "vulkan"))) {
         anyhow::bail!("--kernels lists the GPU kernels of an update: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
     }
+    if spec.adam_kernel && (choice == DeviceChoice::Cpu || !cfg!(any(feature = "wgpu", feature = "vulkan"))) {
+        anyhow::bail!("--adam-kernel runs a GPU kernel: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
+    }
     let device = select(choice, false)?;
     let name = describe(&device);
     let mut md = String::new();
@@ -176,6 +182,13 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     if !spec.no_sac {
         // (first: a call cut short by its time limit still brings back the kernel lists, which the rows
         // written so far are saved with)
+        // (the Adam kernel's check first too: it is short)
+        if spec.adam_kernel {
+            writeln!(md, "\n### The Adam kernel (`kernels/`) beside the generic ops\n")?;
+            for &p in &spec.precisions {
+                adam_kernel_rows(spec, &device, p, &mut md, out)?;
+            }
+        }
         if spec.kernels {
             kernel_rows(spec, &device, &mut md, out)?;
         }
@@ -293,15 +306,7 @@ fn micro_rows(spec: &BenchSpec, device: &Device, plain: &Device, md: &mut String
     writeln!(md, "\n### Parts of an update (R = {r}, hidden {h}, batch {bt}; each row: first call, then up to {} calls or {} s)\n", spec.iters, spec.row_cap_s)?;
     writeln!(md, "| part | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
     writeln!(md, "|---|---|---:|---:|---:|---:|")?;
-    let row = |md: &mut String, name: &str, p: MatmulPrecision, flops: f64, t: Timed| -> Result<()> {
-        let (ms, tf) = match t.per_call_s {
-            Some(s) => (format!("{:.3}", s * 1e3), if flops > 0.0 { format!("{:.2}", flops / s / 1e12) } else { "–".into() }),
-            None => ("over the cap".into(), "–".into()),
-        };
-        writeln!(md, "| {name} | {} | {:.1} | {ms} | {} | {tf} |", p.name(), t.first_s * 1e3, t.calls)?;
-        eprintln!("micro {name} {}: first {:.1} ms, {ms} ms/call", p.name(), t.first_s * 1e3);
-        save(out, md)
-    };
+    let row = |md: &mut String, name: &str, p: MatmulPrecision, flops: f64, t: Timed| part_row(md, out, name, p, flops, t);
     let mm = 2.0 * (r * bt * h * h) as f64;
     for &p in &spec.precisions {
         set_matmul_precision(p);
@@ -350,6 +355,85 @@ fn micro_rows(spec: &BenchSpec, device: &Device, plain: &Device, md: &mut String
         }
     }
     Ok(())
+}
+
+/// The hand-written Adam kernel beside the generic ops it replaces, on the same device: one H×H layer
+/// (weight and bias of R slots) stepped from the same start with the same gradients both ways, with slot
+/// R − 1 sitting every step out and slot 0 every other one; the largest difference of the two results
+/// (relative to the largest parameter) and whether the slot that sat out came back bit for bit; then the
+/// step alone and the whole SAC update timed each way.
+fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &mut String, out: Option<&Path>) -> Result<()> {
+    use burn::optim::GradientsParams;
+    use qpa_learn::nets::{BatchedLinear, Init, tensor3};
+    use qpa_learn::params::{MaskedAdam, set_adam_kernel};
+    let r = *spec.runs.iter().max().unwrap_or(&1);
+    let (h, bt) = (spec.hidden, spec.batch);
+    set_matmul_precision(p);
+    let scale = qpa_learn::nets::loss_scale();
+    let x = tensor3(random(r * bt * h, 31), [r, bt, h], device);
+    let fresh = || {
+        let mut rngs: Vec<_> = (0..r as u64).map(|s| stream(s, Stream::Init, 0)).collect();
+        BatchedLinear::new(h, h, Init::Orthogonal, &mut rngs, device)
+    };
+    let grads_of = |layer: &BatchedLinear| GradientsParams::from_grads((layer.forward(x.clone()).square().mean() * scale).backward(), layer);
+    let active = |k: usize| -> Vec<bool> { (0..r).map(|s| !(r > 1 && s == r - 1) && !(s == 0 && k % 2 == 1)).collect() };
+    let start = to_vec(fresh().weight.val());
+    let stepped = |kernel: bool| -> Vec<f32> {
+        set_adam_kernel(kernel);
+        let (mut layer, mut opt) = (fresh(), MaskedAdam::new(r, 1e-3, 0.9, 0.999, 1e-8));
+        for k in 0..10 {
+            let grads = grads_of(&layer);
+            layer = opt.step_unscaling(layer, grads, &active(k), scale);
+        }
+        to_vec(layer.weight.val())
+    };
+    let (generic, kernel) = (stepped(false), stepped(true));
+    let largest = generic.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+    let diff = generic.iter().zip(&kernel).fold(0.0f32, |a, (g, k)| a.max((g - k).abs()));
+    let per_slot = h * h;
+    let out_slot = if r > 1 { (r - 1) * per_slot..r * per_slot } else { 0..0 };
+    let sat_out_exact = kernel[out_slot.clone()] == start[out_slot.clone()] && generic[out_slot.clone()] == start[out_slot];
+    writeln!(
+        md,
+        "\nAdam kernel (`kernels/`) against the generic ops, {} operands, 10 masked steps of an H×H layer from one start: \
+         largest difference {:.2e} of the largest parameter {:.3e} (relative {:.2e}); the slot that sat out unchanged bit for bit: {sat_out_exact}\n",
+        p.name(),
+        diff,
+        largest,
+        diff / largest.max(f32::MIN_POSITIVE)
+    )?;
+    eprintln!("adam kernel {}: relative difference {:.2e}, sat-out slot exact: {sat_out_exact}", p.name(), diff / largest.max(f32::MIN_POSITIVE));
+    writeln!(md, "| part (R = {r}, hidden {h}, batch {bt}) | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
+    writeln!(md, "|---|---|---:|---:|---:|---:|")?;
+    for kernel in [false, true] {
+        set_adam_kernel(kernel);
+        let (mut layer, mut opt) = (fresh(), MaskedAdam::new(r, 1e-3, 0.9, 0.999, 1e-8));
+        let all = vec![true; r];
+        let t = time_capped(spec.iters, spec.row_cap_s, || {
+            let grads = grads_of(&layer);
+            layer = opt.step_unscaling(layer.clone(), grads, &all, scale);
+            let _ = to_vec(layer.bias.val().slice([0..1, 0..1, 0..1]));
+        });
+        let name = if kernel { "layer H→H forward + backward + Adam, kernel" } else { "layer H→H forward + backward + Adam, generic" };
+        part_row(md, out, name, p, 3.0 * 2.0 * (r * bt * h * h) as f64, t)?;
+        let cfg = SacConfig { hidden_dim: h, batch_size: bt, ..Default::default() };
+        let t = time_sac_capped(spec, &cfg, r, device);
+        let (critic_step, actor_step) = sac_step_flops(spec.obs, spec.act, h, 2, bt);
+        part_row(md, out, if kernel { "SAC whole update, Adam kernel" } else { "SAC whole update, generic Adam (again, beside it)" }, p, (critic_step + actor_step) * r as f64, t)?;
+    }
+    set_adam_kernel(false);
+    Ok(())
+}
+
+/// One row of the parts table: `flops` per call (0: no TFLOP/s column).
+fn part_row(md: &mut String, out: Option<&Path>, name: &str, p: MatmulPrecision, flops: f64, t: Timed) -> Result<()> {
+    let (ms, tf) = match t.per_call_s {
+        Some(s) => (format!("{:.3}", s * 1e3), if flops > 0.0 { format!("{:.2}", flops / s / 1e12) } else { "–".into() }),
+        None => ("over the cap".into(), "–".into()),
+    };
+    writeln!(md, "| {name} | {} | {:.1} | {ms} | {} | {tf} |", p.name(), t.first_s * 1e3, t.calls)?;
+    eprintln!("part {name} {}: first {:.1} ms, {ms} ms/call", p.name(), t.first_s * 1e3);
+    save(out, md)
 }
 
 fn time_sac_capped(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> Timed {

@@ -140,6 +140,11 @@ enum Command {
         /// launches, device time per kernel, the device's idle time between them. GPU builds only.
         #[arg(long, conflicts_with = "no_sac")]
         kernels: bool,
+        /// Also run the hand-written Adam kernel (kernels/) beside burn's generic ops at the largest R: how far
+        /// apart they end after 10 masked steps, and a layer step and the SAC update timed each way. GPU
+        /// builds only.
+        #[arg(long, conflicts_with = "no_sac")]
+        adam_kernel: bool,
         /// Seconds any one row may spend timing after its first call.
         #[arg(long, default_value_t = 20.0)]
         row_cap_s: f64,
@@ -259,7 +264,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 }
             })()
         }
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, kernels, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
+        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, kernels, adam_kernel, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
             let spec = crate::bench::BenchSpec {
                 runs,
                 obs,
@@ -275,6 +280,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 no_sac,
                 micro,
                 kernels,
+                adam_kernel,
                 row_cap_s,
                 iteration,
                 iteration_sets: iteration_set,

@@ -191,7 +191,18 @@ impl MaskedAdam {
             mask.push(if active[s] { 1.0f32 } else { 0.0 });
         }
         let all_active = active.iter().all(|a| *a);
-        let mut mapper = AdamMapper { adam: self, grads: &mut grads, lr_t, eps_t, mask, all_active, scale, cols: None };
+        let mut mapper = AdamMapper {
+            adam: self,
+            grads: &mut grads,
+            lr_t,
+            eps_t,
+            mask,
+            all_active,
+            scale,
+            cols: None,
+            #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+            kernel_slots: None,
+        };
         module.map(&mut mapper)
     }
 }
@@ -207,6 +218,44 @@ struct AdamMapper<'a> {
     scale: f64,
     /// (mask, lr_t, eps_t) as `[slots, 1, 1]` tensors, uploaded once per step.
     cols: Option<(Tensor<3>, Tensor<3>, Tensor<3>)>,
+    /// The same coefficients for the hand-written kernel (see [`set_adam_kernel`]), uploaded once per step.
+    #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+    kernel_slots: Option<qpa_kernels::AdamSlots>,
+}
+
+/// 0: not decided yet (the environment decides), 1: the generic ops, 2: the kernel.
+static ADAM_KERNEL: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// The environment variable that turns on the hand-written Adam kernel (`kernels/`) on a GPU: `1`.
+pub const ADAM_KERNEL_VAR: &str = "QPA_ADAM_KERNEL";
+
+/// Step every [`MaskedAdam`] of this process on a GPU with the hand-written kernel (`qpa_kernels::masked_adam`:
+/// one launch per parameter tensor) instead of burn's generic ops. Off by default; [`ADAM_KERNEL_VAR`]`=1`
+/// turns it on. The CPU always takes the generic ops, and so does a build without a GPU feature.
+pub fn set_adam_kernel(on: bool) {
+    ADAM_KERNEL.store(if on { 2 } else { 1 }, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether the hand-written Adam kernel can step on `device`: a GPU build (feature `wgpu` or `vulkan`) on a
+/// cubecl device.
+pub fn adam_kernel_runs_on(#[allow(unused)] device: &burn::tensor::Device) -> bool {
+    #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+    return qpa_kernels::runs_on(device);
+    #[cfg(not(any(feature = "wgpu", feature = "vulkan")))]
+    false
+}
+
+/// Whether [`MaskedAdam`] steps with the hand-written kernel where the device allows it (see [`set_adam_kernel`]).
+pub fn adam_kernel() -> bool {
+    use std::sync::atomic::Ordering;
+    match ADAM_KERNEL.load(Ordering::Relaxed) {
+        0 => {
+            let on = std::env::var(ADAM_KERNEL_VAR).is_ok_and(|v| v.trim() == "1");
+            set_adam_kernel(on);
+            on
+        }
+        v => v == 2,
+    }
 }
 
 impl ModuleMapper for AdamMapper<'_> {
@@ -218,16 +267,33 @@ impl ModuleMapper for AdamMapper<'_> {
         };
         let slots = self.mask.len();
         let device = grad.device();
-        let col = |v: &[f32]| Tensor::<3>::from_data(burn::tensor::TensorData::new(v.to_vec(), [slots, 1, 1]), &device);
-        let (mask, lr_t, eps_t) = self.cols.get_or_insert_with(|| (col(&self.mask), col(&self.lr_t), col(&self.eps_t))).clone();
         let (b1, b2) = (self.adam.beta1, self.adam.beta2);
         let grad = rank3(grad.detach());
-        let grad = if self.scale == 1.0 { grad } else { grad / self.scale };
         let (m, v) = self
             .adam
             .moments
             .remove(&id)
             .unwrap_or_else(|| (grad.zeros_like(), grad.zeros_like()));
+        #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+        if adam_kernel() && adam_kernel_runs_on(&device) {
+            let kernel_slots = self
+                .kernel_slots
+                .get_or_insert_with(|| qpa_kernels::AdamSlots::new(&self.lr_t, &self.eps_t, &self.mask, &device));
+            let scalars = qpa_kernels::AdamScalars {
+                one_minus_beta1: (1.0 - b1) as f32,
+                one_minus_beta2: (1.0 - b2) as f32,
+                grad_scale: self.scale as f32,
+            };
+            return param.map(|p| {
+                let shape = p.shape();
+                let (p, m, v) = qpa_kernels::masked_adam(rank3(p), grad, m, v, kernel_slots, scalars);
+                self.adam.moments.insert(id, (m, v));
+                Tensor::from_inner(p.reshape(shape)).require_grad()
+            });
+        }
+        let col = |v: &[f32]| Tensor::<3>::from_data(burn::tensor::TensorData::new(v.to_vec(), [slots, 1, 1]), &device);
+        let (mask, lr_t, eps_t) = self.cols.get_or_insert_with(|| (col(&self.mask), col(&self.lr_t), col(&self.eps_t))).clone();
+        let grad = if self.scale == 1.0 { grad } else { grad / self.scale };
         // Inactive slots: mask 0 keeps m and v; lr 0 keeps p.
         let (m, v) = if self.all_active {
             // (the mask is all ones: the same values without two multiplications)
@@ -361,6 +427,25 @@ mod tests {
             assert_eq!(to_vec(a.weight.val()), to_vec(b.weight.val()), "scale {scale}");
             assert_eq!(to_vec(a.bias.val()), to_vec(b.bias.val()), "scale {scale}");
         }
+    }
+
+    #[test]
+    fn the_adam_kernel_switch_leaves_cpu_steps_on_the_generic_ops() {
+        // (the kernel runs on cubecl devices only; its check against these ops is `qpa bench --adam-kernel`)
+        let d = Device::flex().autodiff();
+        assert!(!adam_kernel_runs_on(&d));
+        let x = tensor3((0..12).map(|i| i as f32 * 0.2 - 1.0).collect(), [2, 2, 3], &d);
+        let stepped = |kernel: bool| {
+            set_adam_kernel(kernel);
+            let (mut l, mut opt) = (two_slot_layer(&d), MaskedAdam::new(2, 0.01, 0.9, 0.999, 1e-8));
+            for _ in 0..3 {
+                let g = GradientsParams::from_grads(l.forward(x.clone()).square().sum().backward(), &l);
+                l = opt.step(l.clone(), g, &[true, false]);
+            }
+            to_vec(l.weight.val())
+        };
+        let (on, off) = (stepped(true), stepped(false));
+        assert_eq!(on, off);
     }
 
     #[test]

@@ -1,0 +1,14 @@
+//! Hand-written CubeCL kernels for qpa's GPU path.
+//!
+//! Each kernel does in one launch what a chain of burn's generic ops does in several, and each has a
+//! `qpa bench --micro` row that runs it beside that chain on the same device, with the largest difference
+//! between the two (the generic chain is the reference).
+//!
+//! - [`masked_adam`]: one Adam step of one batched parameter tensor `[slots, ..]` where every slot (a run,
+//!   or a run's ensemble member) has its own bias-corrected step size and may sit the step out. qpa-learn's
+//!   `MaskedAdam` writes the same step as seven element-wise ops (unscale, two moment updates, square root,
+//!   division, product, subtraction), which burn's fusion merges as far as it can.
+
+mod adam;
+
+pub use adam::{AdamScalars, AdamSlots, masked_adam, runs_on};
