@@ -141,6 +141,7 @@ impl AdamKernel for CubeBackend {
             p_out.clone().into_tensor_arg(),
             m_out.clone().into_tensor_arg(),
             v_out.clone().into_tensor_arg(),
+            units,
             per_slot / vector_size,
             one_minus_beta1,
             one_minus_beta2,
@@ -164,13 +165,14 @@ mod kernel {
         p_out: &mut Tensor<Vector<f32, N>>,
         m_out: &mut Tensor<Vector<f32, N>>,
         v_out: &mut Tensor<Vector<f32, N>>,
+        units: usize,
         vectors_per_slot: usize,
         one_minus_beta1: f32,
         one_minus_beta2: f32,
         grad_scale: f32,
     ) {
         let i = ABSOLUTE_POS;
-        if i >= p_out.len() {
+        if i >= units {
             terminate!();
         }
         let s = i / vectors_per_slot;
