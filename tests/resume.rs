@@ -247,3 +247,40 @@ fn a_prefppo_sweep_killed_after_its_checkpoints_resumes_to_the_uninterrupted_log
         assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");
     }
 }
+
+#[test]
+fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupted_logs() {
+    // (the GPU sweep of session 13 left SURF and MRN stalled after a resume at a session; on the CPU their
+    // resumes from one step after a session must at least give the uninterrupted logs)
+    for method in ["surf", "mrn"] {
+        let tmp = tempfile::tempdir().unwrap();
+        let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
+        let preset = format!("{}/../../configs/nav2d_{method}.toml", env!("CARGO_MANIFEST_DIR"));
+        let mut cfg = vec!["--config".to_string(), preset];
+        let common = "--set run.total_steps=2000 --set run.seeds=[0,1] --set sac.hidden_dim=32 --set sac.batch_size=32 --set run.eval_every=1000";
+        cfg.extend(common.split_whitespace().map(String::from));
+        // the presets' sessions are at steps 1001, 1501, ...: a checkpoint every 1002 steps lands one step
+        // after the first session, and the next would be after the run's end
+        let out = spawn(&sweep_args(&cfg, 1_000_000, &clean)).wait_with_output().unwrap();
+        assert!(out.status.success(), "{method}: {}", String::from_utf8_lossy(&out.stderr));
+        let mut child = spawn(&sweep_args(&cfg, 1002, &killed));
+        let has_ckpt = || std::fs::read_dir(killed.join(".checkpoints")).is_ok_and(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt")));
+        while !has_ckpt() && child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        assert!(child.try_wait().unwrap().is_none(), "{method}: the sweep finished before its checkpoint was seen");
+        child.kill().unwrap(); // SIGKILL, some way past the checkpoint
+        child.wait().unwrap();
+        let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+        let out = spawn(&resume).wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{method}: {stderr}");
+        assert!(stderr.contains("resumed 2 runs at step 1002"), "{method}: went on from the checkpoint after the session: {stderr}");
+        let (want, got) = (logs(&clean), logs(&killed));
+        assert_eq!(want.len(), 6, "{method}: 2 runs x train, eval, sessions");
+        assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
+        for ((name, a), (_, b)) in want.iter().zip(&got) {
+            assert_eq!(a, b, "{method}: {name} differs from the uninterrupted sweep's");
+        }
+    }
+}

@@ -405,7 +405,10 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
     eprintln!("adam kernel {}: relative difference {:.2e}, sat-out slot exact: {sat_out_exact}", p.name(), diff / largest.max(f32::MIN_POSITIVE));
     writeln!(md, "| part (R = {r}, hidden {h}, batch {bt}) | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
     writeln!(md, "|---|---|---:|---:|---:|---:|")?;
-    for kernel in [false, true] {
+    // generic, kernel, generic again: the first rows of a process still warm up, so the kernel's ratio is taken
+    // against the generic row after it as well (session 13's order, generic then kernel, gave 12 % that the
+    // generic update measured right after did not keep)
+    for (pass, kernel) in [false, true, false].into_iter().enumerate() {
         set_adam_kernel(kernel);
         let (mut layer, mut opt) = (fresh(), MaskedAdam::new(r, 1e-3, 0.9, 0.999, 1e-8));
         let all = vec![true; r];
@@ -414,12 +417,14 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
             layer = opt.step_unscaling(layer.clone(), grads, &all, scale);
             let _ = to_vec(layer.bias.val().slice([0..1, 0..1, 0..1]));
         });
-        let name = if kernel { "layer H→H forward + backward + Adam, kernel" } else { "layer H→H forward + backward + Adam, generic" };
-        part_row(md, out, name, p, 3.0 * 2.0 * (r * bt * h * h) as f64, t)?;
+        let again = if pass > 0 { " (again)" } else { "" };
+        let name = if kernel { "layer H→H forward + backward + Adam, kernel".to_string() } else { format!("layer H→H forward + backward + Adam, generic{again}") };
+        part_row(md, out, &name, p, 3.0 * 2.0 * (r * bt * h * h) as f64, t)?;
         let cfg = SacConfig { hidden_dim: h, batch_size: bt, ..Default::default() };
         let t = time_sac_capped(spec, &cfg, r, device);
         let (critic_step, actor_step) = sac_step_flops(spec.obs, spec.act, h, 2, bt);
-        part_row(md, out, if kernel { "SAC whole update, Adam kernel" } else { "SAC whole update, generic Adam (again, beside it)" }, p, (critic_step + actor_step) * r as f64, t)?;
+        let name = if kernel { "SAC whole update, Adam kernel".to_string() } else { format!("SAC whole update, generic Adam{again}") };
+        part_row(md, out, &name, p, (critic_step + actor_step) * r as f64, t)?;
     }
     set_adam_kernel(false);
     Ok(())
