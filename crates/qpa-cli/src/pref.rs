@@ -321,6 +321,13 @@ impl Prefs {
         mut replay: Option<&mut ReplayBuffer>,
     ) -> Result<Vec<(usize, String)>> {
         let runs = self.budgets.len();
+        // (a log that is not a terminal, a sweep group's or a cluster job's, gets a line as each session starts
+        // and one with its phases' times as it ends: a session that stalls shows which part it is in)
+        let log_phases = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let t0 = std::time::Instant::now();
+        if log_phases {
+            eprintln!("session at step {step}: selecting queries and labelling");
+        }
         let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
         let methods: Vec<QueryMethod> =
@@ -368,6 +375,7 @@ impl Prefs {
         }
 
         // Train every run's ensemble that has labels and asked something now, in one batch.
+        let t_labelled = t0.elapsed().as_secs_f64();
         let spec = self.train_spec();
         let stats = {
             let data: Vec<RunData> = (0..runs)
@@ -381,9 +389,18 @@ impl Prefs {
             self.reward.train(&data, &spec, &mut self.rngs)
         };
 
+        let t_trained = t0.elapsed().as_secs_f64();
         // Relabel every run's whole replay buffer with its ensemble's mean (RUNE: plus the bonus).
         if let Some(replay) = replay.as_deref_mut() {
             self.relabel(replay, &vec![true; runs]);
+        }
+        if log_phases {
+            let iterations = stats.iterations.iter().max().copied().unwrap_or(0);
+            eprintln!(
+                "session at step {step}: labelled in {t_labelled:.1} s, reward models trained ({iterations} iterations at most) in {:.1} s, relabelled in {:.1} s",
+                t_trained - t_labelled,
+                t0.elapsed().as_secs_f64() - t_trained
+            );
         }
         if let (Some(diag), Some(replay)) = (self.diag.as_mut(), replay.as_deref()) {
             diag.record(step, &self.budgets, &trained, &gaps, &self.reward, replay)?;
