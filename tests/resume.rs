@@ -51,6 +51,17 @@ pub fn logs(dir: &Path) -> Vec<(String, String)> {
     out
 }
 
+/// Assert that `other` holds the same run logs as `clean` (names, then contents without `duration`); `what`
+/// prefixes the messages. Returns how many logs there are.
+fn assert_same_logs_as(clean: &Path, other: &Path, what: &str) -> usize {
+    let (want, got) = (logs(clean), logs(other));
+    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>(), "{what}");
+    for ((name, a), (_, b)) in want.iter().zip(&got) {
+        assert_eq!(a, b, "{what}{name} differs from the uninterrupted sweep's");
+    }
+    want.len()
+}
+
 #[test]
 fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_one() {
     let tmp = tempfile::tempdir().unwrap();
@@ -110,12 +121,7 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
     let last = spawn(&resume).wait_with_output().unwrap();
     assert!(last.status.success(), "{}", String::from_utf8_lossy(&last.stderr));
 
-    let (want, got) = (logs(&clean), logs(&killed));
-    assert_eq!(want.len(), 12, "2 SAC runs x 2 logs + 2 QPA runs x 4 logs");
-    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
-    for ((name, a), (_, b)) in want.iter().zip(&got) {
-        assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");
-    }
+    assert_eq!(assert_same_logs_as(&clean, &killed, ""), 12, "2 SAC runs x 2 logs + 2 QPA runs x 4 logs");
     assert!(!finished_seen.is_empty(), "some run had finished before the last kill");
     eprintln!("20 kills, {} run logs found finished along the way, all unchanged; clean sweep {clean_secs:.1} s", finished_seen.len());
 }
@@ -160,11 +166,7 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
     let from: u64 = stderr.split("resumed 2 runs at step ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();
     let timing = stderr.lines().find(|l| l.contains(" timing: ")).unwrap_or_else(|| panic!("no timing line: {stderr}"));
     assert!(timing.contains(&format!(" timing: {} steps per run in ", 4500 - from)), "{timing} (resumed at {from})");
-    let (want, got) = (logs(&clean), logs(&stopped));
-    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
-    for ((name, a), (_, b)) in want.iter().zip(&got) {
-        assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");
-    }
+    assert_same_logs_as(&clean, &stopped, "");
 }
 
 #[test]
@@ -240,12 +242,7 @@ fn a_prefppo_sweep_killed_after_its_checkpoints_resumes_to_the_uninterrupted_log
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("resumed 2 runs at step"), "the PrefPPO group went on from its checkpoint: {stderr}");
-    let (want, got) = (logs(&clean), logs(&killed));
-    assert_eq!(want.len(), 6, "2 PrefPPO runs x train, eval, sessions");
-    assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
-    for ((name, a), (_, b)) in want.iter().zip(&got) {
-        assert_eq!(a, b, "{name} differs from the uninterrupted sweep's");
-    }
+    assert_eq!(assert_same_logs_as(&clean, &killed, ""), 6, "2 PrefPPO runs x train, eval, sessions");
 }
 
 #[test]
@@ -276,11 +273,6 @@ fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupt
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "{method}: {stderr}");
         assert!(stderr.contains("resumed 2 runs at step 1002"), "{method}: went on from the checkpoint after the session: {stderr}");
-        let (want, got) = (logs(&clean), logs(&killed));
-        assert_eq!(want.len(), 6, "{method}: 2 runs x train, eval, sessions");
-        assert_eq!(want.iter().map(|(n, _)| n).collect::<Vec<_>>(), got.iter().map(|(n, _)| n).collect::<Vec<_>>());
-        for ((name, a), (_, b)) in want.iter().zip(&got) {
-            assert_eq!(a, b, "{method}: {name} differs from the uninterrupted sweep's");
-        }
+        assert_eq!(assert_same_logs_as(&clean, &killed, &format!("{method}: ")), 6, "{method}: 2 runs x train, eval, sessions");
     }
 }

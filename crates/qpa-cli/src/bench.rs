@@ -133,10 +133,11 @@ fn random(n: usize, seed: u64) -> Vec<f32> {
 
 /// Run the workloads and write the table.
 pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result<()> {
-    if spec.kernels && (choice == DeviceChoice::Cpu || !cfg!(any(feature = "wgpu", feature = "vulkan"))) {
+    let on_a_gpu = choice != DeviceChoice::Cpu && cfg!(any(feature = "wgpu", feature = "vulkan"));
+    if spec.kernels && !on_a_gpu {
         anyhow::bail!("--kernels lists the GPU kernels of an update: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
     }
-    if spec.adam_kernel && (choice == DeviceChoice::Cpu || !cfg!(any(feature = "wgpu", feature = "vulkan"))) {
+    if spec.adam_kernel && !on_a_gpu {
         anyhow::bail!("--adam-kernel runs a GPU kernel: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
     }
     let device = select(choice, false)?;
@@ -393,25 +394,25 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
     let per_slot = h * h;
     let out_slot = if r > 1 { (r - 1) * per_slot..r * per_slot } else { 0..0 };
     let sat_out_exact = kernel[out_slot.clone()] == start[out_slot.clone()] && generic[out_slot.clone()] == start[out_slot];
+    let relative = diff / largest.max(f32::MIN_POSITIVE);
     writeln!(
         md,
         "\nAdam kernel (`kernels/`) against the generic ops, {} operands, 10 masked steps of an H×H layer from one start: \
-         largest difference {:.2e} of the largest parameter {:.3e} (relative {:.2e}); the slot that sat out unchanged bit for bit: {sat_out_exact}\n",
+         largest difference {diff:.2e} of the largest parameter {largest:.3e} (relative {relative:.2e}); the slot that sat out unchanged bit for bit: {sat_out_exact}\n",
         p.name(),
-        diff,
-        largest,
-        diff / largest.max(f32::MIN_POSITIVE)
     )?;
-    eprintln!("adam kernel {}: relative difference {:.2e}, sat-out slot exact: {sat_out_exact}", p.name(), diff / largest.max(f32::MIN_POSITIVE));
+    eprintln!("adam kernel {}: relative difference {relative:.2e}, sat-out slot exact: {sat_out_exact}", p.name());
     writeln!(md, "| part (R = {r}, hidden {h}, batch {bt}) | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
     writeln!(md, "|---|---|---:|---:|---:|---:|")?;
     // generic, kernel, generic again: the first rows of a process still warm up, so the kernel's ratio is taken
     // against the generic row after it as well (session 13's order, generic then kernel, gave 12 % that the
     // generic update measured right after did not keep)
+    let cfg = SacConfig { hidden_dim: h, batch_size: bt, ..Default::default() };
+    let (critic_step, actor_step) = sac_step_flops(spec.obs, spec.act, h, 2, bt);
+    let all = vec![true; r];
     for (pass, kernel) in [false, true, false].into_iter().enumerate() {
         set_adam_kernel(kernel);
         let (mut layer, mut opt) = (fresh(), MaskedAdam::new(r, 1e-3, 0.9, 0.999, 1e-8));
-        let all = vec![true; r];
         let t = time_capped(spec.iters, spec.row_cap_s, || {
             let grads = grads_of(&layer);
             layer = opt.step_unscaling(layer.clone(), grads, &all, scale);
@@ -420,9 +421,7 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
         let again = if pass > 0 { " (again)" } else { "" };
         let name = if kernel { "layer H→H forward + backward + Adam, kernel".to_string() } else { format!("layer H→H forward + backward + Adam, generic{again}") };
         part_row(md, out, &name, p, 3.0 * 2.0 * (r * bt * h * h) as f64, t)?;
-        let cfg = SacConfig { hidden_dim: h, batch_size: bt, ..Default::default() };
         let t = time_sac_capped(spec, &cfg, r, device);
-        let (critic_step, actor_step) = sac_step_flops(spec.obs, spec.act, h, 2, bt);
         let name = if kernel { "SAC whole update, Adam kernel".to_string() } else { format!("SAC whole update, generic Adam{again}") };
         part_row(md, out, &name, p, (critic_step + actor_step) * r as f64, t)?;
     }
