@@ -276,13 +276,26 @@ train)
     (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz.part" --exclude=.checkpoints --exclude='*.ckpt' $(ls */*.csv */config.toml 2>/dev/null) sweep.toml \
       $(ls */error.txt 2>/dev/null) -C /tmp/sweep-logs .) && mv "$OUT/runs.tar.gz.part" "$OUT/runs.tar.gz"
   }
-  # (stopped by a flag file, not a kill: a snapshot in flight finishes before the last one starts)
-  rm -f /tmp/snapshots.stop
-  (n=0; until [ -f /tmp/snapshots.stop ]; do sleep 1; n=$((n + 1)); [ $((n % 60)) -eq 0 ] && snapshot_runs; done) &
-  snapshots=$!
-  timeout -s TERM "${QPA_TRAIN_S:-480}" python -m qpa "${cmd[@]}" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
-  touch /tmp/snapshots.stop; wait $snapshots
-  snapshot_runs
+  # trains for $1 seconds with the rest as qpa's arguments, snapshotting the runs every minute (stopped by a
+  # flag file, not a kill: a snapshot in flight finishes before the last one starts)
+  train_for() {
+    local s=$1; shift
+    rm -f /tmp/snapshots.stop
+    (n=0; until [ -f /tmp/snapshots.stop ]; do sleep 1; n=$((n + 1)); [ $((n % 60)) -eq 0 ] && snapshot_runs; done) &
+    local snapshots=$!
+    timeout -s TERM "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
+    touch /tmp/snapshots.stop; wait $snapshots
+    snapshot_runs
+  }
+  train_for "${QPA_TRAIN_S:-480}" "${cmd[@]}"
+  # QPA_TRAIN_RESUME_S: then, in the same call, `sweep --resume` for that many seconds in fresh processes
+  # (what a second call on the warm box does, without a second call's start and idle-window risk); the first
+  # part's group logs stay in the runs archive as first-group-N.log
+  if [ -n "${QPA_TRAIN_RESUME_S:-}" ] && [ -f /tmp/sweep/sweep.toml ]; then
+    for g in /tmp/sweep-logs/group-*.log; do [ -f "$g" ] && mv "$g" "/tmp/sweep-logs/first-$(basename "$g")"; done
+    echo "resume in the same call: $QPA_TRAIN_RESUME_S s" | stamp >> "$OUT/sweep.log"
+    train_for "$QPA_TRAIN_RESUME_S" sweep --resume /tmp/sweep
+  fi
   # QPA_KERNELS_S: then, for that many seconds, the kernels of one f16 SAC update at R = 5, the groups'
   # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels);
   # QPA_KERNELS_ARGS adds arguments (e.g. --adam-kernel: the Adam kernel's check and timings first)
