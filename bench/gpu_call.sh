@@ -31,7 +31,9 @@
 #          by side first (into JAX's persistent cache), then one process measures.
 #   precision  MJX env rows and the walker's divergences at TF32 (JAX's default
 #          on the H100) and at `highest` (jax_env's setting), side by side in one call (~7 min).
-#   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan.
+#   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan, or
+#          QPA_TRAIN_CONFIGS' groups, for QPA_TRAIN_S seconds; a sweep left in /tmp/sweep by an earlier call
+#          on the warm box resumes; QPA_TRAIN_RESUME_S resumes it once more within the call.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
 stage=${1:?stage: bench, micro, cache, reward, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
