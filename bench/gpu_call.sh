@@ -274,7 +274,14 @@ train)
   # still brings back the runs as they were a minute before.
   snapshot_runs() {
     [ -f /tmp/sweep/sweep.toml ] || return 0
-    mkdir -p /tmp/sweep-logs && for g in /tmp/sweep/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "/tmp/sweep-logs/$(basename "$g")"; done
+    mkdir -p /tmp/sweep-logs
+    # each minute, whether the groups' processes are busy or waiting (CPU %, state, threads) and what the
+    # card holds per process: tells a stuck group from a slow one (session 13's SURF and MRN after a resume)
+    { echo "== $(date +%s)"; ps -eo pid,ppid,stat,pcpu,rss,nlwp,etimes,args --sort=-pcpu | grep -E 'qpa (sweep|train)|PID' | grep -v grep | cut -c1-200
+      for p in $(pgrep -f 'qpa sweep --quiet --resume'); do echo "threads of $p by state: $(ps -L -o stat= -p "$p" | cut -c1 | sort | uniq -c | tr -s ' \n' ' ')"; done
+      nvidia-smi --query-compute-apps=pid,used_memory --format=csv,noheader 2>/dev/null
+      nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader 2>/dev/null; } >> /tmp/sweep-logs/ps.log
+    for g in /tmp/sweep/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "/tmp/sweep-logs/$(basename "$g")"; done
     (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz.part" --exclude=.checkpoints --exclude='*.ckpt' $(ls */*.csv */config.toml 2>/dev/null) sweep.toml \
       $(ls */error.txt 2>/dev/null) -C /tmp/sweep-logs .) && mv "$OUT/runs.tar.gz.part" "$OUT/runs.tar.gz"
   }
