@@ -292,7 +292,9 @@ train)
     rm -f /tmp/snapshots.stop
     (n=0; until [ -f /tmp/snapshots.stop ]; do sleep 1; n=$((n + 1)); [ $((n % 60)) -eq 0 ] && snapshot_runs; done) &
     local snapshots=$!
-    timeout -s TERM "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | stamp >> "$OUT/sweep.log"
+    # (without the line MJX prints in each dm_control worker where MuJoCo Warp is missing: ~60 a call)
+    timeout -s TERM "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | grep --line-buffered -v '^Failed to import' \
+      | stamp >> "$OUT/sweep.log"
     touch /tmp/snapshots.stop; wait $snapshots
     snapshot_runs
   }
