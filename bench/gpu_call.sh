@@ -252,60 +252,63 @@ precision)
   done
   ;;
 train)
+  # the sweep's folder (QPA_SWEEP_DIR: elsewhere, e.g. bench/train_stage_on_cpu.sh's temporary one), its
+  # logs' snapshot folder beside it
+  sw=${QPA_SWEEP_DIR:-/tmp/sweep}
   # A warm box keeps /tmp between calls: a later call resumes the sweep where SIGTERM (from `timeout`, well
   # inside the call's limit) checkpointed it. Extra args go to a new sweep (e.g. --set env.backend=mjx).
   # QPA_TRAIN_WORKERS=3: three groups (e.g. the three methods of issue 7) train side by side in their own
   # processes on the one GPU, so each reaches the same step; QPA_PRECISION: the networks' matmul operands
   par=(); [ -n "${QPA_TRAIN_WORKERS:-}" ] && par=(--workers "$QPA_TRAIN_WORKERS")
   par+=(--matmul-precision "${QPA_PRECISION:-f32}")
-  if [ -f /tmp/sweep/sweep.toml ]; then
-    cmd=(sweep --resume /tmp/sweep)
+  if [ -f "$sw"/sweep.toml ]; then
+    cmd=(sweep --resume "$sw")
   else
     # QPA_TRAIN_CONFIGS: other configs instead (e.g. issue 10's "configs/walker_walk_qpa.toml
     # configs/walker_walk_prefppo.toml configs/walker_walk_mrn.toml configs/walker_walk_rune.toml" with no
     # budget sweep: QPA_TRAIN_SETS=""); each method is its own group, trained one after the other
     cfgs=(); for c in ${QPA_TRAIN_CONFIGS:-configs/walker_walk_qpa.toml}; do cfgs+=(--config "$c"); done
     sets=(); [ -n "${QPA_TRAIN_SETS-x}" ] && sets=(--set "${QPA_TRAIN_SETS:-sweep.query.max_feedback=[100,200,300]}")
-    cmd=(sweep "${cfgs[@]}" --checkpoint-every 100000000 --out /tmp/sweep "${sets[@]}" "$@")
+    cmd=(sweep "${cfgs[@]}" --checkpoint-every 100000000 --out "$sw" "${sets[@]}" "$@")
   fi
   # what comes back is at most 8 files: the runs' logs as one archive, with each group's log (the last
   # 200 lines: why a group failed; session 10's first sweep lost that) and any run's error.txt. It is
   # rewritten every minute while the sweep trains, so a call killed at its limit (no exit trap runs then)
   # still brings back the runs as they were a minute before.
   snapshot_runs() {
-    [ -f /tmp/sweep/sweep.toml ] || return 0
-    mkdir -p /tmp/sweep-logs
+    [ -f "$sw"/sweep.toml ] || return 0
+    mkdir -p "$sw"-logs
     # each minute, whether the groups' processes are busy or waiting (CPU %, state, threads) and what the
     # card holds per process: tells a stuck group from a slow one (session 13's SURF and MRN after a resume)
     { echo "== $(date +%s)"; ps -eo pid,ppid,stat,pcpu,rss,nlwp,etimes,args --sort=-pcpu | grep -E 'qpa (sweep|train)|PID' | grep -v grep | cut -c1-200
       for p in $(pgrep -f 'qpa sweep --quiet --resume'); do echo "threads of $p by state: $(ps -L -o stat= -p "$p" | cut -c1 | sort | uniq -c | tr -s ' \n' ' ')"; done
       nvidia-smi --query-compute-apps=pid,used_memory --format=csv,noheader 2>/dev/null
-      nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader 2>/dev/null; } >> /tmp/sweep-logs/ps.log
-    for g in /tmp/sweep/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "/tmp/sweep-logs/$(basename "$g")"; done
-    (cd /tmp/sweep && tar -czf "$OUT/runs.tar.gz.part" --exclude=.checkpoints --exclude='*.ckpt' $(ls */*.csv */config.toml 2>/dev/null) sweep.toml \
-      $(ls */error.txt 2>/dev/null) -C /tmp/sweep-logs .) && mv "$OUT/runs.tar.gz.part" "$OUT/runs.tar.gz"
+      nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader 2>/dev/null; } >> "$sw"-logs/ps.log
+    for g in "$sw"/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "$sw-logs/$(basename "$g")"; done
+    (cd "$sw" && tar -czf "$OUT/runs.tar.gz.part" --exclude=.checkpoints --exclude='*.ckpt' $(ls */*.csv */config.toml 2>/dev/null) sweep.toml \
+      $(ls */error.txt 2>/dev/null) -C "$sw"-logs .) && mv "$OUT/runs.tar.gz.part" "$OUT/runs.tar.gz"
   }
   # trains for $1 seconds with the rest as qpa's arguments, snapshotting the runs every minute (stopped by a
   # flag file, not a kill: a snapshot in flight finishes before the last one starts)
   train_for() {
     local s=$1; shift
-    rm -f /tmp/snapshots.stop
-    (n=0; until [ -f /tmp/snapshots.stop ]; do sleep 1; n=$((n + 1)); [ $((n % 60)) -eq 0 ] && snapshot_runs; done) &
+    rm -f "$sw".snapshots-stop
+    (n=0; until [ -f "$sw".snapshots-stop ]; do sleep 1; n=$((n + 1)); [ $((n % 60)) -eq 0 ] && snapshot_runs; done) &
     local snapshots=$!
     # (without the line MJX prints in each dm_control worker where MuJoCo Warp is missing: ~60 a call)
     timeout -s TERM "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | grep --line-buffered -v '^Failed to import' \
       | stamp >> "$OUT/sweep.log"
-    touch /tmp/snapshots.stop; wait $snapshots
+    touch "$sw".snapshots-stop; wait $snapshots
     snapshot_runs
   }
   train_for "${QPA_TRAIN_S:-480}" "${cmd[@]}"
   # QPA_TRAIN_RESUME_S: then, in the same call, `sweep --resume` for that many seconds in fresh processes
   # (what a second call on the warm box does, without a second call's start and idle-window risk); the first
   # part's group logs stay in the runs archive as first-group-N.log
-  if [ -n "${QPA_TRAIN_RESUME_S:-}" ] && [ -f /tmp/sweep/sweep.toml ]; then
-    for g in /tmp/sweep-logs/group-*.log; do [ -f "$g" ] && mv "$g" "/tmp/sweep-logs/first-$(basename "$g")"; done
+  if [ "${QPA_TRAIN_RESUME_S:-0}" -gt 0 ] && [ -f "$sw"/sweep.toml ]; then
+    for g in "$sw"-logs/group-*.log; do [ -f "$g" ] && mv "$g" "$sw-logs/first-$(basename "$g")"; done
     echo "resume in the same call: $QPA_TRAIN_RESUME_S s" | stamp >> "$OUT/sweep.log"
-    train_for "$QPA_TRAIN_RESUME_S" sweep --resume /tmp/sweep
+    train_for "$QPA_TRAIN_RESUME_S" sweep --resume "$sw"
   fi
   # QPA_KERNELS_S: then, for that many seconds, the kernels of one f16 SAC update at R = 5, the groups'
   # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels);

@@ -47,3 +47,9 @@ if ! cmp -s tests/browser/package-lock.json tests/browser/node_modules/.qpa-inst
 fi
 # default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
 cargo test --locked "$@"
+# The GPU box's train stage (bench/gpu_call.sh: stop, in-call resume, the runs archive) on the CPU build that
+# cargo test just made, so a broken stage is found here rather than in a device call (~40 s; skipped when
+# arguments pick tests)
+if [ $# -eq 0 ]; then
+  bash bench/train_stage_on_cpu.sh "$CARGO_TARGET_DIR/debug/qpa"
+fi
