@@ -32,8 +32,8 @@
 #   precision  MJX env rows and the walker's divergences at TF32 (JAX's default
 #          on the H100) and at `highest` (jax_env's setting), side by side in one call (~7 min).
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan, or
-#          QPA_TRAIN_CONFIGS' groups, for QPA_TRAIN_S seconds; a sweep left in /tmp/sweep by an earlier call
-#          on the warm box resumes; QPA_TRAIN_RESUME_S resumes it once more within the call.
+#          QPA_TRAIN_CONFIGS' groups, for QPA_TRAIN_S seconds; a sweep left in /tmp/sweep (QPA_SWEEP_DIR) by an
+#          earlier call on the warm box resumes; QPA_TRAIN_RESUME_S resumes it once more within the call.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
 stage=${1:?stage: bench, micro, cache, reward, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
@@ -252,9 +252,10 @@ precision)
   done
   ;;
 train)
-  # the sweep's folder (QPA_SWEEP_DIR: elsewhere, e.g. bench/train_stage_on_cpu.sh's temporary one), its
-  # logs' snapshot folder beside it
-  sw=${QPA_SWEEP_DIR:-/tmp/sweep}
+  # the sweep's folder (QPA_SWEEP_DIR: elsewhere, e.g. bench/train_stage_on_cpu.sh's temporary one) and its
+  # logs' snapshot folder beside it, emptied: an earlier call's logs came back with that call
+  sw=$(realpath -m "${QPA_SWEEP_DIR:-/tmp/sweep}")
+  rm -rf "$sw"-logs
   # A warm box keeps /tmp between calls: a later call resumes the sweep where SIGTERM (from `timeout`, well
   # inside the call's limit) checkpointed it. Extra args go to a new sweep (e.g. --set env.backend=mjx).
   # QPA_TRAIN_WORKERS=3: three groups (e.g. the three methods of issue 7) train side by side in their own
@@ -280,24 +281,36 @@ train)
     mkdir -p "$sw"-logs
     # each minute, whether the groups' processes are busy or waiting (CPU %, state, threads) and what the
     # card holds per process: tells a stuck group from a slow one (session 13's SURF and MRN after a resume)
-    { echo "== $(date +%s)"; ps -eo pid,ppid,stat,pcpu,rss,nlwp,etimes,args --sort=-pcpu | grep -E 'qpa (sweep|train)|PID' | grep -v grep | cut -c1-200
-      for p in $(pgrep -f 'qpa sweep --quiet --resume'); do echo "threads of $p by state: $(ps -L -o stat= -p "$p" | cut -c1 | sort | uniq -c | tr -s ' \n' ' ')"; done
+    # (and each group's children, its env workers: a group waiting on a worker looks idle too)
+    { echo "== $(date +%s)"; command -v ps pgrep > /dev/null || echo "no ps or pgrep here"
+      ps -eo pid,ppid,stat,pcpu,rss,nlwp,etimes,args --sort=-pcpu | grep -E 'qpa (sweep|train)|PID' | grep -v grep | cut -c1-200
+      for p in $(pgrep -f "qpa sweep --quiet --resume $sw"); do
+        echo "threads of $p by state: $(ps -L -o stat= -p "$p" | cut -c1 | sort | uniq -c | tr -s ' \n' ' ')"
+        ps -o pid=,stat=,pcpu=,rss=,args= --ppid "$p" | cut -c1-160 | sed "s/^/  child of $p: /"
+      done
       nvidia-smi --query-compute-apps=pid,used_memory --format=csv,noheader 2>/dev/null
       nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader 2>/dev/null; } >> "$sw"-logs/ps.log
     for g in "$sw"/.checkpoints/group-*.log; do [ -f "$g" ] && tail -n 200 "$g" > "$sw-logs/$(basename "$g")"; done
     (cd "$sw" && tar -czf "$OUT/runs.tar.gz.part" --exclude=.checkpoints --exclude='*.ckpt' $(ls */*.csv */config.toml 2>/dev/null) sweep.toml \
       $(ls */error.txt 2>/dev/null) -C "$sw"-logs .) && mv "$OUT/runs.tar.gz.part" "$OUT/runs.tar.gz"
   }
-  # trains for $1 seconds with the rest as qpa's arguments, snapshotting the runs every minute (stopped by a
-  # flag file, not a kill: a snapshot in flight finishes before the last one starts)
+  # trains for $1 seconds with the rest as qpa's arguments, snapshotting the runs every QPA_SNAPSHOT_S seconds
+  # (default 60; stopped by a flag file, not a kill: a snapshot in flight finishes before the last one starts).
+  # A group that has not checkpointed and stopped QPA_STOP_GRACE_S (default 90) after the SIGTERM is killed,
+  # with the sweep's process: a stuck group would otherwise hold the log pipe open to the call's limit, and
+  # the caches and results archive would be lost with the call.
   train_for() {
     local s=$1; shift
+    local every=${QPA_SNAPSHOT_S:-60} grace=${QPA_STOP_GRACE_S:-90}
     rm -f "$sw".snapshots-stop
-    (n=0; until [ -f "$sw".snapshots-stop ]; do sleep 1; n=$((n + 1)); [ $((n % 60)) -eq 0 ] && snapshot_runs; done) &
+    (n=0; until [ -f "$sw".snapshots-stop ]; do sleep 1; n=$((n + 1)); [ $((n % every)) -eq 0 ] && snapshot_runs; done) &
     local snapshots=$!
+    (sleep $((s + grace)) && { echo "$(date +%s) groups still running $grace s after the SIGTERM: killed"; pkill -KILL -f "qpa sweep --quiet --resume $sw"; } >> "$OUT/sweep.log") &
+    local watchdog=$!
     # (without the line MJX prints in each dm_control worker where MuJoCo Warp is missing: ~60 a call)
-    timeout -s TERM "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | grep --line-buffered -v '^Failed to import' \
+    timeout -s TERM -k "$grace" "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | grep --line-buffered -v '^Failed to import' \
       | stamp >> "$OUT/sweep.log"
+    kill $watchdog 2>/dev/null
     touch "$sw".snapshots-stop; wait $snapshots
     snapshot_runs
   }

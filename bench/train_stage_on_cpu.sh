@@ -28,15 +28,21 @@ chmod +x "$work/bin/python"
   echo 'esac'
 } > "$work/stage.sh"
 grep -q 'train_for' "$work/stage.sh" || { echo "gpu_call.sh has no train stage to run" >&2; exit 1; }
-OUT="$work/out" QPA_SWEEP_DIR="$work/sweep" PATH="$work/bin:$PATH" QPA_TRAIN_CONFIGS=configs/nav2d_surf.toml QPA_TRAIN_SETS="" QPA_TRAIN_WORKERS=1 \
+# (snapshots every 5 s, so that ps.log sees the groups running; a stage that hangs fails at 300 s, its group
+# processes killed)
+env -u QPA_KERNELS_S -u QPA_KERNELS_ARGS -u QPA_PRECISION -u QPA_STOP_GRACE_S OUT="$work/out" QPA_SWEEP_DIR="$work/sweep" \
+  PATH="$work/bin:$PATH" QPA_TRAIN_CONFIGS=configs/nav2d_surf.toml QPA_TRAIN_SETS="" QPA_TRAIN_WORKERS=1 QPA_SNAPSHOT_S=5 \
   QPA_TRAIN_S="${QPA_TRAIN_S:-20}" QPA_TRAIN_RESUME_S="${QPA_TRAIN_RESUME_S:-15}" \
-  bash "$work/stage.sh" --set run.total_steps=1000000 --set run.seeds=[0,1]
+  timeout -k 10 300 bash "$work/stage.sh" --set run.total_steps=1000000 --set 'run.seeds=[0,1]' \
+  || { rc=$?; pkill -KILL -f "$work/sweep"; echo "train stage on the CPU: the stage did not finish (exit $rc)" >&2; exit 1; }
+[ -f "$work/sweep/sweep.toml" ] || { echo "train stage on the CPU: the sweep is not in QPA_SWEEP_DIR" >&2; exit 1; }
 mkdir "$work/runs" && tar -xzf "$work/out/runs.tar.gz" -C "$work/runs"
 fail() { echo "train stage on the CPU: $1" >&2; echo "--- sweep.log" >&2; cat "$work/out/sweep.log" >&2; exit 1; }
 first=$(grep -o 'stopped by SIGTERM at step [0-9]*' "$work/runs/first-group-0.log" | grep -o '[0-9]*$') \
   || fail "the first part's group log has no stop (first-group-0.log)"
 grep -q "resumed 2 runs at step $first\$" "$work/runs/group-0.log" || fail "the second part did not resume at step $first (group-0.log)"
 grep -q 'stopped by SIGTERM at step' "$work/runs/group-0.log" || fail "the second part did not stop with a checkpoint (group-0.log)"
-[ -s "$work/runs/ps.log" ] || fail "no ps.log in the runs archive"
+grep -q -- "sweep --quiet --resume $work/sweep" "$work/runs/ps.log" || fail "ps.log never saw a group process"
+grep -q '^threads of [0-9]* by state: *[0-9]* [RSD]' "$work/runs/ps.log" || fail "ps.log has no group's thread states"
 grep -q '^[0-9]* resume in the same call' "$work/out/sweep.log" || fail "sweep.log does not mark the resume"
 echo "train stage on the CPU: stopped at step $first, resumed there in fresh processes, both parts' logs and ps.log archived"
