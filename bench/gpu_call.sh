@@ -256,6 +256,8 @@ train)
   # logs' snapshot folder beside it, emptied: an earlier call's logs came back with that call
   sw=$(realpath -m "${QPA_SWEEP_DIR:-/tmp/sweep}")
   rm -rf "$sw"-logs
+  # the group processes' command lines (distribute.rs starts each as `qpa sweep --quiet --resume DIR --group N`)
+  groups="qpa sweep --quiet --resume $sw"
   # A warm box keeps /tmp between calls: a later call resumes the sweep where SIGTERM (from `timeout`, well
   # inside the call's limit) checkpointed it. Extra args go to a new sweep (e.g. --set env.backend=mjx).
   # QPA_TRAIN_WORKERS=3: three groups (e.g. the three methods of issue 7) train side by side in their own
@@ -279,12 +281,12 @@ train)
   snapshot_runs() {
     [ -f "$sw"/sweep.toml ] || return 0
     mkdir -p "$sw"-logs
-    # each minute, whether the groups' processes are busy or waiting (CPU %, state, threads) and what the
+    # at each snapshot, whether the groups' processes are busy or waiting (CPU %, state, threads) and what the
     # card holds per process: tells a stuck group from a slow one (session 13's SURF and MRN after a resume)
     # (and each group's children, its env workers: a group waiting on a worker looks idle too)
     { echo "== $(date +%s)"; command -v ps pgrep > /dev/null || echo "no ps or pgrep here"
       ps -eo pid,ppid,stat,pcpu,rss,nlwp,etimes,args --sort=-pcpu | grep -E 'qpa (sweep|train)|PID' | grep -v grep | cut -c1-200
-      for p in $(pgrep -f "qpa sweep --quiet --resume $sw"); do
+      for p in $(pgrep -f "$groups"); do
         echo "threads of $p by state: $(ps -L -o stat= -p "$p" | cut -c1 | sort | uniq -c | tr -s ' \n' ' ')"
         ps -o pid=,stat=,pcpu=,rss=,args= --ppid "$p" | cut -c1-160 | sed "s/^/  child of $p: /"
       done
@@ -305,7 +307,7 @@ train)
     rm -f "$sw".snapshots-stop
     (n=0; until [ -f "$sw".snapshots-stop ]; do sleep 1; n=$((n + 1)); [ $((n % every)) -eq 0 ] && snapshot_runs; done) &
     local snapshots=$!
-    (sleep $((s + grace)) && { echo "$(date +%s) groups still running $grace s after the SIGTERM: killed"; pkill -KILL -f "qpa sweep --quiet --resume $sw"; } >> "$OUT/sweep.log") &
+    (sleep $((s + grace)) && { echo "$(date +%s) groups still running $grace s after the SIGTERM: killed"; pkill -KILL -f "$groups"; } >> "$OUT/sweep.log") &
     local watchdog=$!
     # (without the line MJX prints in each dm_control worker where MuJoCo Warp is missing: ~60 a call)
     timeout -s TERM -k "$grace" "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | grep --line-buffered -v '^Failed to import' \
