@@ -31,6 +31,12 @@ pub fn load_plans(path: &Path, sets: &[String]) -> Result<Vec<RunPlan>> {
     Ok(sweep::plans(&sources, sets)?.into_iter().map(|(_, p)| p).collect())
 }
 
+/// Whether stderr is a file or pipe (a sweep group's log, a cluster job's) rather than a terminal: such a log
+/// gets timing lines in place of the progress bar, and a line per feedback session phase.
+pub(crate) fn stderr_is_a_log() -> bool {
+    !std::io::stderr().is_terminal()
+}
+
 /// `qpa train`: every run of every config, grouped into batches, under `out`. Prints one line per run and,
 /// per configuration (config file and swept values), the mean over seeds of the last evaluation.
 pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
@@ -128,7 +134,7 @@ fn train_groups(
             None => None,
         };
         // a log file shows no progress bar: it gets a line of the loop's timing every evaluation instead
-        let report_every = (progress && !std::io::stderr().is_terminal()).then_some(group[0].config.run.eval_every);
+        let report_every = (progress && stderr_is_a_log()).then_some(group[0].config.run.eval_every);
         let opts = train::TrainOptions {
             progress,
             trace_losses: false,

@@ -323,7 +323,7 @@ impl Prefs {
         let runs = self.budgets.len();
         // (a log that is not a terminal, a sweep group's or a cluster job's, gets a line as each session starts
         // and one with its phases' times as it ends: a session that stalls shows which part it is in)
-        let log_phases = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let log_phases = crate::stderr_is_a_log();
         let t0 = std::time::Instant::now();
         if log_phases {
             eprintln!("session at step {step}: selecting queries and labelling");
