@@ -246,6 +246,61 @@ fn a_prefppo_sweep_killed_after_its_checkpoints_resumes_to_the_uninterrupted_log
 }
 
 #[test]
+fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_resumes_to_the_uninterrupted_logs() {
+    // (on the GPU box B-Pref's walker preset did not stop within 90 s of a SIGTERM: it looked for a stop
+    // only between rollouts, and one rollout with its 50 passes took longer.) Two shapes of the nav2d preset:
+    // one where nearly all the time is the update's (80 passes of 30 minibatches a rollout), one where nearly
+    // all of it is the rollout's (one pass of one minibatch); each is stopped at random moments until the stop
+    // lands in the phase it is made for, and every stop's resume must give the uninterrupted logs.
+    let preset = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");
+    let common = "--set run.seeds=[0,1] --set run.total_steps=2400 --set run.eval_every=960 --set query.max_feedback=2 --set reward.update=20";
+    let shapes = [
+        ("inside a rollout's update", "--set ppo.n_epochs=80 --set ppo.unsup_epochs=80 --set ppo.batch_size=16"),
+        ("inside a rollout (its step", "--set ppo.n_epochs=1 --set ppo.unsup_epochs=1 --set ppo.batch_size=480"),
+    ];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+    for (phase, sets) in shapes {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = vec!["--config".to_string(), preset.into()];
+        cfg.extend(common.split_whitespace().chain(sets.split_whitespace()).map(String::from));
+        let clean = tmp.path().join("clean");
+        let t0 = Instant::now();
+        // no periodic checkpoint: the only one is the one the signal asks for
+        let out = spawn(&sweep_args(&cfg, 1_000_000, &clean)).wait_with_output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let clean_secs = t0.elapsed().as_secs_f64();
+        let mut landed = false;
+        for attempt in 0..4 {
+            let stopped = tmp.path().join(format!("stopped{attempt}"));
+            let mut child = spawn(&sweep_args(&cfg, 1_000_000, &stopped));
+            std::thread::sleep(Duration::from_secs_f64(rng.random_range(0.3..0.7) * clean_secs));
+            assert!(child.try_wait().unwrap().is_none(), "the sweep finished before the signal: make it longer");
+            assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+            let out = child.wait_with_output().unwrap();
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(128 + 15), "exit code of a SIGTERM stop; stderr:\n{stderr}");
+            assert!(stderr.contains("stopped by SIGTERM at step"), "{stderr}");
+            let here = stderr.contains(phase);
+            let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), stopped.display().to_string()];
+            let out = spawn(&resume).wait_with_output().unwrap();
+            let resumed = String::from_utf8_lossy(&out.stderr);
+            assert!(out.status.success(), "{resumed}");
+            if here {
+                assert!(resumed.contains("resumed 2 runs at step") && resumed.contains(phase), "went on from inside: {resumed}");
+            }
+            assert_eq!(assert_same_logs_as(&clean, &stopped, &format!("{phase}, attempt {attempt}: ")), 6, "2 runs x train, eval, sessions");
+            if here {
+                let line = stderr.lines().find(|l| l.contains(phase)).unwrap_or_default();
+                eprintln!("{phase}: attempt {attempt} stopped {line}; its resume gave the uninterrupted logs");
+                landed = true;
+                break;
+            }
+        }
+        assert!(landed, "four SIGTERMs at random moments never landed {phase}");
+    }
+}
+
+#[test]
 fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupted_logs() {
     // (the GPU sweep of session 13 left SURF and MRN stalled after a resume at a session; on the CPU their
     // resumes from one step after a session must at least give the uninterrupted logs)

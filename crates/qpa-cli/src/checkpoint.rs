@@ -19,7 +19,7 @@ use qpa_learn::sac::{HostMetrics, SacState};
 use crate::pref::PrefsState;
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
 use crate::train::{EvalResult, OpenEpisodes, RunSummary};
-use crate::train_ppo::ObsNorm;
+use crate::train_ppo::{ObsNorm, PpoRollout};
 
 /// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.
 /// 2: the twin critics are one network of 2R slots (`nets::Critic`), its optimizer 2R slots.
@@ -148,7 +148,7 @@ impl GroupCheckpoint {
     }
 }
 
-/// PrefPPO's loop state at a rollout boundary (no rollout is in flight there: nothing of one is kept).
+/// PrefPPO's loop state (a rollout in flight, when there is one, is the checkpoint's `rollout`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PpoLoopState {
     pub steps: u64,
@@ -184,6 +184,8 @@ pub struct PpoCheckpoint {
     pub env: Vec<u8>,
     pub eval_env: Vec<u8>,
     pub prefs: PrefsState,
+    /// The rollout under way when a stop request came inside it (`None` for a checkpoint between rollouts).
+    pub rollout: Option<PpoRollout>,
 }
 
 impl PpoCheckpoint {

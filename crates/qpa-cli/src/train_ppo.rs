@@ -21,7 +21,7 @@ use anyhow::{Context, Result};
 use burn::tensor::Device;
 use rand::seq::SliceRandom;
 
-use qpa_core::config::RunPlan;
+use qpa_core::config::{PpoConfig, RunPlan};
 use qpa_core::rng::{Rng, Stream, stream};
 use qpa_learn::entropy::{RunningStd, knn_distance};
 use qpa_learn::PolicyLogProb;
@@ -84,6 +84,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let mut batch_reward = vec![f32::NAN; runs];
     let (mut steps, mut next_eval) = (0u64, cfg.run.eval_every);
     let (mut first_done, mut last_session) = (false, 0u64);
+    let mut resumed_rollout: Option<PpoRollout> = None;
     let mut prefs = match resume_from {
         None => Prefs::new(plans, dirs, o, a, spec.episode_len, device)?,
         Some(ck) => {
@@ -96,7 +97,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             (batch_reward, last, norm, act_rngs, mb_rngs) = (s.batch_reward, s.last, s.norm, s.act_rngs, s.mb_rngs);
             (unsup_obs, ent_std) = (s.unsup_obs, s.ent_std);
             s.records.restore(&mut summaries);
-            eprintln!("resumed {runs} runs at step {steps}");
+            resumed_rollout = ck.rollout;
+            match &resumed_rollout {
+                Some(ro) => eprintln!("resumed {runs} runs at step {steps}, {}", ro.position(p)),
+                None => eprintln!("resumed {runs} runs at step {steps}"),
+            }
             Prefs::resumed(plans, dirs, o, a, spec.episode_len, device, ck.prefs)?
         }
     };
@@ -105,10 +110,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
     let mut next_ckpt = steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every);
 
-    'rollouts: while steps < total {
-        // Between rollouts: a checkpoint every `every` steps, and at once on SIGINT/SIGTERM, then stop.
-        let stop = crate::stop::requested();
-        if let Some(c) = opts.checkpoint.as_ref().filter(|_| steps >= next_ckpt || stop.is_some()) {
+    // A stop request is honoured at the next environment step or minibatch. Between rollouts the checkpoint
+    // is the loop's state; inside one it also keeps the rollout so far and, once its update has begun, the
+    // update's progress ([`PpoRollout`]), and the resume goes on from there. (One rollout and its passes
+    // can take minutes: B-Pref's walker preset is 16,000 steps a run and 50 passes of 250 minibatches.)
+    macro_rules! save_checkpoint {
+        ($c:expr, $rollout:expr) => {{
             let state = PpoLoopState {
                 steps,
                 next_eval,
@@ -136,40 +143,66 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 env: env.save_state()?,
                 eval_env: eval_env.save_state()?,
                 prefs: prefs.snapshot()?,
+                rollout: $rollout,
             };
-            ck.save(&c.path)?;
-            while next_ckpt <= steps {
-                next_ckpt += every;
+            ck.save(&$c.path)?;
+        }};
+    }
+    macro_rules! stop_inside_rollout {
+        ($signal:expr, $rollout:expr) => {{
+            let ro: PpoRollout = $rollout;
+            eprintln!("{}", ro.position(p));
+            if let Some(c) = opts.checkpoint.as_ref() {
+                save_checkpoint!(c, Some(ro));
             }
-        }
-        if let Some(signal) = stop {
             close(&bar, &mut train_logs, &mut eval_logs)?;
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
-            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
-        }
-        if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
-            let ts = Instant::now();
-            let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
-            crate::train::stop_runs(diverged, &mut summaries)?;
-            (first_done, last_session) = (true, steps);
-            ppo.reset_value();
-            timing.sessions += ts.elapsed().as_secs_f64();
-        }
-        let unsup = steps < p.unsup_steps;
+            return Err(crate::stop::Stopped { signal: $signal, step: Some(steps), checkpoint, labelling: false }.into());
+        }};
+    }
+
+    'rollouts: while steps < total {
+        let mut ro = match resumed_rollout.take() {
+            // resumed inside a rollout: its start's checkpoint and session are behind it
+            Some(ro) => ro,
+            None => {
+                // Between rollouts: a checkpoint every `every` steps, and at once on SIGINT/SIGTERM, then stop.
+                let stop = crate::stop::requested();
+                if let Some(c) = opts.checkpoint.as_ref().filter(|_| steps >= next_ckpt || stop.is_some()) {
+                    save_checkpoint!(c, None);
+                    while next_ckpt <= steps {
+                        next_ckpt += every;
+                    }
+                }
+                if let Some(signal) = stop {
+                    close(&bar, &mut train_logs, &mut eval_logs)?;
+                    let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
+                    return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
+                }
+                if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
+                    let ts = Instant::now();
+                    let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
+                    crate::train::stop_runs(diverged, &mut summaries)?;
+                    (first_done, last_session) = (true, steps);
+                    ppo.reset_value();
+                    timing.sessions += ts.elapsed().as_secs_f64();
+                }
+                PpoRollout::new(steps < p.unsup_steps, t_len * n, o, a)
+            }
+        };
         // the rollout, rows [t, R·E]
-        let mut r_obs = Vec::with_capacity(t_len * n * o);
-        let mut r_act = Vec::with_capacity(t_len * n * a);
-        let (mut r_rew, mut r_val, mut r_logp, mut r_done) =
-            (Vec::with_capacity(t_len * n), Vec::with_capacity(t_len * n), Vec::with_capacity(t_len * n), Vec::with_capacity(t_len * n));
-        let mut noise = Vec::new();
-        for t in 0..t_len {
+        while ro.t < t_len {
+            if let Some(signal) = crate::stop::requested() {
+                stop_inside_rollout!(signal, ro);
+            }
+            let t = ro.t;
             // gSDE keeps its exploration matrices for `sde_freq` steps; plain Gaussian noise is fresh each step
             if !p.use_sde || t % p.sde_freq == 0 {
-                noise = normals(&mut act_rngs, e * noise_len);
+                ro.noise = normals(&mut act_rngs, e * noise_len);
             }
             let t0 = Instant::now();
             let nobs = norm.normalize(&raw, e);
-            let acted = ppo.act(nobs.clone(), e, Some(&noise));
+            let acted = ppo.act(nobs.clone(), e, Some(&ro.noise));
             let mut clipped: Vec<f32> = acted.action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
             crate::train::contain_non_finite_actions(&mut clipped, e * a, steps, &mut summaries)?;
             let t1 = Instant::now();
@@ -179,7 +212,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             let t2 = Instant::now();
             timing.env += (t2 - t1).as_secs_f64();
             // the agent's reward (state entropy, or r̂) counts as update work, as in the SAC loop
-            let reward = if unsup {
+            let reward = if ro.unsup {
                 state_entropy(&raw, &mut unsup_obs, &mut ent_std, runs, e, o, cfg.pebble.knn_k, device)
             } else {
                 prefs.predict_step(&raw, &clipped).0
@@ -229,12 +262,13 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     next_id[r] += 1;
                 }
             }
-            r_obs.extend_from_slice(&nobs);
-            r_act.extend_from_slice(&acted.action);
-            r_rew.extend_from_slice(&reward);
-            r_val.extend_from_slice(&acted.value);
-            r_logp.extend_from_slice(&acted.log_prob);
-            r_done.extend((0..n).map(|i| res.terminated[i] || res.truncated[i] || res.diverged(i)));
+            ro.obs.extend_from_slice(&nobs);
+            ro.act.extend_from_slice(&acted.action);
+            ro.rew.extend_from_slice(&reward);
+            ro.val.extend_from_slice(&acted.value);
+            ro.logp.extend_from_slice(&acted.log_prob);
+            ro.done.extend((0..n).map(|i| res.terminated[i] || res.truncated[i] || res.diverged(i)));
+            ro.t += 1;
             raw = res.obs;
             norm.update(&raw, e);
 
@@ -272,54 +306,67 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
         // Advantages, then `epochs` passes of per-run shuffled minibatches.
         let t_upd = Instant::now();
-        let last_values = ppo.values(norm.normalize(&raw, e), e);
-        let (adv, ret) = gae(&r_rew, &r_val, &r_done, &last_values, n, p.gamma, p.gae_lambda);
-        for r in 0..runs {
-            let sum: f64 = (0..t_len).flat_map(|t| (0..e).map(move |k| t * n + r * e + k)).map(|j| r_rew[j] as f64).sum();
-            batch_reward[r] = (sum / (t_len * e) as f64) as f32;
+        if ro.update.is_none() {
+            let last_values = ppo.values(norm.normalize(&raw, e), e);
+            let (adv, ret) = gae(&ro.rew, &ro.val, &ro.done, &last_values, n, p.gamma, p.gae_lambda);
+            for r in 0..runs {
+                let sum: f64 = (0..t_len).flat_map(|t| (0..e).map(move |k| t * n + r * e + k)).map(|j| ro.rew[j] as f64).sum();
+                batch_reward[r] = (sum / (t_len * e) as f64) as f32;
+            }
+            let clip = clip_range(p.clip_init, p.clip_decay_steps, total, steps);
+            ro.update = Some(UpdateProgress { adv, ret, clip, epoch: 0, start: 0, perms: Vec::new() });
         }
-        let clip = clip_range(p.clip_init, p.clip_decay_steps, total, steps);
-        let epochs = if unsup { p.unsup_epochs } else { p.n_epochs };
+        let epochs = if ro.unsup { p.unsup_epochs } else { p.n_epochs };
         let rows = t_len * e;
-        for _ in 0..epochs {
-            let perms: Vec<Vec<usize>> = mb_rngs
-                .iter_mut()
-                .map(|rng| {
-                    let mut v: Vec<usize> = (0..rows).collect();
-                    v.shuffle(rng);
-                    v
-                })
-                .collect();
-            let mut start = 0;
-            while start < rows {
-                let size = p.batch_size.min(rows - start);
-                let mut mb = Minibatch {
-                    batch: size,
-                    obs: Vec::with_capacity(runs * size * o),
-                    act: Vec::with_capacity(runs * size * a),
-                    old_log_prob: Vec::with_capacity(runs * size),
-                    advantages: Vec::with_capacity(runs * size),
-                    returns: Vec::with_capacity(runs * size),
-                };
-                for (r, perm) in perms.iter().enumerate() {
-                    for &idx in &perm[start..start + size] {
-                        // rollout row of run r's transition idx = (t, k)
-                        let j = (idx / e) * n + r * e + idx % e;
-                        mb.obs.extend_from_slice(&r_obs[j * o..(j + 1) * o]);
-                        mb.act.extend_from_slice(&r_act[j * a..(j + 1) * a]);
-                        mb.old_log_prob.push(r_logp[j]);
-                        mb.advantages.push(adv[j]);
-                        mb.returns.push(ret[j]);
-                    }
+        loop {
+            let u = ro.update.as_mut().expect("set above");
+            if u.epoch == epochs {
+                break;
+            }
+            if u.perms.is_empty() {
+                u.perms = mb_rngs
+                    .iter_mut()
+                    .map(|rng| {
+                        let mut v: Vec<usize> = (0..rows).collect();
+                        v.shuffle(rng);
+                        v
+                    })
+                    .collect();
+            }
+            if let Some(signal) = crate::stop::requested() {
+                stop_inside_rollout!(signal, ro);
+            }
+            let size = p.batch_size.min(rows - u.start);
+            let mut mb = Minibatch {
+                batch: size,
+                obs: Vec::with_capacity(runs * size * o),
+                act: Vec::with_capacity(runs * size * a),
+                old_log_prob: Vec::with_capacity(runs * size),
+                advantages: Vec::with_capacity(runs * size),
+                returns: Vec::with_capacity(runs * size),
+            };
+            for (r, perm) in u.perms.iter().enumerate() {
+                for &idx in &perm[u.start..u.start + size] {
+                    // rollout row of run r's transition idx = (t, k)
+                    let j = (idx / e) * n + r * e + idx % e;
+                    mb.obs.extend_from_slice(&ro.obs[j * o..(j + 1) * o]);
+                    mb.act.extend_from_slice(&ro.act[j * a..(j + 1) * a]);
+                    mb.old_log_prob.push(ro.logp[j]);
+                    mb.advantages.push(u.adv[j]);
+                    mb.returns.push(u.ret[j]);
                 }
-                let m = ppo.update(&mb, clip);
-                if opts.trace_losses {
-                    for (r, s) in summaries.iter_mut().enumerate() {
-                        s.loss_trace.push([m.value_loss[r], m.policy_loss[r]]);
-                    }
+            }
+            let m = ppo.update(&mb, u.clip);
+            if opts.trace_losses {
+                for (r, s) in summaries.iter_mut().enumerate() {
+                    s.loss_trace.push([m.value_loss[r], m.policy_loss[r]]);
                 }
-                last = Some(m);
-                start += size;
+            }
+            last = Some(m);
+            u.start += size;
+            if u.start == rows {
+                (u.epoch, u.start) = (u.epoch + 1, 0);
+                u.perms.clear();
             }
         }
         if let Some(m) = &last {
@@ -331,6 +378,64 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let timing = timing.so_far(t_start, steps - steps_from);
     summaries.iter_mut().for_each(|s| s.timing = timing.clone());
     Ok(summaries)
+}
+
+/// A rollout under way, as a checkpoint made inside it keeps it: its steps so far (`t` of `ppo.n_steps`;
+/// rows `[t, R·E]` of each buffer, the observations normalised as the networks saw them), gSDE's current
+/// exploration noise and, once every step is taken, its update's progress.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct PpoRollout {
+    /// A pretraining rollout (decided when it began: its reward is the state entropy, its passes `unsup_epochs`).
+    unsup: bool,
+    t: usize,
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    rew: Vec<f32>,
+    val: Vec<f32>,
+    logp: Vec<f32>,
+    done: Vec<bool>,
+    noise: Vec<f32>,
+    update: Option<UpdateProgress>,
+}
+
+/// A rollout's update under way: its advantages, returns and clip range, the pass and the first row of its
+/// next minibatch, and that pass's per-run shuffles of the rows (empty between passes: the next pass draws
+/// them from the minibatch streams).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct UpdateProgress {
+    adv: Vec<f32>,
+    ret: Vec<f32>,
+    clip: f64,
+    epoch: usize,
+    start: usize,
+    perms: Vec<Vec<usize>>,
+}
+
+impl PpoRollout {
+    /// An empty rollout with room for `rows` = `n_steps` · R·E transitions of `o`-dim observations, `a`-dim actions.
+    fn new(unsup: bool, rows: usize, o: usize, a: usize) -> Self {
+        PpoRollout {
+            unsup,
+            t: 0,
+            obs: Vec::with_capacity(rows * o),
+            act: Vec::with_capacity(rows * a),
+            rew: Vec::with_capacity(rows),
+            val: Vec::with_capacity(rows),
+            logp: Vec::with_capacity(rows),
+            done: Vec::with_capacity(rows),
+            noise: Vec::new(),
+            update: None,
+        }
+    }
+
+    /// Where in the rollout this is, for the stop and resume lines.
+    fn position(&self, p: &PpoConfig) -> String {
+        let passes = if self.unsup { p.unsup_epochs } else { p.n_epochs };
+        match &self.update {
+            None => format!("inside a rollout (its step {} of {})", self.t, p.n_steps),
+            Some(u) => format!("inside a rollout's update (pass {} of {passes}, at row {})", u.epoch + 1, u.start),
+        }
+    }
 }
 
 /// The policy as the sessions' log-likelihood diagnostic sees it: on raw observations, normalised here.
