@@ -17,7 +17,7 @@
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
 #   reward the reward-model and relabel rows (f32) alone beside their PyTorch baseline (bench/torch_reward.py),
-#          then a long f16 SAC row at R = 15 (~9 min)
+#          then long f16 SAC rows at QPA_RUNS (default 15; e.g. 240,480 for the largest R) (~9 min)
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min); `sac --kernels` also
 #          lists the kernels of one update at the largest R (launches, device time each, the device's idle time)
 #   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
@@ -170,9 +170,10 @@ cache)
   ;;
 reward)
   # the reward-model minibatch and whole-buffer relabel (500k transitions per run) rows alone (no SAC rows),
-  # R = 1, 5, 15, at each of QPA_PRECISION (default f32); then the f16 SAC row at R = 15 timed over
-  # QPA_SAC_ITERS calls (session 9: 5 calls gave 41.5 ms, where a whole training step of the same 15 runs
-  # took 19.6 ms)
+  # R = 1, 5, 15, at each of QPA_PRECISION (default f32); then the f16 SAC rows at QPA_RUNS (default 15)
+  # timed over QPA_SAC_ITERS calls (session 9: 5 calls gave 41.5 ms, where a whole training step of the same
+  # 15 runs took 19.6 ms). QPA_RUNS=240,480 makes those rows the largest-R measurement: each row saves itself
+  # with its device memory before the next, larger one, which may run out of memory
   # the PyTorch baseline of the same two workloads first (batched bmm and the reference's loop over runs)
   timeout "${QPA_TORCH_REWARD_S:-120}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
   # (the reward model keeps f32 operands at every precision since session 10: one pass is enough)
@@ -180,7 +181,7 @@ reward)
     timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device vulkan --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
       --matmul 1024 --out "$OUT/reward_$prec.md" 2>&1 | stamp > "$OUT/reward_$prec.log"
   done
-  timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs 15 --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
+  timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
     --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
   ;;
 sac)
