@@ -170,39 +170,46 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
 }
 
 #[test]
-fn a_damaged_checkpoint_is_refused_by_name_and_the_logs_are_kept() {
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("s");
-    let cfg = write(tmp.path(), "c.toml", crate::util::TINY_NAV2D);
-    let ok = Command::new(qpa())
-        .args(["sweep", "--quiet", "--checkpoint-every", "60", "--out", out.to_str().unwrap(), "--config", cfg.to_str().unwrap()])
-        .args(["--set", "run.total_steps=3000"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    // let it write a checkpoint, then stop it and damage the checkpoint
-    let ck_dir = out.join(".checkpoints");
-    let mut child = ok;
-    let t0 = Instant::now();
-    // (the group's lock file is there from the start: wait for the checkpoint itself)
-    let has_ckpt = || std::fs::read_dir(&ck_dir).map(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt"))).unwrap_or(false);
-    while t0.elapsed() < Duration::from_secs(60) && !has_ckpt() {
-        std::thread::sleep(Duration::from_millis(10));
+fn a_damaged_checkpoint_or_one_of_another_layout_is_refused_by_name_and_the_logs_are_kept() {
+    // (every layout begins with its version number, one byte while it is below 128)
+    let damages: [(&str, fn(&mut Vec<u8>), &str); 2] = [
+        ("cut in half", |b| b.truncate(b.len() / 2), "is damaged"),
+        ("of layout 1", |b| b[0] = 1, "has layout version 1, this qpa reads"),
+    ];
+    for (what, damage, refusal) in damages {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("s");
+        let cfg = write(tmp.path(), "c.toml", crate::util::TINY_NAV2D);
+        let mut child = Command::new(qpa())
+            .args(["sweep", "--quiet", "--checkpoint-every", "60", "--out", out.to_str().unwrap(), "--config", cfg.to_str().unwrap()])
+            .args(["--set", "run.total_steps=3000"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        // let it write a checkpoint, then stop it and damage the checkpoint
+        let ck_dir = out.join(".checkpoints");
+        let t0 = Instant::now();
+        // (the group's lock file is there from the start: wait for the checkpoint itself)
+        let has_ckpt = || std::fs::read_dir(&ck_dir).map(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt"))).unwrap_or(false);
+        while t0.elapsed() < Duration::from_secs(60) && !has_ckpt() {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        child.kill().unwrap();
+        child.wait().unwrap();
+        let ck = std::fs::read_dir(&ck_dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "ckpt")).unwrap();
+        let mut bytes = std::fs::read(&ck).unwrap();
+        damage(&mut bytes);
+        std::fs::write(&ck, &bytes).unwrap();
+        let run = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("train.csv").exists()).unwrap();
+        let before = std::fs::read(run.join("train.csv")).unwrap();
+        let res = Command::new(qpa()).args(["sweep", "--quiet", "--resume", out.to_str().unwrap()]).output().unwrap();
+        assert!(!res.status.success(), "a checkpoint {what} was resumed");
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(err.contains(refusal) && err.contains(&ck.display().to_string()), "a checkpoint {what}: {err}");
+        assert_eq!(std::fs::read(run.join("train.csv")).unwrap(), before, "a refused resume changes no log ({what})");
     }
-    std::thread::sleep(Duration::from_millis(100));
-    child.kill().unwrap();
-    child.wait().unwrap();
-    let ck = std::fs::read_dir(&ck_dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "ckpt")).unwrap();
-    let bytes = std::fs::read(&ck).unwrap();
-    std::fs::write(&ck, &bytes[..bytes.len() / 2]).unwrap();
-    let run = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("train.csv").exists()).unwrap();
-    let before = std::fs::read(run.join("train.csv")).unwrap();
-    let res = Command::new(qpa()).args(["sweep", "--quiet", "--resume", out.to_str().unwrap()]).output().unwrap();
-    assert!(!res.status.success());
-    let err = String::from_utf8_lossy(&res.stderr);
-    assert!(err.contains("is damaged") && err.contains(&ck.display().to_string()), "{err}");
-    assert_eq!(std::fs::read(run.join("train.csv")).unwrap(), before, "a refused resume changes no log");
 }
 
 #[test]
@@ -248,15 +255,17 @@ fn a_prefppo_sweep_killed_after_its_checkpoints_resumes_to_the_uninterrupted_log
 #[test]
 fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_resumes_to_the_uninterrupted_logs() {
     // (on the GPU box B-Pref's walker preset did not stop within 90 s of a SIGTERM: it looked for a stop
-    // only between rollouts, and one rollout with its 50 passes took longer.) Two shapes of the nav2d preset:
+    // only between rollouts, and one rollout with its 50 pretraining passes took longer.) Two shapes of the nav2d preset:
     // one where nearly all the time is the update's (80 passes of 30 minibatches a rollout), one where nearly
     // all of it is the rollout's (one pass of one minibatch); each is stopped at random moments until the stop
     // lands in the phase it is made for, and every stop's resume must give the uninterrupted logs.
     let preset = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");
-    let common = "--set run.seeds=[0,1] --set run.total_steps=2400 --set run.eval_every=960 --set query.max_feedback=2 --set reward.update=20";
+    // (evaluations mid-rollout, at 1008 and 2000: one on a rollout's last step would take a stop during it
+    // at the update's first minibatch)
+    let common = "--set run.seeds=[0,1] --set run.total_steps=2400 --set run.eval_every=1000 --set query.max_feedback=2 --set reward.update=20";
     let shapes = [
         ("inside a rollout's update", "--set ppo.n_epochs=80 --set ppo.unsup_epochs=80 --set ppo.batch_size=16"),
-        ("inside a rollout (its step", "--set ppo.n_epochs=1 --set ppo.unsup_epochs=1 --set ppo.batch_size=480"),
+        ("inside a rollout (after", "--set ppo.n_epochs=1 --set ppo.unsup_epochs=1 --set ppo.batch_size=480"),
     ];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
     for (phase, sets) in shapes {
@@ -274,10 +283,14 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
             let stopped = tmp.path().join(format!("stopped{attempt}"));
             let mut child = spawn(&sweep_args(&cfg, 1_000_000, &stopped));
             std::thread::sleep(Duration::from_secs_f64(rng.random_range(0.3..0.7) * clean_secs));
-            assert!(child.try_wait().unwrap().is_none(), "the sweep finished before the signal: make it longer");
-            assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+            // (a sweep that finished before the signal, on a less loaded machine than the clean one saw, is
+            // an attempt that landed nowhere)
+            let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
             let out = child.wait_with_output().unwrap();
             let stderr = String::from_utf8_lossy(&out.stderr);
+            if out.status.success() {
+                continue;
+            }
             assert_eq!(out.status.code(), Some(128 + 15), "exit code of a SIGTERM stop; stderr:\n{stderr}");
             assert!(stderr.contains("stopped by SIGTERM at step"), "{stderr}");
             let here = stderr.contains(phase);

@@ -25,7 +25,8 @@ use crate::train_ppo::{ObsNorm, PpoRollout};
 /// 2: the twin critics are one network of 2R slots (`nets::Critic`), its optimizer 2R slots.
 /// 3: `eval.csv` has a `diverged_episodes` column (a resumed run appends to its file); the replay buffer
 ///    keeps RUNE's bonus column.
-pub(crate) const VERSION: u32 = 3;
+/// 4: a PrefPPO checkpoint keeps the rollout under way when a stop came inside one (`PpoCheckpoint::rollout`).
+pub(crate) const VERSION: u32 = 4;
 
 /// Where and how often a group saves itself.
 #[derive(Debug, Clone, PartialEq)]
@@ -221,6 +222,12 @@ fn write_atomic<T: Serialize>(value: &T, path: &Path) -> Result<()> {
 
 fn read<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+    // every layout starts with its version: another layout is refused by its number before the rest is read
+    if let Ok((version, _)) = postcard::take_from_bytes::<u32>(&bytes)
+        && version != VERSION
+    {
+        bail!("checkpoint {} has layout version {version}, this qpa reads {VERSION}", path.display());
+    }
     postcard::from_bytes(&bytes).with_context(|| format!("checkpoint {} is damaged or from another qpa version", path.display()))
 }
 

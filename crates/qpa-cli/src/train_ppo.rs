@@ -108,12 +108,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     // the timing counts the steps this process trains (a resumed group's start at its checkpoint's step)
     let steps_from = steps;
     let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
-    let mut next_ckpt = steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every);
+    // (counted from the rollout's start when resumed inside one: periodic checkpoints fall between rollouts)
+    let rollout_start = steps - resumed_rollout.as_ref().map_or(0, |ro| (ro.t * e) as u64);
+    let mut next_ckpt = rollout_start.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every);
 
     // A stop request is honoured at the next environment step or minibatch. Between rollouts the checkpoint
     // is the loop's state; inside one it also keeps the rollout so far and, once its update has begun, the
     // update's progress ([`PpoRollout`]), and the resume goes on from there. (One rollout and its passes
-    // can take minutes: B-Pref's walker preset is 16,000 steps a run and 50 passes of 250 minibatches.)
+    // can take minutes: B-Pref's walker preset is 16,000 steps a run and then 250 minibatches a pass, 50
+    // passes while pretraining and 20 after.)
     macro_rules! save_checkpoint {
         ($c:expr, $rollout:expr) => {{
             let state = PpoLoopState {
@@ -432,7 +435,7 @@ impl PpoRollout {
     fn position(&self, p: &PpoConfig) -> String {
         let passes = if self.unsup { p.unsup_epochs } else { p.n_epochs };
         match &self.update {
-            None => format!("inside a rollout (its step {} of {})", self.t, p.n_steps),
+            None => format!("inside a rollout (after {} of its {} steps)", self.t, p.n_steps),
             Some(u) => format!("inside a rollout's update (pass {} of {passes}, at row {})", u.epoch + 1, u.start),
         }
     }
