@@ -36,3 +36,20 @@ def test_the_env_bench_imports_and_parses_its_arguments():
     r = subprocess.run([sys.executable, "-m", "jax_env.bench", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "--backends" in r.stdout and "--cpu-threads" in r.stdout
+
+
+def test_importing_jax_env_without_mujoco_warp_prints_nothing():
+    # (the GPU box has no MuJoCo Warp: MJX's own "Failed to import warp" line came from every env worker)
+    hide = "import sys; sys.modules['warp'] = None; "
+    raw = subprocess.run([sys.executable, "-c", hide + "from mujoco import mjx"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert raw.returncode == 0, raw.stderr[-2000:]
+    if "Failed to import" not in raw.stdout:
+        import pytest
+
+        pytest.skip("this MJX prints nothing when Warp is missing")
+    ours = subprocess.run(
+        [sys.executable, "-c", hide + "import jax_env.walker, jax_env.cpu_pool; from jax_env import make_task"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert ours.returncode == 0, ours.stderr[-2000:]
+    assert ours.stdout == "", ours.stdout
