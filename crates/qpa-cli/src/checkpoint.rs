@@ -144,7 +144,7 @@ impl GroupCheckpoint {
     /// Read a checkpoint made by the group whose run directories are `runs`.
     pub fn load(path: &Path, runs: &[String]) -> Result<Self> {
         let ck: GroupCheckpoint = read(path)?;
-        check(path, ck.version, &ck.runs, runs)?;
+        check(path, &ck.runs, runs)?;
         Ok(ck)
     }
 }
@@ -196,7 +196,7 @@ impl PpoCheckpoint {
 
     pub fn load(path: &Path, runs: &[String]) -> Result<Self> {
         let ck: PpoCheckpoint = read(path)?;
-        check(path, ck.version, &ck.runs, runs)?;
+        check(path, &ck.runs, runs)?;
         Ok(ck)
     }
 }
@@ -231,11 +231,8 @@ fn read<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     postcard::from_bytes(&bytes).with_context(|| format!("checkpoint {} is damaged or from another qpa version", path.display()))
 }
 
-/// A checkpoint of this layout, made by the group whose run directories are `runs`.
-fn check(path: &Path, version: u32, found: &[String], runs: &[String]) -> Result<()> {
-    if version != VERSION {
-        bail!("checkpoint {} has layout version {version}, this qpa reads {VERSION}", path.display());
-    }
+/// A checkpoint (of this layout: [`read`] refused any other) made by the group whose run directories are `runs`.
+fn check(path: &Path, found: &[String], runs: &[String]) -> Result<()> {
     if found != runs {
         bail!("checkpoint {} belongs to runs [{}], not [{}]", path.display(), found.join(", "), runs.join(", "));
     }

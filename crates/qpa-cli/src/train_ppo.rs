@@ -151,12 +151,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             ck.save(&$c.path)?;
         }};
     }
-    macro_rules! stop_inside_rollout {
+    // (`$rollout`: the rollout under way, `None` between rollouts)
+    macro_rules! stop_here {
         ($signal:expr, $rollout:expr) => {{
-            let ro: PpoRollout = $rollout;
-            eprintln!("{}", ro.position(p));
+            let ro: Option<PpoRollout> = $rollout;
+            if let Some(ro) = &ro {
+                eprintln!("{}", ro.position(p));
+            }
             if let Some(c) = opts.checkpoint.as_ref() {
-                save_checkpoint!(c, Some(ro));
+                save_checkpoint!(c, ro);
             }
             close(&bar, &mut train_logs, &mut eval_logs)?;
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
@@ -169,18 +172,15 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             // resumed inside a rollout: its start's checkpoint and session are behind it
             Some(ro) => ro,
             None => {
-                // Between rollouts: a checkpoint every `every` steps, and at once on SIGINT/SIGTERM, then stop.
-                let stop = crate::stop::requested();
-                if let Some(c) = opts.checkpoint.as_ref().filter(|_| steps >= next_ckpt || stop.is_some()) {
+                // Between rollouts: at once on SIGINT/SIGTERM a checkpoint and stop, else one every `every` steps.
+                if let Some(signal) = crate::stop::requested() {
+                    stop_here!(signal, None);
+                }
+                if let Some(c) = opts.checkpoint.as_ref().filter(|_| steps >= next_ckpt) {
                     save_checkpoint!(c, None);
                     while next_ckpt <= steps {
                         next_ckpt += every;
                     }
-                }
-                if let Some(signal) = stop {
-                    close(&bar, &mut train_logs, &mut eval_logs)?;
-                    let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
-                    return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
                 }
                 if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
                     let ts = Instant::now();
@@ -196,7 +196,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         // the rollout, rows [t, R·E]
         while ro.t < t_len {
             if let Some(signal) = crate::stop::requested() {
-                stop_inside_rollout!(signal, ro);
+                stop_here!(signal, Some(ro));
             }
             let t = ro.t;
             // gSDE keeps its exploration matrices for `sde_freq` steps; plain Gaussian noise is fresh each step
@@ -337,7 +337,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     .collect();
             }
             if let Some(signal) = crate::stop::requested() {
-                stop_inside_rollout!(signal, ro);
+                stop_here!(signal, Some(ro));
             }
             let size = p.batch_size.min(rows - u.start);
             let mut mb = Minibatch {
