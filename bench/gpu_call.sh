@@ -17,7 +17,8 @@
 #   cache  (a build with the kernel-cache feature) the f16 SAC row at R = 15 twice in fresh processes, the
 #          second starting from the first's kernel cache (cubecl's and the driver's pipeline cache).
 #   reward the reward-model and relabel rows (f32) alone beside their PyTorch baseline (bench/torch_reward.py),
-#          then long f16 SAC rows at QPA_RUNS (default 15; e.g. 240,480 for the largest R) (~9 min)
+#          with QPA_CHECK_CPU=N the device-vs-CPU check (f32, N updates), then long f16 SAC rows at QPA_RUNS
+#          (default 15; e.g. 240,480 for the largest R) (~9 min)
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min); `sac --kernels` also
 #          lists the kernels of one update at the largest R (launches, device time each, the device's idle time)
 #   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
@@ -181,6 +182,14 @@ reward)
     timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device vulkan --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
       --matmul 1024 --out "$OUT/reward_$prec.md" 2>&1 | stamp > "$OUT/reward_$prec.log"
   done
+  # QPA_CHECK_CPU=N: then, in its own process (QPA_CHECK_S, default 90 s), the device at f32 against the CPU
+  # backend from the same start over N SAC updates and N/2 reward minibatches (`--check-cpu`, saved before
+  # the R = 1 reward rows that follow it, which the limit may cut), after the reward stage's rows so that
+  # their kernels are in the kernel cache
+  if [ -n "${QPA_CHECK_CPU:-}" ]; then
+    timeout "${QPA_CHECK_S:-90}" python -m qpa bench --device vulkan --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
+      --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log"
+  fi
   timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
     --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
   ;;
