@@ -12,6 +12,10 @@ The minibatch is timed three ways:
 - `batched_per_snippet`: batched, r-hat of every snippet step (the snippets copied out, zero-padded, masked).
 - `reference_loop`: as the reference trains its runs, one nn.Sequential per run stepped one after another in
   one process, per snippet.
+- `reference_host`: the same, with the host side the reference has and the rows above leave out (they hold
+  one minibatch on the device): every step of every run draws its minibatch on the host (its labelled pairs
+  by a fresh permutation, new snippets cut at random starts and lengths) and copies it to the device. qpa's
+  rows do this host work too (gather, fresh windows, upload).
 
 Every timed call synchronises the device (the relabel's read-back does).
 
@@ -155,6 +159,36 @@ def minibatch_reference(r, dim, a, gen, device):
     return step
 
 
+def minibatch_reference_host(r, dim, a, gen, device):
+    """`minibatch_reference` with the reference's host side: each run's step gathers its minibatch from a host
+    buffer of labelled pairs and cuts fresh snippets there (vectorised, as numpy would), then copies it over."""
+    nets = [reference_net(dim, a.hidden, a.layers, device) for _ in range(r)]
+    opts = [torch.optim.Adam(n.parameters(), lr=3e-4) for n in nets]
+    segs = torch.randn(a.pairs, 2, SEG, dim, generator=gen)  # the labelled pairs, on the host
+    labels = torch.randint(0, 2, (a.pairs,), generator=gen)
+    n, steps = a.pairs * SNIPPETS, torch.arange(MAX_LEN)
+
+    def host_minibatch():
+        order = torch.randperm(a.pairs, generator=gen)
+        src = segs[order].repeat_interleave(SNIPPETS, dim=0)  # [n, 2, SEG, dim]
+        lens = torch.randint(MIN_LEN, MAX_LEN + 1, (n, 1, 1), generator=gen)  # a pair's two snippets share a length
+        starts = (torch.rand(n, 2, 1, generator=gen) * (SEG - lens + 1)).long()
+        at = (starts + steps).clamp(max=SEG - 1)  # [n, 2, MAX_LEN]
+        mask = (steps < lens).expand(n, 2, MAX_LEN).unsqueeze(-1).float()
+        x = torch.gather(src, 2, at.unsqueeze(-1).expand(n, 2, MAX_LEN, dim)) * mask
+        return x.to(device), mask.to(device), labels[order].repeat_interleave(SNIPPETS).to(device)
+
+    def step():
+        for net, opt in zip(nets, opts):
+            x, mask, y = host_minibatch()
+            loss = bt_loss(snippet_logits(net(x), mask), y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+    return step
+
+
 def relabel_batched(r, dim, a, gen, device):
     ps = [p.detach() for p in batched_params(r, [dim] + [a.hidden] * a.layers + [1], device)]
     rows = torch.randn(a.relabel, dim, generator=gen)  # the host buffer, shared by the runs as in qpa's row
@@ -194,6 +228,7 @@ def main():
             ("batched_per_step", lambda: minibatch_batched(r, dim, a, gen, a.device, True)),
             ("batched_per_snippet", lambda: minibatch_batched(r, dim, a, gen, a.device, False)),
             ("reference_loop", lambda: minibatch_reference(r, dim, a, gen, a.device)),
+            ("reference_host", lambda: minibatch_reference_host(r, dim, a, gen, a.device)),
         )
         for kind, make in kinds:
             t = time_calls(make(), a.iters, a.device)
