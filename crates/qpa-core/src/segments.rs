@@ -200,6 +200,12 @@ impl Window {
     pub fn mask_into(&self, stored: usize, out: &mut Vec<f32>) {
         out.extend((0..stored).map(|t| if t >= self.start && t < self.start + self.len { 1.0 } else { 0.0 }));
     }
+
+    /// Write the window as its bounds `[start, end)`, the form a device turns into the mask of
+    /// [`Window::mask_into`] (two numbers instead of one per stored step).
+    pub fn bounds_into(&self, out: &mut Vec<f32>) {
+        out.extend([self.start as f32, (self.start + self.len) as f32]);
+    }
 }
 
 /// A pair of windows with one shared length in `[min_len, max_len]` and independent starts, inside
@@ -324,5 +330,8 @@ mod tests {
         let mut m = vec![];
         Window { start: 1, len: 2 }.mask_into(4, &mut m);
         assert_eq!(m, vec![0.0, 1.0, 1.0, 0.0]);
+        let mut b = vec![];
+        Window { start: 1, len: 2 }.bounds_into(&mut b);
+        assert_eq!(b, vec![1.0, 3.0]);
     }
 }

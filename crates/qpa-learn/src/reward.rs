@@ -5,11 +5,14 @@
 //! Training follows the references' two schedules (see `RewardSchedule`), in lockstep over runs: each run
 //! walks its own permutations and stops on its own; a stopped slot sits out of [`MaskedAdam`] untouched.
 //! QPA's snippets and SURF's crops are 0/1 windows over the stored segments, drawn afresh for every
-//! member and minibatch; the summed reward is taken over the window only. Minibatches are gathered on the
-//! host from the runs' buffers (the buffers can be larger than a GPU should hold for many runs).
+//! member and minibatch; the summed reward is taken over the window only, its 0/1 mask made on the device
+//! from the window's bounds. The runs' labelled pairs go to the device once a `train` call, and each
+//! minibatch selects its rows there, unless they would take more than [`LABELLED_ON_DEVICE_MAX`]
+//! (humanoid's 10,000 labels are 352 MB a run); then, and for SURF's unlabelled pool (up to 100 times the
+//! labels), minibatches are gathered on the host.
 
 use burn::module::Module;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::seq::SliceRandom;
 
 use qpa_core::config::{RewardConfig, RewardSchedule};
@@ -236,6 +239,12 @@ impl RewardModel {
 
     /// One reward update of every run with `data[r].train`. `rngs[r]` is run r's feedback stream.
     pub fn train(&mut self, data: &[RunData], spec: &TrainSpec, rngs: &mut [Rng]) -> TrainStats {
+        self.train_within(data, spec, rngs, LABELLED_ON_DEVICE_MAX)
+    }
+
+    /// [`RewardModel::train`] with the labelled pairs on the device while they take at most `on_device_max`
+    /// bytes (see [`Labelled`]).
+    fn train_within(&mut self, data: &[RunData], spec: &TrainSpec, rngs: &mut [Rng], on_device_max: usize) -> TrainStats {
         let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
         let (r_n, m_n, d) = (self.runs, self.members, self.dim);
         assert_eq!(data.len(), r_n);
@@ -258,6 +267,7 @@ impl RewardModel {
             Some(_) => (0..slots).map(|s| Walk::new(if active[s / m_n] { nu[s / m_n] } else { 0 }, &mut rngs[s / m_n])).collect(),
             None => vec![],
         };
+        let pairs = Labelled::new(data, &n, len, d, on_device_max, &device);
         let mut correct = vec![0f64; slots];
         let mut seen = vec![0f64; slots];
         let mut stats = TrainStats { accuracy: vec![0.0; r_n], loss: vec![0.0; r_n], iterations: vec![0; r_n] };
@@ -286,8 +296,9 @@ impl RewardModel {
             let bmax = rows.iter().map(|x| x.len()).max().unwrap();
             let batch = self.gather_labeled(data, &rows, bmax, len, spec.windows, rngs);
             let tau = spec.windows.rounds;
-            let rew = Self::step_rewards(&self.mlp, tensor3(batch.sa, [slots, bmax * 2 * len, d], &device));
-            let (s0, s1) = windowed_sums(rew, batch.mask, slots, tau * bmax, len, &device);
+            let sa = pairs.rows(data, batch.rows, len, d, &device).reshape([slots, bmax * 2 * len, d]);
+            let rew = Self::step_rewards(&self.mlp, sa);
+            let (s0, s1) = windowed_sums(rew, batch.bounds, slots, tau * bmax, len, &device);
             let y = t2(batch.y, [slots, tau * bmax], &device);
             // the pairs each slot counts: the host's 0/1 weights
             let counts: Vec<f32> = batch.w.chunks(tau * bmax).map(|c| c.iter().sum()).collect();
@@ -356,7 +367,7 @@ impl RewardModel {
         stats
     }
 
-    /// Host minibatch of labelled pairs with their windows.
+    /// Host minibatch of labelled pairs (their rows, see [`Labelled`]) with their windows.
     fn gather_labeled(
         &self,
         data: &[RunData],
@@ -366,16 +377,16 @@ impl RewardModel {
         windows: WindowSpec,
         rngs: &mut [Rng],
     ) -> HostBatch {
-        let (d, m_n) = (self.dim, self.members);
-        let pair_w = 2 * len * d;
-        let mut out = HostBatch::with_capacity(rows.len(), windows.rounds, bmax, len, d);
+        let m_n = self.members;
+        let most = data.iter().map(|x| x.prefs.len()).max().unwrap_or(0);
+        let mut out = HostBatch::with_capacity(rows.len(), windows.rounds, bmax);
         for (s, idx) in rows.iter().enumerate() {
             let prefs = data[s / m_n].prefs;
             for k in 0..bmax {
-                match idx.get(k) {
-                    Some(&i) => out.sa.extend_from_slice(&prefs.pairs()[i * pair_w..(i + 1) * pair_w]),
-                    None => out.sa.extend(std::iter::repeat_n(0.0, pair_w)),
-                }
+                out.rows.push(match idx.get(k) {
+                    Some(&i) => ((s / m_n) * most + i) as i64,
+                    None => (data.len() * most) as i64,
+                });
             }
             for _ in 0..windows.rounds {
                 for k in 0..bmax {
@@ -385,8 +396,8 @@ impl RewardModel {
                     } else {
                         (Window::full(len), Window::full(len))
                     };
-                    w0.mask_into(len, &mut out.mask);
-                    w1.mask_into(len, &mut out.mask);
+                    w0.bounds_into(&mut out.bounds);
+                    w1.bounds_into(&mut out.bounds);
                     match idx.get(k) {
                         Some(&i) => {
                             out.y.push(prefs.labels()[i]);
@@ -421,8 +432,8 @@ impl RewardModel {
         let bu = u_rows.iter().map(|u| u.len()).max().unwrap_or(0);
         let pair_w = 2 * len * d;
         let mut sa = Vec::with_capacity(slots * bu * pair_w);
-        let mut crop = Vec::with_capacity(slots * bu * 2 * len);
-        let mut label_mask = Vec::with_capacity(slots * bu * 2 * len);
+        let mut crop = Vec::with_capacity(slots * bu * 4);
+        let mut label_bounds = Vec::with_capacity(slots * bu * 4);
         let mut w = Vec::with_capacity(slots * bu);
         for (s, idx) in u_rows.iter().enumerate() {
             let r = s / m_n;
@@ -441,15 +452,15 @@ impl RewardModel {
                 } else {
                     (Window::full(len), Window::full(len))
                 };
-                w0.mask_into(len, &mut crop);
-                w1.mask_into(len, &mut crop);
-                semi.label_window.mask_into(len, &mut label_mask);
-                semi.label_window.mask_into(len, &mut label_mask);
+                w0.bounds_into(&mut crop);
+                w1.bounds_into(&mut crop);
+                semi.label_window.bounds_into(&mut label_bounds);
+                semi.label_window.bounds_into(&mut label_bounds);
                 w.push(if live { 1.0 } else { 0.0 });
             }
         }
         let rew = Self::step_rewards(&self.mlp, tensor3(sa, [slots, bu * 2 * len, d], device));
-        let (c0, c1) = windowed_sums(rew.clone().detach(), label_mask, slots, bu, len, device);
+        let (c0, c1) = windowed_sums(rew.clone().detach(), label_bounds, slots, bu, len, device);
         let p1 = burn::tensor::activation::sigmoid(c1 - c0); // [S, bu]
         let pseudo = p1.clone().greater_elem(0.5).float();
         let confident = p1.clone().max_pair(p1.neg() + 1.0).greater_equal_elem(semi.threshold).float();
@@ -461,12 +472,63 @@ impl RewardModel {
     }
 }
 
+/// The most bytes of labelled pairs a `train` call puts on the device for the whole call (1 GiB).
+pub const LABELLED_ON_DEVICE_MAX: usize = 1 << 30;
+
+/// Where a `train` call's minibatches read the labelled pairs. A pair is named by its row: run `r`'s pair
+/// `i` is row `r·N + i`, with N the largest run's count, and row `R·N` is a padding row of zeros.
+enum Labelled {
+    /// Every run's pairs, `[R·N + 1, 2·len·dim]`, uploaded once: a minibatch then uploads only its rows'
+    /// numbers (at R = 15, 128 pairs of 50 steps and dim 30, 23 MB fewer a minibatch).
+    Device(Tensor<2>),
+    /// Over [`LABELLED_ON_DEVICE_MAX`]: each minibatch's pairs gathered on the host and uploaded.
+    Host,
+}
+
+impl Labelled {
+    fn new(data: &[RunData], n: &[usize], len: usize, d: usize, max_bytes: usize, device: &Device) -> Self {
+        let (pair_w, most) = (2 * len * d, n.iter().copied().max().unwrap_or(0));
+        let rows = data.len() * most + 1;
+        if rows * pair_w * size_of::<f32>() > max_bytes {
+            return Labelled::Host;
+        }
+        let mut host = Vec::with_capacity(rows * pair_w);
+        for (x, &k) in data.iter().zip(n) {
+            host.extend_from_slice(&x.prefs.pairs()[..k * pair_w]);
+            host.extend(std::iter::repeat_n(0.0, (most - k) * pair_w));
+        }
+        host.extend(std::iter::repeat_n(0.0, pair_w));
+        Labelled::Device(Tensor::from_data(TensorData::new(host, [rows, pair_w]), device))
+    }
+
+    /// The pairs of `rows`, `[rows.len(), 2·len·dim]`.
+    fn rows(&self, data: &[RunData], rows: Vec<i64>, len: usize, d: usize, device: &Device) -> Tensor<2> {
+        let k = rows.len();
+        match self {
+            Labelled::Device(pairs) => pairs.clone().select(0, Tensor::<1, Int>::from_data(TensorData::new(rows, [k]), device)),
+            Labelled::Host => {
+                let (pair_w, most) = (2 * len * d, data.iter().map(|x| x.prefs.len()).max().unwrap_or(0));
+                let mut sa = Vec::with_capacity(k * pair_w);
+                for row in rows.into_iter().map(|x| x as usize) {
+                    if row == data.len() * most {
+                        sa.extend(std::iter::repeat_n(0.0, pair_w));
+                    } else {
+                        let i = row % most;
+                        sa.extend_from_slice(&data[row / most].prefs.pairs()[i * pair_w..(i + 1) * pair_w]);
+                    }
+                }
+                Tensor::from_data(TensorData::new(sa, [k, pair_w]), device)
+            }
+        }
+    }
+}
+
 /// Host arrays of one labelled minibatch.
 struct HostBatch {
-    /// `[S, B, 2, len, dim]`
-    sa: Vec<f32>,
-    /// `[S, rounds, B, 2, len]`
-    mask: Vec<f32>,
+    /// `[S, B]`: each pair's row (see [`Labelled`])
+    rows: Vec<i64>,
+    /// `[S, rounds, B, 2, 2]`: each window's `[start, end)`
+    bounds: Vec<f32>,
     /// `[S, rounds, B]`
     y: Vec<f32>,
     /// `[S, rounds, B]`
@@ -474,23 +536,29 @@ struct HostBatch {
 }
 
 impl HostBatch {
-    fn with_capacity(slots: usize, rounds: usize, b: usize, len: usize, d: usize) -> Self {
+    fn with_capacity(slots: usize, rounds: usize, b: usize) -> Self {
         HostBatch {
-            sa: Vec::with_capacity(slots * b * 2 * len * d),
-            mask: Vec::with_capacity(slots * rounds * b * 2 * len),
+            rows: Vec::with_capacity(slots * b),
+            bounds: Vec::with_capacity(slots * rounds * b * 4),
             y: Vec::with_capacity(slots * rounds * b),
             w: Vec::with_capacity(slots * rounds * b),
         }
     }
 }
 
-/// Sum per-step rewards `[S, B·2·len, 1]` over windows given as masks `[S, K, B, 2, len]` (K windows per
-/// pair): returns (Σ σ0, Σ σ1), each `[S, K·B]`. `kb` = K·B.
-fn windowed_sums(rew: Tensor<3>, mask: Vec<f32>, slots: usize, kb: usize, len: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
+/// Sum per-step rewards `[S, B·2·len, 1]` over windows given by their bounds `[S, K, B, 2, 2]` (K windows
+/// per pair, each `[start, end)`, see [`Window::bounds_into`]): returns (Σ σ0, Σ σ1), each `[S, K·B]`.
+/// `kb` = K·B. The 0/1 masks are made on the device from the bounds, so a minibatch uploads two numbers a
+/// window rather than one a stored step (15 MB at R = 15 with QPA's 20 snippets).
+fn windowed_sums(rew: Tensor<3>, bounds: Vec<f32>, slots: usize, kb: usize, len: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
     let b = rew.dims()[1] / (2 * len);
     let k = kb / b;
     let rew: Tensor<4> = rew.reshape([slots, 1, b * 2, len]); // [S, 1, B·2, len]
-    let mask: Tensor<4> = Tensor::from_data(TensorData::new(mask, [slots, k, b * 2, len]), device);
+    let shape = [slots, k, b * 2, len];
+    let bounds: Tensor<4> = Tensor::from_data(TensorData::new(bounds, [slots, k, b * 2, 2]), device);
+    let (start, end) = (bounds.clone().narrow(3, 0, 1).expand(shape), bounds.narrow(3, 1, 1).expand(shape));
+    let t: Tensor<4> = Tensor::<1, Int>::arange(0..len as i64, device).float().reshape([1, 1, 1, len]).expand(shape);
+    let mask = t.clone().greater_equal(start).bool_and(t.lower(end)).float();
     let sums: Tensor<3> = (rew * mask).sum_dim(3).reshape([slots, kb, 2]); // [S, K·B, 2]
     let s0 = sums.clone().narrow(2, 0, 1).reshape([slots, kb]);
     let s1 = sums.narrow(2, 1, 1).reshape([slots, kb]);
@@ -536,6 +604,34 @@ fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
 mod tests {
     use super::*;
     use rand::Rng as _;
+
+    #[test]
+    fn window_sums_made_from_bounds_on_the_device_are_the_rewards_inside_each_window() {
+        let device = Device::flex();
+        let (slots, k, b, len) = (2, 3, 4, 7);
+        let mut rng = stream(5, Stream::Feedback, 0);
+        let rew: Vec<f32> = (0..slots * b * 2 * len).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let mut bounds = vec![];
+        let mut want = vec![[0f32; 2]; slots * k * b];
+        for s in 0..slots {
+            for kk in 0..k {
+                for j in 0..b {
+                    let (w0, w1) = paired_windows(len, 2, 5, &mut rng);
+                    for (side, w) in [w0, w1].into_iter().enumerate() {
+                        w.bounds_into(&mut bounds);
+                        let at = (s * b + j) * 2 * len + side * len;
+                        want[(s * k + kk) * b + j][side] = rew[at + w.start..at + w.start + w.len].iter().sum();
+                    }
+                }
+            }
+        }
+        let rew = tensor3(rew, [slots, b * 2 * len, 1], &device);
+        let (s0, s1) = windowed_sums(rew, bounds, slots, k * b, len, &device);
+        let (s0, s1) = (to_vec(s0), to_vec(s1));
+        for (i, w) in want.iter().enumerate() {
+            assert!((s0[i] - w[0]).abs() < 1e-5 && (s1[i] - w[1]).abs() < 1e-5, "window {i}: {} {} against {w:?}", s0[i], s1[i]);
+        }
+    }
 
     #[test]
     fn unlabelled_batches_walk_a_permutation_and_end_each_pass_short() {
@@ -615,6 +711,27 @@ mod tests {
         // run 2 did not train: its two member slots are exactly as initialised
         assert_eq!(&wb[4 * per_slot..], &idle_before[4 * per_slot..]);
         assert_eq!(sb.iterations[2], 0);
+    }
+
+    #[test]
+    fn labelled_pairs_kept_on_the_device_train_exactly_as_pairs_gathered_on_the_host() {
+        let device = Device::flex().autodiff();
+        let (a, b) = (synthetic(20, 4, 2, 2), synthetic(35, 4, 2, 3));
+        let spec = spec(RewardSchedule::Iterations, 30, 1.01, WindowSpec { rounds: 3, min_len: 2, max_len: 3 });
+        let data = [
+            RunData { prefs: &a, labeled: 20, unlabeled: None, train: true },
+            RunData { prefs: &b, labeled: 35, unlabeled: None, train: true },
+        ];
+        let trained = |max_bytes: usize| {
+            let mut m = RewardModel::new(&cfg(2), 2, &[4, 9], &device);
+            let mut rngs = vec![stream(4, Stream::Feedback, 0), stream(9, Stream::Feedback, 0)];
+            let stats = m.train_within(&data, &spec, &mut rngs, max_bytes);
+            (stats.loss, stats.accuracy, stats.iterations, to_vec(m.mlp.layers[0].weight.val()))
+        };
+        // usize::MAX: every pair on the device; 0: every minibatch gathered on the host
+        let (on_device, on_host) = (trained(usize::MAX), trained(0));
+        assert!(on_device.2.iter().all(|&i| i > 0));
+        assert_eq!(on_device, on_host);
     }
 
     #[test]
