@@ -294,9 +294,9 @@ impl RewardModel {
                 pos[s] += take;
             }
             let bmax = rows.iter().map(|x| x.len()).max().unwrap();
-            let batch = self.gather_labeled(data, &rows, bmax, len, spec.windows, rngs);
+            let batch = self.gather_labeled(data, &pairs, &rows, bmax, len, spec.windows, rngs);
             let tau = spec.windows.rounds;
-            let sa = pairs.rows(data, batch.rows, len, d, &device).reshape([slots, bmax * 2 * len, d]);
+            let sa = pairs.rows(data, batch.rows, &device).reshape([slots, bmax * 2 * len, d]);
             let rew = Self::step_rewards(&self.mlp, sa);
             let (s0, s1) = windowed_sums(rew, batch.bounds, slots, tau * bmax, len, &device);
             let y = t2(batch.y, [slots, tau * bmax], &device);
@@ -371,6 +371,7 @@ impl RewardModel {
     fn gather_labeled(
         &self,
         data: &[RunData],
+        pairs: &Labelled,
         rows: &[Vec<usize>],
         bmax: usize,
         len: usize,
@@ -378,16 +379,10 @@ impl RewardModel {
         rngs: &mut [Rng],
     ) -> HostBatch {
         let m_n = self.members;
-        let most = data.iter().map(|x| x.prefs.len()).max().unwrap_or(0);
         let mut out = HostBatch::with_capacity(rows.len(), windows.rounds, bmax);
         for (s, idx) in rows.iter().enumerate() {
             let prefs = data[s / m_n].prefs;
-            for k in 0..bmax {
-                out.rows.push(match idx.get(k) {
-                    Some(&i) => ((s / m_n) * most + i) as i64,
-                    None => (data.len() * most) as i64,
-                });
-            }
+            out.rows.extend((0..bmax).map(|k| pairs.row(s / m_n, idx.get(k).copied())));
             for _ in 0..windows.rounds {
                 for k in 0..bmax {
                     // padding rows draw nothing: a run's stream must not depend on the other runs' sizes
@@ -477,49 +472,57 @@ pub const LABELLED_ON_DEVICE_MAX: usize = 1 << 30;
 
 /// Where a `train` call's minibatches read the labelled pairs. A pair is named by its row: run `r`'s pair
 /// `i` is row `r·N + i`, with N the largest run's count, and row `R·N` is a padding row of zeros.
-enum Labelled {
+struct Labelled {
+    /// N
+    most: usize,
+    /// R
+    runs: usize,
+    /// floats a pair: `2·len·dim`
+    pair_w: usize,
     /// Every run's pairs, `[R·N + 1, 2·len·dim]`, uploaded once: a minibatch then uploads only its rows'
-    /// numbers (at R = 15, 128 pairs of 50 steps and dim 30, 23 MB fewer a minibatch).
-    Device(Tensor<2>),
-    /// Over [`LABELLED_ON_DEVICE_MAX`]: each minibatch's pairs gathered on the host and uploaded.
-    Host,
+    /// numbers (at R = 15, 128 pairs of 50 steps and dim 30, 23 MB fewer a minibatch). `None` over
+    /// [`LABELLED_ON_DEVICE_MAX`]: each minibatch's pairs are gathered on the host and uploaded.
+    on_device: Option<Tensor<2>>,
 }
 
 impl Labelled {
     fn new(data: &[RunData], n: &[usize], len: usize, d: usize, max_bytes: usize, device: &Device) -> Self {
-        let (pair_w, most) = (2 * len * d, n.iter().copied().max().unwrap_or(0));
-        let rows = data.len() * most + 1;
-        if rows * pair_w * size_of::<f32>() > max_bytes {
-            return Labelled::Host;
-        }
-        let mut host = Vec::with_capacity(rows * pair_w);
-        for (x, &k) in data.iter().zip(n) {
-            host.extend_from_slice(&x.prefs.pairs()[..k * pair_w]);
-            host.extend(std::iter::repeat_n(0.0, (most - k) * pair_w));
-        }
-        host.extend(std::iter::repeat_n(0.0, pair_w));
-        Labelled::Device(Tensor::from_data(TensorData::new(host, [rows, pair_w]), device))
+        let (pair_w, most, runs) = (2 * len * d, n.iter().copied().max().unwrap_or(0), data.len());
+        let rows = runs * most + 1;
+        let on_device = (rows * pair_w * size_of::<f32>() <= max_bytes).then(|| {
+            let mut host = Vec::with_capacity(rows * pair_w);
+            for (x, &k) in data.iter().zip(n) {
+                host.extend_from_slice(&x.prefs.pairs()[..k * pair_w]);
+                host.extend(std::iter::repeat_n(0.0, (most - k) * pair_w));
+            }
+            host.extend(std::iter::repeat_n(0.0, pair_w));
+            Tensor::from_data(TensorData::new(host, [rows, pair_w]), device)
+        });
+        Labelled { most, runs, pair_w, on_device }
+    }
+
+    /// The row of run `r`'s pair `i`, or of the padding row for `None`.
+    fn row(&self, r: usize, i: Option<usize>) -> i64 {
+        i.map_or(self.runs * self.most, |i| r * self.most + i) as i64
     }
 
     /// The pairs of `rows`, `[rows.len(), 2·len·dim]`.
-    fn rows(&self, data: &[RunData], rows: Vec<i64>, len: usize, d: usize, device: &Device) -> Tensor<2> {
+    fn rows(&self, data: &[RunData], rows: Vec<i64>, device: &Device) -> Tensor<2> {
         let k = rows.len();
-        match self {
-            Labelled::Device(pairs) => pairs.clone().select(0, Tensor::<1, Int>::from_data(TensorData::new(rows, [k]), device)),
-            Labelled::Host => {
-                let (pair_w, most) = (2 * len * d, data.iter().map(|x| x.prefs.len()).max().unwrap_or(0));
-                let mut sa = Vec::with_capacity(k * pair_w);
-                for row in rows.into_iter().map(|x| x as usize) {
-                    if row == data.len() * most {
-                        sa.extend(std::iter::repeat_n(0.0, pair_w));
-                    } else {
-                        let i = row % most;
-                        sa.extend_from_slice(&data[row / most].prefs.pairs()[i * pair_w..(i + 1) * pair_w]);
-                    }
-                }
-                Tensor::from_data(TensorData::new(sa, [k, pair_w]), device)
+        if let Some(pairs) = &self.on_device {
+            return pairs.clone().select(0, Tensor::<1, Int>::from_data(TensorData::new(rows, [k]), device));
+        }
+        let pair_w = self.pair_w;
+        let mut sa = Vec::with_capacity(k * pair_w);
+        for row in rows.into_iter().map(|x| x as usize) {
+            if row == self.runs * self.most {
+                sa.extend(std::iter::repeat_n(0.0, pair_w));
+            } else {
+                let i = row % self.most;
+                sa.extend_from_slice(&data[row / self.most].prefs.pairs()[i * pair_w..(i + 1) * pair_w]);
             }
         }
+        Tensor::from_data(TensorData::new(sa, [k, pair_w]), device)
     }
 }
 
