@@ -142,45 +142,37 @@ def minibatch_batched(r, dim, a, gen, device, per_step):
     return step
 
 
-def minibatch_reference(r, dim, a, gen, device):
+def minibatch_reference(r, dim, a, gen, device, on_host=False):
     """As the reference trains: one network per run, each run's step after the other, r-hat of every
-    snippet step."""
+    snippet step. `on_host`: with the reference's host side, each run's step gathering its minibatch from a
+    host buffer of labelled pairs and cutting fresh snippets there (vectorised, as numpy would), then copying
+    it over; else one minibatch held on the device."""
     nets = [reference_net(dim, a.hidden, a.layers, device) for _ in range(r)]
     opts = [torch.optim.Adam(n.parameters(), lr=3e-4) for n in nets]
-    _, x, mask, _, labels = snippets(a.pairs, dim, gen, device)
+    if on_host:
+        segs = torch.randn(a.pairs, 2, SEG, dim, generator=gen)  # the labelled pairs, on the host
+        labels = torch.randint(0, 2, (a.pairs,), generator=gen)
+        n, steps = a.pairs * SNIPPETS, torch.arange(MAX_LEN)
+
+        def minibatch():
+            order = torch.randperm(a.pairs, generator=gen)
+            src = segs[order].repeat_interleave(SNIPPETS, dim=0)  # [n, 2, SEG, dim]
+            lens = torch.randint(MIN_LEN, MAX_LEN + 1, (n, 1, 1), generator=gen)  # a pair's two snippets share a length
+            starts = (torch.rand(n, 2, 1, generator=gen) * (SEG - lens + 1)).long()
+            at = (starts + steps).clamp(max=SEG - 1)  # [n, 2, MAX_LEN]
+            mask = (steps < lens).expand(n, 2, MAX_LEN).unsqueeze(-1).float()
+            x = torch.gather(src, 2, at.unsqueeze(-1).expand(n, 2, MAX_LEN, dim)) * mask
+            return x.to(device), mask.to(device), labels[order].repeat_interleave(SNIPPETS).to(device)
+    else:
+        held = snippets(a.pairs, dim, gen, device)
+
+        def minibatch():
+            _, x, mask, _, labels = held
+            return x, mask, labels
 
     def step():
         for net, opt in zip(nets, opts):
-            loss = bt_loss(snippet_logits(net(x), mask), labels)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-
-    return step
-
-
-def minibatch_reference_host(r, dim, a, gen, device):
-    """`minibatch_reference` with the reference's host side: each run's step gathers its minibatch from a host
-    buffer of labelled pairs and cuts fresh snippets there (vectorised, as numpy would), then copies it over."""
-    nets = [reference_net(dim, a.hidden, a.layers, device) for _ in range(r)]
-    opts = [torch.optim.Adam(n.parameters(), lr=3e-4) for n in nets]
-    segs = torch.randn(a.pairs, 2, SEG, dim, generator=gen)  # the labelled pairs, on the host
-    labels = torch.randint(0, 2, (a.pairs,), generator=gen)
-    n, steps = a.pairs * SNIPPETS, torch.arange(MAX_LEN)
-
-    def host_minibatch():
-        order = torch.randperm(a.pairs, generator=gen)
-        src = segs[order].repeat_interleave(SNIPPETS, dim=0)  # [n, 2, SEG, dim]
-        lens = torch.randint(MIN_LEN, MAX_LEN + 1, (n, 1, 1), generator=gen)  # a pair's two snippets share a length
-        starts = (torch.rand(n, 2, 1, generator=gen) * (SEG - lens + 1)).long()
-        at = (starts + steps).clamp(max=SEG - 1)  # [n, 2, MAX_LEN]
-        mask = (steps < lens).expand(n, 2, MAX_LEN).unsqueeze(-1).float()
-        x = torch.gather(src, 2, at.unsqueeze(-1).expand(n, 2, MAX_LEN, dim)) * mask
-        return x.to(device), mask.to(device), labels[order].repeat_interleave(SNIPPETS).to(device)
-
-    def step():
-        for net, opt in zip(nets, opts):
-            x, mask, y = host_minibatch()
+            x, mask, y = minibatch()
             loss = bt_loss(snippet_logits(net(x), mask), y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -228,7 +220,7 @@ def main():
             ("batched_per_step", lambda: minibatch_batched(r, dim, a, gen, a.device, True)),
             ("batched_per_snippet", lambda: minibatch_batched(r, dim, a, gen, a.device, False)),
             ("reference_loop", lambda: minibatch_reference(r, dim, a, gen, a.device)),
-            ("reference_host", lambda: minibatch_reference_host(r, dim, a, gen, a.device)),
+            ("reference_host", lambda: minibatch_reference(r, dim, a, gen, a.device, on_host=True)),
         )
         for kind, make in kinds:
             t = time_calls(make(), a.iters, a.device)
