@@ -201,7 +201,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
     if spec.check_cpu > 0 {
         writeln!(md)?;
-        check_against_cpu(&device, spec.check_cpu, spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32), &mut md)?;
+        check_against_cpu(&device, spec.check_cpu, spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32), &mut md, out)?;
         save(out, &md)?;
     }
     if spec.no_reward {
@@ -571,7 +571,9 @@ fn params_host<M: burn::module::Module>(m: &M) -> Vec<f32> {
 /// 256x2, batch 256, R = 3; the reward model (3 members, 3x256) over as many minibatches. The device's
 /// SAC matmuls run at `precision`, the CPU's at f32: with a half precision this is the drift it costs (the
 /// reward model keeps f32 operands at every precision).
-pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPrecision, md: &mut String) -> Result<()> {
+/// (`out`: the SAC half is saved there before the reward model's half starts, and each 25th update's error
+/// is printed with its time, so that a check cut by a time limit still says how far it got)
+pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPrecision, md: &mut String, out: Option<&Path>) -> Result<()> {
     /// `f` with the process's matmul precision set to `p` (and back after it: the rows after this check
     /// run at the bench's first precision whether or not it ran).
     fn at<T>(p: MatmulPrecision, f: impl FnOnce() -> T) -> T {
@@ -590,6 +592,7 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     let mut cpu_sac = Sac::new(&cfg, o, a, &seeds, &cpu);
     let mut rng = stream(11, Stream::Act, 0);
     let (mut loss_err, mut first_over) = (0f64, None);
+    let t0 = Instant::now();
     for u in 0..updates {
         let batch = random_batch(r, bt, o, a, 100 + 4 * u as u64);
         let n1: Vec<f32> = (0..r * bt * a).map(|_| StandardNormal.sample(&mut rng)).collect();
@@ -601,6 +604,9 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
             first_over = Some(u);
         }
         loss_err = loss_err.max(e);
+        if u % 25 == 0 || u + 1 == updates {
+            eprintln!("check vs cpu: SAC update {u} at {:.1} s, max loss error so far {loss_err:.2e}", t0.elapsed().as_secs_f64());
+        }
     }
     let p_err = rel_err(&params_host(&gpu_sac.actor), &params_host(&cpu_sac.actor))
         .max(rel_err(&params_host(&gpu_sac.critic), &params_host(&cpu_sac.critic)));
@@ -614,6 +620,8 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
         "- SAC: max relative error of per-update losses **{loss_err:.2e}** (first update at ≥ 1e-4: {}), of the final parameters **{p_err:.2e}**",
         first_over.map_or("none".to_string(), |u| u.to_string())
     )?;
+    save(out, md)?;
+    eprintln!("check vs cpu: reward model, {} minibatches a run, at {:.1} s", updates / 2, t0.elapsed().as_secs_f64());
 
     let d = o + a;
     let rcfg = RewardConfig { ensemble: 3, ..Default::default() };
