@@ -40,13 +40,18 @@ impl BatchedLinear {
         let runs = rngs.len();
         let mut w = Vec::with_capacity(runs * fan_in * fan_out);
         let mut b = Vec::with_capacity(runs * fan_out);
-        for rng in rngs.iter_mut() {
-            match init {
-                Init::Orthogonal => {
-                    w.extend(init::orthogonal(fan_in, fan_out, rng));
-                    b.extend(std::iter::repeat_n(0.0, fan_out));
+        match init {
+            Init::Orthogonal => {
+                // (each run's matrix from its own generator on as many threads as there are cores: the same
+                // values as one after the other; a 1024² Gram–Schmidt takes ~0.5 s, so 240 runs' actors and
+                // twin critics took ~6 min of host time on one thread before the first update)
+                for m in init::per_run(rngs, |rng| init::orthogonal(fan_in, fan_out, rng)) {
+                    w.extend(m);
                 }
-                Init::TorchDefault => {
+                b.resize(runs * fan_out, 0.0);
+            }
+            Init::TorchDefault => {
+                for rng in rngs.iter_mut() {
                     let (wr, br) = init::torch_default(fan_in, fan_out, rng);
                     w.extend(wr);
                     b.extend(br);
