@@ -219,7 +219,11 @@ fn bench_writes_a_table_with_every_workload() {
     assert!(md.contains("f32 matmul 16x16") && md.contains("bf16 matmul 16x16"), "{md}");
     assert_eq!(md.matches("| SAC update").count(), 4, "R = 1, 2 at f32 and bf16 operands");
     // the CPU backend against itself: identical from the same start
-    assert!(md.contains("losses **0.00e0**") && md.contains("predicted rewards on 10k rows **0.00e0**"), "{md}");
+    assert!(md.contains("of the losses **0.00e0**, of the updated parameters **0.00e0**"), "{md}");
+    assert!(md.contains("per-update losses **0.00e0** (first update at ≥ 1e-4: none; update 0: 0.00e0)"), "{md}");
+    assert!(md.contains("predicted rewards on 10k rows **0.00e0**") && md.contains("from the same state **0.00e0**"), "{md}");
+    // the control's first batch differs from the others' by one ulp in every reward
+    assert!(md.contains("control, CPU against CPU with every reward of the first batch moved by one ulp"), "{md}");
     assert_eq!(md.matches("| reward minibatch").count(), 2);
     assert_eq!(md.matches("| relabel 10 transitions per run").count(), 2);
 }

@@ -19,7 +19,7 @@ use qpa_core::rng::{Stream, stream};
 use qpa_learn::device::{DeviceChoice, describe, select};
 use qpa_learn::nets::{MatmulPrecision, set_matmul_precision, to_vec};
 use qpa_learn::reward::{RewardModel, RunData, TrainSpec, WindowSpec, planned_minibatches};
-use qpa_learn::sac::Sac;
+use qpa_learn::sac::{HostMetrics, Sac};
 
 /// What to time.
 #[derive(Debug, Clone)]
@@ -566,6 +566,36 @@ fn params_host<M: burn::module::Module>(m: &M) -> Vec<f32> {
     all.0
 }
 
+/// The largest relative error over a check's updates, the first update where it reached 1e-4, and update
+/// 0's.
+#[derive(Default)]
+struct Drift {
+    max: f64,
+    first_over: Option<usize>,
+    at_first: f64,
+}
+
+impl Drift {
+    fn see(&mut self, update: usize, err: f64) {
+        if update == 0 {
+            self.at_first = err;
+        }
+        if err >= 1e-4 && self.first_over.is_none() {
+            self.first_over = Some(update);
+        }
+        self.max = self.max.max(err);
+    }
+
+    fn first(&self) -> String {
+        self.first_over.map_or("none".to_string(), |u| u.to_string())
+    }
+}
+
+/// The relative error of two learners' actors and critics (the larger of the two).
+fn sac_params_err(x: &Sac, y: &Sac) -> f64 {
+    rel_err(&params_host(&x.actor), &params_host(&y.actor)).max(rel_err(&params_host(&x.critic), &params_host(&y.critic)))
+}
+
 /// Same start, same minibatches, same noise on `device` and on the CPU backend: the largest relative
 /// difference of the per-update losses, and of the parameters after the last update. SAC at obs 24, act 6,
 /// 256x2, batch 256, R = 3; the reward model (3 members, 3x256) over as many minibatches. The device's
@@ -588,28 +618,46 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     let (r, bt, o, a) = (3usize, 256usize, 24usize, 6usize);
     let cfg = SacConfig { hidden_dim: 256, batch_size: bt, ..Default::default() };
     let seeds: Vec<u64> = (0..r as u64).collect();
+    // the device and the CPU each along their own trajectory; the device re-started from the CPU's state
+    // before every update (one update's error, without the drift before it); and a second CPU learner whose
+    // first batch has every reward moved by one ulp: how far a rounding-sized difference grows in this
+    // training by itself (the control for the first)
     let mut gpu_sac = Sac::new(&cfg, o, a, &seeds, device);
+    let mut gpu_step = Sac::new(&cfg, o, a, &seeds, device);
     let mut cpu_sac = Sac::new(&cfg, o, a, &seeds, &cpu);
+    let mut cpu_nudged = Sac::new(&cfg, o, a, &seeds, &cpu);
     let mut rng = stream(11, Stream::Act, 0);
-    let (mut loss_err, mut first_over) = (0f64, None);
+    let (mut along, mut one, mut one_params, mut control) = (Drift::default(), Drift::default(), Drift::default(), Drift::default());
+    let losses = |x: &HostMetrics, y: &HostMetrics| rel_err(&x.critic_loss, &y.critic_loss).max(rel_err(&x.actor_loss, &y.actor_loss));
     let t0 = Instant::now();
     for u in 0..updates {
         let batch = random_batch(r, bt, o, a, 100 + 4 * u as u64);
         let n1: Vec<f32> = (0..r * bt * a).map(|_| StandardNormal.sample(&mut rng)).collect();
         let n2: Vec<f32> = (0..r * bt * a).map(|_| StandardNormal.sample(&mut rng)).collect();
-        let g = at(precision, || gpu_sac.update(&batch, n1.clone(), n2.clone()).to_host());
-        let c = at(f32, || cpu_sac.update(&batch, n1, n2).to_host());
-        let e = rel_err(&g.critic_loss, &c.critic_loss).max(rel_err(&g.actor_loss, &c.actor_loss));
-        if e >= 1e-4 && first_over.is_none() {
-            first_over = Some(u);
+        let mut nudged = batch.clone();
+        if u == 0 {
+            nudged.reward.iter_mut().for_each(|x| *x *= 1.0 + f32::EPSILON);
         }
-        loss_err = loss_err.max(e);
+        gpu_step.restore(cpu_sac.snapshot())?;
+        let g = at(precision, || gpu_sac.update(&batch, n1.clone(), n2.clone()).to_host());
+        let s = at(precision, || gpu_step.update(&batch, n1.clone(), n2.clone()).to_host());
+        let k = at(f32, || cpu_nudged.update(&nudged, n1.clone(), n2.clone()).to_host());
+        let c = at(f32, || cpu_sac.update(&batch, n1, n2).to_host());
+        along.see(u, losses(&g, &c));
+        one.see(u, losses(&s, &c));
+        one_params.see(u, sac_params_err(&gpu_step, &cpu_sac));
+        control.see(u, losses(&k, &c));
         if u % 25 == 0 || u + 1 == updates {
-            eprintln!("check vs cpu: SAC update {u} at {:.1} s, max loss error so far {loss_err:.2e}", t0.elapsed().as_secs_f64());
+            eprintln!(
+                "check vs cpu: SAC update {u} at {:.1} s, max loss errors so far: along {:.2e}, one update {:.2e} (parameters {:.2e}), CPU control {:.2e}",
+                t0.elapsed().as_secs_f64(),
+                along.max,
+                one.max,
+                one_params.max,
+                control.max
+            );
         }
     }
-    let p_err = rel_err(&params_host(&gpu_sac.actor), &params_host(&cpu_sac.actor))
-        .max(rel_err(&params_host(&gpu_sac.critic), &params_host(&cpu_sac.critic)));
     writeln!(
         md,
         "Device ({} matmuls) vs CPU backend (f32), same start and batches ({updates} SAC updates, R = {r}, 256x2, batch {bt}):",
@@ -617,8 +665,31 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     )?;
     writeln!(
         md,
-        "- SAC: max relative error of per-update losses **{loss_err:.2e}** (first update at ≥ 1e-4: {}), of the final parameters **{p_err:.2e}**",
-        first_over.map_or("none".to_string(), |u| u.to_string())
+        "- SAC, one update from the same state (the device given the CPU's parameters and optimizer state before \
+         each update): max relative error of the losses **{:.2e}**, of the updated parameters **{:.2e}** (first update \
+         at ≥ 1e-4: {} and {})",
+        one.max,
+        one_params.max,
+        one.first(),
+        one_params.first()
+    )?;
+    writeln!(
+        md,
+        "- SAC, each along its own trajectory: max relative error of per-update losses **{:.2e}** (first update at ≥ \
+         1e-4: {}; update 0: {:.2e}), of the final parameters **{:.2e}**",
+        along.max,
+        along.first(),
+        along.at_first,
+        sac_params_err(&gpu_sac, &cpu_sac)
+    )?;
+    writeln!(
+        md,
+        "- control, CPU against CPU with every reward of the first batch moved by one ulp: max relative error of \
+         per-update losses **{:.2e}** (first update at ≥ 1e-4: {}; update 0: {:.2e}), of the final parameters **{:.2e}**",
+        control.max,
+        control.first(),
+        control.at_first,
+        sac_params_err(&cpu_nudged, &cpu_sac)
     )?;
     save(out, md)?;
     eprintln!("check vs cpu: reward model, {} minibatches a run, at {:.1} s", updates / 2, t0.elapsed().as_secs_f64());
@@ -648,15 +719,29 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
     let pg = at(precision, || gpu_rm.predict(&refs));
     let pc = at(f32, || cpu_rm.predict(&refs));
-    let pred_err = pg.iter().zip(&pc).map(|(x, y)| rel_err(x, y)).fold(0f64, f64::max);
+    let pred_err = |pg: &[Vec<f32>], pc: &[Vec<f32>]| pg.iter().zip(pc).map(|(x, y)| rel_err(x, y)).fold(0f64, f64::max);
+    let rm_along = pred_err(&pg, &pc);
+    // then one minibatch more from the same state: the device given the CPU's parameters and Adam state
+    let (params, opt) = cpu_rm.snapshot();
+    gpu_rm.restore(params, opt)?;
+    let one_minibatch = TrainSpec { update: 1, ..spec };
+    let mut rg = rc.clone();
+    at(precision, || gpu_rm.train(&data, &one_minibatch, &mut rg));
+    at(f32, || cpu_rm.train(&data, &one_minibatch, &mut rc));
+    let rm_step = pred_err(&at(precision, || gpu_rm.predict(&refs)), &at(f32, || cpu_rm.predict(&refs)));
     writeln!(
         md,
-        "- reward model ({} minibatches per run, ensemble 3): max relative error of predicted rewards on 10k rows **{pred_err:.2e}**; final losses {:?} vs {:?}",
+        "- reward model ({} minibatches per run, ensemble 3): max relative error of predicted rewards on 10k rows \
+         **{rm_along:.2e}** along each side's own training (final losses {:?} vs {:?}); after one minibatch from the same \
+         state **{rm_step:.2e}**",
         updates / 2,
         sg.loss,
         sc.loss
     )?;
-    eprintln!("check vs cpu: sac loss {loss_err:.2e} params {p_err:.2e}; reward {pred_err:.2e}");
+    eprintln!(
+        "check vs cpu: SAC one update {:.2e}, along {:.2e}, control {:.2e}; reward model along {rm_along:.2e}, one minibatch {rm_step:.2e}",
+        one.max, along.max, control.max
+    );
     Ok(())
 }
 
