@@ -140,6 +140,30 @@ fn several_envs_per_run_share_the_run_and_its_step_count() {
 }
 
 #[test]
+fn evaluating_more_often_leaves_training_and_the_common_evaluations_unchanged() {
+    // (evaluation episodes have their own env seeds and act deterministically: a sweep may evaluate more
+    // often without changing what it learns)
+    let (ok, err, every_150) = train(TINY_NAV2D, &["run.eval_every=150"]);
+    assert!(ok, "{err}");
+    let (ok, err, every_50) = train(TINY_NAV2D, &["run.eval_every=50"]);
+    assert!(ok, "{err}");
+    let read = |t: &tempfile::TempDir, f: &str| std::fs::read_to_string(t.path().join("runs/nav2d__sac__0__0").join(f)).unwrap();
+    // every column of the training log but its third, the episode's wall-clock duration
+    let without_duration = |csv: String| -> Vec<String> {
+        csv.lines().map(|l| l.split(',').enumerate().filter(|(i, _)| *i != 2).map(|(_, c)| c).collect::<Vec<_>>().join(",")).collect()
+    };
+    let (a, b) = (without_duration(read(&every_150, "train.csv")), without_duration(read(&every_50, "train.csv")));
+    assert!(a.len() > 5 && a[0].contains("critic_loss"), "{a:?}");
+    assert_eq!(a, b);
+    let evals = |t: &tempfile::TempDir| read(t, "eval.csv").lines().skip(1).map(String::from).collect::<Vec<_>>();
+    let (sparse, dense) = (evals(&every_150), evals(&every_50));
+    assert_eq!((sparse.len(), dense.len()), (2, 6));
+    for row in &sparse {
+        assert!(dense.contains(row), "{row} not among {dense:?}");
+    }
+}
+
+#[test]
 fn every_preset_config_is_valid() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs");
     let mut n = 0;
