@@ -706,7 +706,9 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     let spec = TrainSpec {
         schedule: RewardSchedule::Iterations,
         update: updates as u64 / 2,
-        batch_size: 128,
+        // (32 pairs a minibatch: 24 GFLOP for the 9 nets where 128 made 97, which the box's CPU side did not
+        // finish 150 of within 110 s in session 17)
+        batch_size: 32,
         early_stop: 1.01,
         windows: WindowSpec { rounds: 1, min_len: 50, max_len: 50 },
         semi: None,
@@ -731,7 +733,7 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     let rm_step = pred_err(&at(precision, || gpu_rm.predict(&refs)), &at(f32, || cpu_rm.predict(&refs)));
     writeln!(
         md,
-        "- reward model ({} minibatches per run, ensemble 3): max relative error of predicted rewards on 10k rows \
+        "- reward model ({} minibatches of 32 pairs per run, ensemble 3): max relative error of predicted rewards on 10k rows \
          **{rm_along:.2e}** along each side's own training (final losses {:?} vs {:?}); after one minibatch from the same \
          state **{rm_step:.2e}**",
         updates / 2,
