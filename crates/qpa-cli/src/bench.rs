@@ -597,8 +597,10 @@ fn sac_params_err(x: &Sac, y: &Sac) -> f64 {
 }
 
 /// Same start, same minibatches, same noise on `device` and on the CPU backend: the largest relative
-/// difference of the per-update losses, and of the parameters after the last update. SAC at obs 24, act 6,
-/// 256x2, batch 256, R = 3; the reward model (3 members, 3x256) over as many minibatches. The device's
+/// difference of the per-update losses, and of the parameters after the last update, along each side's own
+/// trajectory; the same after one update (one minibatch) from the same state; and, as the control, the CPU
+/// against itself with one ulp of difference in the first batch. SAC at obs 24, act 6, 256x2, batch 256,
+/// R = 3, `updates` updates; the reward model (3 members, 3x256) over half as many minibatches. The device's
 /// SAC matmuls run at `precision`, the CPU's at f32: with a half precision this is the drift it costs (the
 /// reward model keeps f32 operands at every precision).
 /// (`out`: the SAC half is saved there before the reward model's half starts, and each 25th update's error
