@@ -267,7 +267,9 @@ impl RewardModel {
             Some(_) => (0..slots).map(|s| Walk::new(if active[s / m_n] { nu[s / m_n] } else { 0 }, &mut rngs[s / m_n])).collect(),
             None => vec![],
         };
-        let pairs = Labelled::new(data, &n, len, d, on_device_max, &device);
+        // (only the runs that train now: the others ask for the padding row alone)
+        let training: Vec<usize> = (0..r_n).map(|r| if active[r] { n[r] } else { 0 }).collect();
+        let pairs = Labelled::new(data, &training, len, d, on_device_max, &device);
         let mut correct = vec![0f64; slots];
         let mut seen = vec![0f64; slots];
         let mut stats = TrainStats { accuracy: vec![0.0; r_n], loss: vec![0.0; r_n], iterations: vec![0; r_n] };
@@ -719,21 +721,23 @@ mod tests {
     #[test]
     fn labelled_pairs_kept_on_the_device_train_exactly_as_pairs_gathered_on_the_host() {
         let device = Device::flex().autodiff();
-        let (a, b) = (synthetic(20, 4, 2, 2), synthetic(35, 4, 2, 3));
+        let (a, b, c) = (synthetic(20, 4, 2, 2), synthetic(35, 4, 2, 3), synthetic(50, 4, 2, 4));
         let spec = spec(RewardSchedule::Iterations, 30, 1.01, WindowSpec { rounds: 3, min_len: 2, max_len: 3 });
+        // (the third run, the largest, does not train in this call)
         let data = [
             RunData { prefs: &a, labeled: 20, unlabeled: None, train: true },
             RunData { prefs: &b, labeled: 35, unlabeled: None, train: true },
+            RunData { prefs: &c, labeled: 50, unlabeled: None, train: false },
         ];
         let trained = |max_bytes: usize| {
-            let mut m = RewardModel::new(&cfg(2), 2, &[4, 9], &device);
-            let mut rngs = vec![stream(4, Stream::Feedback, 0), stream(9, Stream::Feedback, 0)];
+            let mut m = RewardModel::new(&cfg(2), 2, &[4, 9, 6], &device);
+            let mut rngs = vec![stream(4, Stream::Feedback, 0), stream(9, Stream::Feedback, 0), stream(6, Stream::Feedback, 0)];
             let stats = m.train_within(&data, &spec, &mut rngs, max_bytes);
             (stats.loss, stats.accuracy, stats.iterations, to_vec(m.mlp.layers[0].weight.val()))
         };
         // usize::MAX: every pair on the device; 0: every minibatch gathered on the host
         let (on_device, on_host) = (trained(usize::MAX), trained(0));
-        assert!(on_device.2.iter().all(|&i| i > 0));
+        assert!(on_device.2[..2].iter().all(|&i| i > 0) && on_device.2[2] == 0, "{:?}", on_device.2);
         assert_eq!(on_device, on_host);
     }
 
