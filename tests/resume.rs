@@ -281,7 +281,7 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
         let mut landed = false;
         for attempt in 0..4 {
             let stopped = tmp.path().join(format!("stopped{attempt}"));
-            let mut child = spawn(&sweep_args(&cfg, 1_000_000, &stopped));
+            let child = spawn(&sweep_args(&cfg, 1_000_000, &stopped));
             std::thread::sleep(Duration::from_secs_f64(rng.random_range(0.3..0.7) * clean_secs));
             // (a sweep that finished before the signal, on a less loaded machine than the clean one saw, is
             // an attempt that landed nowhere)
