@@ -34,7 +34,8 @@
 #          on the H100) and at `highest` (jax_env's setting), side by side in one call (~7 min).
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan, or
 #          QPA_TRAIN_CONFIGS' groups, for QPA_TRAIN_S seconds; a sweep left in /tmp/sweep (QPA_SWEEP_DIR) by an
-#          earlier call on the warm box resumes; QPA_TRAIN_RESUME_S resumes it once more within the call.
+#          earlier call on the warm box resumes; QPA_TRAIN_RESUME_S resumes it once more within the call;
+#          QPA_CHECK_CPU=N runs the device-vs-CPU check beside it, QPA_SAC_S the SAC rows at QPA_RUNS after it.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
 stage=${1:?stage: bench, micro, cache, reward, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
@@ -326,7 +327,17 @@ train)
     touch "$sw".snapshots-stop; wait $snapshots
     snapshot_runs
   }
+  # QPA_CHECK_CPU=N: the device-vs-CPU check (as the reward stage's, f32, R = 1, N SAC updates, QPA_CHECK_S
+  # seconds) beside the sweep, in its own process: its numbers do not depend on what else the box runs, and
+  # it costs the sweep some of the box's cores for that long instead of a call of its own
+  check=
+  if [ -n "${QPA_CHECK_CPU:-}" ]; then
+    timeout "${QPA_CHECK_S:-230}" python -m qpa bench --device vulkan --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
+      --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log" &
+    check=$!
+  fi
   train_for "${QPA_TRAIN_S:-480}" "${cmd[@]}"
+  [ -n "$check" ] && wait "$check"
   # QPA_TRAIN_RESUME_S: then, in the same call, `sweep --resume` for that many seconds in fresh processes
   # (what a second call on the warm box does, without a second call's start and idle-window risk); the first
   # part's group logs stay in the runs archive as first-group-N.log
@@ -334,6 +345,12 @@ train)
     for g in "$sw"-logs/group-*.log; do [ -f "$g" ] && mv "$g" "$sw-logs/first-$(basename "$g")"; done
     echo "resume in the same call: $QPA_TRAIN_RESUME_S s" | stamp >> "$OUT/sweep.log"
     train_for "$QPA_TRAIN_RESUME_S" sweep --resume "$sw"
+  fi
+  # QPA_SAC_S: then, with the card to itself, the f16 SAC rows at QPA_RUNS (e.g. 240,480: the largest R; each
+  # row saves itself with its device memory before the next, larger one) for that many seconds
+  if [ -n "${QPA_SAC_S:-}" ]; then
+    timeout "$QPA_SAC_S" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-3}" --precision f16 --no-reward \
+      --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
   fi
   # QPA_KERNELS_S: then, for that many seconds, the kernels of one f16 SAC update at R = 5, the groups'
   # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels);
