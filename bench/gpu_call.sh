@@ -187,12 +187,18 @@ reward)
   # backend from the same start over N SAC updates and N/2 reward minibatches (`--check-cpu`, saved before
   # the R = 1 reward rows that follow it, which the limit may cut), after the reward stage's rows so that
   # their kernels are in the kernel cache
+  # QPA_CHECK_BESIDE=1: the check runs beside the SAC rows instead of before them (its numbers do not depend on
+  # what else the box runs; the rows' speeds share the box's cores with its CPU side meanwhile)
+  check=
   if [ -n "${QPA_CHECK_CPU:-}" ]; then
     timeout "${QPA_CHECK_S:-90}" python -m qpa bench --device vulkan --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
-      --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log"
+      --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log" &
+    check=$!
+    [ -n "${QPA_CHECK_BESIDE:-}" ] || { wait "$check"; check=; }
   fi
   timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
     --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
+  [ -n "$check" ] && wait "$check"
   ;;
 sac)
   # one short process: the SAC rows alone at QPA_RUNS (default 15) and QPA_PRECISION (default f32), a small
