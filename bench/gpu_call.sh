@@ -198,7 +198,7 @@ reward)
   fi
   timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
     --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
-  [ -n "$check" ] && wait "$check"
+  if [ -n "$check" ]; then wait "$check"; fi
   ;;
 sac)
   # one short process: the SAC rows alone at QPA_RUNS (default 15) and QPA_PRECISION (default f32), a small
@@ -343,7 +343,7 @@ train)
     check=$!
   fi
   train_for "${QPA_TRAIN_S:-480}" "${cmd[@]}"
-  [ -n "$check" ] && wait "$check"
+  if [ -n "$check" ]; then wait "$check"; fi
   # QPA_TRAIN_RESUME_S: then, in the same call, `sweep --resume` for that many seconds in fresh processes
   # (what a second call on the warm box does, without a second call's start and idle-window risk); the first
   # part's group logs stay in the runs archive as first-group-N.log
