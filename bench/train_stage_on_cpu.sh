@@ -4,6 +4,7 @@
 # fresh processes for QPA_TRAIN_RESUME_S, and pack the runs archive; a stand-in `python` runs this checkout's
 # CPU build of qpa where the stage asks for `python -m qpa ... --device vulkan`. Fails unless the archive has
 # both parts' group logs, the second part resumed from where the first stopped, and the processes' ps.log.
+# With QPA_CHECK_CPU=N (e.g. 5) the stage's check beside the sweep runs too, and must save its SAC line.
 # Usage: bash bench/train_stage_on_cpu.sh [qpa binary] (default $CARGO_TARGET_DIR/debug/qpa, as `cargo test` builds it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,4 +46,9 @@ grep -q 'stopped by SIGTERM at step' "$work/runs/group-0.log" || fail "the secon
 grep -q -- "sweep --quiet --resume $work/sweep" "$work/runs/ps.log" || fail "ps.log never saw a group process"
 grep -q '^threads of [0-9]* by state: *[0-9]* [RSD]' "$work/runs/ps.log" || fail "ps.log has no group's thread states"
 grep -q '^[0-9]* resume in the same call' "$work/out/sweep.log" || fail "sweep.log does not mark the resume"
+# (QPA_CHECK_CPU=N: the device-vs-CPU check beside the sweep, here the CPU against itself, saved its numbers)
+if [ -n "${QPA_CHECK_CPU:-}" ]; then
+  grep -q '^- SAC, one update from the same state' "$work/out/check_cpu.md" 2>/dev/null \
+    || fail "the check beside the sweep saved no SAC line (check_cpu.md; its log: $(tail -n 3 "$work/out/check_cpu.log" 2>/dev/null))"
+fi
 echo "train stage on the CPU: stopped at step $first, resumed there in fresh processes, both parts' logs and ps.log archived"
