@@ -129,6 +129,14 @@ pack_results() {
 trap pack_results EXIT
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt"
 stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
+# start_check LIMIT_S: the device at f32 against the CPU backend from the same start (`--check-cpu
+# $QPA_CHECK_CPU`: N SAC updates at R = 3, 256x2, then the reward model), in the background for at most
+# LIMIT_S seconds, its pid in $check; its numbers do not depend on what else the box runs meanwhile
+start_check() {
+  timeout "$1" python -m qpa bench --device vulkan --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
+    --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log" &
+  check=$!
+}
 # start_compiles LIMIT_S PRECISION TASK... -- BATCH...: each task and batch compiles its MJX programs in its
 # own background process into JAX's persistent cache (PRECISION: JAX_DEFAULT_MATMUL_PRECISION, empty for
 # jax_env's own); gather_compiles waits for all of them and puts their compile times and exit statuses in
@@ -191,9 +199,7 @@ reward)
   # what else the box runs; the rows' speeds share the box's cores with its CPU side meanwhile)
   check=
   if [ -n "${QPA_CHECK_CPU:-}" ]; then
-    timeout "${QPA_CHECK_S:-90}" python -m qpa bench --device vulkan --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
-      --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log" &
-    check=$!
+    start_check "${QPA_CHECK_S:-90}"
     [ -n "${QPA_CHECK_BESIDE:-}" ] || { wait "$check"; check=; }
   fi
   timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
@@ -338,9 +344,7 @@ train)
   # it costs the sweep some of the box's cores for that long instead of a call of its own
   check=
   if [ -n "${QPA_CHECK_CPU:-}" ]; then
-    timeout "${QPA_CHECK_S:-230}" python -m qpa bench --device vulkan --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
-      --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log" &
-    check=$!
+    start_check "${QPA_CHECK_S:-230}"
   fi
   train_for "${QPA_TRAIN_S:-480}" "${cmd[@]}"
   if [ -n "$check" ]; then wait "$check"; fi
