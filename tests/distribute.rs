@@ -77,6 +77,33 @@ fn a_sweep_trained_by_two_worker_processes_matches_a_single_process_one() {
 }
 
 #[test]
+fn a_sigterm_sent_twice_within_a_second_as_timeout_sends_it_is_one_stop_request() {
+    // coreutils' `timeout` signals its child, then its own process group (the child again). Where the
+    // child's handler ran in between (a loaded machine), the second signal used to end the pool at once:
+    // its group process trained on, orphaned, and no checkpoint was written.
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("pool");
+    let mut child = Command::new(qpa()).args(sweep_args(&out)).args(["--workers", "1"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let training = || std::fs::read_dir(&out).is_ok_and(|d| d.flatten().any(|e| std::fs::read_to_string(e.path().join("train.csv")).is_ok_and(|t| t.lines().count() > 20)));
+    let t0 = Instant::now();
+    while !training() {
+        assert!(child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(120), "the pool ended before training");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let pid = child.id().to_string();
+    let term = || assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    term();
+    // (long enough for the first handler to have run, too short for the group to checkpoint and exit)
+    std::thread::sleep(Duration::from_millis(10));
+    assert!(child.try_wait().unwrap().is_none(), "the pool stopped before the second signal: nothing was checked");
+    term();
+    let res = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(128 + 15), "{stderr}");
+    assert!(stderr.contains("group 0: stopped, its checkpoint written"), "{stderr}");
+}
+
+#[test]
 fn a_sigterm_to_a_pool_stops_its_groups_at_checkpoints_starts_no_more_and_the_resume_matches() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("pool");

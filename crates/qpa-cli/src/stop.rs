@@ -1,14 +1,22 @@
 //! A stop request from outside: SIGINT (Ctrl-C) or SIGTERM (`timeout`, a batch scheduler's preemption).
-//! The first one asks the training loop to save a checkpoint at its next step and exit; a second one
-//! ends the process at once (the signal's default action), for a user who will not wait.
+//! The first one asks the training loop to save a checkpoint at its next step and exit; a second one, a
+//! second or more later, ends the process at once (the signal's default action), for a user who will not
+//! wait. One that comes sooner is the same request again: coreutils' `timeout` signals its child and then
+//! its whole process group, the child included, and when the child's handler ran between the two (a
+//! loaded machine) the second used to end it before its checkpoint.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
+use std::time::Duration;
 
 use signal_hook::consts::{SIGINT, SIGTERM};
 
+/// A stop signal this soon after the first is the same request sent twice, not a user's second one.
+pub const SAME_REQUEST: Duration = Duration::from_secs(1);
+
 struct Flags {
-    /// Set by the first SIGINT/SIGTERM; a later one finds it set and takes the default action.
+    /// Set [`SAME_REQUEST`] after the first SIGINT/SIGTERM (by a watcher thread); a signal that finds it
+    /// set takes the default action.
     any: Arc<AtomicBool>,
     /// Which signal that was (0: none).
     which: Arc<AtomicUsize>,
@@ -27,11 +35,19 @@ pub fn install() -> std::io::Result<()> {
     let r = INSTALLED.get_or_init(|| {
         let f = flags();
         for sig in [SIGINT, SIGTERM] {
-            // registered first, so it runs before this signal sets the flag: only a second signal ends us
+            // registered first, so it runs before this signal is recorded: only a later signal ends us
             signal_hook::flag::register_conditional_default(sig, f.any.clone())?;
             signal_hook::flag::register_usize(sig, f.which.clone(), sig as usize)?;
-            signal_hook::flag::register(sig, f.any.clone())?;
         }
+        // (the handlers only record; the arming waits here, outside them)
+        let (which, any) = (f.which.clone(), f.any.clone());
+        std::thread::Builder::new().name("qpa-stop".into()).spawn(move || {
+            while which.load(Ordering::SeqCst) == 0 {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            std::thread::sleep(SAME_REQUEST);
+            any.store(true, Ordering::SeqCst);
+        })?;
         Ok(())
     });
     match r {
