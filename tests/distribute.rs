@@ -76,6 +76,19 @@ fn a_sweep_trained_by_two_worker_processes_matches_a_single_process_one() {
     assert_same_logs(&out);
 }
 
+/// `qpa sweep --workers 1` into `out`, returned once its first group's process is training (its run
+/// directories have a train.csv with rows).
+fn pool_of_one_training(out: &Path) -> Child {
+    let mut child = Command::new(qpa()).args(sweep_args(out)).args(["--workers", "1"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let training = || std::fs::read_dir(out).is_ok_and(|d| d.flatten().any(|e| std::fs::read_to_string(e.path().join("train.csv")).is_ok_and(|t| t.lines().count() > 20)));
+    let t0 = Instant::now();
+    while !training() {
+        assert!(child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(120), "the pool ended before training");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child
+}
+
 #[test]
 fn a_sigterm_sent_twice_within_a_second_as_timeout_sends_it_is_one_stop_request() {
     // coreutils' `timeout` signals its child, then its own process group (the child again). Where the
@@ -83,13 +96,7 @@ fn a_sigterm_sent_twice_within_a_second_as_timeout_sends_it_is_one_stop_request(
     // its group process trained on, orphaned, and no checkpoint was written.
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("pool");
-    let mut child = Command::new(qpa()).args(sweep_args(&out)).args(["--workers", "1"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
-    let training = || std::fs::read_dir(&out).is_ok_and(|d| d.flatten().any(|e| std::fs::read_to_string(e.path().join("train.csv")).is_ok_and(|t| t.lines().count() > 20)));
-    let t0 = Instant::now();
-    while !training() {
-        assert!(child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(120), "the pool ended before training");
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let mut child = pool_of_one_training(&out);
     let pid = child.id().to_string();
     let term = || assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
     term();
@@ -107,14 +114,7 @@ fn a_sigterm_sent_twice_within_a_second_as_timeout_sends_it_is_one_stop_request(
 fn a_sigterm_to_a_pool_stops_its_groups_at_checkpoints_starts_no_more_and_the_resume_matches() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("pool");
-    let mut child = Command::new(qpa()).args(sweep_args(&out)).args(["--workers", "1"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
-    // the first group's process is training once its run directories have a train.csv with rows
-    let training = || std::fs::read_dir(&out).is_ok_and(|d| d.flatten().any(|e| std::fs::read_to_string(e.path().join("train.csv")).is_ok_and(|t| t.lines().count() > 20)));
-    let t0 = Instant::now();
-    while !training() {
-        assert!(child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(120), "the pool ended before training");
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let child = pool_of_one_training(&out);
     // to the pool's process alone: it passes the signal on to its group process, which has its own group
     assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
     let res = child.wait_with_output().unwrap();
