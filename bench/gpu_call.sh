@@ -137,6 +137,12 @@ start_check() {
     --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log" &
   check=$!
 }
+# sac_f16_rows LIMIT_S ITERS: the f16 SAC rows at QPA_RUNS (default 15), each timed over ITERS calls, for at
+# most LIMIT_S seconds; each row saves itself with its device memory before the next, larger one
+sac_f16_rows() {
+  timeout "$1" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "$2" --precision f16 --no-reward \
+    --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
+}
 # start_compiles LIMIT_S PRECISION TASK... -- BATCH...: each task and batch compiles its MJX programs in its
 # own background process into JAX's persistent cache (PRECISION: JAX_DEFAULT_MATMUL_PRECISION, empty for
 # jax_env's own); gather_compiles waits for all of them and puts their compile times and exit statuses in
@@ -202,8 +208,7 @@ reward)
     start_check "${QPA_CHECK_S:-90}"
     [ -n "${QPA_CHECK_BESIDE:-}" ] || { wait "$check"; check=; }
   fi
-  timeout "${QPA_BENCH_S:-220}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-60}" --precision f16 --no-reward \
-    --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
+  sac_f16_rows "${QPA_BENCH_S:-220}" "${QPA_SAC_ITERS:-60}"
   if [ -n "$check" ]; then wait "$check"; fi
   ;;
 sac)
@@ -356,11 +361,10 @@ train)
     echo "resume in the same call: $QPA_TRAIN_RESUME_S s" | stamp >> "$OUT/sweep.log"
     train_for "$QPA_TRAIN_RESUME_S" sweep --resume "$sw"
   fi
-  # QPA_SAC_S: then, with the card to itself, the f16 SAC rows at QPA_RUNS (e.g. 240,480: the largest R; each
-  # row saves itself with its device memory before the next, larger one) for that many seconds
+  # QPA_SAC_S: then, with the card to itself, the f16 SAC rows at QPA_RUNS (e.g. 240,480: the largest R) for
+  # that many seconds
   if [ -n "${QPA_SAC_S:-}" ]; then
-    timeout "$QPA_SAC_S" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-3}" --precision f16 --no-reward \
-      --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
+    sac_f16_rows "$QPA_SAC_S" "${QPA_SAC_ITERS:-3}"
   fi
   # QPA_KERNELS_S: then, for that many seconds, the kernels of one f16 SAC update at R = 5, the groups'
   # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels);

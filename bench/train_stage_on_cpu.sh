@@ -24,7 +24,7 @@ chmod +x "$work/bin/python"
 {
   echo 'set -uo pipefail'
   sed -n '/^stamp()/p' bench/gpu_call.sh
-  sed -n '/^start_check()/,/^}/p' bench/gpu_call.sh
+  sed -n '/^start_check()/,/^}/p;/^sac_f16_rows()/,/^}/p' bench/gpu_call.sh
   echo 'case train in'
   sed -n '/^train)/,/^  ;;/p' bench/gpu_call.sh
   echo 'esac'
