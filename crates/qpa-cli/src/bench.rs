@@ -600,7 +600,8 @@ fn sac_params_err(x: &Sac, y: &Sac) -> f64 {
 /// difference of the per-update losses, and of the parameters after the last update, along each side's own
 /// trajectory; the same after one update (one minibatch) from the same state; and, as the control, the CPU
 /// against itself with one ulp of difference in the first batch. SAC at obs 24, act 6, 256x2, batch 256,
-/// R = 3, `updates` updates; the reward model (3 members, 3x256) over half as many minibatches. The device's
+/// R = 3, `updates` updates; the reward model over a sixth as many minibatches, at 3 members a run and at 1
+/// ([`check_reward_against_cpu`]). The device's
 /// SAC matmuls run at `precision`, the CPU's at f32: with a half precision this is the drift it costs (the
 /// reward model keeps f32 operands at every precision).
 /// (`out`: the SAC half is saved there before the reward model's half starts, and each 25th update's error
@@ -694,59 +695,99 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
         sac_params_err(&cpu_nudged, &cpu_sac)
     )?;
     save(out, md)?;
-    eprintln!("check vs cpu: reward model, {} minibatches a run, at {:.1} s", updates / 2, t0.elapsed().as_secs_f64());
+    let minibatches = (updates / 6).max(1);
+    eprintln!("check vs cpu: reward model, {minibatches} minibatches a run, at {:.1} s", t0.elapsed().as_secs_f64());
+    let reward = check_reward_against_cpu(device, &cpu, minibatches, t0)?;
+    md.push_str(&reward);
+    save(out, md)?;
+    eprintln!("check vs cpu: SAC one update {:.2e}, along {:.2e}, control {:.2e}; reward model:\n{reward}", one.max, along.max, control.max);
+    Ok(())
+}
 
-    let d = o + a;
-    let rcfg = RewardConfig { ensemble: 3, ..Default::default() };
-    let mut gpu_rm = RewardModel::new(&rcfg, d, &seeds, device);
-    let mut cpu_rm = RewardModel::new(&rcfg, d, &seeds, &cpu);
+/// The reward model's half of [`check_against_cpu`]: R = 3 runs of 256 random labelled pairs (segments
+/// of 50 steps), minibatches of 32 pairs, 3x256, predictions on 10k random rows; at 3 members a run (PEBBLE's
+/// and SURF's ensembles) and at 1 (QPA's). Before each of `minibatches` minibatches the device's model is
+/// given the CPU's parameters and Adam state; from there, one at a time: its predictions (the forward pass
+/// alone), the minibatch's loss, the parameters after its step and the predictions after it, each against
+/// the CPU's. A second device model trains along its own trajectory beside them. Separate stages, so that
+/// a difference says where it arises (the parameters at the start are checked too: both sides draw them on
+/// the host from the same streams).
+fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t0: Instant) -> Result<String> {
+    let (r, d) = (3usize, 30usize);
+    let seeds: Vec<u64> = (0..r as u64).collect();
     let mut prefs = PreferenceBuffer::new(50, d);
     for i in 0..256 {
         prefs.push(&random(50 * d, 1000 + i), &random(50 * d, 3000 + i), (i % 2) as f32);
     }
     let data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &prefs, labeled: 256, unlabeled: None, train: true }).collect();
+    // one minibatch a call (32 pairs: 24 GFLOP for 9 nets, where 128 made 97, of which the box's CPU side
+    // did not finish 150 within 110 s in session 17)
     let spec = TrainSpec {
         schedule: RewardSchedule::Iterations,
-        update: updates as u64 / 2,
-        // (32 pairs a minibatch: 24 GFLOP for the 9 nets where 128 made 97, which the box's CPU side did not
-        // finish 150 of within 110 s in session 17)
+        update: 1,
         batch_size: 32,
         early_stop: 1.01,
         windows: WindowSpec { rounds: 1, min_len: 50, max_len: 50 },
         semi: None,
     };
-    let mut rg: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
-    let mut rc = rg.clone();
-    let sg = at(precision, || gpu_rm.train(&data, &spec, &mut rg));
-    let sc = at(f32, || cpu_rm.train(&data, &spec, &mut rc));
     let rows = random(10_000 * d, 77);
     let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
-    let pg = at(precision, || gpu_rm.predict(&refs));
-    let pc = at(f32, || cpu_rm.predict(&refs));
-    let pred_err = |pg: &[Vec<f32>], pc: &[Vec<f32>]| pg.iter().zip(pc).map(|(x, y)| rel_err(x, y)).fold(0f64, f64::max);
-    let rm_along = pred_err(&pg, &pc);
-    // then one minibatch more from the same state: the device given the CPU's parameters and Adam state
-    let (params, opt) = cpu_rm.snapshot();
-    gpu_rm.restore(params, opt)?;
-    let one_minibatch = TrainSpec { update: 1, ..spec };
-    let mut rg = rc.clone();
-    at(precision, || gpu_rm.train(&data, &one_minibatch, &mut rg));
-    at(f32, || cpu_rm.train(&data, &one_minibatch, &mut rc));
-    let rm_step = pred_err(&at(precision, || gpu_rm.predict(&refs)), &at(f32, || cpu_rm.predict(&refs)));
-    writeln!(
-        md,
-        "- reward model ({} minibatches of 32 pairs per run, ensemble 3): max relative error of predicted rewards on 10k rows \
-         **{rm_along:.2e}** along each side's own training (final losses {:?} vs {:?}); after one minibatch from the same \
-         state **{rm_step:.2e}**",
-        updates / 2,
-        sg.loss,
-        sc.loss
-    )?;
-    eprintln!(
-        "check vs cpu: SAC one update {:.2e}, along {:.2e}, control {:.2e}; reward model along {rm_along:.2e}, one minibatch {rm_step:.2e}",
-        one.max, along.max, control.max
-    );
-    Ok(())
+    let pred_err = |x: &[Vec<f32>], y: &[Vec<f32>]| x.iter().zip(y).map(|(a, b)| rel_err(a, b)).fold(0f64, f64::max);
+    let as_f32 = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<f32>>();
+    let mut md = String::new();
+    for members in [3usize, 1] {
+        let rcfg = RewardConfig { ensemble: members, ..Default::default() };
+        let mut reference = RewardModel::new(&rcfg, d, &seeds, cpu);
+        let mut step = RewardModel::new(&rcfg, d, &seeds, device);
+        let mut along = RewardModel::new(&rcfg, d, &seeds, device);
+        let start_params = rel_err(&params_host(&step.mlp), &params_host(&reference.mlp));
+        let mut rc: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
+        let mut pc = reference.predict(&refs);
+        let start_pred = pred_err(&step.predict(&refs), &pc);
+        let (mut same, mut loss, mut params, mut after) = (Drift::default(), Drift::default(), Drift::default(), Drift::default());
+        for k in 0..minibatches {
+            let (p, o) = reference.snapshot();
+            step.restore(p, o)?;
+            same.see(k, pred_err(&step.predict(&refs), &pc));
+            let (mut rs, mut ra) = (rc.clone(), rc.clone());
+            let ls = step.train(&data, &spec, &mut rs);
+            along.train(&data, &spec, &mut ra);
+            let lc = reference.train(&data, &spec, &mut rc);
+            loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
+            params.see(k, rel_err(&params_host(&step.mlp), &params_host(&reference.mlp)));
+            pc = reference.predict(&refs);
+            after.see(k, pred_err(&step.predict(&refs), &pc));
+            if k % 10 == 0 || k + 1 == minibatches {
+                eprintln!(
+                    "check vs cpu: reward model, {members} member(s), minibatch {k} at {:.1} s: max errors so far: predictions from the same parameters {:.2e}, loss {:.2e}, parameters after one minibatch {:.2e}, predictions after it {:.2e}",
+                    t0.elapsed().as_secs_f64(),
+                    same.max,
+                    loss.max,
+                    params.max,
+                    after.max
+                );
+            }
+        }
+        let along_pred = pred_err(&along.predict(&refs), &pc);
+        writeln!(
+            md,
+            "- reward model, {members} member(s) a run ({minibatches} minibatches of 32 pairs, 3x256; predicted rewards on \
+             10k rows), from the same state before each minibatch: max relative error of the predictions from the same \
+             parameters **{:.2e}**, of the minibatch's loss **{:.2e}**, of the parameters after its step **{:.2e}** and of \
+             the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}); at the start (parameters \
+             drawn on the host) parameters {start_params:.2e}, predictions {start_pred:.2e}; along each side's own training, \
+             predictions at the end **{along_pred:.2e}**",
+            same.max,
+            loss.max,
+            params.max,
+            after.max,
+            same.first(),
+            loss.first(),
+            params.first(),
+            after.first()
+        )?;
+    }
+    Ok(md)
 }
 
 /// What the device's allocator holds (reserved pages, the figure that bounds how many runs fit), in GB.
