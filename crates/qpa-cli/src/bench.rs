@@ -546,11 +546,17 @@ fn random_batch(r: usize, bt: usize, o: usize, a: usize, seed: u64) -> Batch {
     }
 }
 
-/// `max |a − b| / max |b|`: the error of `a` relative to the reference `b`'s scale.
+/// `max |a − b| / max |b|`: the error of `a` relative to the reference `b`'s scale; infinite where either side
+/// has a NaN that the other does not (`f64::max` alone would pass over it).
 pub fn rel_err(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());
     let scale = b.iter().fold(0f64, |m, x| m.max(x.abs() as f64)).max(f64::MIN_POSITIVE);
-    a.iter().zip(b).fold(0f64, |m, (x, y)| m.max((*x as f64 - *y as f64).abs())) / scale
+    let diff = |x: f32, y: f32| match (x.is_nan(), y.is_nan()) {
+        (false, false) => (x as f64 - y as f64).abs(),
+        (true, true) => 0.0,
+        _ => f64::INFINITY,
+    };
+    a.iter().zip(b).fold(0f64, |m, (x, y)| m.max(diff(*x, *y))) / scale
 }
 
 /// Every parameter of a module, flattened and concatenated, on the host.
@@ -994,6 +1000,14 @@ mod tests {
         assert!(per_call < 0.03, "the warm-up calls are not in the timing: {per_call}");
         assert_eq!(t.calls, 5);
         assert!(n >= 3 + 1 + 5, "first, the warm-up until no longer faster, then the timed calls: {n}");
+    }
+
+    #[test]
+    fn a_nan_on_one_side_is_an_infinite_error_and_on_both_none() {
+        assert_eq!(rel_err(&[1.0, 2.0], &[1.0, 4.0]), 0.5);
+        assert_eq!(rel_err(&[1.0, f32::NAN], &[1.0, 4.0]), f64::INFINITY);
+        assert_eq!(rel_err(&[1.0, 4.0], &[1.0, f32::NAN]), f64::INFINITY);
+        assert_eq!(rel_err(&[1.0, f32::NAN], &[1.0, f32::NAN]), 0.0);
     }
 
     #[test]
