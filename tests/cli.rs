@@ -248,8 +248,8 @@ fn bench_writes_a_table_with_every_workload() {
     // the reward model at 3 members a run and at 1, every stage identical
     for members in ["3 member(s)", "1 member(s)"] {
         let line = md.lines().find(|l| l.contains(&format!("reward model, {members} a run"))).unwrap_or_else(|| panic!("no {members} line: {md}"));
-        assert_eq!(line.matches("**0.00e0**").count(), 5, "{line}");
-        assert!(line.contains("(first minibatch at ≥ 1e-4: none, none, none, none)") && line.contains("parameters 0.00e0, predictions 0.00e0"), "{line}");
+        assert_eq!(line.matches("**0.00e0**").count(), 6, "{line}");
+        assert!(line.contains("(first minibatch at ≥ 1e-4: none, none, none, none, none)") && line.contains("parameters 0.00e0, predictions 0.00e0"), "{line}");
     }
     // the control's first batch differs from the others' by one ulp in every reward
     assert!(md.contains("control, CPU against CPU with every reward of the first batch moved by one ulp"), "{md}");

@@ -714,8 +714,8 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
 /// of 50 steps), minibatches of 32 pairs, 3x256, predictions on 10k random rows; at 3 members a run (PEBBLE's
 /// and SURF's ensembles) and at 1 (QPA's). Before each of `minibatches` minibatches the device's model is
 /// given the CPU's parameters and Adam state; from there, one at a time: its predictions (the forward pass
-/// alone), the minibatch's loss, the parameters after its step and the predictions after it, each against
-/// the CPU's. A second device model trains along its own trajectory beside them. Separate stages, so that
+/// alone; on the 10k rows and on their first 1k), the minibatch's loss, the parameters after its step and
+/// the predictions after it, each against the CPU's. A second device model trains along its own trajectory beside them. Separate stages, so that
 /// a difference says where it arises (the parameters at the start are checked too: both sides draw them on
 /// the host from the same streams).
 fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t0: Instant) -> Result<String> {
@@ -738,6 +738,9 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
     };
     let rows = random(10_000 * d, 77);
     let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
+    // and the first 1k of them: fewer rows than a training minibatch's 3,200, another matmul shape (autotune
+    // picks kernels by shape), so that a difference in only one of the two points at a kernel
+    let few: Vec<&[f32]> = (0..r).map(|_| &rows[..1_000 * d]).collect();
     let pred_err = |x: &[Vec<f32>], y: &[Vec<f32>]| x.iter().zip(y).map(|(a, b)| rel_err(a, b)).fold(0f64, f64::max);
     let as_f32 = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<f32>>();
     let mut md = String::new();
@@ -750,11 +753,13 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         let mut rc: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
         let mut pc = reference.predict(&refs);
         let start_pred = pred_err(&step.predict(&refs), &pc);
-        let (mut same, mut loss, mut params, mut after) = (Drift::default(), Drift::default(), Drift::default(), Drift::default());
+        let (mut same, mut same_few, mut loss, mut params, mut after) =
+            (Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default());
         for k in 0..minibatches {
             let (p, o) = reference.snapshot();
             step.restore(p, o)?;
             same.see(k, pred_err(&step.predict(&refs), &pc));
+            same_few.see(k, pred_err(&step.predict(&few), &reference.predict(&few)));
             let (mut rs, mut ra) = (rc.clone(), rc.clone());
             let ls = step.train(&data, &spec, &mut rs);
             along.train(&data, &spec, &mut ra);
@@ -765,9 +770,10 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             after.see(k, pred_err(&step.predict(&refs), &pc));
             if k % 10 == 0 || k + 1 == minibatches {
                 eprintln!(
-                    "check vs cpu: reward model, {members} member(s), minibatch {k} at {:.1} s: max errors so far: predictions from the same parameters {:.2e}, loss {:.2e}, parameters after one minibatch {:.2e}, predictions after it {:.2e}",
+                    "check vs cpu: reward model, {members} member(s), minibatch {k} at {:.1} s: max errors so far: predictions from the same parameters {:.2e} (1k rows {:.2e}), loss {:.2e}, parameters after one minibatch {:.2e}, predictions after it {:.2e}",
                     t0.elapsed().as_secs_f64(),
                     same.max,
+                    same_few.max,
                     loss.max,
                     params.max,
                     after.max
@@ -779,15 +785,17 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             md,
             "- reward model, {members} member(s) a run ({minibatches} minibatches of 32 pairs, 3x256; predicted rewards on \
              10k rows), from the same state before each minibatch: max relative error of the predictions from the same \
-             parameters **{:.2e}**, of the minibatch's loss **{:.2e}**, of the parameters after its step **{:.2e}** and of \
-             the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}); at the start (parameters \
+             parameters **{:.2e}** (on the first 1k rows **{:.2e}**), of the minibatch's loss **{:.2e}**, of the parameters after its step **{:.2e}** and of \
+             the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
              drawn on the host) parameters {start_params:.2e}, predictions {start_pred:.2e}; along each side's own training, \
              predictions at the end **{along_pred:.2e}**",
             same.max,
+            same_few.max,
             loss.max,
             params.max,
             after.max,
             same.first(),
+            same_few.first(),
             loss.first(),
             params.first(),
             after.first()
