@@ -753,6 +753,13 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         let mut rc: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
         let mut pc = reference.predict(&refs);
         let start_pred = pred_err(&step.predict(&refs), &pc);
+        // op by op at the start, on the 1k rows: where the forward pass first differs
+        let stages: Vec<String> = step
+            .predict_stages(&few)
+            .into_iter()
+            .zip(reference.predict_stages(&few))
+            .map(|((name, x), (_, y))| format!("{name} {:.2e}", rel_err(&x, &y)))
+            .collect();
         let (mut same, mut same_few, mut loss, mut params, mut after) =
             (Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default());
         for k in 0..minibatches {
@@ -788,7 +795,8 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
              parameters **{:.2e}** (on the first 1k rows **{:.2e}**), of the minibatch's loss **{:.2e}**, of the parameters after its step **{:.2e}** and of \
              the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
              drawn on the host) parameters {start_params:.2e}, predictions {start_pred:.2e}; along each side's own training, \
-             predictions at the end **{along_pred:.2e}**",
+             predictions at the end **{along_pred:.2e}**; op by op at the start on the 1k rows, each read back (unfused): \
+             {}",
             same.max,
             same_few.max,
             loss.max,
@@ -798,7 +806,8 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             same_few.first(),
             loss.first(),
             params.first(),
-            after.first()
+            after.first(),
+            stages.join(", ")
         )?;
     }
     Ok(md)

@@ -168,6 +168,37 @@ impl RewardModel {
         self.predict_inner(rows, true)
     }
 
+    /// [`RewardModel::predict`]'s forward pass on `rows[r]` (every run's of one length, at most one chunk), op
+    /// by op, each read back to the host before the next: the members' inputs `[R·M, n, dim]`, each layer's
+    /// matmul, its bias added, its activation, the per-step rewards after tanh and their mean over members
+    /// `[R, 1, n]`. For comparing two backends op by op; the read-backs keep the ops from being fused.
+    pub fn predict_stages(&self, rows: &[&[f32]]) -> Vec<(String, Vec<f32>)> {
+        let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
+        assert_eq!(rows.len(), self.runs);
+        let mlp = self.mlp.valid();
+        let device = mlp.layers[0].weight.val().device();
+        let (r, m, d) = (self.runs, self.members, self.dim);
+        let n = rows[0].len() / d;
+        assert!(rows.iter().all(|x| x.len() == n * d) && n <= PREDICT_CHUNK, "predict_stages: every run's rows, one length, one chunk");
+        let mut x = self.per_slot(rows.concat(), n, &device);
+        let mut out = vec![("members' inputs".to_string(), to_vec(x.clone()))];
+        let last = mlp.layers.len() - 1;
+        for (i, layer) in mlp.layers.iter().enumerate() {
+            let y = crate::nets::matmul(x, layer.weight.val());
+            out.push((format!("layer {i} matmul"), to_vec(y.clone())));
+            x = y + layer.bias.val();
+            out.push((format!("layer {i} + bias"), to_vec(x.clone())));
+            if i < last {
+                x = burn::tensor::activation::leaky_relu(x, 0.01);
+                out.push((format!("layer {i} leaky_relu"), to_vec(x.clone())));
+            }
+        }
+        let rew = x.tanh();
+        out.push(("tanh".to_string(), to_vec(rew.clone())));
+        out.push(("mean over members".to_string(), to_vec(rew.reshape([r, m, n]).mean_dim(1))));
+        out
+    }
+
     fn predict_inner(&self, rows: &[&[f32]], with_std: bool) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
         let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
         assert_eq!(rows.len(), self.runs);
@@ -636,6 +667,25 @@ mod tests {
         for (i, w) in want.iter().enumerate() {
             assert!((s0[i] - w[0]).abs() < 1e-5 && (s1[i] - w[1]).abs() < 1e-5, "window {i}: {} {} against {w:?}", s0[i], s1[i]);
         }
+    }
+
+    #[test]
+    fn the_op_by_op_forward_pass_ends_where_predict_does() {
+        let model = RewardModel::new(&cfg(3), 4, &[0, 1], &Device::flex());
+        let mut rng = stream(8, Stream::Feedback, 0);
+        let rows: Vec<Vec<f32>> = (0..2).map(|_| (0..5 * 4).map(|_| rng.random_range(-1.0f32..1.0)).collect()).collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+        let stages = model.predict_stages(&refs);
+        let names: Vec<&str> = stages.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names.first(), Some(&"members' inputs"));
+        assert_eq!(names.len(), 1 + 3 * 3 + 2 + 2, "inputs, 4 layers (matmul, + bias; leaky_relu but the last), tanh, mean: {names:?}");
+        // each run's rows fed to its 3 members
+        assert_eq!(stages[0].1.len(), 2 * 3 * 5 * 4);
+        assert_eq!(&stages[0].1[5 * 4..2 * 5 * 4], rows[0].as_slice());
+        assert_eq!(&stages[0].1[3 * 5 * 4..4 * 5 * 4], rows[1].as_slice());
+        let want: Vec<f32> = model.predict(&refs).concat();
+        let got = &stages.last().unwrap().1;
+        assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6), "{got:?} against {want:?}");
     }
 
     #[test]
