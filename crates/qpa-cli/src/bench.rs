@@ -715,9 +715,9 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
 /// and SURF's ensembles) and at 1 (QPA's). Before each of `minibatches` minibatches the device's model is
 /// given the CPU's parameters and Adam state; from there, one at a time: its predictions (the forward pass
 /// alone; on the 10k rows and on their first 1k), the minibatch's loss, the parameters after its step and
-/// the predictions after it, each against the CPU's. A second device model trains along its own trajectory beside them. Separate stages, so that
-/// a difference says where it arises (the parameters at the start are checked too: both sides draw them on
-/// the host from the same streams).
+/// the predictions after it, each against the CPU's. A second device model trains along its own trajectory
+/// beside them. Separate stages, so that a difference says where it arises (the parameters at the start are
+/// checked too: both sides draw them on the host from the same streams).
 fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t0: Instant) -> Result<String> {
     let (r, d) = (3usize, 30usize);
     let seeds: Vec<u64> = (0..r as u64).collect();
@@ -751,7 +751,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         let mut along = RewardModel::new(&rcfg, d, &seeds, device);
         let start_params = rel_err(&params_host(&step.mlp), &params_host(&reference.mlp));
         let mut rc: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
-        let mut pc = reference.predict(&refs);
+        let (mut pc, mut pc_few) = (reference.predict(&refs), reference.predict(&few));
         let start_pred = pred_err(&step.predict(&refs), &pc);
         // op by op at the start, on the 1k rows: where the forward pass first differs
         let stages: Vec<String> = step
@@ -766,14 +766,14 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             let (p, o) = reference.snapshot();
             step.restore(p, o)?;
             same.see(k, pred_err(&step.predict(&refs), &pc));
-            same_few.see(k, pred_err(&step.predict(&few), &reference.predict(&few)));
+            same_few.see(k, pred_err(&step.predict(&few), &pc_few));
             let (mut rs, mut ra) = (rc.clone(), rc.clone());
             let ls = step.train(&data, &spec, &mut rs);
             along.train(&data, &spec, &mut ra);
             let lc = reference.train(&data, &spec, &mut rc);
             loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
             params.see(k, rel_err(&params_host(&step.mlp), &params_host(&reference.mlp)));
-            pc = reference.predict(&refs);
+            (pc, pc_few) = (reference.predict(&refs), reference.predict(&few));
             after.see(k, pred_err(&step.predict(&refs), &pc));
             if k % 10 == 0 || k + 1 == minibatches {
                 eprintln!(
@@ -792,8 +792,8 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             md,
             "- reward model, {members} member(s) a run ({minibatches} minibatches of 32 pairs, 3x256; predicted rewards on \
              10k rows), from the same state before each minibatch: max relative error of the predictions from the same \
-             parameters **{:.2e}** (on the first 1k rows **{:.2e}**), of the minibatch's loss **{:.2e}**, of the parameters after its step **{:.2e}** and of \
-             the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
+             parameters **{:.2e}** (on the first 1k rows **{:.2e}**), of the minibatch's loss **{:.2e}**, of the \
+             parameters after its step **{:.2e}** and of the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
              drawn on the host) parameters {start_params:.2e}, predictions {start_pred:.2e}; along each side's own training, \
              predictions at the end **{along_pred:.2e}**; op by op at the start on the 1k rows, each read back (unfused): \
              {}",

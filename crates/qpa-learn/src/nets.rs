@@ -217,16 +217,21 @@ impl BatchedMlp {
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
             if i < last {
-                x = if self.tanh {
-                    x.tanh()
-                } else if self.leaky {
-                    leaky_relu(x, 0.01)
-                } else {
-                    relu(x)
-                };
+                x = self.activation(x);
             }
         }
         x
+    }
+
+    /// The hidden layers' activation.
+    pub fn activation(&self, x: Tensor<3>) -> Tensor<3> {
+        if self.tanh {
+            x.tanh()
+        } else if self.leaky {
+            leaky_relu(x, 0.01)
+        } else {
+            relu(x)
+        }
     }
 
     pub fn runs(&self) -> usize {

@@ -189,7 +189,7 @@ impl RewardModel {
             x = y + layer.bias.val();
             out.push((format!("layer {i} + bias"), to_vec(x.clone())));
             if i < last {
-                x = burn::tensor::activation::leaky_relu(x, 0.01);
+                x = mlp.activation(x);
                 out.push((format!("layer {i} leaky_relu"), to_vec(x.clone())));
             }
         }
