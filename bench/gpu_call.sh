@@ -6,7 +6,7 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
-#   bash bench/gpu_call.sh bench|micro|cache|reward|sac|autotune|iteration|env|precision|train [extra args]
+#   bash bench/gpu_call.sh bench|micro|cache|reward|scan|matvec|sac|autotune|iteration|env|precision|train [extra args]
 # Stages:
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
@@ -19,6 +19,8 @@
 #   reward the reward-model and relabel rows (f32) alone beside their PyTorch baseline (bench/torch_reward.py),
 #          with QPA_CHECK_CPU=N the device-vs-CPU check (f32, N updates), then long f16 SAC rows at QPA_RUNS
 #          (default 15; e.g. 240,480 for the largest R) (~9 min)
+#   scan   the reward model's predictions, device vs CPU, at several row counts (`--predict-scan`)
+#   matvec batched matmuls and gradients vs float64 on the host (`--matmul-scan`), the predict scan per QPA_MATVEC way
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min); `sac --kernels` also
 #          lists the kernels of one update at the largest R (launches, device time each, the device's idle time)
 #   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
@@ -38,7 +40,7 @@
 #          QPA_CHECK_CPU=N runs the device-vs-CPU check beside it, QPA_SAC_S the SAC rows at QPA_RUNS after it.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, reward, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
+stage=${1:?stage: bench, micro, cache, reward, scan, matvec, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
 shift
 if [ "$stage" = prepare ]; then
   # (dev machine, once a session: a fresh machine keeps nothing) every ignored folder the stages carry:
@@ -209,6 +211,30 @@ reward)
     [ -n "${QPA_CHECK_BESIDE:-}" ] || { wait "$check"; check=; }
   fi
   sac_f16_rows "${QPA_BENCH_S:-220}" "${QPA_SAC_ITERS:-60}"
+  if [ -n "$check" ]; then wait "$check"; fi
+  ;;
+scan)
+  # the reward model's predictions on the device against the CPU backend's at QPA_SCAN_ROWS row counts,
+  # whole, op by op and in 1k/2k/4k chunks (`qpa bench --predict-scan`; session 20: 10k rows differed where
+  # 1k agreed)
+  timeout "${QPA_BENCH_S:-200}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
+    --predict-scan "${QPA_SCAN_ROWS:-1000,1024,2048,3200,4096,5000,8192,10000,16384,20000}" --out "$OUT/scan.md" 2>&1 | stamp > "$OUT/scan.log"
+  ;;
+matvec)
+  # batched matmuls and their gradients against float64 on the host (`--matmul-scan`, f32 and f16, burn's
+  # matmul and for few columns our elementwise product) at the shapes around slots x rows = 65,535 and at the
+  # networks' (reward model at R = 15 x 3 members, SAC at R = 15, 45, 64); with QPA_CHECK_CPU=N the
+  # device-vs-CPU check beside it; then the predict scan under each QPA_MATVEC way in QPA_MATVEC_WAYS (none
+  # by default; session 20 ran mul-sum and pad2)
+  check=
+  [ -n "${QPA_CHECK_CPU:-}" ] && start_check "${QPA_CHECK_S:-200}"
+  timeout "${QPA_BENCH_S:-200}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32,f16 --matmul 256 \
+    --matmul-scan "${QPA_MATMUL_SHAPES:-9x7281x256x1,9x7282x256x1,1x65536x256x1,1x131072x256x1,9x8192x256x2,9x8192x256x12,45x12800x256x1,45x12800x30x256,45x12800x256x256,30x1024x1024x1,90x1024x1024x1,256x1024x256x1,15x1024x1024x12,64x1024x1024x12,90x1024x1024x1024}" \
+    --out "$OUT/matmul_scan.md" 2>&1 | stamp > "$OUT/matmul_scan.log"
+  for way in ${QPA_MATVEC_WAYS:-}; do
+    QPA_MATVEC=$way timeout "${QPA_SCAN_S:-60}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
+      --predict-scan "${QPA_SCAN_ROWS:-5000,8192,16384,20000}" --out "$OUT/scan_$way.md" 2>&1 | stamp > "$OUT/scan_$way.log"
+  done
   if [ -n "$check" ]; then wait "$check"; fi
   ;;
 sac)

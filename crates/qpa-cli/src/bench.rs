@@ -56,6 +56,12 @@ pub struct BenchSpec {
     pub iteration_sets: Vec<String>,
     /// Steps per run the iteration row times beyond its warm-up.
     pub iteration_steps: u64,
+    /// Instead of the rows: the reward model's predictions on the device against the CPU backend's at each
+    /// of these row counts, whole and op by op (where a forward pass first differs, and from which row).
+    pub predict_scan: Vec<usize>,
+    /// Instead of the rows: batched matmuls `[S, M, K] · [S, K, N]` (each `SxMxKxN`) and their gradients on the
+    /// device against a float64 product on the host, on sampled rows, every [`MatVec`] way where N = 1.
+    pub matmul_scan: Vec<String>,
 }
 
 /// Matmul FLOPs of one SAC update of one run (forward 2·in·out per row per layer, backward twice that).
@@ -151,6 +157,18 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         writeln!(md, "Device dtype support (burn's `supports_dtype`): bf16 arithmetic: {bf16}, f16 arithmetic: {f16}\n")?;
     }
 
+    if !spec.matmul_scan.is_empty() {
+        let rows = matmul_scan(&device, &spec.matmul_scan, &spec.precisions, &md, out)?;
+        writeln!(md, "{rows}")?;
+        save(out, &md)?;
+    }
+    if !spec.predict_scan.is_empty() {
+        writeln!(md, "{}", predict_scan(&device, &spec.predict_scan)?)?;
+    }
+    if !spec.predict_scan.is_empty() || !spec.matmul_scan.is_empty() {
+        println!("{md}");
+        return save(out, &md);
+    }
     if !spec.iteration.is_empty() {
         // the training's networks at the first precision asked for
         set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
@@ -809,6 +827,151 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             after.first(),
             stages.join(", ")
         )?;
+    }
+    Ok(md)
+}
+
+/// `qpa bench --matmul-scan SxMxKxN,...`: for each shape, random `a` `[S, M, K]`, `b` `[S, K, N]` and output
+/// weights `c` `[S, M, N]`; on the device `y = a · b` and the gradients of `Σ c ⊙ y` with respect to `a` and
+/// `b`, at each precision (and for N = 1 each [`MatVec`] way); against a float64 product on the host on
+/// sampled rows (slots first, middle and last; 5 rows and 5 `k` of each). The largest relative error of
+/// each, scaled by the float64 values' largest magnitude. Each row is saved (after `head`) as it comes.
+fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision], head: &str, out: Option<&Path>) -> Result<String> {
+    use burn::tensor::Int;
+    use qpa_learn::nets::{MatVec, matvec_as};
+    let mut md = String::from(
+        "Batched matmuls on the device against float64 on the host, sampled rows (relative errors of y = a·b, of \
+         ∂/∂a and ∂/∂b of Σ c⊙y):\n\n| S×M×K×N | S·M | precision | way | y | ∂a | ∂b | s |\n|---|---:|---|---|---:|---:|---:|---:|\n",
+    );
+    let grad_device = device.clone().autodiff();
+    for shape in shapes {
+        let dims: Vec<usize> = shape.split('x').map(|v| v.parse::<usize>()).collect::<std::result::Result<_, _>>()
+            .ok().filter(|d: &Vec<usize>| d.len() == 4 && d.iter().all(|&v| v > 0))
+            .with_context(|| format!("--matmul-scan {shape:?}: expected SxMxKxN, four positive integers"))?;
+        let (sl, m, k, n) = (dims[0], dims[1], dims[2], dims[3]);
+        let (ha, hb, hc) = (random(sl * m * k, 11), random(sl * k * n, 12), random(sl * m * n, 13));
+        let slots: Vec<usize> = { let mut v = vec![0, sl / 2, sl - 1]; v.dedup(); v };
+        let pick = |len: usize| -> Vec<usize> { let mut v = vec![0, 1, len / 3, len / 2, len - 1]; v.sort(); v.dedup(); v };
+        let (rows, ks) = (pick(m), pick(k));
+        // float64 on the host at the sampled places
+        let (mut y64, mut ga64, mut gb64) = (Vec::new(), Vec::new(), Vec::new());
+        for &s in &slots {
+            for &i in &rows {
+                for j in 0..n {
+                    y64.push((0..k).map(|q| ha[(s * m + i) * k + q] as f64 * hb[(s * k + q) * n + j] as f64).sum::<f64>());
+                }
+                for &q in &ks {
+                    ga64.push((0..n).map(|j| hc[(s * m + i) * n + j] as f64 * hb[(s * k + q) * n + j] as f64).sum::<f64>());
+                }
+            }
+            for &q in &ks {
+                for j in 0..n {
+                    gb64.push((0..m).map(|i| ha[(s * m + i) * k + q] as f64 * hc[(s * m + i) * n + j] as f64).sum::<f64>());
+                }
+            }
+        }
+        let err = |got: &[f32], want: &[f64]| {
+            let scale = want.iter().fold(0f64, |a, x| a.max(x.abs())).max(f64::MIN_POSITIVE);
+            got.iter().zip(want).fold(0f64, |a, (&g, &w)| if g.is_nan() { f64::INFINITY } else { a.max((g as f64 - w).abs()) }) / scale
+        };
+        // (burn's matmul on more columns; our elementwise product as well for few columns, while its [S, M, N, K]
+        // product stays under 1 GiB)
+        let small = sl * m * n * k * 4 < 1 << 30;
+        let ways: Vec<Option<MatVec>> = if n <= 16 && small { vec![Some(MatVec::Burn), Some(MatVec::MulSum)] } else if n <= 16 { vec![Some(MatVec::Burn)] } else { vec![None] };
+        for &p in precisions {
+            for way in &ways {
+                let t = Instant::now();
+                let a = Tensor::<3>::from_data(TensorData::new(ha.clone(), [sl, m, k]), &grad_device).require_grad();
+                let b = Tensor::<3>::from_data(TensorData::new(hb.clone(), [sl, k, n]), &grad_device).require_grad();
+                let c = Tensor::<3>::from_data(TensorData::new(hc.clone(), [sl, m, n]), &grad_device);
+                let y = match way {
+                    Some(how) => matvec_as(a.clone(), b.clone(), p, *how),
+                    None => qpa_learn::nets::matmul_at(a.clone(), b.clone(), p),
+                };
+                let grads = (y.clone() * c).sum().backward();
+                let (ga, gb) = (a.grad(&grads).context("no gradient for a")?, b.grad(&grads).context("no gradient for b")?);
+                let inner = device.clone();
+                let idx = |v: &[usize]| Tensor::<1, Int>::from_data(TensorData::new(v.iter().map(|&x| x as i64).collect::<Vec<_>>(), [v.len()]), &inner);
+                let (si, ri, ki) = (idx(&slots), idx(&rows), idx(&ks));
+                let y = to_vec(y.inner().select(0, si.clone()).select(1, ri.clone()));
+                let ga = to_vec(ga.select(0, si.clone()).select(1, ri).select(2, ki.clone()));
+                let gb = to_vec(gb.select(0, si).select(1, ki));
+                let name = match way { Some(h) => format!("{h:?}"), None => "burn".into() };
+                let row = format!("| {shape} | {} | {} | {name} | {:.2e} | {:.2e} | {:.2e} | {:.2} |", sl * m, p.name(), err(&y, &y64), err(&ga, &ga64), err(&gb, &gb64), t.elapsed().as_secs_f64());
+                eprintln!("matmul scan: {row}");
+                writeln!(md, "{row}")?;
+                save(out, &format!("{head}{md}"))?;
+            }
+        }
+    }
+    Ok(md)
+}
+
+/// Where two outputs of the same shape `[slots, rows, cols]` first differ by more than 1e-3 of `b`'s largest
+/// magnitude: the number of such elements and the first one's (slot, row, col), or "none".
+fn first_difference(a: &[f32], b: &[f32], slots: usize, rows: usize) -> String {
+    let scale = b.iter().fold(0f32, |m, x| m.max(x.abs())).max(f32::MIN_POSITIVE);
+    let cols = a.len() / (slots * rows).max(1);
+    let bad: Vec<usize> = (0..a.len()).filter(|&i| !((a[i] - b[i]).abs() <= 1e-3 * scale)).collect();
+    match bad.first() {
+        None => "none".into(),
+        Some(&i) => format!("{} of {} from (slot {}, row {}, col {})", bad.len(), a.len(), i / (rows * cols), i / cols % rows, i % cols),
+    }
+}
+
+/// `qpa bench --predict-scan N,...`: R = 3 runs' reward models (30 inputs, 3x256, 3 members a run and 1) on
+/// the device and on the CPU backend from the same parameters, predicting the same random rows, at each row
+/// count: whole ([`RewardModel::predict`]), op by op ([`RewardModel::predict_stages`], up to one chunk) and in
+/// chunks of 1k, 2k and 4k rows. Says at which count, in which op and from which row the device first differs.
+fn predict_scan(device: &Device, counts: &[usize]) -> Result<String> {
+    let cpu = select(DeviceChoice::Cpu, false)?;
+    let (r, d) = (3usize, 30usize);
+    let seeds: Vec<u64> = (0..r as u64).collect();
+    let longest = counts.iter().copied().max().unwrap_or(0);
+    let rows = random(longest * d, 77);
+    let mut md = String::from("Reward-model predictions, device vs CPU backend (f32), same parameters (R = 3, 30 inputs, 3x256):\n\n");
+    writeln!(md, "| members | rows | whole: rel. error | rows off (of R·rows) | chunks of 1k / 2k / 4k | first op off (op by op) |")?;
+    writeln!(md, "|---:|---:|---:|---|---|---|")?;
+    for members in [3usize, 1] {
+        let rcfg = RewardConfig { ensemble: members, ..Default::default() };
+        let (reference, model) = (RewardModel::new(&rcfg, d, &seeds, &cpu), RewardModel::new(&rcfg, d, &seeds, device));
+        // the CPU side once, at the longest count (the box's CPU backend is slow): each row's prediction and
+        // each op's output per row do not depend on the other rows, so a shorter count's are a prefix per slot
+        let all: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
+        let want_all = reference.predict(&all);
+        let staged = longest.min(16_384);
+        let want_stages = reference.predict_stages(&(0..r).map(|_| &rows[..staged * d]).collect::<Vec<_>>());
+        for &n in counts {
+            let x: Vec<&[f32]> = (0..r).map(|_| &rows[..n * d]).collect();
+            let want: Vec<f32> = want_all.iter().flat_map(|p| p[..n].iter().copied()).collect();
+            let got = model.predict(&x).concat();
+            let chunks: Vec<String> =
+                [1024, 2048, 4096].iter().map(|&c| format!("{:.2e}", rel_err(&model.predict_in_chunks(&x, c).concat(), &want))).collect();
+            let ops = if n <= staged {
+                let mut first = "none".to_string();
+                for ((name, a), (_, full)) in model.predict_stages(&x).into_iter().zip(&want_stages) {
+                    let slots = if name == "mean over members" { r } else { r * members };
+                    let cols = full.len() / (slots * staged);
+                    let b: Vec<f32> = full.chunks(staged * cols).flat_map(|slot| slot[..n * cols].iter().copied()).collect();
+                    let e = rel_err(&a, &b);
+                    if e >= 1e-4 {
+                        first = format!("{name} ({e:.2e}; {})", first_difference(&a, &b, slots, n));
+                        break;
+                    }
+                }
+                first
+            } else {
+                "– (over one chunk)".into()
+            };
+            writeln!(
+                md,
+                "| {members} | {n} | {:.2e} | {} | {} | {ops} |",
+                rel_err(&got, &want),
+                first_difference(&got, &want, r, n),
+                chunks.join(" / ")
+            )?;
+            eprintln!("predict scan: {members} member(s), {n} rows done");
+        }
     }
     Ok(md)
 }

@@ -158,6 +158,14 @@ enum Command {
         /// Steps per run the iteration row times beyond its warm-up.
         #[arg(long, default_value_t = 500)]
         iteration_steps: u64,
+        /// Instead of the rows: the reward model's predictions on the device against the CPU backend's at
+        /// these row counts (comma-separated), whole and op by op.
+        #[arg(long, value_delimiter = ',')]
+        predict_scan: Vec<usize>,
+        /// Instead of the rows: batched matmuls SxMxKxN (comma-separated) and their gradients on the device
+        /// against float64 on the host, on sampled rows, at each --precision.
+        #[arg(long, value_delimiter = ',')]
+        matmul_scan: Vec<String>,
         /// Markdown file to write (also printed).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -264,7 +272,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 }
             })()
         }
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, kernels, adam_kernel, row_cap_s, iteration, iteration_set, iteration_steps, out } => {
+        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, kernels, adam_kernel, row_cap_s, iteration, iteration_set, iteration_steps, predict_scan, matmul_scan, out } => {
             let spec = crate::bench::BenchSpec {
                 runs,
                 obs,
@@ -285,6 +293,8 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 iteration,
                 iteration_sets: iteration_set,
                 iteration_steps,
+                predict_scan,
+                matmul_scan,
             };
             device
                 .parse::<DeviceChoice>()

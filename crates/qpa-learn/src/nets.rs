@@ -165,11 +165,79 @@ pub fn matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
     matmul_at(a, b, matmul_precision())
 }
 
-/// `a · b` with operands rounded to `p`; the result is `f32`.
+/// `a · b` with operands rounded to `p`; the result is `f32`. A product with one output column (a network's
+/// last layer to a scalar, and its weight gradient) goes the way [`matvec`] says.
 pub fn matmul_at<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) -> Tensor<D> {
+    if b.dims()[D - 1] == 1 {
+        return matvec_as(a, b, p, matvec());
+    }
+    plain_matmul(a, b, p)
+}
+
+fn plain_matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) -> Tensor<D> {
     match p.dtype() {
         None => a.matmul(b),
         Some(dt) => a.cast(dt).matmul(b.cast(dt)).cast(FloatDType::F32),
+    }
+}
+
+/// How a product `[.., M, K] · [.., K, 1]` is computed.
+///
+/// burn's matmul picks other kernels for a few output columns than for many. On the H200's Vulkan driver
+/// (session 20, `bench/results/2026-12-21-h200-session20.md`) `[9, 8192, 256] · [9, 256, 1]` came out wrong
+/// for every batch slot but the first (8 of 9 slots off by O(1)), and the same with two columns, where
+/// `[3, 20000, 256]` and 256 columns at `[9, 8192, 256]` were right: the reward model's last layer on 8,192
+/// rows and more, so its relabelling and ensemble queries. The CPU backend is right.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatVec {
+    /// burn's matmul as it is.
+    Burn,
+    /// The operands rounded to the precision, multiplied elementwise in f32 and summed over K.
+    MulSum,
+}
+
+impl std::str::FromStr for MatVec {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "burn" => Ok(MatVec::Burn),
+            "mul-sum" => Ok(MatVec::MulSum),
+            other => Err(format!("QPA_MATVEC={other:?}: expected burn or mul-sum")),
+        }
+    }
+}
+
+/// The process's [`MatVec`]: `QPA_MATVEC` (burn, mul-sum) if set, else [`MatVec::MulSum`]. An unknown value
+/// panics at the first one-column product, naming it.
+pub fn matvec() -> MatVec {
+    static CHOICE: std::sync::OnceLock<MatVec> = std::sync::OnceLock::new();
+    *CHOICE.get_or_init(|| match std::env::var("QPA_MATVEC") {
+        Ok(v) => v.parse().unwrap_or_else(|e: String| panic!("{e}")),
+        Err(_) => MatVec::MulSum,
+    })
+}
+
+/// `a · b` (`[.., M, K] · [.., K, N]`, meant for few columns N) computed as `how` says, operands rounded to
+/// `p`, the result f32. [`MatVec::MulSum`] holds an `[.., M, N, K]` product: N times `a`'s size.
+pub fn matvec_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision, how: MatVec) -> Tensor<D> {
+    let round = |t: Tensor<D>| match p.dtype() {
+        None => t,
+        Some(dt) => t.cast(dt).cast(FloatDType::F32),
+    };
+    match how {
+        MatVec::Burn => plain_matmul(a, b, p),
+        MatVec::MulSum if b.dims()[D - 1] == 1 => (round(a) * round(b).swap_dims(D - 1, D - 2)).sum_dim(D - 1),
+        MatVec::MulSum => {
+            let (ad, n) = (a.dims(), b.dims()[D - 1]);
+            let (m, k) = (ad[D - 2], ad[D - 1]);
+            let s: usize = ad[..D - 2].iter().product();
+            let mut out = ad;
+            out[D - 1] = n;
+            // [S, M, 1, K] ⊙ [S, 1, N, K] summed over K
+            let a: Tensor<4> = round(a).reshape([s, m, 1, k]);
+            let bt: Tensor<4> = round(b).swap_dims(D - 1, D - 2).reshape([s, 1, n, k]);
+            (a * bt).sum_dim(3).reshape(out)
+        }
     }
 }
 
@@ -363,6 +431,44 @@ mod tests {
         assert_eq!(to_vec(got1), want1);
         assert_eq!(to_vec(got2), want2);
         assert_ne!(want1, want2);
+    }
+
+    #[test]
+    fn every_way_of_a_one_column_product_gives_the_product_and_its_gradients() {
+        let d = Device::flex().autodiff();
+        let (sl, m, k) = (3, 5, 4);
+        let ha: Vec<f32> = (0..sl * m * k).map(|i| (i as f32 * 0.53).cos()).collect();
+        let hb: Vec<f32> = (0..sl * k).map(|i| (i as f32 * 0.29).sin()).collect();
+        let hc: Vec<f32> = (0..sl * m).map(|i| 1.0 + (i as f32 * 0.71).sin()).collect();
+        // float64 by hand: y[s,i] = Σ_q a[s,i,q] b[s,q]; ∂/∂a[s,i,q] = c[s,i] b[s,q]; ∂/∂b[s,q] = Σ_i a[s,i,q] c[s,i]
+        let y64: Vec<f64> = (0..sl * m).map(|r| (0..k).map(|q| ha[r * k + q] as f64 * hb[(r / m) * k + q] as f64).sum()).collect();
+        let ga64: Vec<f64> = (0..sl * m * k).map(|e| hc[e / k] as f64 * hb[(e / (m * k)) * k + e % k] as f64).collect();
+        let gb64: Vec<f64> = (0..sl * k).map(|e| (0..m).map(|i| ha[((e / k) * m + i) * k + e % k] as f64 * hc[(e / k) * m + i] as f64).sum()).collect();
+        let close = |got: Vec<f32>, want: &[f64], what: &str| {
+            assert_eq!(got.len(), want.len(), "{what}");
+            for (g, w) in got.iter().zip(want) {
+                assert!((*g as f64 - w).abs() < 1e-5, "{what}: {g} against {w}");
+            }
+        };
+        for how in [MatVec::Burn, MatVec::MulSum] {
+            let a: Tensor<3> = tensor3(ha.clone(), [sl, m, k], &d).require_grad();
+            let b: Tensor<3> = tensor3(hb.clone(), [sl, k, 1], &d).require_grad();
+            let y = matvec_as(a.clone(), b.clone(), MatmulPrecision::F32, how);
+            assert_eq!(y.dims(), [sl, m, 1], "{how:?}");
+            let g = (y.clone() * tensor3(hc.clone(), [sl, m, 1], &d)).sum().backward();
+            close(to_vec(y), &y64, &format!("{how:?} y"));
+            close(to_vec(a.grad(&g).expect("∂a")), &ga64, &format!("{how:?} ∂a"));
+            close(to_vec(b.grad(&g).expect("∂b")), &gb64, &format!("{how:?} ∂b"));
+        }
+        // and on several columns, against burn's matmul
+        let a: Tensor<3> = tensor3(ha.clone(), [sl, m, k], &d);
+        let b3: Tensor<3> = tensor3((0..sl * k * 3).map(|i| (i as f32 * 0.43).cos()).collect(), [sl, k, 3], &d);
+        let (want, got) = (to_vec(a.clone().matmul(b3.clone())), to_vec(matvec_as(a, b3, MatmulPrecision::F32, MatVec::MulSum)));
+        assert_eq!(got.len(), want.len());
+        assert!(got.iter().zip(&want).all(|(g, w)| (g - w).abs() < 1e-5), "{got:?} against {want:?}");
+        assert_eq!("mul-sum".parse::<MatVec>(), Ok(MatVec::MulSum));
+        let bad = "mulsum".parse::<MatVec>().unwrap_err();
+        assert!(bad.contains("QPA_MATVEC=\"mulsum\"") && bad.contains("mul-sum"), "{bad}");
     }
 
     #[test]

@@ -159,13 +159,20 @@ impl RewardModel {
 
     /// r̂ averaged over each run's members for `rows[r]` (`[n_r, dim]`, lengths may differ).
     pub fn predict(&self, rows: &[&[f32]]) -> Vec<Vec<f32>> {
-        self.predict_inner(rows, false).0
+        self.predict_inner(rows, false, PREDICT_CHUNK).0
+    }
+
+    /// [`RewardModel::predict`] with at most `chunk` rows of each run in one forward pass (for comparing
+    /// backends at several matmul shapes).
+    pub fn predict_in_chunks(&self, rows: &[&[f32]], chunk: usize) -> Vec<Vec<f32>> {
+        assert!(chunk > 0, "predict_in_chunks: chunk must be positive");
+        self.predict_inner(rows, false, chunk).0
     }
 
     /// The members' mean and their standard deviation (population std, as numpy's `np.std` in RUNE's
     /// reference: its exploration bonus before the β_t weight), per step of `rows[r]`.
     pub fn predict_with_std(&self, rows: &[&[f32]]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
-        self.predict_inner(rows, true)
+        self.predict_inner(rows, true, PREDICT_CHUNK)
     }
 
     /// [`RewardModel::predict`]'s forward pass on `rows[r]` (every run's of one length, at most one chunk), op
@@ -199,7 +206,7 @@ impl RewardModel {
         out
     }
 
-    fn predict_inner(&self, rows: &[&[f32]], with_std: bool) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+    fn predict_inner(&self, rows: &[&[f32]], with_std: bool, chunk: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
         let _f32 = PrecisionScope::enter(MatmulPrecision::F32);
         assert_eq!(rows.len(), self.runs);
         let mlp = self.mlp.valid();
@@ -211,7 +218,7 @@ impl RewardModel {
         let mut out_std: Vec<Vec<f32>> = lens.iter().map(|&n| Vec::with_capacity(if with_std { n } else { 0 })).collect();
         let mut at = 0;
         while at < longest {
-            let c = PREDICT_CHUNK.min(longest - at);
+            let c = chunk.min(longest - at);
             let mut host = vec![0f32; r * c * d];
             for (k, x) in rows.iter().enumerate() {
                 let hi = lens[k].min(at + c);
