@@ -20,7 +20,7 @@
 #          with QPA_CHECK_CPU=N the device-vs-CPU check (f32, N updates), then long f16 SAC rows at QPA_RUNS
 #          (default 15; e.g. 240,480 for the largest R) (~9 min)
 #   scan   the reward model's predictions, device vs CPU, at several row counts (`--predict-scan`)
-#   matvec batched matmuls and gradients vs float64 on the host (`--matmul-scan`), the predict scan per QPA_MATVEC way
+#   matvec batched matmuls and gradients vs float64 on the host (`--matmul-scan`), burn's and in pieces
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min); `sac --kernels` also
 #          lists the kernels of one update at the largest R (launches, device time each, the device's idle time)
 #   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
@@ -221,18 +221,24 @@ scan)
     --predict-scan "${QPA_SCAN_ROWS:-1000,1024,2048,3200,4096,5000,8192,10000,16384,20000}" --out "$OUT/scan.md" 2>&1 | stamp > "$OUT/scan.log"
   ;;
 matvec)
-  # batched matmuls and their gradients against float64 on the host (`--matmul-scan`, f32 and f16, burn's
-  # matmul and for few columns our elementwise product) at the shapes around slots x rows = 65,535 and at the
-  # networks' (reward model at R = 15 x 3 members, SAC at R = 15, 45, 64); with QPA_CHECK_CPU=N the
-  # device-vs-CPU check beside it; then the predict scan under each QPA_MATVEC way in QPA_MATVEC_WAYS (none
-  # by default; session 20 ran mul-sum and pad2)
+  # batched matmuls and their gradients against float64 on the host (`--matmul-scan`, f32 and f16; at f32 over
+  # 32,768 rows burn's matmul and ours in pieces) at the shapes past slots x rows = 65,535 and at the networks'
+  # (the reward model at R = 15 x 3 members, SAC at R = 45, 64, 128); with QPA_CHECK_CPU=N the device-vs-CPU
+  # check beside it; then QPA_BALANCED_SHAPES with burn's matmul alone under cubecl's `balanced` autotune
+  # level (a kernel cache of its own: does the level's choice of kernel decide it?); then the predict scan
+  # under each QPA_MATMUL way in QPA_MATMUL_WAYS (none by default)
   check=
   [ -n "${QPA_CHECK_CPU:-}" ] && start_check "${QPA_CHECK_S:-200}"
-  timeout "${QPA_BENCH_S:-200}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32,f16 --matmul 256 \
-    --matmul-scan "${QPA_MATMUL_SHAPES:-9x7281x256x1,9x7282x256x1,1x65536x256x1,1x131072x256x1,9x8192x256x2,9x8192x256x12,45x12800x256x1,45x12800x30x256,45x12800x256x256,30x1024x1024x1,90x1024x1024x1,256x1024x256x1,15x1024x1024x12,64x1024x1024x12,90x1024x1024x1024}" \
+  timeout "${QPA_BENCH_S:-150}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32,f16 --matmul 256 \
+    --matmul-scan "${QPA_MATMUL_SHAPES:-9x7282x256x1,45x12800x256x1,45x12800x30x256,45x12800x256x256,90x1024x1024x1,64x1024x1024x12,256x1024x256x1,90x1024x1024x1024}" \
     --out "$OUT/matmul_scan.md" 2>&1 | stamp > "$OUT/matmul_scan.log"
-  for way in ${QPA_MATVEC_WAYS:-}; do
-    QPA_MATVEC=$way timeout "${QPA_SCAN_S:-60}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
+  if [ -n "${QPA_BALANCED_SHAPES-x}" ]; then
+    QPA_MATMUL=burn CUBECL_AUTOTUNE_LEVEL=balanced QPA_KERNEL_CACHE=/tmp/qpa-kernels-balanced timeout "${QPA_BALANCED_S:-80}" \
+      python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
+      --matmul-scan "${QPA_BALANCED_SHAPES:-9x7282x256x1,45x12800x256x1,45x12800x30x256}" --out "$OUT/matmul_scan_balanced.md" 2>&1 | stamp > "$OUT/matmul_scan_balanced.log"
+  fi
+  for way in ${QPA_MATMUL_WAYS:-}; do
+    QPA_MATMUL=$way timeout "${QPA_SCAN_S:-60}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
       --predict-scan "${QPA_SCAN_ROWS:-5000,8192,16384,20000}" --out "$OUT/scan_$way.md" 2>&1 | stamp > "$OUT/scan_$way.log"
   done
   if [ -n "$check" ]; then wait "$check"; fi

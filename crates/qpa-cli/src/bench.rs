@@ -60,7 +60,7 @@ pub struct BenchSpec {
     /// of these row counts, whole and op by op (where a forward pass first differs, and from which row).
     pub predict_scan: Vec<usize>,
     /// Instead of the rows: batched matmuls `[S, M, K] · [S, K, N]` (each `SxMxKxN`) and their gradients on the
-    /// device against a float64 product on the host, on sampled rows, every [`MatVec`] way where N = 1.
+    /// device against a float64 product on the host, on sampled rows, burn's and in pieces ([`qpa_learn::nets::MatmulWay`]).
     pub matmul_scan: Vec<String>,
 }
 
@@ -833,12 +833,12 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
 
 /// `qpa bench --matmul-scan SxMxKxN,...`: for each shape, random `a` `[S, M, K]`, `b` `[S, K, N]` and output
 /// weights `c` `[S, M, N]`; on the device `y = a · b` and the gradients of `Σ c ⊙ y` with respect to `a` and
-/// `b`, at each precision (and for N = 1 each [`MatVec`] way); against a float64 product on the host on
+/// `b`, at each precision and each [`MatmulWay`] (pieces only where it differs: f32, many rows); against a float64 product on the host on
 /// sampled rows (slots first, middle and last; 5 rows and 5 `k` of each). The largest relative error of
 /// each, scaled by the float64 values' largest magnitude. Each row is saved (after `head`) as it comes.
 fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision], head: &str, out: Option<&Path>) -> Result<String> {
     use burn::tensor::Int;
-    use qpa_learn::nets::{MatVec, matvec_as};
+    use qpa_learn::nets::{MAX_MATMUL_ROWS, MatmulWay, matmul_as};
     let mut md = String::from(
         "Batched matmuls on the device against float64 on the host, sampled rows (relative errors of y = a·b, of \
          ∂/∂a and ∂/∂b of Σ c⊙y):\n\n| S×M×K×N | S·M | precision | way | y | ∂a | ∂b | s |\n|---|---:|---|---|---:|---:|---:|---:|\n",
@@ -874,20 +874,14 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
             let scale = want.iter().fold(0f64, |a, x| a.max(x.abs())).max(f64::MIN_POSITIVE);
             got.iter().zip(want).fold(0f64, |a, (&g, &w)| if g.is_nan() { f64::INFINITY } else { a.max((g as f64 - w).abs()) }) / scale
         };
-        // (burn's matmul on more columns; our elementwise product as well for few columns, while its [S, M, N, K]
-        // product stays under 1 GiB)
-        let small = sl * m * n * k * 4 < 1 << 30;
-        let ways: Vec<Option<MatVec>> = if n <= 16 && small { vec![Some(MatVec::Burn), Some(MatVec::MulSum)] } else if n <= 16 { vec![Some(MatVec::Burn)] } else { vec![None] };
         for &p in precisions {
-            for way in &ways {
+            let ways: &[MatmulWay] = if p == MatmulPrecision::F32 && sl * m > MAX_MATMUL_ROWS { &[MatmulWay::Burn, MatmulWay::Pieces] } else { &[MatmulWay::Burn] };
+            for way in ways {
                 let t = Instant::now();
                 let a = Tensor::<3>::from_data(TensorData::new(ha.clone(), [sl, m, k]), &grad_device).require_grad();
                 let b = Tensor::<3>::from_data(TensorData::new(hb.clone(), [sl, k, n]), &grad_device).require_grad();
                 let c = Tensor::<3>::from_data(TensorData::new(hc.clone(), [sl, m, n]), &grad_device);
-                let y = match way {
-                    Some(how) => matvec_as(a.clone(), b.clone(), p, *how),
-                    None => qpa_learn::nets::matmul_at(a.clone(), b.clone(), p),
-                };
+                let y = matmul_as(a.clone(), b.clone(), p, *way);
                 let grads = (y.clone() * c).sum().backward();
                 let (ga, gb) = (a.grad(&grads).context("no gradient for a")?, b.grad(&grads).context("no gradient for b")?);
                 let inner = device.clone();
@@ -896,7 +890,7 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
                 let y = to_vec(y.inner().select(0, si.clone()).select(1, ri.clone()));
                 let ga = to_vec(ga.select(0, si.clone()).select(1, ri).select(2, ki.clone()));
                 let gb = to_vec(gb.select(0, si).select(1, ki));
-                let name = match way { Some(h) => format!("{h:?}"), None => "burn".into() };
+                let name = format!("{way:?}");
                 let row = format!("| {shape} | {} | {} | {name} | {:.2e} | {:.2e} | {:.2e} | {:.2} |", sl * m, p.name(), err(&y, &y64), err(&ga, &ga64), err(&gb, &gb64), t.elapsed().as_secs_f64());
                 eprintln!("matmul scan: {row}");
                 writeln!(md, "{row}")?;

@@ -165,13 +165,10 @@ pub fn matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
     matmul_at(a, b, matmul_precision())
 }
 
-/// `a · b` with operands rounded to `p`; the result is `f32`. A product with one output column (a network's
-/// last layer to a scalar, and its weight gradient) goes the way [`matvec`] says.
+/// `a · b` with operands rounded to `p`; the result is `f32`. At f32 a product over more than
+/// [`MAX_MATMUL_ROWS`] rows (batch slots × M) runs in pieces of at most that many, as [`MatmulWay`] says.
 pub fn matmul_at<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) -> Tensor<D> {
-    if b.dims()[D - 1] == 1 {
-        return matvec_as(a, b, p, matvec());
-    }
-    plain_matmul(a, b, p)
+    matmul_as(a, b, p, matmul_way())
 }
 
 fn plain_matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) -> Tensor<D> {
@@ -181,64 +178,84 @@ fn plain_matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) 
     }
 }
 
-/// How a product `[.., M, K] · [.., K, 1]` is computed.
+/// The most rows (batch slots × M) one f32 matmul is given under [`MatmulWay::Pieces`].
+pub const MAX_MATMUL_ROWS: usize = 32_768;
+
+/// How an f32 product `[S, M, K] · [S, K, N]` over many rows is computed.
 ///
-/// burn's matmul picks other kernels for a few output columns than for many. On the H200's Vulkan driver
-/// (session 20, `bench/results/2026-12-21-h200-session20.md`) `[9, 8192, 256] · [9, 256, 1]` came out wrong
-/// for every batch slot but the first (8 of 9 slots off by O(1)), and the same with two columns, where
-/// `[3, 20000, 256]` and 256 columns at `[9, 8192, 256]` were right: the reward model's last layer on 8,192
-/// rows and more, so its relabelling and ensemble queries. The CPU backend is right.
+/// On the H200's Vulkan driver (session 20, `bench/results/2026-12-21-h200-session20.md`) burn's f32 matmul
+/// went wrong past 65,535 rows (slots × M): `[9, 7282, 256] · [9, 256, 1]` (65,538 rows) was off by O(1) in
+/// every slot but the first, where `[9, 7281, ..]` (65,529) was right; at `[45, 12800, 256]` the product's
+/// gradient with respect to `a` too, and at `[45, 12800, 30] · [45, 30, 256]` the one with respect to `b`.
+/// The same shapes with f16 operands were right, as was the CPU backend. This hit the reward model (f32
+/// operands always) on 8,192 rows and more at 3 members: its predictions, relabelling and ensemble queries,
+/// and its training at the paper's minibatch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum MatVec {
+pub enum MatmulWay {
     /// burn's matmul as it is.
     Burn,
-    /// The operands rounded to the precision, multiplied elementwise in f32 and summed over K.
-    MulSum,
+    /// At f32, pieces of at most [`MAX_MATMUL_ROWS`] rows (groups of whole slots, or rows of one slot),
+    /// each burn's matmul, concatenated; the backward runs on the same pieces. Other precisions as `Burn`.
+    Pieces,
 }
 
-impl std::str::FromStr for MatVec {
+impl std::str::FromStr for MatmulWay {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
-            "burn" => Ok(MatVec::Burn),
-            "mul-sum" => Ok(MatVec::MulSum),
-            other => Err(format!("QPA_MATVEC={other:?}: expected burn or mul-sum")),
+            "burn" => Ok(MatmulWay::Burn),
+            "pieces" => Ok(MatmulWay::Pieces),
+            other => Err(format!("QPA_MATMUL={other:?}: expected burn or pieces")),
         }
     }
 }
 
-/// The process's [`MatVec`]: `QPA_MATVEC` (burn, mul-sum) if set, else [`MatVec::MulSum`]. An unknown value
-/// panics at the first one-column product, naming it.
-pub fn matvec() -> MatVec {
-    static CHOICE: std::sync::OnceLock<MatVec> = std::sync::OnceLock::new();
-    *CHOICE.get_or_init(|| match std::env::var("QPA_MATVEC") {
+/// The process's [`MatmulWay`]: `QPA_MATMUL` (burn, pieces) if set, else [`MatmulWay::Pieces`]. An unknown
+/// value panics at the first matmul, naming it.
+pub fn matmul_way() -> MatmulWay {
+    static CHOICE: std::sync::OnceLock<MatmulWay> = std::sync::OnceLock::new();
+    *CHOICE.get_or_init(|| match std::env::var("QPA_MATMUL") {
         Ok(v) => v.parse().unwrap_or_else(|e: String| panic!("{e}")),
-        Err(_) => MatVec::MulSum,
+        Err(_) => MatmulWay::Pieces,
     })
 }
 
-/// `a · b` (`[.., M, K] · [.., K, N]`, meant for few columns N) computed as `how` says, operands rounded to
-/// `p`, the result f32. [`MatVec::MulSum`] holds an `[.., M, N, K]` product: N times `a`'s size.
-pub fn matvec_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision, how: MatVec) -> Tensor<D> {
-    let round = |t: Tensor<D>| match p.dtype() {
-        None => t,
-        Some(dt) => t.cast(dt).cast(FloatDType::F32),
-    };
-    match how {
-        MatVec::Burn => plain_matmul(a, b, p),
-        MatVec::MulSum if b.dims()[D - 1] == 1 => (round(a) * round(b).swap_dims(D - 1, D - 2)).sum_dim(D - 1),
-        MatVec::MulSum => {
-            let (ad, n) = (a.dims(), b.dims()[D - 1]);
-            let (m, k) = (ad[D - 2], ad[D - 1]);
-            let s: usize = ad[..D - 2].iter().product();
-            let mut out = ad;
-            out[D - 1] = n;
-            // [S, M, 1, K] ⊙ [S, 1, N, K] summed over K
-            let a: Tensor<4> = round(a).reshape([s, m, 1, k]);
-            let bt: Tensor<4> = round(b).swap_dims(D - 1, D - 2).reshape([s, 1, n, k]);
-            (a * bt).sum_dim(3).reshape(out)
-        }
+/// `a · b` (`[.., M, K] · [.., K, N]`, `b`'s batch dims equal to `a`'s or all 1) computed as `how` says,
+/// operands rounded to `p`, the result f32.
+pub fn matmul_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision, how: MatmulWay) -> Tensor<D> {
+    let (ad, bd) = (a.dims(), b.dims());
+    let (m, k, n) = (ad[D - 2], ad[D - 1], bd[D - 1]);
+    let s: usize = ad[..D - 2].iter().product();
+    let sb: usize = bd[..D - 2].iter().product();
+    if how == MatmulWay::Burn || p.dtype().is_some() || s * m <= MAX_MATMUL_ROWS || (sb != s && sb != 1) {
+        return plain_matmul(a, b, p);
     }
+    let mut out = ad;
+    out[D - 1] = n;
+    let (a3, b3): (Tensor<3>, Tensor<3>) = (a.reshape([s, m, k]), b.reshape([sb, k, n]));
+    let pieces: Vec<Tensor<3>> = if m >= MAX_MATMUL_ROWS {
+        // rows of one slot at a time
+        (0..s)
+            .map(|i| {
+                let (ai, bi) = (a3.clone().narrow(0, i, 1), if sb == 1 { b3.clone() } else { b3.clone().narrow(0, i, 1) });
+                let rows: Vec<Tensor<3>> = (0..m)
+                    .step_by(MAX_MATMUL_ROWS)
+                    .map(|r0| plain_matmul(ai.clone().narrow(1, r0, MAX_MATMUL_ROWS.min(m - r0)), bi.clone(), p))
+                    .collect();
+                Tensor::cat(rows, 1)
+            })
+            .collect()
+    } else {
+        let per = MAX_MATMUL_ROWS / m;
+        (0..s)
+            .step_by(per)
+            .map(|s0| {
+                let c = per.min(s - s0);
+                plain_matmul(a3.clone().narrow(0, s0, c), if sb == 1 { b3.clone() } else { b3.clone().narrow(0, s0, c) }, p)
+            })
+            .collect()
+    };
+    Tensor::cat(pieces, 0).reshape(out)
 }
 
 /// Hidden-layer activation.
@@ -434,41 +451,35 @@ mod tests {
     }
 
     #[test]
-    fn every_way_of_a_one_column_product_gives_the_product_and_its_gradients() {
+    fn a_product_in_pieces_gives_burns_product_and_gradients() {
         let d = Device::flex().autodiff();
-        let (sl, m, k) = (3, 5, 4);
-        let ha: Vec<f32> = (0..sl * m * k).map(|i| (i as f32 * 0.53).cos()).collect();
-        let hb: Vec<f32> = (0..sl * k).map(|i| (i as f32 * 0.29).sin()).collect();
-        let hc: Vec<f32> = (0..sl * m).map(|i| 1.0 + (i as f32 * 0.71).sin()).collect();
-        // float64 by hand: y[s,i] = Σ_q a[s,i,q] b[s,q]; ∂/∂a[s,i,q] = c[s,i] b[s,q]; ∂/∂b[s,q] = Σ_i a[s,i,q] c[s,i]
-        let y64: Vec<f64> = (0..sl * m).map(|r| (0..k).map(|q| ha[r * k + q] as f64 * hb[(r / m) * k + q] as f64).sum()).collect();
-        let ga64: Vec<f64> = (0..sl * m * k).map(|e| hc[e / k] as f64 * hb[(e / (m * k)) * k + e % k] as f64).collect();
-        let gb64: Vec<f64> = (0..sl * k).map(|e| (0..m).map(|i| ha[((e / k) * m + i) * k + e % k] as f64 * hc[(e / k) * m + i] as f64).sum()).collect();
-        let close = |got: Vec<f32>, want: &[f64], what: &str| {
-            assert_eq!(got.len(), want.len(), "{what}");
-            for (g, w) in got.iter().zip(want) {
-                assert!((*g as f64 - w).abs() < 1e-5, "{what}: {g} against {w}");
-            }
-        };
-        for how in [MatVec::Burn, MatVec::MulSum] {
-            let a: Tensor<3> = tensor3(ha.clone(), [sl, m, k], &d).require_grad();
-            let b: Tensor<3> = tensor3(hb.clone(), [sl, k, 1], &d).require_grad();
-            let y = matvec_as(a.clone(), b.clone(), MatmulPrecision::F32, how);
-            assert_eq!(y.dims(), [sl, m, 1], "{how:?}");
-            let g = (y.clone() * tensor3(hc.clone(), [sl, m, 1], &d)).sum().backward();
-            close(to_vec(y), &y64, &format!("{how:?} y"));
-            close(to_vec(a.grad(&g).expect("∂a")), &ga64, &format!("{how:?} ∂a"));
-            close(to_vec(b.grad(&g).expect("∂b")), &gb64, &format!("{how:?} ∂b"));
+        // many slots of few rows (groups of slots), and one slot of many rows (pieces of rows), one column
+        // and several, and a weight broadcast over the slots
+        for (sl, m, k, n, sb) in [(9, 7_282, 3, 1, 9), (2, 40_000, 2, 3, 2), (5, 20_000, 2, 2, 1)] {
+            let ha: Vec<f32> = (0..sl * m * k).map(|i| (i as f32 * 0.53).cos()).collect();
+            let hb: Vec<f32> = (0..sb * k * n).map(|i| (i as f32 * 0.29).sin()).collect();
+            let hc: Vec<f32> = (0..sl * m * n).map(|i| 1.0 + (i as f32 * 0.71).sin()).collect();
+            let run = |how: MatmulWay| {
+                let a: Tensor<3> = tensor3(ha.clone(), [sl, m, k], &d).require_grad();
+                let b: Tensor<3> = tensor3(hb.clone(), [sb, k, n], &d).require_grad();
+                let y = matmul_as(a.clone(), b.clone(), MatmulPrecision::F32, how);
+                assert_eq!(y.dims(), [sl, m, n]);
+                let g = (y.clone() * tensor3(hc.clone(), [sl, m, n], &d)).sum().backward();
+                (to_vec(y), to_vec(a.grad(&g).expect("∂a")), to_vec(b.grad(&g).expect("∂b")))
+            };
+            let (want, got) = (run(MatmulWay::Burn), run(MatmulWay::Pieces));
+            let close = |x: &[f32], y: &[f32], what: &str| {
+                let scale = y.iter().fold(0f32, |a, v| a.max(v.abs()));
+                let err = x.iter().zip(y).fold(0f32, |a, (p, q)| a.max((p - q).abs()));
+                assert!(x.len() == y.len() && err <= 1e-5 * scale, "{sl}x{m}x{k}x{n} {what}: {err} of {scale}");
+            };
+            close(&got.0, &want.0, "y");
+            close(&got.1, &want.1, "∂a");
+            close(&got.2, &want.2, "∂b");
         }
-        // and on several columns, against burn's matmul
-        let a: Tensor<3> = tensor3(ha.clone(), [sl, m, k], &d);
-        let b3: Tensor<3> = tensor3((0..sl * k * 3).map(|i| (i as f32 * 0.43).cos()).collect(), [sl, k, 3], &d);
-        let (want, got) = (to_vec(a.clone().matmul(b3.clone())), to_vec(matvec_as(a, b3, MatmulPrecision::F32, MatVec::MulSum)));
-        assert_eq!(got.len(), want.len());
-        assert!(got.iter().zip(&want).all(|(g, w)| (g - w).abs() < 1e-5), "{got:?} against {want:?}");
-        assert_eq!("mul-sum".parse::<MatVec>(), Ok(MatVec::MulSum));
-        let bad = "mulsum".parse::<MatVec>().unwrap_err();
-        assert!(bad.contains("QPA_MATVEC=\"mulsum\"") && bad.contains("mul-sum"), "{bad}");
+        assert_eq!("pieces".parse::<MatmulWay>(), Ok(MatmulWay::Pieces));
+        let bad = "piece".parse::<MatmulWay>().unwrap_err();
+        assert!(bad.contains("QPA_MATMUL=\"piece\"") && bad.contains("pieces"), "{bad}");
     }
 
     #[test]
