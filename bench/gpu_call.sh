@@ -195,10 +195,11 @@ reward)
   # the PyTorch baseline of the same two workloads first (batched bmm and the reference's loop over runs)
   timeout "${QPA_TORCH_REWARD_S:-120}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
   # (the reward model keeps f32 operands at every precision since session 10: one pass is enough)
-  for prec in ${QPA_PRECISION:-f32}; do
-    timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device vulkan --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
-      --matmul 1024 --out "$OUT/reward_$prec.md" 2>&1 | stamp > "$OUT/reward_$prec.log"
-  done
+  # (QPA_MATMUL_WAYS="pieces burn": each row set once per way of the f32 matmuls, side by side)
+  for prec in ${QPA_PRECISION:-f32}; do for way in ${QPA_MATMUL_WAYS:-}""; do
+    env ${way:+QPA_MATMUL=$way} timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device vulkan --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
+      --matmul 1024 --out "$OUT/reward_$prec${way:+_$way}.md" 2>&1 | stamp > "$OUT/reward_$prec${way:+_$way}.log"
+  done; done
   # QPA_CHECK_CPU=N: then, in its own process (QPA_CHECK_S, default 90 s), the device at f32 against the CPU
   # backend from the same start over N SAC updates and N/2 reward minibatches (`--check-cpu`, saved before
   # the R = 1 reward rows that follow it, which the limit may cut), after the reward stage's rows so that

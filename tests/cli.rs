@@ -253,8 +253,48 @@ fn bench_writes_a_table_with_every_workload() {
     }
     // the control's first batch differs from the others' by one ulp in every reward
     assert!(md.contains("control, CPU against CPU with every reward of the first batch moved by one ulp"), "{md}");
+    // and the reward model's control, inputs moved by one ulp, does move the parameters of one step
+    for line in md.lines().filter(|l| l.contains("reward model, ")) {
+        let after = line.split("with every input moved by one ulp **").nth(1).unwrap_or_else(|| panic!("no control: {line}"));
+        let control: f64 = after.split("**").next().unwrap().parse().unwrap();
+        assert!(control > 0.0 && control < 1e-1, "{line}");
+    }
     assert_eq!(md.matches("| reward minibatch").count(), 2);
     assert_eq!(md.matches("| relabel 10 transitions per run").count(), 2);
+}
+
+#[test]
+fn bench_scans_compare_products_and_predictions_with_references() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("scan.md");
+    // one shape of few rows, one past the 32,768 rows of a piece (2 x 40,000)
+    let status = Command::new(qpa())
+        .args(["bench", "--device", "cpu", "--precision", "f32,f16", "--matmul", "16", "--matmul-scan", "3x100x16x1,2x40000x2x3"])
+        .args(["--predict-scan", "50,120", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let md = std::fs::read_to_string(&out).unwrap();
+    let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| 3x100") || l.starts_with("| 2x40000")).collect();
+    // burn's way at both precisions, and in pieces at f32 where the rows pass a piece
+    assert_eq!(rows.len(), 5, "{md}");
+    assert_eq!(rows.iter().filter(|l| l.contains("| Pieces |")).count(), 1, "{md}");
+    for row in rows {
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        let bound = if cells[3] == "f32" { 1e-5 } else { 1e-2 };
+        for e in &cells[5..8] {
+            let e: f64 = e.parse().unwrap_or_else(|_| panic!("{row}"));
+            assert!(e < bound, "{row}");
+        }
+    }
+    // the CPU against itself: every prediction and every op identical
+    let scan: Vec<&str> = md.lines().filter(|l| l.starts_with("| 3 | ") || l.starts_with("| 1 | ")).collect();
+    assert_eq!(scan.len(), 4, "{md}");
+    assert!(scan.iter().all(|l| l.contains("| 0.00e0 | none | 0.00e0 / 0.00e0 / 0.00e0 | none |")), "{md}");
+    let bad = Command::new(qpa()).args(["bench", "--device", "cpu", "--matmul-scan", "3x100x16"]).output().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--matmul-scan \"3x100x16\": expected SxMxKxN"), "{}", String::from_utf8_lossy(&bad.stderr));
 }
 
 #[test]

@@ -744,6 +744,15 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         prefs.push(&random(50 * d, 1000 + i), &random(50 * d, 3000 + i), (i % 2) as f32);
     }
     let data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &prefs, labeled: 256, unlabeled: None, train: true }).collect();
+    // the control: the same pairs with every input moved by one ulp, trained on the CPU from the CPU's state
+    // (how far a rounding-sized difference in one minibatch's step reaches by itself: Adam's step is ±lr for
+    // a weight whose gradient is tiny, whatever its size)
+    let mut nudged = PreferenceBuffer::new(50, d);
+    let up = |x: Vec<f32>| x.into_iter().map(f32::next_up).collect::<Vec<f32>>();
+    for i in 0..256 {
+        nudged.push(&up(random(50 * d, 1000 + i)), &up(random(50 * d, 3000 + i)), (i % 2) as f32);
+    }
+    let nudged_data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &nudged, labeled: 256, unlabeled: None, train: true }).collect();
     // one minibatch a call (32 pairs: 24 GFLOP for 9 nets, where 128 made 97, of which the box's CPU side
     // did not finish 150 within 110 s in session 17)
     let spec = TrainSpec {
@@ -767,6 +776,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         let mut reference = RewardModel::new(&rcfg, d, &seeds, cpu);
         let mut step = RewardModel::new(&rcfg, d, &seeds, device);
         let mut along = RewardModel::new(&rcfg, d, &seeds, device);
+        let mut control = RewardModel::new(&rcfg, d, &seeds, cpu);
         let start_params = rel_err(&params_host(&step.mlp), &params_host(&reference.mlp));
         let mut rc: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
         let (mut pc, mut pc_few) = (reference.predict(&refs), reference.predict(&few));
@@ -778,11 +788,13 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             .zip(reference.predict_stages(&few))
             .map(|((name, x), (_, y))| format!("{name} {:.2e}", rel_err(&x, &y)))
             .collect();
-        let (mut same, mut same_few, mut loss, mut params, mut after) =
-            (Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default());
+        let (mut same, mut same_few, mut loss, mut params, mut after, mut control_params) =
+            (Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default());
         for k in 0..minibatches {
             let (p, o) = reference.snapshot();
-            step.restore(p, o)?;
+            step.restore(p.clone(), o.clone())?;
+            control.restore(p, o)?;
+            control.train(&nudged_data, &spec, &mut rc.clone());
             same.see(k, pred_err(&step.predict(&refs), &pc));
             same_few.see(k, pred_err(&step.predict(&few), &pc_few));
             let (mut rs, mut ra) = (rc.clone(), rc.clone());
@@ -791,6 +803,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             let lc = reference.train(&data, &spec, &mut rc);
             loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
             params.see(k, rel_err(&params_host(&step.mlp), &params_host(&reference.mlp)));
+            control_params.see(k, rel_err(&params_host(&control.mlp), &params_host(&reference.mlp)));
             (pc, pc_few) = (reference.predict(&refs), reference.predict(&few));
             after.see(k, pred_err(&step.predict(&refs), &pc));
             if k % 10 == 0 || k + 1 == minibatches {
@@ -813,7 +826,8 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
              parameters **{:.2e}** (on the first 1k rows **{:.2e}**), of the minibatch's loss **{:.2e}**, of the \
              parameters after its step **{:.2e}** and of the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
              drawn on the host) parameters {start_params:.2e}, predictions {start_pred:.2e}; along each side's own training, \
-             predictions at the end **{along_pred:.2e}**; op by op at the start on the 1k rows, each read back (unfused): \
+             predictions at the end **{along_pred:.2e}**; control, the parameters after one minibatch CPU against CPU \
+             with every input moved by one ulp **{:.2e}**; op by op at the start on the 1k rows, each read back (unfused): \
              {}",
             same.max,
             same_few.max,
@@ -825,6 +839,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             loss.first(),
             params.first(),
             after.first(),
+            control_params.max,
             stages.join(", ")
         )?;
     }
