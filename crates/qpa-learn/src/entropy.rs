@@ -40,7 +40,7 @@ pub fn knn_distance(obs: &[f32], full: &[&[f32]], runs: usize, b: usize, o: usiz
         let x = tensor3(host, [runs, c, o], device); // [R, c, o]
         let x_sq = x.clone().square().sum_dim(2).swap_dims(1, 2); // [R, 1, c]
         // |q - x|² = |q|² + |x|² - 2 q·x, clamped at 0 against rounding
-        let mut d2 = (q_sq.clone() + x_sq - q.clone().matmul(x.swap_dims(1, 2)) * 2.0).clamp_min(0.0); // [R, B, c]
+        let mut d2 = (q_sq.clone() + x_sq - crate::nets::matmul_at(q.clone(), x.swap_dims(1, 2), crate::nets::MatmulPrecision::F32) * 2.0).clamp_min(0.0); // [R, B, c]
         if pad.iter().any(|p| p.is_infinite()) {
             d2 = d2 + tensor3(pad, [runs, 1, c], device);
         }

@@ -58,6 +58,11 @@ pub fn outer_loss(critic: &Critic, x0: Tensor<3>, x1: Tensor<3>, y: Tensor<2>, w
     (ce(a0, a1) + ce(b0, b1)) * outer_weight
 }
 
+/// f32 `a · b` (in pieces over many rows, as [`crate::nets::matmul_at`]).
+fn f32_matmul(a: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
+    crate::nets::matmul_at(a, b, crate::nets::MatmulPrecision::F32)
+}
+
 /// Forward-mode derivative of `mlp` at `x` `[R, B, in]` along parameter directions `tangents`
 /// (`(dW, db)` per layer, shaped like the layer): `d/dε mlp_{θ + ε d}(x)` at ε = 0, `[R, B, out]`.
 pub fn mlp_jvp(mlp: &BatchedMlp, tangents: &[(Tensor<3>, Tensor<3>)], x: Tensor<3>) -> Tensor<3> {
@@ -68,11 +73,11 @@ pub fn mlp_jvp(mlp: &BatchedMlp, tangents: &[(Tensor<3>, Tensor<3>)], x: Tensor<
     let mut dh: Option<Tensor<3>> = None;
     for (i, (layer, (dw, db))) in mlp.layers.iter().zip(tangents).enumerate() {
         let w = layer.weight.val().detach();
-        let z = h.clone().matmul(w.clone()) + layer.bias.val().detach(); // [R, B, out]
+        let z = f32_matmul(h.clone(), w.clone()) + layer.bias.val().detach(); // [R, B, out]
         // d(hW + b) = dh W + h dW + db
-        let mut dz = h.matmul(dw.clone().detach()) + db.clone().detach();
+        let mut dz = f32_matmul(h, dw.clone().detach()) + db.clone().detach();
         if let Some(dh) = dh.take() {
-            dz = dz + dh.matmul(w);
+            dz = dz + f32_matmul(dh, w);
         }
         if i == last {
             return dz;

@@ -62,7 +62,7 @@ impl ActorCritic {
         let sigma = self.log_std.val().exp();
         let std = if self.sde {
             // Var[a_k] = Σ_h latent_h² σ_hk², plus sb3's floor
-            (latent.clone().square().matmul(sigma.square()) + SDE_EPS).sqrt()
+            (crate::nets::matmul_at(latent.clone().square(), sigma.square(), crate::nets::MatmulPrecision::F32) + SDE_EPS).sqrt()
         } else {
             let [r, n, a] = mean.dims();
             sigma.expand([r, n, a])
@@ -267,7 +267,7 @@ impl Ppo {
             let eps: Tensor<4> = Tensor::from_data(TensorData::new(eps.to_vec(), [r, n, h, a]), &device);
             let sigma: Tensor<4> = net.log_std.val().exp().reshape([r, 1, h, a]);
             let mats = (eps * sigma).reshape([r * n, h, a]); // [R·n, H, A]
-            let noise = out.latent.clone().reshape([r * n, 1, h]).matmul(mats).reshape([r, n, a]);
+            let noise = crate::nets::matmul_at(out.latent.clone().reshape([r * n, 1, h]), mats, crate::nets::MatmulPrecision::F32).reshape([r, n, a]);
             out.mean.clone() + noise
         } else {
             out.mean.clone() + out.std.clone() * tensor3(eps.to_vec(), [r, n, a], &device)
