@@ -222,7 +222,7 @@ scan)
     --predict-scan "${QPA_SCAN_ROWS:-1000,1024,2048,3200,4096,5000,8192,10000,16384,20000}" --out "$OUT/scan.md" 2>&1 | stamp > "$OUT/scan.log"
   ;;
 matvec)
-  # batched matmuls and their gradients against float64 on the host (`--matmul-scan`, f32 and f16; at f32 over
+  # batched matmuls and their gradients against float64 on the host (`--matmul-scan`, f32 and f16; over
   # 32,768 rows burn's matmul and ours in pieces) at the shapes past slots x rows = 65,535 and at the networks'
   # (the reward model at R = 15 x 3 members, SAC at R = 45, 64, 128); with QPA_CHECK_CPU=N the device-vs-CPU
   # check beside it; then QPA_BALANCED_SHAPES with burn's matmul alone under cubecl's `balanced` autotune

@@ -277,9 +277,9 @@ fn bench_scans_compare_products_and_predictions_with_references() {
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let md = std::fs::read_to_string(&out).unwrap();
     let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| 3x100") || l.starts_with("| 2x40000")).collect();
-    // burn's way at both precisions, and in pieces at f32 where the rows pass a piece
-    assert_eq!(rows.len(), 5, "{md}");
-    assert_eq!(rows.iter().filter(|l| l.contains("| Pieces |")).count(), 1, "{md}");
+    // burn's way at both precisions, and in pieces too where the rows pass a piece
+    assert_eq!(rows.len(), 6, "{md}");
+    assert_eq!(rows.iter().filter(|l| l.contains("| Pieces |")).count(), 2, "{md}");
     for row in rows {
         let cells: Vec<&str> = row.split('|').map(str::trim).collect();
         let bound = if cells[3] == "f32" { 1e-5 } else { 1e-2 };
@@ -292,6 +292,9 @@ fn bench_scans_compare_products_and_predictions_with_references() {
     let scan: Vec<&str> = md.lines().filter(|l| l.starts_with("| 3 | ") || l.starts_with("| 1 | ")).collect();
     assert_eq!(scan.len(), 4, "{md}");
     assert!(scan.iter().all(|l| l.contains("| 0.00e0 | none | 0.00e0 / 0.00e0 / 0.00e0 | none |")), "{md}");
+    let way = Command::new(qpa()).env("QPA_MATMUL", "piece").args(["bench", "--device", "cpu", "--matmul-scan", "3x100x16x1"]).output().unwrap();
+    assert_eq!(way.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&way.stderr).contains("QPA_MATMUL=\"piece\": expected burn or pieces"), "{}", String::from_utf8_lossy(&way.stderr));
     let bad = Command::new(qpa()).args(["bench", "--device", "cpu", "--matmul-scan", "3x100x16"]).output().unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--matmul-scan \"3x100x16\": expected SxMxKxN"), "{}", String::from_utf8_lossy(&bad.stderr));

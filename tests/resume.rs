@@ -279,7 +279,8 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let clean_secs = t0.elapsed().as_secs_f64();
         let mut landed = false;
-        for attempt in 0..4 {
+        // (up to 8 tries: under the whole suite's load on 2 cores, session 20's CI saw 4 miss the rollout phase)
+        for attempt in 0..8 {
             let stopped = tmp.path().join(format!("stopped{attempt}"));
             let child = spawn(&sweep_args(&cfg, 1_000_000, &stopped));
             std::thread::sleep(Duration::from_secs_f64(rng.random_range(0.3..0.7) * clean_secs));
@@ -309,7 +310,7 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
                 break;
             }
         }
-        assert!(landed, "four SIGTERMs at random moments never landed {phase}");
+        assert!(landed, "eight SIGTERMs at random moments never landed {phase}");
     }
 }
 

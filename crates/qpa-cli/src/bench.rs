@@ -848,7 +848,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
 
 /// `qpa bench --matmul-scan SxMxKxN,...`: for each shape, random `a` `[S, M, K]`, `b` `[S, K, N]` and output
 /// weights `c` `[S, M, N]`; on the device `y = a · b` and the gradients of `Σ c ⊙ y` with respect to `a` and
-/// `b`, at each precision and each [`MatmulWay`] (pieces only where it differs: f32, many rows); against a float64 product on the host on
+/// `b`, at each precision and each [`MatmulWay`] (pieces only where it differs: over one piece's rows); against a float64 product on the host on
 /// sampled rows (slots first, middle and last; 5 rows and 5 `k` of each). The largest relative error of
 /// each, scaled by the float64 values' largest magnitude. Each row is saved (after `head`) as it comes.
 fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision], head: &str, out: Option<&Path>) -> Result<String> {
@@ -866,7 +866,12 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
         let (sl, m, k, n) = (dims[0], dims[1], dims[2], dims[3]);
         let (ha, hb, hc) = (random(sl * m * k, 11), random(sl * k * n, 12), random(sl * m * n, 13));
         let slots: Vec<usize> = { let mut v = vec![0, sl / 2, sl - 1]; v.dedup(); v };
-        let pick = |len: usize| -> Vec<usize> { let mut v = vec![0, 1, len / 3, len / 2, len - 1]; v.sort(); v.dedup(); v };
+        let pick = |len: usize| -> Vec<usize> {
+            let mut v = vec![0, 1.min(len - 1), len / 3, len / 2, len - 1];
+            v.sort();
+            v.dedup();
+            v
+        };
         let (rows, ks) = (pick(m), pick(k));
         // float64 on the host at the sampled places
         let (mut y64, mut ga64, mut gb64) = (Vec::new(), Vec::new(), Vec::new());
@@ -890,7 +895,7 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
             got.iter().zip(want).fold(0f64, |a, (&g, &w)| if g.is_nan() { f64::INFINITY } else { a.max((g as f64 - w).abs()) }) / scale
         };
         for &p in precisions {
-            let ways: &[MatmulWay] = if p == MatmulPrecision::F32 && sl * m > MAX_MATMUL_ROWS { &[MatmulWay::Burn, MatmulWay::Pieces] } else { &[MatmulWay::Burn] };
+            let ways: &[MatmulWay] = if sl * m > MAX_MATMUL_ROWS { &[MatmulWay::Burn, MatmulWay::Pieces] } else { &[MatmulWay::Burn] };
             for way in ways {
                 let t = Instant::now();
                 let a = Tensor::<3>::from_data(TensorData::new(ha.clone(), [sl, m, k]), &grad_device).require_grad();

@@ -204,6 +204,10 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
             return if e.use_stderr() { 2 } else { 0 };
         }
     };
+    if let Err(e) = qpa_learn::nets::matmul_way_from_env() {
+        eprintln!("error: {e}");
+        return 2;
+    }
     if matches!(cli.command, Command::Train { .. } | Command::Sweep { .. })
         && let Err(e) = crate::stop::install()
     {

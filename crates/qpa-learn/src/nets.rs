@@ -165,8 +165,8 @@ pub fn matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
     matmul_at(a, b, matmul_precision())
 }
 
-/// `a · b` with operands rounded to `p`; the result is `f32`. At f32 a product over more than
-/// [`MAX_MATMUL_ROWS`] rows (batch slots × M) runs in pieces of at most that many, as [`MatmulWay`] says.
+/// `a · b` with operands rounded to `p`; the result is `f32`. A product over more than [`MAX_MATMUL_ROWS`]
+/// rows (batch slots × M) runs in pieces of at most that many, as [`MatmulWay`] says.
 pub fn matmul_at<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) -> Tensor<D> {
     matmul_as(a, b, p, matmul_way())
 }
@@ -178,24 +178,26 @@ fn plain_matmul<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision) 
     }
 }
 
-/// The most rows (batch slots × M) one f32 matmul is given under [`MatmulWay::Pieces`].
+/// The most rows (batch slots × M) one matmul is given under [`MatmulWay::Pieces`].
 pub const MAX_MATMUL_ROWS: usize = 32_768;
 
-/// How an f32 product `[S, M, K] · [S, K, N]` over many rows is computed.
+/// How a product `[S, M, K] · [S, K, N]` over many rows is computed.
 ///
 /// On the H200's Vulkan driver (session 20, `bench/results/2026-12-21-h200-session20.md`) burn's f32 matmul
 /// went wrong past 65,535 rows (slots × M): `[9, 7282, 256] · [9, 256, 1]` (65,538 rows) was off by O(1) in
 /// every slot but the first, where `[9, 7281, ..]` (65,529) was right; at `[45, 12800, 256]` the product's
 /// gradient with respect to `a` too, and at `[45, 12800, 30] · [45, 30, 256]` the one with respect to `b`.
-/// The same shapes with f16 operands were right, as was the CPU backend. This hit the reward model (f32
-/// operands always) on 8,192 rows and more at 3 members: its predictions, relabelling and ensemble queries,
-/// and its training at the paper's minibatch.
+/// The CPU backend was right. f16 operands were right at those shapes in that call, but on an H100 (call 8)
+/// `[45, 12800, 256] · [45, 256, 1]` came out 0.87 off with f16 operands as well: which kernel autotune picks
+/// decides it, and its key has no batch size. This hit the reward model (f32 operands always) on 8,192 rows
+/// and more at 3 members: its predictions, relabelling and ensemble queries, and its training at the paper's
+/// minibatch; and it may hit the twin critics' last layer at f16 from R = 32 runs (2R × 1,024 rows).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MatmulWay {
     /// burn's matmul as it is.
     Burn,
-    /// At f32, pieces of at most [`MAX_MATMUL_ROWS`] rows (groups of whole slots, or rows of one slot),
-    /// each burn's matmul, concatenated; the backward runs on the same pieces. Other precisions as `Burn`.
+    /// Pieces of at most [`MAX_MATMUL_ROWS`] rows (groups of whole slots, or rows of one slot), each burn's
+    /// matmul at the precision, concatenated; the backward runs on the same pieces.
     Pieces,
 }
 
@@ -210,14 +212,20 @@ impl std::str::FromStr for MatmulWay {
     }
 }
 
-/// The process's [`MatmulWay`]: `QPA_MATMUL` (burn, pieces) if set, else [`MatmulWay::Pieces`]. An unknown
-/// value panics at the first matmul, naming it.
+/// `QPA_MATMUL` (burn, pieces) if set, else [`MatmulWay::Pieces`]; an unknown value is an error naming it
+/// (the CLI checks it before any work).
+pub fn matmul_way_from_env() -> std::result::Result<MatmulWay, String> {
+    match std::env::var("QPA_MATMUL") {
+        Ok(v) => v.parse(),
+        Err(_) => Ok(MatmulWay::Pieces),
+    }
+}
+
+/// The process's [`MatmulWay`] ([`matmul_way_from_env`], read once). An unknown value panics at the first
+/// matmul, naming it.
 pub fn matmul_way() -> MatmulWay {
     static CHOICE: std::sync::OnceLock<MatmulWay> = std::sync::OnceLock::new();
-    *CHOICE.get_or_init(|| match std::env::var("QPA_MATMUL") {
-        Ok(v) => v.parse().unwrap_or_else(|e: String| panic!("{e}")),
-        Err(_) => MatmulWay::Pieces,
-    })
+    *CHOICE.get_or_init(|| matmul_way_from_env().unwrap_or_else(|e| panic!("{e}")))
 }
 
 /// `a · b` (`[.., M, K] · [.., K, N]`, `b`'s batch dims equal to `a`'s or all 1) computed as `how` says,
@@ -227,7 +235,7 @@ pub fn matmul_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision,
     let (m, k, n) = (ad[D - 2], ad[D - 1], bd[D - 1]);
     let s: usize = ad[..D - 2].iter().product();
     let sb: usize = bd[..D - 2].iter().product();
-    if how == MatmulWay::Burn || p.dtype().is_some() || s * m <= MAX_MATMUL_ROWS || (sb != s && sb != 1) {
+    if how == MatmulWay::Burn || s * m <= MAX_MATMUL_ROWS || (sb != s && sb != 1) {
         return plain_matmul(a, b, p);
     }
     let mut out = ad;
