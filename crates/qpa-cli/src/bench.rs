@@ -283,6 +283,12 @@ fn sac_rows(spec: &BenchSpec, device: &Device, peak: f64, md: &mut String, out: 
         }
         for (r, hidden, bt) in shapes {
             let cfg = SacConfig { hidden_dim: hidden, batch_size: bt, ..Default::default() };
+            // a group the GPU cannot hold is a row that says so (session 19: a panic inside burn at R = 256)
+            if let Err(e) = qpa_learn::device::check_sac_group_fits(device, r, bt, hidden) {
+                writeln!(md, "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | does not fit: {e} | – | – | – | – | – |", spec.obs, spec.act, p.name())?;
+                save(out, md)?;
+                continue;
+            }
             device.memory_cleanup();
             let timed = time_sac_capped(spec, &cfg, r, device);
             let mem = memory_gb(device);

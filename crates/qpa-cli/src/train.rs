@@ -172,6 +172,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let cfg: &Config = &plans[0].config;
     let (runs, e) = (plans.len(), cfg.run.envs_per_run);
     let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
+    // (before the environments: an MJX task compiles for minutes)
+    qpa_learn::device::check_sac_group_fits(device, runs, cfg.sac.batch_size, cfg.sac.hidden_dim)?;
 
     let (mut env, mut eval_env) = make_envs(cfg, &seeds)?;
     let n_eval = cfg.run.eval_episodes;

@@ -149,3 +149,64 @@ fn gpu_device(vulkan: bool) -> Result<Device> {
         if vulkan { "vulkan" } else { "wgpu" }
     )))
 }
+
+/// The largest storage buffer wgpu binds, in bytes (wgpu-hal's cap; cubecl lifts it only with 64-bit shader
+/// indexing): one tensor on a GPU device may not be larger.
+pub const MAX_GPU_BINDING: u64 = (1 << 31) - 1;
+
+/// Bytes of SAC's largest tensor for `runs` runs: the twin critics' hidden activations, one f32
+/// `[2·runs, batch, hidden]` tensor (the two critics are one network of 2·runs slots).
+pub fn sac_largest_tensor_bytes(runs: usize, batch: usize, hidden: usize) -> u64 {
+    2 * runs as u64 * batch as u64 * hidden as u64 * 4
+}
+
+/// An error naming the group's size, the sizes that set it and the most runs that fit, where `runs` runs of
+/// SAC at `batch` × `hidden` need a tensor over [`MAX_GPU_BINDING`] on a GPU `device` (session 19: R = 256 at
+/// the paper's 1024 × 1024 failed inside burn with `can't allocate buffer`). The CPU has no such cap.
+pub fn check_sac_group_fits(device: &Device, runs: usize, batch: usize, hidden: usize) -> Result<()> {
+    let on_gpu = {
+        #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+        {
+            device.identity().is_some()
+        }
+        #[cfg(not(any(feature = "wgpu", feature = "vulkan")))]
+        {
+            let _ = device;
+            false
+        }
+    };
+    check_sac_group_bytes(on_gpu, runs, batch, hidden)
+}
+
+fn check_sac_group_bytes(on_gpu: bool, runs: usize, batch: usize, hidden: usize) -> Result<()> {
+    let bytes = sac_largest_tensor_bytes(runs, batch, hidden);
+    if !on_gpu || bytes <= MAX_GPU_BINDING {
+        return Ok(());
+    }
+    let most = MAX_GPU_BINDING / sac_largest_tensor_bytes(1, batch, hidden);
+    Err(LearnError::Device(format!(
+        "a group of {runs} runs at sac.batch_size = {batch} and sac.hidden_dim = {hidden} needs one tensor of {bytes} \
+         bytes (the twin critics' activations, f32 [2 x {runs}, {batch}, {hidden}]), over the GPU's largest storage \
+         binding ({MAX_GPU_BINDING} bytes): at most {most} runs train in one group at these sizes; put fewer seeds x \
+         budgets in one sweep's group"
+    )))
+}
+
+#[cfg(test)]
+mod group_size_tests {
+    use super::*;
+
+    #[test]
+    fn a_group_whose_critic_activations_pass_the_gpu_binding_is_refused_with_its_sizes() {
+        // session 19 on an H100: R = 255 trained at the paper's sizes, R = 256 failed at exactly 2^31 bytes
+        assert_eq!(sac_largest_tensor_bytes(256, 1024, 1024), 1 << 31);
+        assert!(check_sac_group_bytes(true, 255, 1024, 1024).is_ok());
+        let err = check_sac_group_bytes(true, 256, 1024, 1024).unwrap_err().to_string();
+        assert!(err.contains("a group of 256 runs") && err.contains("sac.batch_size = 1024"), "{err}");
+        assert!(err.contains("sac.hidden_dim = 1024") && err.contains("at most 255 runs"), "{err}");
+        // the CPU has no such cap, and small networks fit many more runs
+        assert!(check_sac_group_bytes(false, 10_000, 1024, 1024).is_ok());
+        assert!(check_sac_group_bytes(true, 4_000, 256, 256).is_ok());
+        assert!(check_sac_group_fits(&Device::flex(), 10_000, 1024, 1024).is_ok());
+    }
+}
