@@ -745,19 +745,17 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
 fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t0: Instant) -> Result<String> {
     let (r, d) = (3usize, 30usize);
     let seeds: Vec<u64> = (0..r as u64).collect();
-    let mut prefs = PreferenceBuffer::new(50, d);
+    // and, for the control, the same pairs with every input moved by one ulp, trained on the CPU from the
+    // CPU's state (how far a rounding-sized difference in one minibatch's step reaches by itself: Adam's step
+    // is ±lr for a weight whose gradient is tiny, whatever its size)
+    let (mut prefs, mut nudged) = (PreferenceBuffer::new(50, d), PreferenceBuffer::new(50, d));
+    let up = |x: &[f32]| x.iter().map(|v| v.next_up()).collect::<Vec<f32>>();
     for i in 0..256 {
-        prefs.push(&random(50 * d, 1000 + i), &random(50 * d, 3000 + i), (i % 2) as f32);
+        let (s0, s1, label) = (random(50 * d, 1000 + i), random(50 * d, 3000 + i), (i % 2) as f32);
+        nudged.push(&up(&s0), &up(&s1), label);
+        prefs.push(&s0, &s1, label);
     }
     let data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &prefs, labeled: 256, unlabeled: None, train: true }).collect();
-    // the control: the same pairs with every input moved by one ulp, trained on the CPU from the CPU's state
-    // (how far a rounding-sized difference in one minibatch's step reaches by itself: Adam's step is ±lr for
-    // a weight whose gradient is tiny, whatever its size)
-    let mut nudged = PreferenceBuffer::new(50, d);
-    let up = |x: Vec<f32>| x.into_iter().map(f32::next_up).collect::<Vec<f32>>();
-    for i in 0..256 {
-        nudged.push(&up(random(50 * d, 1000 + i)), &up(random(50 * d, 3000 + i)), (i % 2) as f32);
-    }
     let nudged_data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &nudged, labeled: 256, unlabeled: None, train: true }).collect();
     // one minibatch a call (32 pairs: 24 GFLOP for 9 nets, where 128 made 97, of which the box's CPU side
     // did not finish 150 within 110 s in session 17)

@@ -241,11 +241,13 @@ pub fn matmul_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision,
     let mut out = ad;
     out[D - 1] = n;
     let (a3, b3): (Tensor<3>, Tensor<3>) = (a.reshape([s, m, k]), b.reshape([sb, k, n]));
+    // b's slots s0.. s0 + c (all of them where b is one slot for every slot of a)
+    let b_slots = |s0: usize, c: usize| if sb == 1 { b3.clone() } else { b3.clone().narrow(0, s0, c) };
     let pieces: Vec<Tensor<3>> = if m >= MAX_MATMUL_ROWS {
         // rows of one slot at a time
         (0..s)
             .map(|i| {
-                let (ai, bi) = (a3.clone().narrow(0, i, 1), if sb == 1 { b3.clone() } else { b3.clone().narrow(0, i, 1) });
+                let (ai, bi) = (a3.clone().narrow(0, i, 1), b_slots(i, 1));
                 let rows: Vec<Tensor<3>> = (0..m)
                     .step_by(MAX_MATMUL_ROWS)
                     .map(|r0| plain_matmul(ai.clone().narrow(1, r0, MAX_MATMUL_ROWS.min(m - r0)), bi.clone(), p))
@@ -259,7 +261,7 @@ pub fn matmul_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision,
             .step_by(per)
             .map(|s0| {
                 let c = per.min(s - s0);
-                plain_matmul(a3.clone().narrow(0, s0, c), if sb == 1 { b3.clone() } else { b3.clone().narrow(0, s0, c) }, p)
+                plain_matmul(a3.clone().narrow(0, s0, c), b_slots(s0, c), p)
             })
             .collect()
     };
