@@ -52,7 +52,8 @@ if [ "$stage" = prepare ]; then
   bash ../shared/device/prepare.sh
   grep -qx '/.pylib/' .git/info/exclude || echo '/.pylib/' >> .git/info/exclude
   grep -qx '/.gpubuild/' .git/info/exclude || echo '/.gpubuild/' >> .git/info/exclude
-  rm -rf .gpubuild/whl && mkdir -p .gpubuild/whl && cp .whl/mujoco*.whl .gpubuild/whl/
+  # (with trimesh: mujoco-mjx 3.17 imports it when it loads a model; session 21's first sweep failed without it)
+  rm -rf .gpubuild/whl && mkdir -p .gpubuild/whl && cp .whl/mujoco*.whl .whl/trimesh*.whl .gpubuild/whl/
   bash bench/gpu_call.sh pack-site
   pins=$(grep -E '^dm_control==' jax_env/requirements.txt)
   rm -rf /tmp/qpa-pylib && mkdir -p /tmp/qpa-pylib
