@@ -89,10 +89,21 @@ fn a_wrong_action_batch_is_an_error_not_a_crash() {
 #[test]
 fn sac_trains_on_walker_through_the_cpu_backend() {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
-    let p = plans(&text, &[
-        "run.seeds=[0]", "env.backend=\"cpu\"", "env.episode_len=50", "run.total_steps=300", "run.seed_steps=100",
-        "run.eval_every=300", "run.eval_episodes=1", "sac.hidden_dim=16", "sac.batch_size=16", "sac.replay_capacity=1000",
-    ]);
+    let p = plans(
+        &text,
+        &[
+            "run.seeds=[0]",
+            "env.backend=\"cpu\"",
+            "env.episode_len=50",
+            "run.total_steps=300",
+            "run.seed_steps=100",
+            "run.eval_every=300",
+            "run.eval_episodes=1",
+            "sac.hidden_dim=16",
+            "sac.batch_size=16",
+            "sac.replay_capacity=1000",
+        ],
+    );
     let tmp = tempfile::tempdir().unwrap();
     let dirs = create_run_dirs(tmp.path(), &p).unwrap();
     let out = train_group(&p, &dirs, &Device::flex().autodiff(), &TrainOptions::default()).unwrap();

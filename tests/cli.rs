@@ -83,8 +83,18 @@ fn training_writes_bpref_columns_and_the_resolved_config() {
         let dir = tmp.path().join(format!("runs/nav2d__sac__0__{seed}"));
         let train = std::fs::read_to_string(dir.join("train.csv")).unwrap();
         let header: Vec<&str> = train.lines().next().unwrap().split(',').collect();
-        for col in ["episode", "step", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback",
-            "duration", "critic_loss", "actor_loss", "alpha_value"] {
+        for col in [
+            "episode",
+            "step",
+            "episode_reward",
+            "true_episode_reward",
+            "total_feedback",
+            "labeled_feedback",
+            "duration",
+            "critic_loss",
+            "actor_loss",
+            "alpha_value",
+        ] {
             assert!(header.contains(&col), "train.csv lacks {col}");
         }
         // 300 steps of 30-step episodes: 10 rows, every row as wide as the header.
@@ -92,8 +102,10 @@ fn training_writes_bpref_columns_and_the_resolved_config() {
         assert_eq!(rows.len(), 10);
         assert!(rows.iter().all(|r| r.split(',').count() == header.len()));
         let eval = std::fs::read_to_string(dir.join("eval.csv")).unwrap();
-        assert_eq!(eval.lines().next().unwrap(),
-            "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,diverged_episodes,final_distance");
+        assert_eq!(
+            eval.lines().next().unwrap(),
+            "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,diverged_episodes,final_distance"
+        );
         assert_eq!(eval.lines().count(), 3, "evaluations at 150 and 300");
         let resolved = std::fs::read_to_string(dir.join("config.toml")).unwrap();
         let back = qpa_core::config::parse(&resolved, &[]).unwrap();
@@ -122,8 +134,8 @@ fn existing_run_directory_is_not_overwritten() {
     let kept = tmp.path().join("runs/nav2d__sac__0__0");
     std::fs::create_dir_all(&kept).unwrap();
     std::fs::write(kept.join("train.csv"), "precious").unwrap();
-    let out = Command::new(qpa()).args(["train", "--quiet", "--config"]).arg(&cfg).arg("--out").arg(tmp.path().join("runs"))
-        .output().unwrap();
+    let out =
+        Command::new(qpa()).args(["train", "--quiet", "--config"]).arg(&cfg).arg("--out").arg(tmp.path().join("runs")).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"));
     assert_eq!(std::fs::read_to_string(kept.join("train.csv")).unwrap(), "precious");
@@ -187,7 +199,14 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("bench.md");
     let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_qpa.toml");
-    let small = ["run.seeds=[0,1]", "run.seed_steps=100", "pebble.unsup_steps=100", "run.total_steps=5000", "sac.hidden_dim=16", "sac.batch_size=16"];
+    let small = [
+        "run.seeds=[0,1]",
+        "run.seed_steps=100",
+        "pebble.unsup_steps=100",
+        "run.total_steps=5000",
+        "sac.hidden_dim=16",
+        "sac.batch_size=16",
+    ];
     let mut cmd = Command::new(qpa());
     cmd.args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--iters", "1", "--no-reward", "--matmul", "16"]);
     cmd.args(["--iteration", cfg, "--iteration-steps", "300", "--out"]).arg(&out);
@@ -223,7 +242,10 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
     assert!(with >= projected, "{row}");
 
     let ppo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");
-    let status = Command::new(qpa()).args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--matmul", "16", "--iteration", ppo]).output().unwrap();
+    let status = Command::new(qpa())
+        .args(["bench", "--runs", "1", "--hidden", "8", "--batch", "8", "--matmul", "16", "--iteration", ppo])
+        .output()
+        .unwrap();
     assert!(!status.status.success());
     assert!(String::from_utf8_lossy(&status.stderr).contains("PrefPPO"), "{}", String::from_utf8_lossy(&status.stderr));
 }
@@ -247,9 +269,14 @@ fn bench_writes_a_table_with_every_workload() {
     assert!(md.contains("per-update losses **0.00e0** (first update at ≥ 1e-4: none; update 0: 0.00e0)"), "{md}");
     // the reward model at 3 members a run and at 1, every stage identical
     for members in ["3 member(s)", "1 member(s)"] {
-        let line = md.lines().find(|l| l.contains(&format!("reward model, {members} a run"))).unwrap_or_else(|| panic!("no {members} line: {md}"));
+        let line =
+            md.lines().find(|l| l.contains(&format!("reward model, {members} a run"))).unwrap_or_else(|| panic!("no {members} line: {md}"));
         assert_eq!(line.matches("**0.00e0**").count(), 6, "{line}");
-        assert!(line.contains("(first minibatch at ≥ 1e-4: none, none, none, none, none)") && line.contains("parameters 0.00e0, predictions 0.00e0"), "{line}");
+        assert!(
+            line.contains("(first minibatch at ≥ 1e-4: none, none, none, none, none)")
+                && line.contains("parameters 0.00e0, predictions 0.00e0"),
+            "{line}"
+        );
     }
     // the control's first batch differs from the others' by one ulp in every reward
     assert!(md.contains("control, CPU against CPU with every reward of the first batch moved by one ulp"), "{md}");
@@ -292,12 +319,21 @@ fn bench_scans_compare_products_and_predictions_with_references() {
     let scan: Vec<&str> = md.lines().filter(|l| l.starts_with("| 3 | ") || l.starts_with("| 1 | ")).collect();
     assert_eq!(scan.len(), 4, "{md}");
     assert!(scan.iter().all(|l| l.contains("| 0.00e0 | none | 0.00e0 / 0.00e0 / 0.00e0 | none |")), "{md}");
-    let way = Command::new(qpa()).env("QPA_MATMUL", "piece").args(["bench", "--device", "cpu", "--matmul-scan", "3x100x16x1"]).output().unwrap();
+    let way =
+        Command::new(qpa()).env("QPA_MATMUL", "piece").args(["bench", "--device", "cpu", "--matmul-scan", "3x100x16x1"]).output().unwrap();
     assert_eq!(way.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&way.stderr).contains("QPA_MATMUL=\"piece\": expected burn or pieces"), "{}", String::from_utf8_lossy(&way.stderr));
+    assert!(
+        String::from_utf8_lossy(&way.stderr).contains("QPA_MATMUL=\"piece\": expected burn or pieces"),
+        "{}",
+        String::from_utf8_lossy(&way.stderr)
+    );
     let bad = Command::new(qpa()).args(["bench", "--device", "cpu", "--matmul-scan", "3x100x16"]).output().unwrap();
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("--matmul-scan \"3x100x16\": expected SxMxKxN"), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--matmul-scan \"3x100x16\": expected SxMxKxN"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
 }
 
 #[test]

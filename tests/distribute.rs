@@ -14,7 +14,8 @@ use crate::util::qpa;
 /// nav2d SAC and QPA, two seeds, `sac.actor_lr` swept over two values: four groups of two runs.
 fn sweep_args(out: &Path) -> Vec<String> {
     let cfg = |n: &str| format!("{}/../../configs/{n}", env!("CARGO_MANIFEST_DIR"));
-    let mut a: Vec<String> = vec!["sweep".into(), "--quiet".into(), "--checkpoint-every".into(), "150".into(), "--out".into(), out.display().to_string()];
+    let mut a: Vec<String> =
+        vec!["sweep".into(), "--quiet".into(), "--checkpoint-every".into(), "150".into(), "--out".into(), out.display().to_string()];
     a.extend(["--config".into(), cfg("nav2d_sac.toml"), "--config".into(), cfg("nav2d_qpa.toml")]);
     for s in [
         "run.total_steps=1800",
@@ -79,8 +80,12 @@ fn a_sweep_trained_by_two_worker_processes_matches_a_single_process_one() {
 /// `qpa sweep --workers 1` into `out`, returned once its first group's process is training (its run
 /// directories have a train.csv with rows).
 fn pool_of_one_training(out: &Path) -> Child {
-    let mut child = Command::new(qpa()).args(sweep_args(out)).args(["--workers", "1"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
-    let training = || std::fs::read_dir(out).is_ok_and(|d| d.flatten().any(|e| std::fs::read_to_string(e.path().join("train.csv")).is_ok_and(|t| t.lines().count() > 20)));
+    let mut child =
+        Command::new(qpa()).args(sweep_args(out)).args(["--workers", "1"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let training = || {
+        std::fs::read_dir(out)
+            .is_ok_and(|d| d.flatten().any(|e| std::fs::read_to_string(e.path().join("train.csv")).is_ok_and(|t| t.lines().count() > 20)))
+    };
     let t0 = Instant::now();
     while !training() {
         assert!(child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(120), "the pool ended before training");
@@ -157,17 +162,33 @@ fn a_group_started_twice_trains_once_while_the_second_waits_for_its_lock() {
     let res = Command::new(qpa()).args(sweep_args(&out)).arg("--prepare").output().unwrap();
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
     let group0 = || {
-        Command::new(qpa()).args(["sweep", "--quiet", "--resume"]).arg(&out).args(["--group", "0"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
+        Command::new(qpa())
+            .args(["sweep", "--quiet", "--resume"])
+            .arg(&out)
+            .args(["--group", "0"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
     };
     let first = group0();
     let t0 = Instant::now();
-    while !std::fs::read_dir(out.join(".checkpoints")).into_iter().flatten().any(|e| e.unwrap().path().extension().is_some_and(|x| x == "ckpt")) {
+    while !std::fs::read_dir(out.join(".checkpoints"))
+        .into_iter()
+        .flatten()
+        .any(|e| e.unwrap().path().extension().is_some_and(|x| x == "ckpt"))
+    {
         assert!(t0.elapsed() < Duration::from_secs(60), "group 0 never checkpointed");
         std::thread::sleep(Duration::from_millis(10));
     }
     let second = group0().wait_with_output().unwrap();
     let first = first.wait_with_output().unwrap();
-    assert!(first.status.success() && second.status.success(), "{}\n{}", String::from_utf8_lossy(&first.stderr), String::from_utf8_lossy(&second.stderr));
+    assert!(
+        first.status.success() && second.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&first.stderr),
+        String::from_utf8_lossy(&second.stderr)
+    );
     let err = String::from_utf8_lossy(&second.stderr);
     assert!(err.contains("held by another process") && err.contains("finished before, skipped"), "{err}");
     let runs: Vec<String> = groups(&out)[0]["runs"].as_array().unwrap().iter().map(|r| r.as_str().unwrap().to_string()).collect();
@@ -209,7 +230,11 @@ impl Cluster {
         let (mut address, mut nodes) = (String::new(), Vec::new());
         while nodes.len() < 2 {
             let Some(Ok(line)) = lines.next() else {
-                panic!("the local Ray cluster did not start (is `ray` installed in {}?):\n{}", python().display(), std::fs::read_to_string(log).unwrap())
+                panic!(
+                    "the local Ray cluster did not start (is `ray` installed in {}?):\n{}",
+                    python().display(),
+                    std::fs::read_to_string(log).unwrap()
+                )
             };
             match line.split_once(' ') {
                 Some(("address", a)) => address = a.to_string(),
@@ -265,9 +290,21 @@ fn a_sweep_on_a_two_node_ray_cluster_that_loses_a_node_mid_group_matches_a_singl
     // Once a group has checkpointed, kill the node that trains it.
     let ck_dir = out.join(".checkpoints");
     let (victim, node) = loop {
-        assert!(t1.elapsed() < Duration::from_secs(120), "no group checkpointed: {}", std::fs::read_to_string(&driver_log).unwrap_or_default());
-        assert!(sweep.try_wait().unwrap().is_none(), "the sweep ended before any group checkpointed: {}", std::fs::read_to_string(&driver_log).unwrap());
-        let ck = std::fs::read_dir(&ck_dir).into_iter().flatten().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "ckpt"));
+        assert!(
+            t1.elapsed() < Duration::from_secs(120),
+            "no group checkpointed: {}",
+            std::fs::read_to_string(&driver_log).unwrap_or_default()
+        );
+        assert!(
+            sweep.try_wait().unwrap().is_none(),
+            "the sweep ended before any group checkpointed: {}",
+            std::fs::read_to_string(&driver_log).unwrap()
+        );
+        let ck = std::fs::read_dir(&ck_dir)
+            .into_iter()
+            .flatten()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.extension().is_some_and(|e| e == "ckpt"));
         if let Some(ck) = ck {
             let first_run = ck.file_stem().unwrap().to_string_lossy().rsplit_once('+').unwrap().0.to_string();
             let g = groups(&out).into_iter().find(|g| g["runs"][0] == first_run.as_str()).unwrap()["group"].as_u64().unwrap();
@@ -292,7 +329,10 @@ fn a_sweep_on_a_two_node_ray_cluster_that_loses_a_node_mid_group_matches_a_singl
     let attempts: Vec<&str> = log.lines().filter(|l| l.contains(" attempt on node ")).collect();
     assert_eq!(attempts.len(), 2, "group {victim} ran once more after its node was lost:\n{log}");
     assert!(!attempts[1].contains(&node), "the retry ran on the surviving node:\n{log}");
-    assert!(log.lines().any(|l| l.starts_with("resumed 2 runs at step ") && !l.ends_with("step 0")), "the retry went on from the checkpoint:\n{log}");
+    assert!(
+        log.lines().any(|l| l.starts_with("resumed 2 runs at step ") && !l.ends_with("step 0")),
+        "the retry went on from the checkpoint:\n{log}"
+    );
     assert_same_logs(&out);
     let t2 = Instant::now();
     drop(cluster);

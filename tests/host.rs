@@ -148,7 +148,15 @@ fn metaworld_door_unlock_runs_a_500_step_episode_and_reports_success() {
 
     // env 0 replays the scripted actions, env 1 (another seed) stands still
     let mut env = qpa_env::make(
-        &qpa_env::EnvOptions { task: "metaworld_door-unlock", backend: "host", solver: "fast", episode_len: 500, threads: 1, python_path: ROOT, host: opts },
+        &qpa_env::EnvOptions {
+            task: "metaworld_door-unlock",
+            backend: "host",
+            solver: "fast",
+            episode_len: 500,
+            threads: 1,
+            python_path: ROOT,
+            host: opts,
+        },
         &[seed, 12],
     )
     .unwrap();
@@ -266,7 +274,8 @@ replay_capacity = 1000
         gym_python()
     );
     let path = write(tmp.path(), "faulty.toml", &cfg);
-    let out = Command::new(qpa()).args(["train", "--quiet", "--config"]).arg(&path).arg("--out").arg(tmp.path().join("runs")).output().unwrap();
+    let out =
+        Command::new(qpa()).args(["train", "--quiet", "--config"]).arg(&path).arg("--out").arg(tmp.path().join("runs")).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("RuntimeError: injected fault at step 45") && stderr.contains("host_env.testing:Faulty-v0"), "{stderr}");
@@ -281,10 +290,20 @@ replay_capacity = 1000
 #[test]
 fn metaworld_evaluation_writes_the_success_rate() {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/metaworld_door-unlock_sac.toml")).unwrap();
-    let p = plans(&text, &[
-        "run.seeds=[0]", "run.total_steps=500", "run.seed_steps=500", "run.eval_every=500", "run.eval_episodes=2",
-        "sac.hidden_dim=16", "sac.batch_size=16", "sac.replay_capacity=1000", "env.workers=1",
-    ]);
+    let p = plans(
+        &text,
+        &[
+            "run.seeds=[0]",
+            "run.total_steps=500",
+            "run.seed_steps=500",
+            "run.eval_every=500",
+            "run.eval_episodes=2",
+            "sac.hidden_dim=16",
+            "sac.batch_size=16",
+            "sac.replay_capacity=1000",
+            "env.workers=1",
+        ],
+    );
     let tmp = tempfile::tempdir().unwrap();
     let dirs = create_run_dirs(tmp.path(), &p).unwrap();
     let out = train_group(&p, &dirs, &Device::flex().autodiff(), &TrainOptions::default()).unwrap();

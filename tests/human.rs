@@ -100,11 +100,14 @@ fn a_person_labels_whole_sessions_in_the_browser_and_the_buffer_holds_exactly_th
     assert_eq!(chosen, ["left", "cant_tell", "right", "right", "left"]);
 
     let summary = trainer.join().unwrap().unwrap();
-    let want: Vec<f32> = chosen.iter().filter_map(|c| match *c {
-        "left" => Some(0.0),
-        "right" => Some(1.0),
-        _ => None,
-    }).collect();
+    let want: Vec<f32> = chosen
+        .iter()
+        .filter_map(|c| match *c {
+            "left" => Some(0.0),
+            "right" => Some(1.0),
+            _ => None,
+        })
+        .collect();
     assert_eq!(summary[0].labels, want, "the preference buffer holds exactly the clicked labels, in order");
     let s = sessions(&dirs[0]);
     let counts: Vec<(&str, &str, &str)> = s.iter().map(|r| (r[1].as_str(), r[2].as_str(), r[3].as_str())).collect();
@@ -137,11 +140,7 @@ fn spawn_keeping_stderr(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketA
             full.env(k, v);
         }
     }
-    let mut child = full
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = full.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
     let addr = loop {
         let line = lines.next().expect("the trainer printed the page's address").unwrap();
@@ -285,10 +284,27 @@ fn walker_segments_are_rendered_by_mujoco_and_served_from_the_run_directory() {
     let mut cmd = Command::new(qpa());
     cmd.env("MUJOCO_GL", "osmesa");
     for s in [
-        "run.seeds=[0]", "env.backend=\"cpu\"", "env.episode_len=10", "run.total_steps=60", "run.seed_steps=20", "run.eval_every=60",
-        "run.eval_episodes=1", "sac.hidden_dim=16", "sac.batch_size=16", "sac.replay_capacity=1000", "pebble.unsup_steps=20",
-        "pebble.reset_update=2", "query.max_feedback=2", "query.per_session=2", "query.segment_len=4", "reward.ensemble=2",
-        "reward.hidden_dim=16", "reward.batch_size=2", "reward.update=2", "query.method=\"uniform\"", "teacher.kind=\"human\"",
+        "run.seeds=[0]",
+        "env.backend=\"cpu\"",
+        "env.episode_len=10",
+        "run.total_steps=60",
+        "run.seed_steps=20",
+        "run.eval_every=60",
+        "run.eval_episodes=1",
+        "sac.hidden_dim=16",
+        "sac.batch_size=16",
+        "sac.replay_capacity=1000",
+        "pebble.unsup_steps=20",
+        "pebble.reset_update=2",
+        "query.max_feedback=2",
+        "query.per_session=2",
+        "query.segment_len=4",
+        "reward.ensemble=2",
+        "reward.hidden_dim=16",
+        "reward.batch_size=2",
+        "reward.update=2",
+        "query.method=\"uniform\"",
+        "teacher.kind=\"human\"",
         "teacher.port=0",
     ] {
         cmd.args(["--set", s]);

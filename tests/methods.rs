@@ -60,17 +60,33 @@ fn assert_reaches_the_goal(out: &[RunSummary]) {
     for s in out {
         let last = s.evals.last().expect("an evaluation at the end");
         assert!(s.error.is_none(), "{:?}", s.error);
-        assert!(last.final_info[0] < 2.0 && last.true_return > -150.0, "seed {}: distance {}, return {}", s.seed, last.final_info[0], last.true_return);
+        assert!(
+            last.final_info[0] < 2.0 && last.true_return > -150.0,
+            "seed {}: distance {}, return {}",
+            s.seed,
+            last.final_info[0],
+            last.true_return
+        );
     }
 }
 
 #[test]
 fn prefppo_reaches_the_nav2d_goal_from_60_preferences() {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml")).unwrap();
-    let out = train(&text, &[
-        "run.seeds=[0, 3]", "run.total_steps=4800", "run.eval_every=4800", "query.max_feedback=60", "query.per_session=10",
-        "query.every=480", "query.segment_len=10", "reward.hidden_dim=32", "ppo.hidden_dim=32",
-    ]);
+    let out = train(
+        &text,
+        &[
+            "run.seeds=[0, 3]",
+            "run.total_steps=4800",
+            "run.eval_every=4800",
+            "query.max_feedback=60",
+            "query.per_session=10",
+            "query.every=480",
+            "query.segment_len=10",
+            "reward.hidden_dim=32",
+            "ppo.hidden_dim=32",
+        ],
+    );
     assert_eq!(out[0].evals.last().unwrap().step, 4800);
     // the group's timing is PPO's own, as `qpa train` prints it (it used to print 0 steps in 0.0 s)
     let t = &out[0].timing;
@@ -128,10 +144,22 @@ fn alone_equals_in_a_batch(text: &str, sets: &[&str]) {
 #[test]
 fn prefppo_and_mrn_runs_train_the_same_alone_and_in_a_batch() {
     let ppo = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml")).unwrap();
-    alone_equals_in_a_batch(&ppo, &[
-        "run.envs_per_run=4", "run.total_steps=960", "run.eval_every=480", "ppo.n_steps=60", "ppo.unsup_steps=240",
-        "ppo.n_epochs=2", "ppo.unsup_epochs=2", "query.every=240", "query.max_feedback=4", "ppo.hidden_dim=16", "reward.hidden_dim=16",
-    ]);
+    alone_equals_in_a_batch(
+        &ppo,
+        &[
+            "run.envs_per_run=4",
+            "run.total_steps=960",
+            "run.eval_every=480",
+            "ppo.n_steps=60",
+            "ppo.unsup_steps=240",
+            "ppo.n_epochs=2",
+            "ppo.unsup_epochs=2",
+            "query.every=240",
+            "query.max_feedback=4",
+            "ppo.hidden_dim=16",
+            "reward.hidden_dim=16",
+        ],
+    );
     // two sessions (601, 851) and bilevel steps every 25 steps between them
     alone_equals_in_a_batch(SMALL_PREF, &["run.method=\"mrn\"", "run.total_steps=1000", "run.eval_every=1000", "sac.hidden_dim=16"]);
 }
@@ -139,8 +167,19 @@ fn prefppo_and_mrn_runs_train_the_same_alone_and_in_a_batch() {
 #[test]
 fn surf_runs_train_the_same_alone_and_in_a_batch() {
     // two sessions; every reward iteration walks each member's permutation of the run's unlabelled pool
-    alone_equals_in_a_batch(SMALL_PREF, &[
-        "run.method=\"surf\"", "run.total_steps=1000", "run.eval_every=1000", "sac.hidden_dim=16", "surf.stored_len=12",
-        "surf.crop_min=9", "surf.crop_max=11", "surf.inv_label_ratio=10", "reward.batch_size=16", "reward.update=20",
-    ]);
+    alone_equals_in_a_batch(
+        SMALL_PREF,
+        &[
+            "run.method=\"surf\"",
+            "run.total_steps=1000",
+            "run.eval_every=1000",
+            "sac.hidden_dim=16",
+            "surf.stored_len=12",
+            "surf.crop_min=9",
+            "surf.crop_max=11",
+            "surf.inv_label_ratio=10",
+            "reward.batch_size=16",
+            "reward.update=20",
+        ],
+    );
 }

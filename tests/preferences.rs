@@ -105,7 +105,8 @@ fn surf_and_qpa_run_their_schedules() {
 
 #[test]
 fn qpa_hybrid_replay_stops_once_the_budget_is_spent() {
-    let p = plans(TINY_PREF, &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "qpa.policy_aligned_episodes=3"]);
+    let p =
+        plans(TINY_PREF, &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "qpa.policy_aligned_episodes=3"]);
     let tmp = tempfile::tempdir().unwrap();
     let dirs = create_run_dirs(tmp.path(), &p).unwrap();
     let mut prefs = Prefs::new(&p, &dirs, 2, 2, 10, &Device::flex().autodiff()).unwrap();
@@ -130,7 +131,14 @@ pub fn without_duration(csv: &str) -> String {
 
 #[test]
 fn same_config_and_seed_give_identical_logs_on_the_cpu() {
-    let sets = ["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "reward.snippets=2", "reward.snippet_min=2", "reward.snippet_max=3"];
+    let sets = [
+        "run.method=\"qpa\"",
+        "reward.ensemble=1",
+        "query.method=\"policy_aligned\"",
+        "reward.snippets=2",
+        "reward.snippet_min=2",
+        "reward.snippet_max=3",
+    ];
     let (a, b) = (run(&sets), run(&sets));
     for file in ["train.csv", "eval.csv", "sessions.csv"] {
         let read = |d: &std::path::Path| std::fs::read_to_string(d.join(file)).unwrap();

@@ -85,9 +85,21 @@ fn paper_puts_our_cells_beside_the_seed_tables_and_names_a_bad_line() {
     let tmp = tempfile::tempdir().unwrap();
     synthetic(&tmp.path().join("runs"));
     let csv = tmp.path().join("seed.csv");
-    std::fs::write(&csv, "# a comment\ntask,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,4,SURF,3,1\nother,4,QPA,1,1\ntoy,4,PEBBLE,3,1\n").unwrap();
+    std::fs::write(
+        &csv,
+        "# a comment\ntask,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,4,SURF,3,1\nother,4,QPA,1,1\ntoy,4,PEBBLE,3,1\n",
+    )
+    .unwrap();
     let out_dir = tmp.path().join("rep");
-    let out = Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).arg("--out").arg(&out_dir).arg("--paper").arg(&csv).output().unwrap();
+    let out = Command::new(qpa())
+        .arg("report")
+        .arg(tmp.path().join("runs"))
+        .arg("--out")
+        .arg(&out_dir)
+        .arg("--paper")
+        .arg(&csv)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let cmp = std::fs::read_to_string(out_dir.join("comparison.md")).unwrap();
     // ours: QPA 10.50 ± 5.92 over 2 seeds at step 1200 (see the test above); paper 12 ± 1
@@ -100,7 +112,8 @@ fn paper_puts_our_cells_beside_the_seed_tables_and_names_a_bad_line() {
 
     std::fs::write(&csv, "task,feedback,method,mean,std\ntoy,4,QPA,12.0,1.0\ntoy,four,QPA,1,1\n").unwrap();
     let fresh = tmp.path().join("rep2");
-    let out = Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).arg("--out").arg(&fresh).arg("--paper").arg(&csv).output().unwrap();
+    let out =
+        Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).arg("--out").arg(&fresh).arg("--paper").arg(&csv).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("seed.csv:3: feedback `four` is not a whole number"), "{err}");
@@ -164,7 +177,8 @@ fn up_to_compares_every_run_as_it_was_at_that_step() {
     // 3 ± √(4/3) = 1.15; every run is cut before its end (†)
     assert!(table.contains("| toy-4 | 100.00 ± 0.00† | 3.00 ± 1.15† | **7.50 ± 5.80**† |"), "{table}");
     assert!(table.contains("| toy | 4 | QPA | 2 | 2 | 500 | 7.50 ± 5.80 | unfinished: 2 of 2 runs |"), "{table}");
-    let zero = Command::new(qpa()).arg("report").arg(tmp.path()).args(["--up-to", "0", "--out"]).arg(tmp.path().join("r0")).output().unwrap();
+    let zero =
+        Command::new(qpa()).arg("report").arg(tmp.path()).args(["--up-to", "0", "--out"]).arg(tmp.path().join("r0")).output().unwrap();
     assert!(!zero.status.success() && String::from_utf8_lossy(&zero.stderr).contains("--up-to"));
 }
 
@@ -173,7 +187,13 @@ fn up_to_common_cuts_each_task_at_the_last_evaluation_all_its_runs_reached() {
     let tmp = tempfile::tempdir().unwrap();
     synthetic(tmp.path());
     let report = |up_to: &str, out: &str| {
-        Command::new(qpa()).arg("report").arg(tmp.path().join("runs")).args(["--last", "2", "--up-to", up_to, "--out"]).arg(tmp.path().join(out)).output().unwrap()
+        Command::new(qpa())
+            .arg("report")
+            .arg(tmp.path().join("runs"))
+            .args(["--last", "2", "--up-to", up_to, "--out"])
+            .arg(tmp.path().join(out))
+            .output()
+            .unwrap()
     };
     std::fs::create_dir_all(tmp.path().join("runs")).unwrap();
     for d in ["toy__qpa__4__0", "toy__qpa__4__1", "toy__pebble__4__0", "toy__pebble__4__1", "toy__pebble__4__2", "toy__sac__0__0"] {
@@ -194,9 +214,16 @@ fn up_to_common_cuts_each_task_at_the_last_evaluation_all_its_runs_reached() {
     let common = std::fs::read_to_string(tmp.path().join("common").join("table.md")).unwrap();
     let at500 = std::fs::read_to_string(tmp.path().join("at500").join("table.md")).unwrap();
     let (note, body) = common.split_once("\n\n").unwrap();
-    assert_eq!(note, "Every run as it was at the last evaluation all runs of its task reached (`--up-to common`): toy at step 500. Later evaluations and sessions are left out.");
+    assert_eq!(
+        note,
+        "Every run as it was at the last evaluation all runs of its task reached (`--up-to common`): toy at step 500. Later evaluations and sessions are left out."
+    );
     assert_eq!(body, at500.split_once("\n\n").unwrap().1);
     // a value that is neither is refused with the option's name
     let bad = report("latest", "bad");
-    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("neither a step"), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(
+        !bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("neither a step"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
 }

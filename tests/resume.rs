@@ -26,7 +26,14 @@ fn configs(dir: &Path) -> Vec<String> {
 
 /// `qpa sweep` of `cfg` into `out`, checkpointing every `every` steps per run.
 fn sweep_args(cfg: &[String], every: u64, out: &Path) -> Vec<String> {
-    let mut a = vec!["sweep".to_string(), "--quiet".into(), "--checkpoint-every".into(), every.to_string(), "--out".into(), out.display().to_string()];
+    let mut a = vec![
+        "sweep".to_string(),
+        "--quiet".into(),
+        "--checkpoint-every".into(),
+        every.to_string(),
+        "--out".into(),
+        out.display().to_string(),
+    ];
     a.extend(cfg.iter().cloned());
     a
 }
@@ -38,13 +45,17 @@ fn spawn(args: &[String]) -> Child {
 /// Every CSV of every run, without the wall-clock `duration` column.
 pub fn logs(dir: &Path) -> Vec<(String, String)> {
     let mut out = Vec::new();
-    let mut runs: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir() && !p.ends_with(".checkpoints")).collect();
+    let mut runs: Vec<_> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir() && !p.ends_with(".checkpoints")).collect();
     runs.sort();
     for r in runs {
         for f in ["train.csv", "eval.csv", "sessions.csv", "reward_diag.csv"] {
             let p = r.join(f);
             if p.exists() {
-                out.push((p.strip_prefix(dir).unwrap().display().to_string(), crate::preferences::without_duration(&std::fs::read_to_string(&p).unwrap())));
+                out.push((
+                    p.strip_prefix(dir).unwrap().display().to_string(),
+                    crate::preferences::without_duration(&std::fs::read_to_string(&p).unwrap()),
+                ));
             }
         }
     }
@@ -152,8 +163,11 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(128 + 15), "exit code of a SIGTERM stop; stderr:\n{stderr}");
     assert!(stderr.contains("stopped by SIGTERM at step"), "{stderr}");
-    let ckpts: Vec<_> =
-        std::fs::read_dir(stopped.join(".checkpoints")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "ckpt")).collect();
+    let ckpts: Vec<_> = std::fs::read_dir(stopped.join(".checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "ckpt"))
+        .collect();
     assert_eq!(ckpts.len(), 1, "one checkpoint, of the group that was training: {ckpts:?}");
     assert!(!stopped.read_dir().unwrap().any(|e| e.unwrap().path().join("error.txt").exists()), "a stop is not an error");
 
@@ -172,10 +186,8 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
 #[test]
 fn a_damaged_checkpoint_or_one_of_another_layout_is_refused_by_name_and_the_logs_are_kept() {
     // (every layout begins with its version number, one byte while it is below 128)
-    let damages: [(&str, fn(&mut Vec<u8>), &str); 2] = [
-        ("cut in half", |b| b.truncate(b.len() / 2), "is damaged"),
-        ("of layout 1", |b| b[0] = 1, "has layout version 1, this qpa reads"),
-    ];
+    let damages: [(&str, fn(&mut Vec<u8>), &str); 2] =
+        [("cut in half", |b| b.truncate(b.len() / 2), "is damaged"), ("of layout 1", |b| b[0] = 1, "has layout version 1, this qpa reads")];
     for (what, damage, refusal) in damages {
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path().join("s");
@@ -191,14 +203,16 @@ fn a_damaged_checkpoint_or_one_of_another_layout_is_refused_by_name_and_the_logs
         let ck_dir = out.join(".checkpoints");
         let t0 = Instant::now();
         // (the group's lock file is there from the start: wait for the checkpoint itself)
-        let has_ckpt = || std::fs::read_dir(&ck_dir).map(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt"))).unwrap_or(false);
+        let has_ckpt =
+            || std::fs::read_dir(&ck_dir).map(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt"))).unwrap_or(false);
         while t0.elapsed() < Duration::from_secs(60) && !has_ckpt() {
             std::thread::sleep(Duration::from_millis(10));
         }
         std::thread::sleep(Duration::from_millis(100));
         child.kill().unwrap();
         child.wait().unwrap();
-        let ck = std::fs::read_dir(&ck_dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "ckpt")).unwrap();
+        let ck =
+            std::fs::read_dir(&ck_dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "ckpt")).unwrap();
         let mut bytes = std::fs::read(&ck).unwrap();
         damage(&mut bytes);
         std::fs::write(&ck, &bytes).unwrap();
@@ -229,7 +243,8 @@ fn a_prefppo_sweep_killed_after_its_checkpoints_resumes_to_the_uninterrupted_log
 
     // killed (SIGKILL) twice: once in pretraining or just after its first session, once later
     let has_checkpoint = |dir: &Path| {
-        std::fs::read_dir(dir.join(".checkpoints")).is_ok_and(|d| d.filter_map(|e| e.ok()).any(|e| e.path().extension().is_some_and(|x| x == "ckpt")))
+        std::fs::read_dir(dir.join(".checkpoints"))
+            .is_ok_and(|d| d.filter_map(|e| e.ok()).any(|e| e.path().extension().is_some_and(|x| x == "ckpt")))
     };
     let mut args = sweep(&killed);
     for kills in 0..2 {
@@ -262,7 +277,8 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
     let preset = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/nav2d_prefppo.toml");
     // (evaluations mid-rollout, at 1008 and 2000: one on a rollout's last step would take a stop during it
     // at the update's first minibatch)
-    let common = "--set run.seeds=[0,1] --set run.total_steps=2400 --set run.eval_every=1000 --set query.max_feedback=2 --set reward.update=20";
+    let common =
+        "--set run.seeds=[0,1] --set run.total_steps=2400 --set run.eval_every=1000 --set query.max_feedback=2 --set reward.update=20";
     let shapes = [
         ("inside a rollout's update", "--set ppo.n_epochs=80 --set ppo.unsup_epochs=80 --set ppo.batch_size=16"),
         ("inside a rollout (after", "--set ppo.n_epochs=1 --set ppo.unsup_epochs=1 --set ppo.batch_size=480"),
@@ -302,7 +318,11 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
             if here {
                 assert!(resumed.contains("resumed 2 runs at step") && resumed.contains(phase), "went on from inside: {resumed}");
             }
-            assert_eq!(assert_same_logs_as(&clean, &stopped, &format!("{phase}, attempt {attempt}: ")), 6, "2 runs x train, eval, sessions");
+            assert_eq!(
+                assert_same_logs_as(&clean, &stopped, &format!("{phase}, attempt {attempt}: ")),
+                6,
+                "2 runs x train, eval, sessions"
+            );
             if here {
                 let line = stderr.lines().find(|l| l.contains(phase)).unwrap_or_default();
                 eprintln!("{phase}: attempt {attempt} stopped {line}; its resume gave the uninterrupted logs");
@@ -323,14 +343,18 @@ fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupt
         let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
         let preset = format!("{}/../../configs/nav2d_{method}.toml", env!("CARGO_MANIFEST_DIR"));
         let mut cfg = vec!["--config".to_string(), preset];
-        let common = "--set run.total_steps=2000 --set run.seeds=[0,1] --set sac.hidden_dim=32 --set sac.batch_size=32 --set run.eval_every=1000";
+        let common =
+            "--set run.total_steps=2000 --set run.seeds=[0,1] --set sac.hidden_dim=32 --set sac.batch_size=32 --set run.eval_every=1000";
         cfg.extend(common.split_whitespace().map(String::from));
         // the presets' sessions are at steps 1001, 1501, ...: a checkpoint every 1002 steps lands one step
         // after the first session, and the next would be after the run's end
         let out = spawn(&sweep_args(&cfg, 1_000_000, &clean)).wait_with_output().unwrap();
         assert!(out.status.success(), "{method}: {}", String::from_utf8_lossy(&out.stderr));
         let mut child = spawn(&sweep_args(&cfg, 1002, &killed));
-        let has_ckpt = || std::fs::read_dir(killed.join(".checkpoints")).is_ok_and(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt")));
+        let has_ckpt = || {
+            std::fs::read_dir(killed.join(".checkpoints"))
+                .is_ok_and(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt")))
+        };
         while !has_ckpt() && child.try_wait().unwrap().is_none() {
             std::thread::sleep(Duration::from_millis(2));
         }

@@ -141,7 +141,9 @@ fn random(n: usize, seed: u64) -> Vec<f32> {
 pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result<()> {
     let on_a_gpu = choice != DeviceChoice::Cpu && cfg!(any(feature = "wgpu", feature = "vulkan"));
     if spec.kernels && !on_a_gpu {
-        anyhow::bail!("--kernels lists the GPU kernels of an update: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
+        anyhow::bail!(
+            "--kernels lists the GPU kernels of an update: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)"
+        );
     }
     if spec.adam_kernel && !on_a_gpu {
         anyhow::bail!("--adam-kernel runs a GPU kernel: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
@@ -258,7 +260,12 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         let again = model.predict(&refs)[0].len();
         let t = t0.elapsed().as_secs_f64();
         assert_eq!(relabelled, again);
-        writeln!(md, "| relabel {relabelled} transitions per run | {r} | {first:.1} | {:.1} | {:.2} M transitions |", t * 1e3, (r * relabelled) as f64 / t / 1e6)?;
+        writeln!(
+            md,
+            "| relabel {relabelled} transitions per run | {r} | {first:.1} | {:.1} | {:.2} M transitions |",
+            t * 1e3,
+            (r * relabelled) as f64 / t / 1e6
+        )?;
         eprintln!("reward R={r} done");
         save(out, &md)?;
     }
@@ -270,7 +277,10 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
 /// precision), their achieved TFLOP/s against `peak`.
 fn sac_rows(spec: &BenchSpec, device: &Device, peak: f64, md: &mut String, out: Option<&Path>) -> Result<()> {
     writeln!(md, "% of peak below is against the first f32 row (or the first precision timed).\n")?;
-    writeln!(md, "| workload | matmul | R | first call s | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |")?;
+    writeln!(
+        md,
+        "| workload | matmul | R | first call s | ms per call | run-updates/s | achieved TFLOP/s | % of peak | device memory GB |"
+    )?;
     writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
     for &p in &spec.precisions {
         set_matmul_precision(p);
@@ -285,7 +295,13 @@ fn sac_rows(spec: &BenchSpec, device: &Device, peak: f64, md: &mut String, out: 
             let cfg = SacConfig { hidden_dim: hidden, batch_size: bt, ..Default::default() };
             // a group the GPU cannot hold is a row that says so (session 19: a panic inside burn at R = 256)
             if let Err(e) = qpa_learn::device::check_sac_group_fits(device, r, bt, hidden) {
-                writeln!(md, "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | does not fit: {e} | – | – | – | – | – |", spec.obs, spec.act, p.name())?;
+                writeln!(
+                    md,
+                    "| SAC update (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | does not fit: {e} | – | – | – | – | – |",
+                    spec.obs,
+                    spec.act,
+                    p.name()
+                )?;
                 save(out, md)?;
                 continue;
             }
@@ -306,13 +322,7 @@ fn sac_rows(spec: &BenchSpec, device: &Device, peak: f64, md: &mut String, out: 
             };
             let flops = sac_update_flops(spec.obs, spec.act, hidden, 2, bt);
             let tflops = flops * r as f64 / t / 1e12;
-            writeln!(
-                md,
-                "{label} {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |",
-                t * 1e3,
-                r as f64 / t,
-                100.0 * tflops / peak
-            )?;
+            writeln!(md, "{label} {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |", t * 1e3, r as f64 / t, 100.0 * tflops / peak)?;
             eprintln!("sac {} R={r} hidden={hidden} batch={bt}: first call {:.1} s, then {:.2} ms", p.name(), timed.first_s, t * 1e3);
             save(out, md)?;
         }
@@ -328,7 +338,11 @@ fn micro_rows(spec: &BenchSpec, device: &Device, plain: &Device, md: &mut String
     use qpa_learn::nets::{Activation, BatchedLinear, BatchedMlp, Init, matmul, tensor3};
     let r = *spec.runs.iter().max().unwrap_or(&1);
     let (h, bt) = (spec.hidden, spec.batch);
-    writeln!(md, "\n### Parts of an update (R = {r}, hidden {h}, batch {bt}; each row: first call, then up to {} calls or {} s)\n", spec.iters, spec.row_cap_s)?;
+    writeln!(
+        md,
+        "\n### Parts of an update (R = {r}, hidden {h}, batch {bt}; each row: first call, then up to {} calls or {} s)\n",
+        spec.iters, spec.row_cap_s
+    )?;
     writeln!(md, "| part | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
     writeln!(md, "|---|---|---:|---:|---:|---:|")?;
     let row = |md: &mut String, name: &str, p: MatmulPrecision, flops: f64, t: Timed| part_row(md, out, name, p, flops, t);
@@ -400,7 +414,8 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
         let mut rngs: Vec<_> = (0..r as u64).map(|s| stream(s, Stream::Init, 0)).collect();
         BatchedLinear::new(h, h, Init::Orthogonal, &mut rngs, device)
     };
-    let grads_of = |layer: &BatchedLinear| GradientsParams::from_grads((layer.forward(x.clone()).square().mean() * scale).backward(), layer);
+    let grads_of =
+        |layer: &BatchedLinear| GradientsParams::from_grads((layer.forward(x.clone()).square().mean() * scale).backward(), layer);
     let active = |k: usize| -> Vec<bool> { (0..r).map(|s| !(r > 1 && s == r - 1) && !(s == 0 && k % 2 == 1)).collect() };
     let start = to_vec(fresh().weight.val());
     let stepped = |kernel: bool| -> Vec<f32> {
@@ -443,7 +458,11 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
             let _ = to_vec(layer.bias.val().slice([0..1, 0..1, 0..1]));
         });
         let again = if pass > 0 { " (again)" } else { "" };
-        let name = if kernel { "layer H→H forward + backward + Adam, kernel".to_string() } else { format!("layer H→H forward + backward + Adam, generic{again}") };
+        let name = if kernel {
+            "layer H→H forward + backward + Adam, kernel".to_string()
+        } else {
+            format!("layer H→H forward + backward + Adam, generic{again}")
+        };
         part_row(md, out, &name, p, 3.0 * 2.0 * (r * bt * h * h) as f64, t)?;
         let t = time_sac_capped(spec, &cfg, r, device);
         let name = if kernel { "SAC whole update, Adam kernel".to_string() } else { format!("SAC whole update, generic Adam{again}") };
@@ -528,7 +547,13 @@ fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&
             let total: f64 = s.kernels.iter().map(|k| k.device_s).sum::<f64>().max(f64::MIN_POSITIVE);
             for k in s.kernels.iter().take(LISTED_KERNELS) {
                 let name = k.kernel.replace('|', "\\|");
-                writeln!(md, "| `{name}` | {:.1} | {:.3} | {:.1} % |", per(k.launches as f64), per(k.device_s) * 1e3, 100.0 * k.device_s / total)?;
+                writeln!(
+                    md,
+                    "| `{name}` | {:.1} | {:.3} | {:.1} % |",
+                    per(k.launches as f64),
+                    per(k.device_s) * 1e3,
+                    100.0 * k.device_s / total
+                )?;
             }
             let rest = &s.kernels[s.kernels.len().min(LISTED_KERNELS)..];
             if !rest.is_empty() {
@@ -550,7 +575,13 @@ fn kernel_rows(spec: &BenchSpec, device: &Device, md: &mut String, out: Option<&
                 let name = if ph.phase.is_empty() { "(before the first mark)" } else { ph.phase };
                 writeln!(md, "| {name} | {:.1} | {:.3} |", per(ph.launches as f64), per(ph.device_s) * 1e3)?;
             }
-            eprintln!("kernels {} R={r} hidden={h}: {:.0} launches, busy {:.2} ms of {:.2} ms", p.name(), per(s.launches as f64), per(s.busy_s) * 1e3, wall * 1e3);
+            eprintln!(
+                "kernels {} R={r} hidden={h}: {:.0} launches, busy {:.2} ms of {:.2} ms",
+                p.name(),
+                per(s.launches as f64),
+                per(s.busy_s) * 1e3,
+                wall * 1e3
+            );
             save(out, md)?;
         }
     }
@@ -730,7 +761,10 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
     let reward = check_reward_against_cpu(device, &cpu, minibatches, t0)?;
     md.push_str(&reward);
     save(out, md)?;
-    eprintln!("check vs cpu: SAC one update {:.2e}, along {:.2e}, control {:.2e}; reward model:\n{reward}", one.max, along.max, control.max);
+    eprintln!(
+        "check vs cpu: SAC one update {:.2e}, along {:.2e}, control {:.2e}; reward model:\n{reward}",
+        one.max, along.max, control.max
+    );
     Ok(())
 }
 
@@ -864,12 +898,20 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
     );
     let grad_device = device.clone().autodiff();
     for shape in shapes {
-        let dims: Vec<usize> = shape.split('x').map(|v| v.parse::<usize>()).collect::<std::result::Result<_, _>>()
-            .ok().filter(|d: &Vec<usize>| d.len() == 4 && d.iter().all(|&v| v > 0))
+        let dims: Vec<usize> = shape
+            .split('x')
+            .map(|v| v.parse::<usize>())
+            .collect::<std::result::Result<_, _>>()
+            .ok()
+            .filter(|d: &Vec<usize>| d.len() == 4 && d.iter().all(|&v| v > 0))
             .with_context(|| format!("--matmul-scan {shape:?}: expected SxMxKxN, four positive integers"))?;
         let (sl, m, k, n) = (dims[0], dims[1], dims[2], dims[3]);
         let (ha, hb, hc) = (random(sl * m * k, 11), random(sl * k * n, 12), random(sl * m * n, 13));
-        let slots: Vec<usize> = { let mut v = vec![0, sl / 2, sl - 1]; v.dedup(); v };
+        let slots: Vec<usize> = {
+            let mut v = vec![0, sl / 2, sl - 1];
+            v.dedup();
+            v
+        };
         let pick = |len: usize| -> Vec<usize> {
             let mut v = vec![0, 1.min(len - 1), len / 3, len / 2, len - 1];
             v.sort();
@@ -909,13 +951,23 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
                 let grads = (y.clone() * c).sum().backward();
                 let (ga, gb) = (a.grad(&grads).context("no gradient for a")?, b.grad(&grads).context("no gradient for b")?);
                 let inner = device.clone();
-                let idx = |v: &[usize]| Tensor::<1, Int>::from_data(TensorData::new(v.iter().map(|&x| x as i64).collect::<Vec<_>>(), [v.len()]), &inner);
+                let idx = |v: &[usize]| {
+                    Tensor::<1, Int>::from_data(TensorData::new(v.iter().map(|&x| x as i64).collect::<Vec<_>>(), [v.len()]), &inner)
+                };
                 let (si, ri, ki) = (idx(&slots), idx(&rows), idx(&ks));
                 let y = to_vec(y.inner().select(0, si.clone()).select(1, ri.clone()));
                 let ga = to_vec(ga.select(0, si.clone()).select(1, ri).select(2, ki.clone()));
                 let gb = to_vec(gb.select(0, si).select(1, ki));
                 let name = format!("{way:?}");
-                let row = format!("| {shape} | {} | {} | {name} | {:.2e} | {:.2e} | {:.2e} | {:.2} |", sl * m, p.name(), err(&y, &y64), err(&ga, &ga64), err(&gb, &gb64), t.elapsed().as_secs_f64());
+                let row = format!(
+                    "| {shape} | {} | {} | {name} | {:.2e} | {:.2e} | {:.2e} | {:.2} |",
+                    sl * m,
+                    p.name(),
+                    err(&y, &y64),
+                    err(&ga, &ga64),
+                    err(&gb, &gb64),
+                    t.elapsed().as_secs_f64()
+                );
                 eprintln!("matmul scan: {row}");
                 writeln!(md, "{row}")?;
                 save(out, &format!("{head}{md}"))?;
@@ -1033,7 +1085,12 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     }
     let dirs = crate::train::create_run_dirs(&tmp, &g)?;
     let t0 = Instant::now();
-    let s = crate::train_group(&g, &dirs, device, &crate::train::TrainOptions { mark_step: Some(mark), report_every: Some(250), ..Default::default() });
+    let s = crate::train_group(
+        &g,
+        &dirs,
+        device,
+        &crate::train::TrainOptions { mark_step: Some(mark), report_every: Some(250), ..Default::default() },
+    );
     let wall = t0.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&tmp);
     let s = s?;
@@ -1118,7 +1175,15 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
 /// fused kernels are built only once an op stream has repeated: session 9, H200, after 2 warm-up
 /// minibatches R = 1 still took 90 ms a minibatch where R = 5 then took 18). Gives the warm-up's seconds,
 /// the seconds per timed minibatch, and the trained model.
-fn time_reward_minibatches(rc: &RewardConfig, d: usize, runs: usize, len: usize, windows: WindowSpec, k: u64, device: &Device) -> (f64, f64, RewardModel) {
+fn time_reward_minibatches(
+    rc: &RewardConfig,
+    d: usize,
+    runs: usize,
+    len: usize,
+    windows: WindowSpec,
+    k: u64,
+    device: &Device,
+) -> (f64, f64, RewardModel) {
     let seeds: Vec<u64> = (0..runs as u64).collect();
     let mut model = RewardModel::new(rc, d, &seeds, device);
     let mut prefs = PreferenceBuffer::new(len, d);

@@ -16,8 +16,8 @@ use qpa_learn::entropy::RunningStd;
 use qpa_learn::ppo::{PpoMetrics, PpoState};
 use qpa_learn::sac::{HostMetrics, SacState};
 
-use crate::pref::PrefsState;
 use crate::csvlog::{CsvLog, EVAL_COLUMNS, TRAIN_COLUMNS, columns};
+use crate::pref::PrefsState;
 use crate::train::{EvalResult, OpenEpisodes, RunSummary};
 use crate::train_ppo::{ObsNorm, PpoRollout};
 

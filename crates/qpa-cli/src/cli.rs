@@ -269,14 +269,43 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 } else if let Some(n) = workers {
                     crate::distribute::run_pool(&dir, &crate::distribute::Slots::Workers(n), &device, precision)
                 } else if let Some(address) = ray {
-                    let spec = crate::distribute::RaySpec { address, gpus_per_group: ray_gpus_per_group, max_retries: ray_max_retries, python: python.unwrap_or_else(|| std::env::var_os("QPA_PYTHON").unwrap_or("python3".into()).into()) };
+                    let spec = crate::distribute::RaySpec {
+                        address,
+                        gpus_per_group: ray_gpus_per_group,
+                        max_retries: ray_max_retries,
+                        python: python.unwrap_or_else(|| std::env::var_os("QPA_PYTHON").unwrap_or("python3".into()).into()),
+                    };
                     crate::distribute::run_ray(&dir, &spec, &device, precision)
                 } else {
                     crate::resume_sweep(&dir, d, !quiet, group).map(|_| ())
                 }
             })()
         }
-        Command::Bench { device, runs, obs, act, hidden, batch, iters, relabel, matmul, precision, check_cpu, no_reward, no_sac, micro, kernels, adam_kernel, row_cap_s, iteration, iteration_set, iteration_steps, predict_scan, matmul_scan, out } => {
+        Command::Bench {
+            device,
+            runs,
+            obs,
+            act,
+            hidden,
+            batch,
+            iters,
+            relabel,
+            matmul,
+            precision,
+            check_cpu,
+            no_reward,
+            no_sac,
+            micro,
+            kernels,
+            adam_kernel,
+            row_cap_s,
+            iteration,
+            iteration_set,
+            iteration_steps,
+            predict_scan,
+            matmul_scan,
+            out,
+        } => {
             let spec = crate::bench::BenchSpec {
                 runs,
                 obs,
@@ -300,15 +329,14 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 predict_scan,
                 matmul_scan,
             };
-            device
-                .parse::<DeviceChoice>()
-                .map_err(anyhow::Error::from)
-                .and_then(|d| crate::bench::run(d, &spec, out.as_deref()))
+            device.parse::<DeviceChoice>().map_err(anyhow::Error::from).and_then(|d| crate::bench::run(d, &spec, out.as_deref()))
         }
-        Command::Report { runs, out, last, paper, up_to } => crate::report::report_against(&runs, &out, last, paper.as_deref(), up_to).map(|table| {
-            println!("{table}");
-            eprintln!("wrote {}", out.display());
-        }),
+        Command::Report { runs, out, last, paper, up_to } => {
+            crate::report::report_against(&runs, &out, last, paper.as_deref(), up_to).map(|table| {
+                println!("{table}");
+                eprintln!("wrote {}", out.display());
+            })
+        }
     };
     match result {
         Ok(()) => 0,

@@ -5,8 +5,8 @@
 //! checkpoint and log), and a per-group lock keeps two processes off the same group.
 
 use std::fs::File;
-use std::path::{Path, PathBuf};
 use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
 use anyhow::{Context, Result, bail};
@@ -24,7 +24,8 @@ const RAY_DRIVER: &str = include_str!("../../../python/qpa_ray.py");
 pub fn lock_group(dir: &Path, group: &[RunPlan]) -> Result<File> {
     let path = sweep::checkpoint_path(dir, group).with_extension("lock");
     std::fs::create_dir_all(path.parent().expect("checkpoints live in a folder"))?;
-    let file = File::options().create(true).truncate(false).write(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+    let file =
+        File::options().create(true).truncate(false).write(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
     match file.try_lock() {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
@@ -128,7 +129,14 @@ fn this_qpa() -> Result<(PathBuf, Vec<&'static str>)> {
 fn group_command(dir: &Path, group: usize, device: &str, precision: &str) -> Result<Command> {
     let (exe, prefix) = this_qpa()?;
     let mut cmd = Command::new(exe);
-    cmd.args(prefix).args(["sweep", "--quiet", "--resume"]).arg(dir).args(["--group", &group.to_string(), "--device", device, "--matmul-precision", precision]);
+    cmd.args(prefix).args(["sweep", "--quiet", "--resume"]).arg(dir).args([
+        "--group",
+        &group.to_string(),
+        "--device",
+        device,
+        "--matmul-precision",
+        precision,
+    ]);
     Ok(cmd)
 }
 
@@ -242,7 +250,9 @@ pub fn run_ray(dir: &Path, spec: &RaySpec, device: &str, precision: &str) -> Res
         .args(["--num-gpus", &spec.gpus_per_group.to_string(), "--max-retries", &spec.max_retries.to_string()])
         .args(["--device", device, "--matmul-precision", precision])
         .status()
-        .with_context(|| format!("cannot start the Ray driver with {} (set --python to the Python that has `ray`)", spec.python.display()))?;
+        .with_context(|| {
+            format!("cannot start the Ray driver with {} (set --python to the Python that has `ray`)", spec.python.display())
+        })?;
     if !status.success() {
         bail!("the Ray driver failed ({status}); `qpa sweep --resume {} --ray {}` continues the sweep", dir.display(), spec.address);
     }

@@ -74,7 +74,9 @@ pub fn check(plans: &[RunPlan]) -> Result<()> {
                 }
                 let gl = std::env::var("MUJOCO_GL").unwrap_or_default().to_lowercase();
                 if ["disable", "disabled", "off", "false", "0"].contains(&gl.as_str()) {
-                    bail!("teacher.kind: `human` on {task} renders frames with MuJoCo: set MUJOCO_GL=osmesa (CPU, libosmesa6) or egl (GPU), not `{gl}`");
+                    bail!(
+                        "teacher.kind: `human` on {task} renders frames with MuJoCo: set MUJOCO_GL=osmesa (CPU, libosmesa6) or egl (GPU), not `{gl}`"
+                    );
                 }
             }
             TeacherKind::Replay => {
@@ -117,7 +119,7 @@ impl Labellers {
             let t = &p.config.teacher;
             let path = labels_path(&t.labels, d);
             match t.kind {
-                    TeacherKind::Replay if !replays.contains_key(&path) => {
+                TeacherKind::Replay if !replays.contains_key(&path) => {
                     let store = LabelStore::read(&path).map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
                     replays.insert(path.clone(), store);
                 }
@@ -173,12 +175,16 @@ impl Labellers {
                 TeacherKind::Scripted => {}
                 TeacherKind::Replay => {
                     let rows: Vec<(&[f32], &[f32])> = (0..s0.n).map(|q| (segment(s0, q), segment(s1, q))).collect();
-                    let choices = replay(&self.replays[&self.labels[r]], &self.names[r], session, &rows).map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
+                    let choices = replay(&self.replays[&self.labels[r]], &self.names[r], session, &rows)
+                        .map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
                     out[r] = Some(choices.into_iter().map(to_answer).collect());
                 }
                 TeacherKind::Human => {
                     let (left, right) = if self.task == "nav2d" {
-                        ((0..s0.n).map(|q| nav2d_clip(window_rows(s0, q, window), s0.dim, obs_dim)).collect(), (0..s0.n).map(|q| nav2d_clip(window_rows(s1, q, window), s1.dim, obs_dim)).collect())
+                        (
+                            (0..s0.n).map(|q| nav2d_clip(window_rows(s0, q, window), s0.dim, obs_dim)).collect(),
+                            (0..s0.n).map(|q| nav2d_clip(window_rows(s1, q, window), s1.dim, obs_dim)).collect(),
+                        )
                     } else {
                         self.render(r, session, s0, s1, window)?
                     };
@@ -235,7 +241,8 @@ impl Labellers {
         }
         let paths: Vec<String> = files.iter().map(|f| self.dirs[r].join(f).display().to_string()).collect();
         qpa_env::python::render_strips(&crate::train::python_path(), &self.task, &states, w.len, k, &paths, FRAME_W, FRAME_H)?;
-        let mut clips: Vec<Clip> = files.into_iter().map(|file| Clip::Strip { file, frames: w.len, width: FRAME_W, height: FRAME_H }).collect();
+        let mut clips: Vec<Clip> =
+            files.into_iter().map(|file| Clip::Strip { file, frames: w.len, width: FRAME_W, height: FRAME_H }).collect();
         let right = clips.split_off(s0.n);
         Ok((clips, right))
     }

@@ -52,7 +52,14 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
 /// `qpa sweep`: `qpa train` that can be resumed. The sweep's inputs go to `out/sweep.toml`, every group
 /// checkpoints itself every `checkpoint_every` steps under `out/.checkpoints/`, and a run that completes
 /// gets a `finished` marker.
-pub fn run_sweep(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool, checkpoint_every: u64) -> Result<Vec<train::RunSummary>> {
+pub fn run_sweep(
+    configs: &[PathBuf],
+    sets: &[String],
+    out: &Path,
+    device: DeviceChoice,
+    progress: bool,
+    checkpoint_every: u64,
+) -> Result<Vec<train::RunSummary>> {
     let device = qpa_learn::device::select(device, false)?;
     let labelled = prepare_sweep(configs, sets, out, checkpoint_every)?;
     train_groups(&labelled, out, &device, progress, Some(checkpoint_every), None)

@@ -14,8 +14,8 @@ use qpa_core::replay::{Batch, ReplayBuffer};
 use qpa_core::rng::{Rng, Stream, stream};
 use qpa_core::segments::{EpisodeFifo, EpisodeRecorder, SegRef, Segments, Window};
 use qpa_core::teacher::{Answer, Teacher};
-use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, WindowSpec};
 use qpa_learn::PolicyLogProb;
+use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, WindowSpec};
 use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
@@ -34,7 +34,6 @@ pub const SESSION_COLUMNS: &[&str] = &[
     "reward_iterations",
     "query_log_likelihood",
 ];
-
 
 /// The preference-learning state of a group of runs.
 /// [`Prefs`]' state on the host (checkpoints).
@@ -86,7 +85,14 @@ pub struct Prefs {
 }
 
 impl Prefs {
-    pub fn new(plans: &[RunPlan], dirs: &[std::path::PathBuf], obs_dim: usize, act_dim: usize, episode_len: usize, device: &Device) -> Result<Self> {
+    pub fn new(
+        plans: &[RunPlan],
+        dirs: &[std::path::PathBuf],
+        obs_dim: usize,
+        act_dim: usize,
+        episode_len: usize,
+        device: &Device,
+    ) -> Result<Self> {
         let mut logs = Vec::new();
         for d in dirs {
             logs.push(CsvLog::create(&d.join("sessions.csv"), columns(SESSION_COLUMNS))?);
@@ -113,7 +119,15 @@ impl Prefs {
         Ok(p)
     }
 
-    fn build(plans: &[RunPlan], logs: Vec<CsvLog>, labellers: Labellers, obs_dim: usize, act_dim: usize, episode_len: usize, device: &Device) -> Self {
+    fn build(
+        plans: &[RunPlan],
+        logs: Vec<CsvLog>,
+        labellers: Labellers,
+        obs_dim: usize,
+        act_dim: usize,
+        episode_len: usize,
+        device: &Device,
+    ) -> Self {
         let cfg = plans[0].config.clone();
         let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
         let dim = obs_dim + act_dim;
@@ -330,8 +344,7 @@ impl Prefs {
         }
         let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
-        let methods: Vec<QueryMethod> =
-            self.query_methods.iter().map(|&m| if first { QueryMethod::Uniform } else { m }).collect();
+        let methods: Vec<QueryMethod> = self.query_methods.iter().map(|&m| if first { QueryMethod::Uniform } else { m }).collect();
         let selected = self.select(&sizes, &methods);
 
         // Label.
@@ -542,7 +555,9 @@ impl Prefs {
             let n_c = sizes.iter().map(|&n| n * large).max().unwrap_or(0);
             let pairs: Vec<Vec<f32>> = (0..runs)
                 .map(|r| match &cands[r] {
-                    Some((a, b)) if methods[r].uses_ensemble_scores() => interleave(&self.fifos[r].gather(a, l), &self.fifos[r].gather(b, l), n_c),
+                    Some((a, b)) if methods[r].uses_ensemble_scores() => {
+                        interleave(&self.fifos[r].gather(a, l), &self.fifos[r].gather(b, l), n_c)
+                    }
                     _ => vec![0.0; n_c * 2 * l * (self.obs_dim + self.act_dim)],
                 })
                 .collect();
@@ -588,7 +603,8 @@ impl Prefs {
         let (o, a) = (self.obs_dim, self.act_dim);
         let feats = interleave(&self.fifos[r].gather(&p0, l), &self.fifos[r].gather(&p1, l), pool.len());
         // the segments' observations only, of the candidates and of the labelled pairs, as B-Pref
-        let picked = kcenter_greedy(&state_features(&feats, o, a), &state_features(self.prefs[r].pairs(), o, a), 2 * l * o, n, &mut self.rngs[r]);
+        let picked =
+            kcenter_greedy(&state_features(&feats, o, a), &state_features(self.prefs[r].pairs(), o, a), 2 * l * o, n, &mut self.rngs[r]);
         picked.into_iter().map(|i| pool[i]).collect()
     }
 }
@@ -616,7 +632,9 @@ pub(crate) fn segment_windows(c: &Config) -> (usize, WindowSpec) {
     let seg = c.query.segment_len;
     match c.run.method {
         Method::Surf => (c.surf.stored_len, WindowSpec { rounds: 1, min_len: c.surf.crop_min, max_len: c.surf.crop_max }),
-        _ if c.reward.snippets > 0 => (seg, WindowSpec { rounds: c.reward.snippets, min_len: c.reward.snippet_min, max_len: c.reward.snippet_max }),
+        _ if c.reward.snippets > 0 => {
+            (seg, WindowSpec { rounds: c.reward.snippets, min_len: c.reward.snippet_min, max_len: c.reward.snippet_max })
+        }
         _ => (seg, WindowSpec { rounds: 1, min_len: seg, max_len: seg }),
     }
 }

@@ -109,10 +109,7 @@ impl std::fmt::Display for Stopped {
         }
         match &self.checkpoint {
             Some(p) => write!(f, "; checkpoint written to {}: `qpa sweep --resume` goes on from there", p.display()),
-            None => write!(
-                f,
-                "; the logs so far are kept, no checkpoint was made (`qpa train` makes none; `qpa sweep` does)"
-            ),
+            None => write!(f, "; the logs so far are kept, no checkpoint was made (`qpa train` makes none; `qpa sweep` does)"),
         }
     }
 }

@@ -192,7 +192,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let run_names: Vec<String> = plans.iter().map(|p| p.dir_name()).collect();
     if opts.checkpoint.is_some() {
         // find out now, not at the first checkpoint hours later
-        env.save_state().with_context(|| format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task))?;
+        env.save_state().with_context(|| {
+            format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task)
+        })?;
     }
     let mut resume_from = match &opts.checkpoint {
         Some(c) if opts.resume && c.path.exists() => Some(GroupCheckpoint::load(&c.path, &run_names)?),
@@ -202,11 +204,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
     let total = cfg.run.total_steps;
     let bar = progress_bar(opts.progress, total, runs);
-    let mut summaries: Vec<RunSummary> = plans
-        .iter()
-        .zip(dirs)
-        .map(|(p, d)| RunSummary::new(d.clone(), p.seed))
-        .collect();
+    let mut summaries: Vec<RunSummary> = plans.iter().zip(dirs).map(|(p, d)| RunSummary::new(d.clone(), p.seed)).collect();
 
     let mut prefs = match (uses_preferences(cfg), resume_from.as_mut().map(|ck| ck.prefs.take())) {
         (false, None | Some(None)) => None,
@@ -428,7 +426,6 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
         }
         obs = res.obs;
-
 
         if steps >= next_eval || steps >= total {
             let t_eval = Instant::now();
@@ -764,9 +761,7 @@ fn uniform_actions(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
 
 /// `per_run` standard-normal values for each run, run-major.
 pub(crate) fn normals(rngs: &mut [Rng], per_run: usize) -> Vec<f32> {
-    rngs.iter_mut()
-        .flat_map(|rng| (0..per_run).map(|_| StandardNormal.sample(rng)).collect::<Vec<f32>>())
-        .collect()
+    rngs.iter_mut().flat_map(|rng| (0..per_run).map(|_| StandardNormal.sample(rng)).collect::<Vec<f32>>()).collect()
 }
 
 /// The step of the first preference session: after the random seed steps and, for the methods that learn
@@ -910,7 +905,10 @@ mod tests {
         let mut logs = RunLogs { train: &mut train, eval: &mut eval, summaries: &mut summaries };
         logs.evaluation(out, 100, &[7, 8], &[Budget::new(10, 5); 2], &spec).unwrap();
         let rows: Vec<String> = dirs.iter().map(|d| std::fs::read_to_string(d.join("eval.csv")).unwrap()).collect();
-        assert_eq!(rows[0], "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,diverged_episodes,final_t\n7,100,5,5,0,0,1,5\n");
+        assert_eq!(
+            rows[0],
+            "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,diverged_episodes,final_t\n7,100,5,5,0,0,1,5\n"
+        );
         assert_eq!(rows[1].lines().nth(1), Some("8,100,2,2,0,0,2,"));
         assert_eq!((summaries[0].nan_resets, summaries[1].nan_resets), (5, 2));
         assert_eq!(summaries[1].evals[0].true_return, 2.0);

@@ -23,8 +23,8 @@ use rand::seq::SliceRandom;
 
 use qpa_core::config::{PpoConfig, RunPlan};
 use qpa_core::rng::{Rng, Stream, stream};
-use qpa_learn::entropy::{RunningStd, knn_distance};
 use qpa_learn::PolicyLogProb;
+use qpa_learn::entropy::{RunningStd, knn_distance};
 use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
 
 use crate::checkpoint::{PpoCheckpoint, PpoLoopState, RunRecords, open_logs};
@@ -47,7 +47,9 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let run_names: Vec<String> = plans.iter().map(|p| p.dir_name()).collect();
     if opts.checkpoint.is_some() {
         // find out now, not at the first checkpoint hours later
-        env.save_state().with_context(|| format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task))?;
+        env.save_state().with_context(|| {
+            format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task)
+        })?;
     }
     let resume_from = match &opts.checkpoint {
         Some(c) if opts.resume && c.path.exists() => Some(PpoCheckpoint::load(&c.path, &run_names)?),
@@ -61,11 +63,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
     let info_cols: Vec<String> = spec.eval_columns();
     let (mut train_logs, mut eval_logs) = open_logs(dirs, &info_cols, resume_from.as_ref().map(|ck| &ck.state.records))?;
-    let mut summaries: Vec<RunSummary> = plans
-        .iter()
-        .zip(dirs)
-        .map(|(p, d)| RunSummary::new(d.clone(), p.seed))
-        .collect();
+    let mut summaries: Vec<RunSummary> = plans.iter().zip(dirs).map(|(p, d)| RunSummary::new(d.clone(), p.seed)).collect();
 
     let total = cfg.run.total_steps;
     let bar = progress_bar(opts.progress, total, runs);
@@ -452,7 +450,16 @@ impl PolicyLogProb for Normalized<'_> {
 
 /// The pretraining reward of each env's observation `obs` `[R·E, o]`: its distance to the (k+1)-th nearest
 /// of the run's observations so far (itself included, as B-Pref's `EntReplayBuffer`), over the running std.
-fn state_entropy(obs: &[f32], seen: &mut [Vec<f32>], stats: &mut RunningStd, runs: usize, e: usize, o: usize, k: usize, device: &Device) -> Vec<f32> {
+fn state_entropy(
+    obs: &[f32],
+    seen: &mut [Vec<f32>],
+    stats: &mut RunningStd,
+    runs: usize,
+    e: usize,
+    o: usize,
+    k: usize,
+    device: &Device,
+) -> Vec<f32> {
     for r in 0..runs {
         seen[r].extend_from_slice(&obs[r * e * o..(r + 1) * e * o]);
     }

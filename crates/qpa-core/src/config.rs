@@ -247,10 +247,7 @@ impl EnvConfig {
         }
         let min = self.mjx_min_batch;
         if batch < min {
-            return BackendChoice {
-                backend: Backend::Cpu,
-                reason: format!("{batch} environments < env.mjx_min_batch = {min}"),
-            };
+            return BackendChoice { backend: Backend::Cpu, reason: format!("{batch} environments < env.mjx_min_batch = {min}") };
         }
         if jax_has_gpu() {
             BackendChoice { backend: Backend::Mjx, reason: format!("{batch} environments >= env.mjx_min_batch = {min} and JAX has a GPU") }
@@ -371,10 +368,7 @@ pub enum QueryMethod {
 
 impl QueryMethod {
     pub fn uses_ensemble_scores(self) -> bool {
-        matches!(
-            self,
-            QueryMethod::Disagreement | QueryMethod::Entropy | QueryMethod::KcenterDisagreement | QueryMethod::KcenterEntropy
-        )
+        matches!(self, QueryMethod::Disagreement | QueryMethod::Entropy | QueryMethod::KcenterDisagreement | QueryMethod::KcenterEntropy)
     }
 }
 
@@ -760,7 +754,6 @@ impl RuneConfig {
     }
 }
 
-
 /// One resolved run: a config with a single seed and no sweep left, plus what was swept to get it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunPlan {
@@ -779,13 +772,7 @@ impl RunPlan {
             "gym" => format!("gym_{}", self.config.env.gym_id.replace(':', "_")),
             t => t.to_string(),
         };
-        let mut name = format!(
-            "{}__{}__{}__{}",
-            task,
-            self.config.run.method.name(),
-            self.budget(),
-            self.seed
-        );
+        let mut name = format!("{}__{}__{}__{}", task, self.config.run.method.name(), self.budget(), self.seed);
         for (k, v) in &self.swept {
             name.push_str(&format!("__{k}-{v}"));
         }
@@ -839,9 +826,8 @@ fn one_line(s: &str) -> String {
 /// Apply one `table.key=value` override. The value is read as TOML (`0.01`, `true`, `[1, 2]`, `"x"`);
 /// anything that is not valid TOML is taken as a bare string (`run.task=nav2d`).
 pub fn apply_override(root: &mut toml::Value, spec: &str) -> Result<()> {
-    let (path, raw) = spec
-        .split_once('=')
-        .ok_or_else(|| CoreError::Override { spec: spec.into(), reason: "expected table.key=value".into() })?;
+    let (path, raw) =
+        spec.split_once('=').ok_or_else(|| CoreError::Override { spec: spec.into(), reason: "expected table.key=value".into() })?;
     let path = path.trim();
     let raw = raw.trim();
     let parts: Vec<&str> = match path.split_once('.') {
@@ -895,9 +881,7 @@ impl Config {
         let mut points: Vec<Vec<(String, toml::Value)>> = vec![vec![]];
         for (key, values) in &self.sweep {
             let key_name = format!("sweep.\"{key}\"");
-            let list = values
-                .as_array()
-                .ok_or_else(|| CoreError::invalid(&key_name, "must be a list of values"))?;
+            let list = values.as_array().ok_or_else(|| CoreError::invalid(&key_name, "must be a list of values"))?;
             if list.is_empty() {
                 return Err(CoreError::invalid(&key_name, "must list at least one value"));
             }
@@ -926,8 +910,7 @@ impl Config {
             let mut swept = Vec::new();
             for (key, v) in &point {
                 let parts: Vec<&str> = key.split('.').collect();
-                set_path(&mut value, &parts, v.clone())
-                    .map_err(|r| CoreError::invalid(&format!("sweep.\"{key}\""), r))?;
+                set_path(&mut value, &parts, v.clone()).map_err(|r| CoreError::invalid(&format!("sweep.\"{key}\""), r))?;
                 swept.push((key.clone(), display_value(v)));
             }
             let config = typed(value)?;
@@ -946,20 +929,14 @@ impl Config {
         let r = &self.run;
         let s = &self.sac;
         if !KNOWN_TASKS.contains(&r.task.as_str()) {
-            return Err(CoreError::invalid(
-                "run.task",
-                format!("unknown task `{}` (known: {})", r.task, KNOWN_TASKS.join(", ")),
-            ));
+            return Err(CoreError::invalid("run.task", format!("unknown task `{}` (known: {})", r.task, KNOWN_TASKS.join(", "))));
         }
         positive("run.total_steps", r.total_steps as f64)?;
         positive("run.eval_every", r.eval_every as f64)?;
         positive("run.eval_episodes", r.eval_episodes as f64)?;
         positive("run.envs_per_run", r.envs_per_run as f64)?;
         if r.seed_steps > r.total_steps && r.method != Method::Prefppo {
-            return Err(CoreError::invalid(
-                "run.seed_steps",
-                format!("must be <= run.total_steps ({})", r.total_steps),
-            ));
+            return Err(CoreError::invalid("run.seed_steps", format!("must be <= run.total_steps ({})", r.total_steps)));
         }
         positive("env.episode_len", self.env.episode_len as f64)?;
         let backend = self.env.resolved_backend(&r.task);
@@ -981,10 +958,7 @@ impl Config {
         self.validate_host()?;
         let may_be_cpu = self.env.backend == Backend::Cpu || (self.env.backend == Backend::Auto && backend == Backend::Mjx);
         if self.env.threads != EnvConfig::default().threads && !may_be_cpu {
-            return Err(CoreError::invalid(
-                "env.threads",
-                format!("only used by the cpu backend ({} runs on {})", r.task, backend.name()),
-            ));
+            return Err(CoreError::invalid("env.threads", format!("only used by the cpu backend ({} runs on {})", r.task, backend.name())));
         }
         in_open_unit("sac.discount", s.discount, true)?;
         positive("sac.init_temperature", s.init_temperature)?;
@@ -1010,10 +984,7 @@ impl Config {
             return Err(CoreError::invalid("sac.log_std_min", "must be finite and < sac.log_std_max"));
         }
         if s.batch_size > s.replay_capacity {
-            return Err(CoreError::invalid(
-                "sac.batch_size",
-                format!("must be <= sac.replay_capacity ({})", s.replay_capacity),
-            ));
+            return Err(CoreError::invalid("sac.batch_size", format!("must be <= sac.replay_capacity ({})", s.replay_capacity)));
         }
         // Minibatches are drawn with replacement, as the reference does (1000 seed steps, batch 1024).
         if r.method != Method::Prefppo {
@@ -1099,7 +1070,10 @@ impl Config {
                 ));
             }
             if !(s.crop_min >= 1 && s.crop_min <= s.crop_max && s.crop_max <= s.stored_len) {
-                return Err(CoreError::invalid("surf.crop_max", format!("crops need 1 <= surf.crop_min <= surf.crop_max <= surf.stored_len ({})", s.stored_len)));
+                return Err(CoreError::invalid(
+                    "surf.crop_max",
+                    format!("crops need 1 <= surf.crop_min <= surf.crop_max <= surf.stored_len ({})", s.stored_len),
+                ));
             }
             if !(s.threshold_u > 0.5 && s.threshold_u <= 1.0) {
                 return Err(CoreError::invalid("surf.threshold_u", format!("must be in (0.5, 1] (got {})", s.threshold_u)));
@@ -1182,10 +1156,7 @@ impl Config {
         }
         let rollout = p.n_steps * self.run.envs_per_run;
         if p.batch_size > rollout {
-            return Err(CoreError::invalid(
-                "ppo.batch_size",
-                format!("must be <= ppo.n_steps x run.envs_per_run ({rollout})"),
-            ));
+            return Err(CoreError::invalid("ppo.batch_size", format!("must be <= ppo.n_steps x run.envs_per_run ({rollout})")));
         }
         Ok(())
     }
@@ -1199,20 +1170,12 @@ fn display_value(v: &toml::Value) -> String {
 }
 
 fn positive(key: &str, v: f64) -> Result<()> {
-    if v > 0.0 && v.is_finite() {
-        Ok(())
-    } else {
-        Err(CoreError::invalid(key, format!("must be > 0 (got {v})")))
-    }
+    if v > 0.0 && v.is_finite() { Ok(()) } else { Err(CoreError::invalid(key, format!("must be > 0 (got {v})"))) }
 }
 
 fn in_open_unit(key: &str, v: f64, allow_one: bool) -> Result<()> {
     let ok = v > 0.0 && (v < 1.0 || (allow_one && v == 1.0));
-    if ok {
-        Ok(())
-    } else {
-        Err(CoreError::invalid(key, format!("must be in (0, 1{} (got {v})", if allow_one { "]" } else { ")" })))
-    }
+    if ok { Ok(()) } else { Err(CoreError::invalid(key, format!("must be in (0, 1{} (got {v})", if allow_one { "]" } else { ")" }))) }
 }
 
 #[cfg(test)]
@@ -1389,9 +1352,7 @@ mod tests {
 
     #[test]
     fn sweep_expands_to_the_cartesian_product_times_seeds() {
-        let text = format!(
-            "{MIN}seeds = [1, 2]\n[sweep]\n\"sac.actor_lr\" = [1e-4, 5e-4]\n\"sac.critic_tau\" = [0.005, 0.01, 0.02]\n"
-        );
+        let text = format!("{MIN}seeds = [1, 2]\n[sweep]\n\"sac.actor_lr\" = [1e-4, 5e-4]\n\"sac.critic_tau\" = [0.005, 0.01, 0.02]\n");
         let plans = parse(&text, &[]).unwrap().expand().unwrap();
         assert_eq!(plans.len(), 2 * 3 * 2);
         let dirs: std::collections::BTreeSet<_> = plans.iter().map(|p| p.dir_name()).collect();
@@ -1438,7 +1399,10 @@ mod tests {
 
     #[test]
     fn snippets_longer_than_the_segment_are_rejected() {
-        let e = err(MIN, &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "reward.snippets=20", "query.segment_len=30"]);
+        let e = err(
+            MIN,
+            &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "reward.snippets=20", "query.segment_len=30"],
+        );
         assert!(e.starts_with("reward.snippet_max: snippets need"), "{e}");
     }
 
@@ -1526,10 +1490,44 @@ mod tests {
         leaf_paths(&toml::Value::try_from(parse(&base, &[]).unwrap()).unwrap(), "", &mut paths);
         paths.extend(["sac.nope".into(), "nope.x".into(), "run".into(), "run.seeds.x".into(), "sweep".into(), ".".into()]);
         let values = [
-            "0", "-1", "1", "3", "0.5", "1.5", "-0.0", "1e308", "-1e308", "nan", "inf", "-inf", "18446744073709551615",
-            "99999999999999999999", "true", "\"x\"", "\"\"", "[]", "[1, 2]", "[\"uniform\", \"disagreement\"]", "{ a = 1 }",
-            "[[1]]", "\"qpa\"", "\"surf\"", "\"pebble\"", "\"cpu\"", "\"mjx\"", "\"walker_walk\"", "1979-05-27", "[", "\"",
-            "= =", "0x10", "1_000", "50", "60", "45", "55",
+            "0",
+            "-1",
+            "1",
+            "3",
+            "0.5",
+            "1.5",
+            "-0.0",
+            "1e308",
+            "-1e308",
+            "nan",
+            "inf",
+            "-inf",
+            "18446744073709551615",
+            "99999999999999999999",
+            "true",
+            "\"x\"",
+            "\"\"",
+            "[]",
+            "[1, 2]",
+            "[\"uniform\", \"disagreement\"]",
+            "{ a = 1 }",
+            "[[1]]",
+            "\"qpa\"",
+            "\"surf\"",
+            "\"pebble\"",
+            "\"cpu\"",
+            "\"mjx\"",
+            "\"walker_walk\"",
+            "1979-05-27",
+            "[",
+            "\"",
+            "= =",
+            "0x10",
+            "1_000",
+            "50",
+            "60",
+            "45",
+            "55",
         ];
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let (mut accepted, mut rejected) = (0, 0);

@@ -58,9 +58,8 @@ pub fn kcenter_greedy(candidates: &[f32], labelled: &[f32], f: usize, k: usize, 
     let m = labelled.len() / f;
     let k = k.min(n);
     let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
-    let mut min_d: Vec<f64> = (0..n)
-        .map(|i| (0..m).map(|j| dist(row(candidates, f, i), row(labelled, f, j))).fold(f64::INFINITY, f64::min))
-        .collect();
+    let mut min_d: Vec<f64> =
+        (0..n).map(|i| (0..m).map(|j| dist(row(candidates, f, i), row(labelled, f, j))).fold(f64::INFINITY, f64::min)).collect();
     let mut picked = Vec::with_capacity(k);
     for step in 0..k {
         let next = if step == 0 && m == 0 {

@@ -201,8 +201,7 @@ impl ReplayBuffer {
 
     /// Uniform minibatch of `batch` transitions per run, each run with its own generator.
     pub fn sample(&self, batch: usize, rngs: &mut [Rng]) -> Batch {
-        let indices: Vec<Vec<usize>> =
-            (0..self.runs).map(|r| self.uniform_indices(r, batch, &mut rngs[r])).collect();
+        let indices: Vec<Vec<usize>> = (0..self.runs).map(|r| self.uniform_indices(r, batch, &mut rngs[r])).collect();
         self.gather(&indices)
     }
 

@@ -108,12 +108,15 @@ mod tests {
         let b = interleaved(); // 24 pushes into 10 slots: the last 10 are steps 7.. of episodes 4 and 5
         let eps = ReplayEpisodes::new(&b, 0);
         let truth = |e: &Vec<usize>| e.iter().map(|&s| b.true_reward(0, s)).collect::<Vec<_>>();
-        assert_eq!(eps.episodes.iter().map(truth).collect::<Vec<_>>(), vec![
-            vec![23.0],                   // episode 2's last step (env 0, step 3)
-            vec![33.0],                   // episode 3's last step
-            vec![40.0, 41.0, 42.0, 43.0], // episode 4 whole
-            vec![50.0, 51.0, 52.0, 53.0], // episode 5 whole
-        ]);
+        assert_eq!(
+            eps.episodes.iter().map(truth).collect::<Vec<_>>(),
+            vec![
+                vec![23.0],                   // episode 2's last step (env 0, step 3)
+                vec![33.0],                   // episode 3's last step
+                vec![40.0, 41.0, 42.0, 43.0], // episode 4 whole
+                vec![50.0, 51.0, 52.0, 53.0], // episode 5 whole
+            ]
+        );
     }
 
     #[test]

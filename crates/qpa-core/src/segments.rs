@@ -158,10 +158,7 @@ impl EpisodeRecorder {
     /// One open episode per environment, with the ids it starts with.
     pub fn new(envs: usize, dim: usize, first_ids: &[u64]) -> Self {
         assert_eq!(first_ids.len(), envs);
-        EpisodeRecorder {
-            dim,
-            open: first_ids.iter().map(|&id| Episode { sa: vec![], reward: vec![], id, state: vec![] }).collect(),
-        }
+        EpisodeRecorder { dim, open: first_ids.iter().map(|&id| Episode { sa: vec![], reward: vec![], id, state: vec![] }).collect() }
     }
 
     /// Record one step of env `i` (with the physics state it led to, or `&[]`); when `done`, return the

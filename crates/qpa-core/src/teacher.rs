@@ -69,9 +69,7 @@ impl Teacher {
         }
         let equal = (s0 - s1).abs() < self.thres_equal;
         let h = r0.len();
-        let myopic = |r: &[f32]| {
-            r.iter().enumerate().map(|(k, &x)| x as f64 * c.gamma.powi((h - 1 - k) as i32)).sum::<f64>()
-        };
+        let myopic = |r: &[f32]| r.iter().enumerate().map(|(k, &x)| x as f64 * c.gamma.powi((h - 1 - k) as i32)).sum::<f64>();
         let (m0, m1) = (myopic(r0), myopic(r1));
         let mut y = if c.beta > 0.0 {
             // softmax(β [m0, m1])₁ = σ(β (m1 − m0))

@@ -33,11 +33,8 @@ use serde_json::{Value, json};
 use crate::{BatchEnv, EnvError, EnvSpec, Result, StepResult};
 
 /// The MetaWorld v3 tasks: our name and MetaWorld's environment name.
-pub const METAWORLD_TASKS: &[(&str, &str)] = &[
-    ("metaworld_door-unlock", "door-unlock-v3"),
-    ("metaworld_drawer-open", "drawer-open-v3"),
-    ("metaworld_door-open", "door-open-v3"),
-];
+pub const METAWORLD_TASKS: &[(&str, &str)] =
+    &[("metaworld_door-unlock", "door-unlock-v3"), ("metaworld_drawer-open", "drawer-open-v3"), ("metaworld_door-open", "door-open-v3")];
 
 /// Where the MetaWorld venv is when neither `env.python` nor `$QPA_METAWORLD_PYTHON` says otherwise.
 pub const METAWORLD_VENV: &str = ".cache/qpa-metaworld-venv";
@@ -93,10 +90,11 @@ impl HostTask {
             let kwargs = if opts.gym_kwargs.is_null() { json!({}) } else { opts.gym_kwargs.clone() };
             return Some(HostTask { kind: "gym", id: opts.gym_id.clone(), kwargs });
         }
-        METAWORLD_TASKS
-            .iter()
-            .find(|(ours, _)| *ours == task)
-            .map(|(_, mw)| HostTask { kind: "metaworld", id: mw.to_string(), kwargs: json!({}) })
+        METAWORLD_TASKS.iter().find(|(ours, _)| *ours == task).map(|(_, mw)| HostTask {
+            kind: "metaworld",
+            id: mw.to_string(),
+            kwargs: json!({}),
+        })
     }
 
     /// The interpreter: `env.python`, else the MetaWorld venv's or `python3`.
@@ -242,11 +240,7 @@ impl HostPool {
             return Err(EnvError::Host(format!("{} not found (QPA_PYTHON_PATH or the source tree must hold host_env/)", script.display())));
         }
         let n = seeds.len();
-        let workers = if opts.workers == 0 {
-            std::thread::available_parallelism().map(|p| p.get()).unwrap_or(1)
-        } else {
-            opts.workers
-        };
+        let workers = if opts.workers == 0 { std::thread::available_parallelism().map(|p| p.get()).unwrap_or(1) } else { opts.workers };
         let path = shm_path();
         let shm = File::options()
             .read(true)
@@ -302,7 +296,8 @@ impl HostPool {
                 .process_group(0)
                 .spawn()
                 .map_err(|e| {
-                    let hint = if self.task.kind == "metaworld" { "; `bash host_env/setup_metaworld.sh` makes the MetaWorld venv" } else { "" };
+                    let hint =
+                        if self.task.kind == "metaworld" { "; `bash host_env/setup_metaworld.sh` makes the MetaWorld venv" } else { "" };
                     EnvError::Host(format!("cannot start host worker `{python} {}`: {e} (env.python{hint})", script.display()))
                 })?;
             let stdout = child.stdout.take().expect("stdout is piped");
@@ -472,11 +467,7 @@ impl HostPool {
         }
         let stderr = tail.text.lock().map(|t| t.trim_end().to_string()).unwrap_or_default();
         let (lo, hi) = (self.workers[w].lo, self.workers[w].hi);
-        let mut msg = format!(
-            "host worker {w} (envs {lo}..{hi} of {}, task {}) {why} during `{what}`",
-            self.task.label(),
-            self.spec.name
-        );
+        let mut msg = format!("host worker {w} (envs {lo}..{hi} of {}, task {}) {why} during `{what}`", self.task.label(), self.spec.name);
         if !stderr.is_empty() && !why.contains(&stderr) {
             msg.push_str(&format!("\n--- its stderr (last lines) ---\n{stderr}"));
         }

@@ -116,8 +116,7 @@ pub trait BatchEnv {
 }
 
 /// The DMC tasks that run through `jax_env` (Python).
-pub const PYTHON_TASKS: &[&str] =
-    &["walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
+pub const PYTHON_TASKS: &[&str] = &["walker_walk", "walker_run", "cheetah_run", "quadruped_walk", "quadruped_run", "humanoid_stand"];
 
 /// How to build environments: `backend` is `native` (nav2d), `mjx`, `warp` (MuJoCo Warp through MJX) or
 /// `cpu` (dm_control's suite) or

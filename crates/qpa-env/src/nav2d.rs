@@ -25,13 +25,7 @@ pub struct Nav2d {
 impl Nav2d {
     pub fn new(n: usize, episode_len: usize) -> Self {
         Nav2d {
-            spec: EnvSpec {
-                name: "nav2d".into(),
-                obs_dim: 2,
-                act_dim: 2,
-                episode_len,
-                info_names: vec!["distance".into()],
-            },
+            spec: EnvSpec { name: "nav2d".into(), obs_dim: 2, act_dim: 2, episode_len, info_names: vec!["distance".into()] },
             pos: vec![START; n],
             t: vec![0; n],
         }

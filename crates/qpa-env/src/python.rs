@@ -52,15 +52,19 @@ impl PyBatchEnv {
             let args = (task, seeds.clone(), opts.backend, opts.solver, episode_len, opts.threads);
             let obj = module.getattr("BatchEnv")?.call1(args)?;
             let get = |k: &str| -> PyResult<usize> { obj.getattr(k)?.extract() };
-            let spec = EnvSpec {
-                name: task.to_string(),
-                obs_dim: get("obs_dim")?,
-                act_dim: get("act_dim")?,
-                episode_len,
-                info_names: vec![],
-            };
+            let spec =
+                EnvSpec { name: task.to_string(), obs_dim: get("obs_dim")?, act_dim: get("act_dim")?, episode_len, info_names: vec![] };
             let (nq, nv) = (get("nq")?, get("nv")?);
-            Ok(PyBatchEnv { n: seeds.len(), spec, obj: obj.unbind(), physics: PhysicsState::default(), state_rows: vec![], nq, nv, nan_resets: 0 })
+            Ok(PyBatchEnv {
+                n: seeds.len(),
+                spec,
+                obj: obj.unbind(),
+                physics: PhysicsState::default(),
+                state_rows: vec![],
+                nq,
+                nv,
+                nan_resets: 0,
+            })
         })
         .map_err(py_err)
     }
@@ -155,7 +159,16 @@ impl BatchEnv for PyBatchEnv {
 /// Render `n` segments of `len` physics states (`states` `[n, len, state_dim]`, qpos then qvel) of `task`
 /// with MuJoCo (`jax_env.render`, GL backend from `MUJOCO_GL`), writing segment i's frames side by side
 /// as a PNG at `paths[i]`.
-pub fn render_strips(python_path: &str, task: &str, states: &[f32], len: usize, state_dim: usize, paths: &[String], width: u32, height: u32) -> Result<()> {
+pub fn render_strips(
+    python_path: &str,
+    task: &str,
+    states: &[f32],
+    len: usize,
+    state_dim: usize,
+    paths: &[String],
+    width: u32,
+    height: u32,
+) -> Result<()> {
     Python::attach(|py| -> PyResult<()> {
         let sys = py.import("sys")?;
         let path = sys.getattr("path")?;

@@ -175,7 +175,14 @@ impl Hub {
                     let digest = pair_digest(&p.sigma0, &p.sigma1);
                     let mirror = pair_digest(&p.sigma1, &p.sigma0);
                     let answer = store.lookup(&digest, &mirror);
-                    OpenPair { id: format!("{ticket}-{q}"), digest, left: p.left.clone(), right: p.right.clone(), answer, reused: answer.is_some() }
+                    OpenPair {
+                        id: format!("{ticket}-{q}"),
+                        digest,
+                        left: p.left.clone(),
+                        right: p.right.clone(),
+                        answer,
+                        reused: answer.is_some(),
+                    }
                 })
                 .collect();
             st.run_dirs.insert(req.run.clone(), req.run_dir.clone());
@@ -184,7 +191,8 @@ impl Hub {
         }
         self.changed.notify_all();
         loop {
-            let done = tickets.iter().all(|t| st.open.iter().find(|o| o.ticket == *t).is_none_or(|o| o.pairs.iter().all(|p| p.answer.is_some())));
+            let done =
+                tickets.iter().all(|t| st.open.iter().find(|o| o.ticket == *t).is_none_or(|o| o.pairs.iter().all(|p| p.answer.is_some())));
             if done {
                 break;
             }
@@ -297,7 +305,13 @@ pub fn replay(store: &LabelStore, run: &str, session: u64, pairs: &[(&[f32], &[f
         .enumerate()
         .map(|(q, (a, b))| {
             let (d, m) = (pair_digest(a, b), pair_digest(b, a));
-            store.lookup(&d, &m).ok_or_else(|| HumanError::NotInLog { path: store.path().to_path_buf(), run: run.into(), session, query: q, pair: d })
+            store.lookup(&d, &m).ok_or_else(|| HumanError::NotInLog {
+                path: store.path().to_path_buf(),
+                run: run.into(),
+                session,
+                query: q,
+                pair: d,
+            })
         })
         .collect()
 }
@@ -326,7 +340,9 @@ mod tests {
             step: 100,
             budget_used: 0,
             budget_max: 10,
-            pairs: (0..n).map(|q| Pair { sigma0: vec![q as f32, salt], sigma1: vec![-(q as f32), salt], left: clip(), right: clip() }).collect(),
+            pairs: (0..n)
+                .map(|q| Pair { sigma0: vec![q as f32, salt], sigma1: vec![-(q as f32), salt], left: clip(), right: clip() })
+                .collect(),
         }
     }
 
@@ -422,7 +438,18 @@ mod tests {
         let path = dir.path().join("l.jsonl");
         let mut s = LabelStore::open(&path).unwrap();
         let d = pair_digest(&[1.0], &[2.0]);
-        s.append(Record { pair: d, choice: Choice::Left, y: Some(0.0), run: String::new(), seed: 0, session: 1, query: 0, step: 0, time: 0 }).unwrap();
+        s.append(Record {
+            pair: d,
+            choice: Choice::Left,
+            y: Some(0.0),
+            run: String::new(),
+            seed: 0,
+            session: 1,
+            query: 0,
+            step: 0,
+            time: 0,
+        })
+        .unwrap();
         let got = replay(&s, "r", 1, &[(&[2.0], &[1.0])]).unwrap();
         assert_eq!(got, vec![Choice::Right], "mirrored pair");
         let e = replay(&s, "r", 2, &[(&[1.0], &[2.0]), (&[5.0], &[6.0])]).unwrap_err().to_string();

@@ -151,7 +151,9 @@ fn handle(mut rq: Request, hub: &Hub, addr: SocketAddr, token: Option<&str>) {
         None => {
             let port = addr.port();
             let ok = header_value(&rq, "Host").is_some_and(|h| {
-                [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}")].iter().any(|a| a.eq_ignore_ascii_case(h))
+                [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}")]
+                    .iter()
+                    .any(|a| a.eq_ignore_ascii_case(h))
             });
             if !ok {
                 return error(rq, 403, "the Host header must be this machine's loopback address");
@@ -166,7 +168,8 @@ fn handle(mut rq: Request, hub: &Hub, addr: SocketAddr, token: Option<&str>) {
             reply(rq, 200, "application/json", body)
         }
         (Method::Post, "/api/label") => {
-            let json = header_value(&rq, "Content-Type").is_some_and(|c| c.split(';').next().is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json")));
+            let json = header_value(&rq, "Content-Type")
+                .is_some_and(|c| c.split(';').next().is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json")));
             if !json {
                 return error(rq, 415, "answers are application/json");
             }
@@ -243,7 +246,16 @@ mod tests {
         std::fs::write(base.path().join("secret.txt"), b"secret").unwrap();
         std::os::unix::fs::symlink(base.path().join("secret.txt"), run.join("media/link.png")).unwrap();
         assert_eq!(resolve_media(&run, "media/a.png"), Some(run.canonicalize().unwrap().join("media/a.png")));
-        for bad in ["../secret.txt", "media/../../secret.txt", "/etc/passwd", "media/link.png", "media", "", "./media/a.png", "media\\..\\..\\secret.txt"] {
+        for bad in [
+            "../secret.txt",
+            "media/../../secret.txt",
+            "/etc/passwd",
+            "media/link.png",
+            "media",
+            "",
+            "./media/a.png",
+            "media\\..\\..\\secret.txt",
+        ] {
             assert_eq!(resolve_media(&run, bad), None, "{bad}");
         }
     }
@@ -268,7 +280,9 @@ mod tests {
             step: 10,
             budget_used: 0,
             budget_max: 2,
-            pairs: (0..2).map(|q| Pair { sigma0: vec![q as f32], sigma1: vec![9.0], left: strip("media/a.png"), right: strip("../outside.png") }).collect(),
+            pairs: (0..2)
+                .map(|q| Pair { sigma0: vec![q as f32], sigma1: vec![9.0], left: strip("media/a.png"), right: strip("../outside.png") })
+                .collect(),
         };
         let asker = std::thread::spawn(move || h.ask(vec![req]).unwrap());
         while hub.view().next.is_none() {

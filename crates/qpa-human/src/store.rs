@@ -114,7 +114,8 @@ impl LabelStore {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| HumanError::io(dir, e))?;
         }
-        let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).map_err(|e| HumanError::io(path, e))?;
+        let mut file =
+            OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path).map_err(|e| HumanError::io(path, e))?;
         let mut text = String::new();
         file.read_to_string(&mut text).map_err(|e| HumanError::io(path, e))?;
         let whole = match text.rfind('\n') {
@@ -144,8 +145,11 @@ impl LabelStore {
             if line.trim().is_empty() {
                 continue;
             }
-            let r: Record = serde_json::from_str(line)
-                .map_err(|e| HumanError::BadLabels { path: path.to_path_buf(), line: i + 1, reason: e.to_string() })?;
+            let r: Record = serde_json::from_str(line).map_err(|e| HumanError::BadLabels {
+                path: path.to_path_buf(),
+                line: i + 1,
+                reason: e.to_string(),
+            })?;
             store.index(r);
         }
         Ok(store)

@@ -40,7 +40,8 @@ pub fn knn_distance(obs: &[f32], full: &[&[f32]], runs: usize, b: usize, o: usiz
         let x = tensor3(host, [runs, c, o], device); // [R, c, o]
         let x_sq = x.clone().square().sum_dim(2).swap_dims(1, 2); // [R, 1, c]
         // |q - x|² = |q|² + |x|² - 2 q·x, clamped at 0 against rounding
-        let mut d2 = (q_sq.clone() + x_sq - crate::nets::matmul_at(q.clone(), x.swap_dims(1, 2), crate::nets::MatmulPrecision::F32) * 2.0).clamp_min(0.0); // [R, B, c]
+        let mut d2 = (q_sq.clone() + x_sq - crate::nets::matmul_at(q.clone(), x.swap_dims(1, 2), crate::nets::MatmulPrecision::F32) * 2.0)
+            .clamp_min(0.0); // [R, B, c]
         if pad.iter().any(|p| p.is_infinite()) {
             d2 = d2 + tensor3(pad, [runs, 1, c], device);
         }
@@ -113,9 +114,8 @@ mod tests {
         for (r, (full, n)) in [(&a, na), (&b, nb)].into_iter().enumerate() {
             for i in 0..3 {
                 let (qx, qy) = (q[r * 6 + 2 * i], q[r * 6 + 2 * i + 1]);
-                let mut ds: Vec<f64> = (0..n)
-                    .map(|j| (((full[2 * j] - qx) as f64).powi(2) + ((full[2 * j + 1] - qy) as f64).powi(2)).sqrt())
-                    .collect();
+                let mut ds: Vec<f64> =
+                    (0..n).map(|j| (((full[2 * j] - qx) as f64).powi(2) + ((full[2 * j + 1] - qy) as f64).powi(2)).sqrt()).collect();
                 ds.sort_by(f64::total_cmp);
                 assert!((got[r * 3 + i] as f64 - ds[5]).abs() < 1e-3, "run {r} query {i}: {} vs {}", got[r * 3 + i], ds[5]);
             }

@@ -236,7 +236,8 @@ mod tests {
     #[test]
     fn overlapping_kernels_count_once_towards_busy_time_and_gaps_not_at_all() {
         // matmul 0–3 and an overlapping add 2–4, a gap, add again 6–7; one launch with no window
-        let launches = [at("matmul", 0.0, 3.0), at("add", 2.0, 4.0), at("add", 6.0, 7.0), Launch { kernel: "copy".into(), phase: "", window: None }];
+        let launches =
+            [at("matmul", 0.0, 3.0), at("add", 2.0, 4.0), at("add", 6.0, 7.0), Launch { kernel: "copy".into(), phase: "", window: None }];
         let s = summarize(&launches);
         assert_eq!((s.launches, s.timed), (4, 3));
         assert!((s.span_s - 7.0).abs() < 1e-12, "{}", s.span_s);
@@ -257,7 +258,10 @@ mod tests {
         let l = |phase, w| Launch { kernel: "k".into(), phase, window: w };
         let launches = [l("critic", Some((0.0, 2.0))), l("adam", Some((2.0, 2.5))), l("critic", None), l("adam", Some((3.0, 4.0)))];
         let p = by_phase(&launches);
-        assert_eq!(p, vec![PhaseShare { phase: "critic", launches: 2, device_s: 2.0 }, PhaseShare { phase: "adam", launches: 2, device_s: 1.5 }]);
+        assert_eq!(
+            p,
+            vec![PhaseShare { phase: "critic", launches: 2, device_s: 2.0 }, PhaseShare { phase: "adam", launches: 2, device_s: 1.5 }]
+        );
     }
 
     #[test]

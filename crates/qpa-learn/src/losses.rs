@@ -109,11 +109,7 @@ mod tests {
         let mean: Vec<f32> = cases.iter().map(|c| c.0 as f32).collect();
         let ls: Vec<f32> = cases.iter().map(|c| c.1 as f32).collect();
         let eps: Vec<f32> = cases.iter().map(|c| c.2 as f32).collect();
-        let s = squashed_sample(
-            tensor3(mean, [1, 4, 1], &dev()),
-            tensor3(ls, [1, 4, 1], &dev()),
-            tensor3(eps, [1, 4, 1], &dev()),
-        );
+        let s = squashed_sample(tensor3(mean, [1, 4, 1], &dev()), tensor3(ls, [1, 4, 1], &dev()), tensor3(eps, [1, 4, 1], &dev()));
         let mut want_a = vec![];
         let mut want_lp = vec![];
         for &(m, l, e) in &cases {
@@ -128,10 +124,16 @@ mod tests {
     #[test]
     fn log_prob_sums_over_action_dims() {
         // Two action dims with the same numbers: log-prob is twice the one-dim value.
-        let one = squashed_sample(tensor3(vec![0.2], [1, 1, 1], &dev()), tensor3(vec![-1.0], [1, 1, 1], &dev()),
-            tensor3(vec![0.5], [1, 1, 1], &dev()));
-        let two = squashed_sample(tensor3(vec![0.2; 2], [1, 1, 2], &dev()), tensor3(vec![-1.0; 2], [1, 1, 2], &dev()),
-            tensor3(vec![0.5; 2], [1, 1, 2], &dev()));
+        let one = squashed_sample(
+            tensor3(vec![0.2], [1, 1, 1], &dev()),
+            tensor3(vec![-1.0], [1, 1, 1], &dev()),
+            tensor3(vec![0.5], [1, 1, 1], &dev()),
+        );
+        let two = squashed_sample(
+            tensor3(vec![0.2; 2], [1, 1, 2], &dev()),
+            tensor3(vec![-1.0; 2], [1, 1, 2], &dev()),
+            tensor3(vec![0.5; 2], [1, 1, 2], &dev()),
+        );
         let (a, b) = (to_vec(one.log_prob)[0], to_vec(two.log_prob)[0]);
         assert!((2.0 * a - b).abs() < 1e-5);
     }

@@ -196,12 +196,26 @@ mod tests {
     }
 
     /// The whole bilevel objective F(r) = L_out(ψ − α ∇ψ L_c(ψ; r)) of each run, at rewards `r` `[R, B]`.
-    fn objective(critic: &Critic, x: &[f32], rest: &[f32], r: &[f32], pairs: &(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>), d: &Device) -> Vec<f64> {
+    fn objective(
+        critic: &Critic,
+        x: &[f32],
+        rest: &[f32],
+        r: &[f32],
+        pairs: &(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>),
+        d: &Device,
+    ) -> Vec<f64> {
         let (runs, b, p) = (2, 5, 4);
         let target = tensor3(r.to_vec(), [runs, b, 1], d) + tensor3(rest.to_vec(), [runs, b, 1], d);
         let stepped = inner_step(critic, tensor3(x.to_vec(), [runs, b, 3], d), target, 0.5);
         let t2 = |v: &Vec<f32>| Tensor::<2>::from_data(burn::tensor::TensorData::new(v.clone(), [runs, p]), d);
-        let out = outer_loss(&stepped, tensor3(pairs.0.clone(), [runs, p, 3], d), tensor3(pairs.1.clone(), [runs, p, 3], d), t2(&pairs.2), t2(&pairs.3), 0.1);
+        let out = outer_loss(
+            &stepped,
+            tensor3(pairs.0.clone(), [runs, p, 3], d),
+            tensor3(pairs.1.clone(), [runs, p, 3], d),
+            t2(&pairs.2),
+            t2(&pairs.3),
+            0.1,
+        );
         to_vec(out).iter().map(|&v| v as f64).collect()
     }
 
@@ -214,7 +228,12 @@ mod tests {
         let rest: Vec<f32> = random(runs * b, 1).iter().map(|v| v * 0.5).collect();
         let r = random(runs * b, 2);
         // run 1's last pair is padding (weight 0)
-        let pairs = (random(runs * p * 3, 3), random(runs * p * 3, 4), vec![1.0, 0.0, 1.0, 0.5, 0.0, 1.0, 1.0, 0.0], vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0]);
+        let pairs = (
+            random(runs * p * 3, 3),
+            random(runs * p * 3, 4),
+            vec![1.0, 0.0, 1.0, 0.5, 0.0, 1.0, 1.0, 0.0],
+            vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+        );
         let target = tensor3(r.clone(), [runs, b, 1], &d) + tensor3(rest.clone(), [runs, b, 1], &d);
         let t2 = |v: &Vec<f32>| Tensor::<2>::from_data(burn::tensor::TensorData::new(v.clone(), [runs, p]), &d);
         let (c, outer) = reward_weights(

@@ -510,7 +510,9 @@ mod tests {
             let ga = to_vec(a.grad(&g).expect("gradient through the casts"));
             // d sum(a·b)/da_ik = sum_j b_kj, up to operand rounding
             let want: Vec<f32> = (0..2)
-                .flat_map(|r| (0..3).flat_map(move |_| (0..4).map(move |k| (0..2).map(|j| ((r * 8 + k * 2 + j) as f32 * 0.37).sin()).sum::<f32>())))
+                .flat_map(|r| {
+                    (0..3).flat_map(move |_| (0..4).map(move |k| (0..2).map(|j| ((r * 8 + k * 2 + j) as f32 * 0.37).sin()).sum::<f32>()))
+                })
                 .collect();
             for (x, y) in ga.iter().zip(&want) {
                 assert!((x - y).abs() < 2e-2, "{}: grad {x} vs {y}", p.name());

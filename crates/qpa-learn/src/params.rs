@@ -142,7 +142,12 @@ impl MaskedAdam {
     }
 
     /// Restore a state taken with [`MaskedAdam::state`] for `module` (same shapes; ids may differ).
-    pub fn load_state<M: Module>(&mut self, module: &M, state: crate::snapshot::AdamState, device: &burn::tensor::Device) -> crate::Result<()> {
+    pub fn load_state<M: Module>(
+        &mut self,
+        module: &M,
+        state: crate::snapshot::AdamState,
+        device: &burn::tensor::Device,
+    ) -> crate::Result<()> {
         let ids = crate::snapshot::param_ids(module);
         if state.steps.len() != self.steps.len() || state.moments.len() != ids.len() {
             return Err(crate::LearnError::Checkpoint(format!(
@@ -269,16 +274,11 @@ impl ModuleMapper for AdamMapper<'_> {
         let device = grad.device();
         let (b1, b2) = (self.adam.beta1, self.adam.beta2);
         let grad = rank3(grad.detach());
-        let (m, v) = self
-            .adam
-            .moments
-            .remove(&id)
-            .unwrap_or_else(|| (grad.zeros_like(), grad.zeros_like()));
+        let (m, v) = self.adam.moments.remove(&id).unwrap_or_else(|| (grad.zeros_like(), grad.zeros_like()));
         #[cfg(any(feature = "wgpu", feature = "vulkan"))]
         if adam_kernel() && adam_kernel_runs_on(&device) {
-            let kernel_slots = self
-                .kernel_slots
-                .get_or_insert_with(|| qpa_kernels::AdamSlots::new(&self.lr_t, &self.eps_t, &self.mask, &device));
+            let kernel_slots =
+                self.kernel_slots.get_or_insert_with(|| qpa_kernels::AdamSlots::new(&self.lr_t, &self.eps_t, &self.mask, &device));
             let scalars = qpa_kernels::AdamScalars {
                 one_minus_beta1: (1.0 - b1) as f32,
                 one_minus_beta2: (1.0 - b2) as f32,

@@ -129,7 +129,15 @@ pub fn ppo_loss(
 /// `[t, n]`: `dones[k]` marks that step k ended its episode (no bootstrap past it; sb3 of B-Pref's
 /// vintage treats a time limit the same way), `last_values` `[n]` is V of the observation after the last
 /// step. Returns (advantages, returns = advantages + values), both `[t, n]`.
-pub fn gae(rewards: &[f32], values: &[f32], dones: &[bool], last_values: &[f32], n: usize, gamma: f64, lambda: f64) -> (Vec<f32>, Vec<f32>) {
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    dones: &[bool],
+    last_values: &[f32],
+    n: usize,
+    gamma: f64,
+    lambda: f64,
+) -> (Vec<f32>, Vec<f32>) {
     let t = rewards.len() / n;
     assert!(values.len() == t * n && dones.len() == t * n && last_values.len() == n);
     let mut adv = vec![0f32; t * n];
@@ -267,7 +275,8 @@ impl Ppo {
             let eps: Tensor<4> = Tensor::from_data(TensorData::new(eps.to_vec(), [r, n, h, a]), &device);
             let sigma: Tensor<4> = net.log_std.val().exp().reshape([r, 1, h, a]);
             let mats = (eps * sigma).reshape([r * n, h, a]); // [R·n, H, A]
-            let noise = crate::nets::matmul_at(out.latent.clone().reshape([r * n, 1, h]), mats, crate::nets::MatmulPrecision::F32).reshape([r, n, a]);
+            let noise = crate::nets::matmul_at(out.latent.clone().reshape([r * n, 1, h]), mats, crate::nets::MatmulPrecision::F32)
+                .reshape([r, n, a]);
             out.mean.clone() + noise
         } else {
             out.mean.clone() + out.std.clone() * tensor3(eps.to_vec(), [r, n, a], &device)
@@ -386,8 +395,17 @@ mod tests {
     fn clipped_surrogate_matches_hand_worked_values() {
         let d = Device::flex();
         let t = |v: Vec<f32>| tensor3(v, [1, 2, 1], &d);
-        let l = ppo_loss(t(vec![0.5, -0.5]), t(vec![0.0, 0.0]), t(vec![1.0, -1.0]), t(vec![0.0, 2.0]), t(vec![1.0, 0.0]),
-            t(vec![1.0, 3.0]), 0.2, 0.1, 0.5);
+        let l = ppo_loss(
+            t(vec![0.5, -0.5]),
+            t(vec![0.0, 0.0]),
+            t(vec![1.0, -1.0]),
+            t(vec![0.0, 2.0]),
+            t(vec![1.0, 0.0]),
+            t(vec![1.0, 3.0]),
+            0.2,
+            0.1,
+            0.5,
+        );
         let s = std::f64::consts::FRAC_1_SQRT_2;
         let policy = -((s * 1.2f64).min(s * 0.5f64.exp()) + (-s * (-0.5f64).exp()).min(-s * 0.8)) / 2.0;
         close(&to_vec(l.policy), &[policy], 1e-5);

@@ -114,18 +114,8 @@ impl RewardModel {
     /// weights from its own sub-stream of the run's init stream.
     pub fn new(cfg: &RewardConfig, dim: usize, seeds: &[u64], device: &Device) -> Self {
         let m = cfg.ensemble;
-        let mut rngs: Vec<Rng> =
-            seeds.iter().flat_map(|&s| (0..m as u64).map(move |k| stream(s, Stream::Init, 1000 + k))).collect();
-        let mlp = BatchedMlp::new(
-            dim,
-            cfg.hidden_dim,
-            cfg.hidden_layers,
-            1,
-            Activation::LeakyRelu,
-            Init::TorchDefault,
-            &mut rngs,
-            device,
-        );
+        let mut rngs: Vec<Rng> = seeds.iter().flat_map(|&s| (0..m as u64).map(move |k| stream(s, Stream::Init, 1000 + k))).collect();
+        let mlp = BatchedMlp::new(dim, cfg.hidden_dim, cfg.hidden_layers, 1, Activation::LeakyRelu, Init::TorchDefault, &mut rngs, device);
         RewardModel { mlp, runs: seeds.len(), members: m, dim, opt: MaskedAdam::new(seeds.len() * m, cfg.lr, 0.9, 0.999, 1e-8) }
     }
 
@@ -294,7 +284,8 @@ impl RewardModel {
 
         // Per-run plans and per-slot permutations.
         let mut active: Vec<bool> = (0..r_n).map(|r| data[r].train && n[r] > 0).collect();
-        let planned: Vec<u64> = (0..r_n).map(|r| planned_minibatches(spec.schedule, spec.update, n[r] as u64, data[r].labeled, b as u64)).collect();
+        let planned: Vec<u64> =
+            (0..r_n).map(|r| planned_minibatches(spec.schedule, spec.update, n[r] as u64, data[r].labeled, b as u64)).collect();
         let mut perm: Vec<Vec<usize>> = (0..slots).map(|s| shuffled(n[s / m_n], &mut rngs[s / m_n])).collect();
         let mut pos = vec![0usize; slots];
         // SURF: each member walks its own permutation of the run's unlabelled pool
@@ -752,7 +743,8 @@ mod tests {
         let (a, b) = (synthetic(20, 4, 2, 2), synthetic(40, 4, 2, 3));
         let spec = spec(RewardSchedule::Iterations, 30, 0.98, WindowSpec { rounds: 3, min_len: 2, max_len: 3 });
         let mut alone = RewardModel::new(&cfg(2), 2, &[5], &device);
-        let sa = alone.train(&[RunData { prefs: &a, labeled: 20, unlabeled: None, train: true }], &spec, &mut [stream(5, Stream::Feedback, 0)]);
+        let sa =
+            alone.train(&[RunData { prefs: &a, labeled: 20, unlabeled: None, train: true }], &spec, &mut [stream(5, Stream::Feedback, 0)]);
 
         let mut batch = RewardModel::new(&cfg(2), 2, &[7, 5, 8], &device);
         let idle_before = to_vec(batch.mlp.layers[0].weight.val());
@@ -811,7 +803,12 @@ mod tests {
             let data = [RunData { prefs: &prefs, labeled: 24, unlabeled: None, train: true }];
             let stats = model.train(&data, &spec, &mut [stream(3, Stream::Feedback, 0)]);
             let rows = test.pairs().to_vec();
-            (stats.loss, model.predict(&[&rows]), model.preference_probs(std::slice::from_ref(&rows), 10, 4), to_vec(model.mlp.layers[0].weight.val()))
+            (
+                stats.loss,
+                model.predict(&[&rows]),
+                model.preference_probs(std::slice::from_ref(&rows), 10, 4),
+                to_vec(model.mlp.layers[0].weight.val()),
+            )
         };
         let (plain, under_f16) = (trained(false), trained(true));
         assert_eq!(plain, under_f16, "the same numbers, bit for bit");

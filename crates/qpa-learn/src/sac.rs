@@ -15,9 +15,9 @@ use qpa_core::config::SacConfig;
 use qpa_core::replay::Batch;
 use qpa_core::rng::{Rng, Stream, stream};
 
+use crate::kernel_profile::phase;
 use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
 use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, loss_scale, tensor3, to_vec};
-use crate::kernel_profile::phase;
 use crate::params::{MaskedAdam, clip_grad_norm_per_run, polyak_update, unscale};
 use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
 
@@ -136,16 +136,7 @@ impl Sac {
 
     fn new_critic(cfg: &SacConfig, obs_dim: usize, act_dim: usize, rngs: &mut [Rng], device: &Device) -> Critic {
         let q = |rngs: &mut [Rng]| {
-            BatchedMlp::new(
-                obs_dim + act_dim,
-                cfg.hidden_dim,
-                cfg.hidden_layers,
-                1,
-                Activation::Relu,
-                Init::Orthogonal,
-                rngs,
-                device,
-            )
+            BatchedMlp::new(obs_dim + act_dim, cfg.hidden_dim, cfg.hidden_layers, 1, Activation::Relu, Init::Orthogonal, rngs, device)
         };
         let q1 = q(rngs);
         let q2 = q(rngs);
@@ -260,11 +251,7 @@ impl Sac {
             let (q1, q2) = self.critic.clone().no_grad().forward(obs, pi.action);
             let a_loss = actor_loss(self.temperature.alpha(), pi.log_prob.clone(), q1, q2); // [R]
             let t_loss = alpha_loss(self.temperature.log_alpha.val(), pi.log_prob.clone(), self.target_entropy);
-            let total = if self.cfg.learnable_temperature {
-                a_loss.clone().sum() + t_loss.clone().sum()
-            } else {
-                a_loss.clone().sum()
-            };
+            let total = if self.cfg.learnable_temperature { a_loss.clone().sum() + t_loss.clone().sum() } else { a_loss.clone().sum() };
             // one backward for the actor and the temperature
             let mut raw = (total * scale).backward();
             phase("actor and temperature: clipping and Adam", d);
@@ -292,7 +279,15 @@ impl Sac {
 /// `opt`'s step of `module` on `grads` computed under loss scale `scale`: unscaled, clipped per run to
 /// `clip` (0: no clipping) and stepped; without clipping the unscaling happens inside Adam's own element-wise
 /// chain (the same values; whether that saves a GPU kernel launch is for burn's fusion to decide).
-fn adam_step<M: burn::module::Module>(opt: &mut MaskedAdam, module: M, grads: GradientsParams, active: &[bool], scale: f64, clip: f64, runs: usize) -> M {
+fn adam_step<M: burn::module::Module>(
+    opt: &mut MaskedAdam,
+    module: M,
+    grads: GradientsParams,
+    active: &[bool],
+    scale: f64,
+    clip: f64,
+    runs: usize,
+) -> M {
     if clip > 0.0 {
         let grads = clip_grad_norm_per_run(&module, unscale(&module, grads, scale), runs, clip);
         opt.step(module, grads, active)

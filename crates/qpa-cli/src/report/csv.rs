@@ -76,9 +76,7 @@ impl CsvTable {
             .iter()
             .map(|r| {
                 cols.iter()
-                    .map(|&c| {
-                        r.values[c].with_context(|| format!("{}:{}: `{}` is empty", self.path.display(), r.line, self.header[c]))
-                    })
+                    .map(|&c| r.values[c].with_context(|| format!("{}:{}: `{}` is empty", self.path.display(), r.line, self.header[c])))
                     .collect()
             })
             .collect()

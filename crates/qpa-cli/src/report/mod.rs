@@ -149,7 +149,10 @@ pub fn find_run_dirs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     out.sort();
     out.dedup();
     if out.is_empty() {
-        bail!("no run directory (one with a config.toml) under {}", paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "));
+        bail!(
+            "no run directory (one with a config.toml) under {}",
+            paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        );
     }
     Ok(out)
 }
@@ -174,9 +177,7 @@ pub fn load_run(dir: &Path) -> Result<Run> {
     let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("cannot read {}", cfg_path.display()))?;
     let cfg: toml::Value = toml::from_str(&text).with_context(|| format!("{}: not TOML", cfg_path.display()))?;
     let get = |path: &str| -> Result<&toml::Value> {
-        path.split('.')
-            .try_fold(&cfg, |v, k| v.get(k))
-            .with_context(|| format!("{}: no key `{path}`", cfg_path.display()))
+        path.split('.').try_fold(&cfg, |v, k| v.get(k)).with_context(|| format!("{}: no key `{path}`", cfg_path.display()))
     };
     let text_of = |path: &str| -> Result<String> {
         get(path)?.as_str().map(str::to_string).with_context(|| format!("{}: `{path}` is not a string", cfg_path.display()))
@@ -207,7 +208,18 @@ pub fn load_run(dir: &Path) -> Result<Run> {
         Vec::new()
     };
     let stopped = std::fs::read_to_string(dir.join("error.txt")).ok().map(|t| t.lines().next().unwrap_or("").to_string());
-    Ok(Run { dir: dir.to_path_buf(), task: text_of("run.task")?, method, query, budget, total_steps: int_of("run.total_steps")?, settings, evals, sessions, stopped })
+    Ok(Run {
+        dir: dir.to_path_buf(),
+        task: text_of("run.task")?,
+        method,
+        query,
+        budget,
+        total_steps: int_of("run.total_steps")?,
+        settings,
+        evals,
+        sessions,
+        stopped,
+    })
 }
 
 /// The paper's name of a method, with the query scheme where it is not the method's own.
@@ -497,16 +509,9 @@ fn table_markdown(panels: &[Panel], last: usize, groups: &[Group]) -> String {
     let _ = writeln!(md, "| --- |{}", " --- |".repeat(columns.len()));
     let mut details = Vec::new();
     for p in panels {
-        let cells: Vec<Option<(&Group, CellStats)>> = columns
-            .iter()
-            .map(|c| p.groups.iter().find(|g| g.label == *c).and_then(|g| cell_stats(g, last).map(|s| (*g, s))))
-            .collect();
-        let best = cells
-            .iter()
-            .flatten()
-            .filter(|(g, _)| g.first().method != "sac")
-            .map(|(_, s)| s.mean)
-            .fold(f64::NEG_INFINITY, f64::max);
+        let cells: Vec<Option<(&Group, CellStats)>> =
+            columns.iter().map(|c| p.groups.iter().find(|g| g.label == *c).and_then(|g| cell_stats(g, last).map(|s| (*g, s)))).collect();
+        let best = cells.iter().flatten().filter(|(g, _)| g.first().method != "sac").map(|(_, s)| s.mean).fold(f64::NEG_INFINITY, f64::max);
         let texts: Vec<String> = cells
             .iter()
             .map(|c| match c {
@@ -557,14 +562,11 @@ mod tests {
     use super::*;
 
     fn run(method: &str, query: &str, ratio: &str, sessions: Vec<(f64, f64, Option<f64>)>) -> Run {
-        let settings: BTreeMap<String, String> = [
-            ("run.method", format!("\"{method}\"")),
-            ("query.method", format!("\"{query}\"")),
-            ("qpa.hybrid_ratio", ratio.to_string()),
-        ]
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect();
+        let settings: BTreeMap<String, String> =
+            [("run.method", format!("\"{method}\"")), ("query.method", format!("\"{query}\"")), ("qpa.hybrid_ratio", ratio.to_string())]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect();
         Run {
             dir: PathBuf::new(),
             task: "nav2d".into(),

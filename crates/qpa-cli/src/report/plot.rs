@@ -147,8 +147,7 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
     }
     // Every band first, so no band tints another method's line.
     for (c, &color) in fig.curves.iter().zip(&colors) {
-        let band: Vec<(f64, f64)> =
-            c.points.iter().map(|p| (p.x, p.hi)).chain(c.points.iter().rev().map(|p| (p.x, p.lo))).collect();
+        let band: Vec<(f64, f64)> = c.points.iter().map(|p| (p.x, p.hi)).chain(c.points.iter().rev().map(|p| (p.x, p.lo))).collect();
         chart.draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled()))).map_err(|e| err(&e))?;
     }
     for (c, &color) in fig.curves.iter().zip(&colors) {
@@ -159,17 +158,19 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3)));
         // a method evaluated once so far has no line and no band to see: a marker and its interval
         if let [p] = c.points.as_slice() {
-            chart.draw_series(std::iter::once(PathElement::new(vec![(p.x, p.lo), (p.x, p.hi)], color.stroke_width(2)))).map_err(|e| err(&e))?;
+            chart
+                .draw_series(std::iter::once(PathElement::new(vec![(p.x, p.lo), (p.x, p.hi)], color.stroke_width(2))))
+                .map_err(|e| err(&e))?;
             chart.draw_series(std::iter::once(Circle::new((p.x, p.mean), 5, color.filled()))).map_err(|e| err(&e))?;
         }
     }
     for (i, &x) in fig.vlines.iter().enumerate() {
-        let s = chart
-            .draw_series(DashedLineSeries::new(vec![(x, y0), (x, y1)], 10, 7, BLACK.stroke_width(2)))
-            .map_err(|e| err(&e))?;
+        let s = chart.draw_series(DashedLineSeries::new(vec![(x, y0), (x, y1)], 10, 7, BLACK.stroke_width(2))).map_err(|e| err(&e))?;
         if i == 0 && !fig.vline_label.is_empty() {
             s.label(&fig.vline_label).legend(|(x, y)| {
-                EmptyElement::at((x, y)) + PathElement::new(vec![(0, 0), (9, 0)], BLACK.stroke_width(2)) + PathElement::new(vec![(15, 0), (24, 0)], BLACK.stroke_width(2))
+                EmptyElement::at((x, y))
+                    + PathElement::new(vec![(0, 0), (9, 0)], BLACK.stroke_width(2))
+                    + PathElement::new(vec![(15, 0), (24, 0)], BLACK.stroke_width(2))
             });
         }
     }
