@@ -502,6 +502,9 @@ fn sac_update_call(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device)
 
 /// Updates the kernel table observes, after the warm-up.
 const OBSERVED_UPDATES: usize = 5;
+/// The reward check's CPU control (one ulp moved) over this many minibatches: it sets the scale of a
+/// rounding-sized difference, and a CPU step each costs the check what the reference's does.
+const CONTROL_MINIBATCHES: usize = 3;
 /// Kernels the table lists by name; the rest are one line.
 const LISTED_KERNELS: usize = 15;
 
@@ -773,7 +776,8 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
 /// and SURF's ensembles) and at 1 (QPA's). Before each of `minibatches` minibatches the device's model is
 /// given the CPU's parameters and Adam state; from there, one at a time: its predictions (the forward pass
 /// alone; on the 10k rows and on their first 1k), the minibatch's loss, the parameters after its step and
-/// the predictions after it, each against the CPU's. A second device model trains along its own trajectory
+/// the predictions after it, each against the CPU's (on the 10k rows at the first and last minibatch only, the CPU's
+/// predictions being most of the check's cost). A second device model trains along its own trajectory
 /// beside them. Separate stages, so that a difference says where it arises (the parameters at the start are
 /// checked too: both sides draw them on the host from the same streams).
 fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t0: Instant) -> Result<String> {
@@ -828,12 +832,21 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             .collect();
         let (mut same, mut same_few, mut loss, mut params, mut after, mut control_params) =
             (Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default());
+        // The CPU side is the check's cost (session 21's box: 82 s a 3-member minibatch, on one core): the 10k-row
+        // predictions only where they are compared, at the first and the last minibatch (and after the last,
+        // for the trajectories' end), the first 1k rows at every one; the control over the first
+        // CONTROL_MINIBATCHES
+        let full = |k: usize| k == 0 || k + 1 == minibatches;
         for k in 0..minibatches {
             let (p, o) = reference.snapshot();
             step.restore(p.clone(), o.clone())?;
-            control.restore(p, o)?;
-            control.train(&nudged_data, &spec, &mut rc.clone());
-            same.see(k, pred_err(&step.predict(&refs), &pc));
+            if k < CONTROL_MINIBATCHES {
+                control.restore(p, o)?;
+                control.train(&nudged_data, &spec, &mut rc.clone());
+            }
+            if full(k) {
+                same.see(k, pred_err(&step.predict(&refs), &pc));
+            }
             same_few.see(k, pred_err(&step.predict(&few), &pc_few));
             let (mut rs, mut ra) = (rc.clone(), rc.clone());
             let ls = step.train(&data, &spec, &mut rs);
@@ -841,30 +854,36 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             let lc = reference.train(&data, &spec, &mut rc);
             loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
             params.see(k, rel_err(&params_host(&step.mlp), &params_host(&reference.mlp)));
-            control_params.see(k, rel_err(&params_host(&control.mlp), &params_host(&reference.mlp)));
-            (pc, pc_few) = (reference.predict(&refs), reference.predict(&few));
-            after.see(k, pred_err(&step.predict(&refs), &pc));
-            if k % 10 == 0 || k + 1 == minibatches {
-                eprintln!(
-                    "check vs cpu: reward model, {members} member(s), minibatch {k} at {:.1} s: max errors so far: predictions from the same parameters {:.2e} (1k rows {:.2e}), loss {:.2e}, parameters after one minibatch {:.2e}, predictions after it {:.2e}",
-                    t0.elapsed().as_secs_f64(),
-                    same.max,
-                    same_few.max,
-                    loss.max,
-                    params.max,
-                    after.max
-                );
+            if k < CONTROL_MINIBATCHES {
+                control_params.see(k, rel_err(&params_host(&control.mlp), &params_host(&reference.mlp)));
             }
+            pc_few = reference.predict(&few);
+            if k + 2 >= minibatches {
+                pc = reference.predict(&refs);
+                after.see(k, pred_err(&step.predict(&refs), &pc));
+            } else {
+                after.see(k, pred_err(&step.predict(&few), &pc_few));
+            }
+            // every minibatch: a check cut by its limit still reports how far it got
+            eprintln!(
+                "check vs cpu: reward model, {members} member(s), minibatch {k} at {:.1} s: max errors so far: predictions from the same parameters {:.2e} (1k rows {:.2e}), loss {:.2e}, parameters after one minibatch {:.2e}, predictions after it {:.2e}",
+                t0.elapsed().as_secs_f64(),
+                same.max,
+                same_few.max,
+                loss.max,
+                params.max,
+                after.max
+            );
         }
         let along_pred = pred_err(&along.predict(&refs), &pc);
         writeln!(
             md,
             "- reward model, {members} member(s) a run ({minibatches} minibatches of 32 pairs, 3x256; predicted rewards on \
              10k rows), from the same state before each minibatch: max relative error of the predictions from the same \
-             parameters **{:.2e}** (on the first 1k rows **{:.2e}**), of the minibatch's loss **{:.2e}**, of the \
-             parameters after its step **{:.2e}** and of the predictions after it **{:.2e}** (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
+             parameters **{:.2e}** (on 10k rows at the first and last minibatch; on the first 1k rows, at every one, **{:.2e}**), of the minibatch's loss **{:.2e}**, of the \
+             parameters after its step **{:.2e}** and of the predictions after it **{:.2e}** (10k rows after the last two, 1k before) (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
              drawn on the host) parameters {start_params:.2e}, predictions {start_pred:.2e}; along each side's own training, \
-             predictions at the end **{along_pred:.2e}**; control, the parameters after one minibatch CPU against CPU \
+             predictions at the end **{along_pred:.2e}**; control (the first {CONTROL_MINIBATCHES} minibatches), the parameters after one minibatch CPU against CPU \
              with every input moved by one ulp **{:.2e}**; op by op at the start on the 1k rows, each read back (unfused): \
              {}",
             same.max,
