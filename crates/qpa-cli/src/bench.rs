@@ -776,8 +776,8 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
 /// and SURF's ensembles) and at 1 (QPA's). Before each of `minibatches` minibatches the device's model is
 /// given the CPU's parameters and Adam state; from there, one at a time: its predictions (the forward pass
 /// alone; on the 10k rows and on their first 1k), the minibatch's loss, the parameters after its step and
-/// the predictions after it, each against the CPU's (on the 10k rows at the first and last minibatch only, the CPU's
-/// predictions being most of the check's cost). A second device model trains along its own trajectory
+/// the predictions after it, each against the CPU's (on the 10k rows at the first and last minibatch only: the
+/// CPU side's predictions and steps are the check's cost). A second device model trains along its own trajectory
 /// beside them. Separate stages, so that a difference says where it arises (the parameters at the start are
 /// checked too: both sides draw them on the host from the same streams).
 fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t0: Instant) -> Result<String> {
@@ -858,7 +858,8 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
                 control_params.see(k, rel_err(&params_host(&control.mlp), &params_host(&reference.mlp)));
             }
             pc_few = reference.predict(&few);
-            if k + 2 >= minibatches {
+            // the reference's 10k-row predictions where the next minibatch compares them, or the trajectories' end does
+            if full(k + 1) || k + 1 == minibatches {
                 pc = reference.predict(&refs);
                 after.see(k, pred_err(&step.predict(&refs), &pc));
             } else {
