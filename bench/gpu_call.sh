@@ -202,7 +202,7 @@ reward)
       --matmul 1024 --out "$OUT/reward_$prec${way:+_$way}.md" 2>&1 | stamp > "$OUT/reward_$prec${way:+_$way}.log"
   done; done
   # QPA_CHECK_CPU=N: then, in its own process (QPA_CHECK_S, default 90 s), the device at f32 against the CPU
-  # backend from the same start over N SAC updates and N/2 reward minibatches (`--check-cpu`, saved before
+  # backend from the same start over N SAC updates and N/4 reward minibatches a member count (`--check-cpu`, saved before
   # the R = 1 reward rows that follow it, which the limit may cut), after the reward stage's rows so that
   # their kernels are in the kernel cache
   # QPA_CHECK_BESIDE=1: the check runs beside the SAC rows instead of before them (its numbers do not depend on

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng as _;
 use rand_distr::{Distribution, StandardNormal};
@@ -759,7 +759,8 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
         sac_params_err(&cpu_nudged, &cpu_sac)
     )?;
     save(out, md)?;
-    let minibatches = (updates / 6).max(1);
+    // (one reward minibatch for every 4 SAC updates: a 3-member minibatch costs the CPU side ~10 SAC updates)
+    let minibatches = (updates / 4).max(1);
     eprintln!("check vs cpu: reward model, {minibatches} minibatches a run, at {:.1} s", t0.elapsed().as_secs_f64());
     let reward = check_reward_against_cpu(device, &cpu, minibatches, t0)?;
     md.push_str(&reward);
@@ -793,8 +794,6 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         nudged.push(&up(&s0), &up(&s1), label);
         prefs.push(&s0, &s1, label);
     }
-    let data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &prefs, labeled: 256, unlabeled: None, train: true }).collect();
-    let nudged_data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &nudged, labeled: 256, unlabeled: None, train: true }).collect();
     // one minibatch a call (32 pairs: 24 GFLOP for 9 nets, where 128 made 97, of which the box's CPU side
     // did not finish 150 within 110 s in session 17)
     let spec = TrainSpec {
@@ -805,6 +804,12 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         windows: WindowSpec { rounds: 1, min_len: 50, max_len: 50 },
         semi: None,
     };
+    // The iterations schedule plans ceil(update x labelled / batch) minibatches a call: labelled = one batch makes
+    // it one minibatch of 32 pairs drawn from the 256 (until session 22 it said 256 labelled, so each "minibatch"
+    // was 8, and the parameters "after one minibatch" were compared after 8 steps)
+    let labeled = spec.batch_size as u64;
+    let data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &prefs, labeled, unlabeled: None, train: true }).collect();
+    let nudged_data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &nudged, labeled, unlabeled: None, train: true }).collect();
     let rows = random(10_000 * d, 77);
     let refs: Vec<&[f32]> = (0..r).map(|_| rows.as_slice()).collect();
     // and the first 1k of them: fewer rows than a training minibatch's 3,200, another matmul shape (autotune
@@ -852,6 +857,13 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             let ls = step.train(&data, &spec, &mut rs);
             along.train(&data, &spec, &mut ra);
             let lc = reference.train(&data, &spec, &mut rc);
+            if lc.iterations.iter().chain(&ls.iterations).any(|&i| i != 1) {
+                bail!(
+                    "check vs cpu: a reward-model call trained {:?} (CPU) and {:?} (device) minibatches, not one",
+                    lc.iterations,
+                    ls.iterations
+                );
+            }
             loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
             params.see(k, rel_err(&params_host(&step.mlp), &params_host(&reference.mlp)));
             if k < CONTROL_MINIBATCHES {
