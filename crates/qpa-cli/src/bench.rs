@@ -636,6 +636,8 @@ fn params_host<M: burn::module::Module>(m: &M) -> Vec<f32> {
 struct Drift {
     max: f64,
     first_over: Option<usize>,
+    /// how many updates were at ≥ 1e-4 (one kink of a leaky ReLU crossed is one update, not a trend)
+    over: usize,
     at_first: f64,
 }
 
@@ -644,8 +646,9 @@ impl Drift {
         if update == 0 {
             self.at_first = err;
         }
-        if err >= 1e-4 && self.first_over.is_none() {
-            self.first_over = Some(update);
+        if err >= 1e-4 {
+            self.over += 1;
+            self.first_over.get_or_insert(update);
         }
         self.max = self.max.max(err);
     }
@@ -653,6 +656,17 @@ impl Drift {
     fn first(&self) -> String {
         self.first_over.map_or("none".to_string(), |u| u.to_string())
     }
+}
+
+/// A reward model's Adam first moments, every parameter's concatenated. After one step from the same state
+/// they differ by (1 - β1) times the difference of the minibatch's gradients: a measure of "the same update"
+/// that does not blow up rounding the way the step does (Adam moves a weight whose gradient is rounding-sized
+/// by about ±lr, whichever sign the rounding gave it). It is not continuous either: where a rounding-sized
+/// difference moves one pre-activation across a leaky ReLU's kink, that unit's slope on that row changes from
+/// 1 to 0.01 and the layers below it get another gradient (the CPU's one-ulp control, session 22: 1.59e-3 at
+/// one of 9 slots in one of 3 minibatches, the others at ≤ 7.1e-6).
+fn first_moments(model: &RewardModel) -> Vec<f32> {
+    model.snapshot().1.moments.into_iter().flatten().flat_map(|(m, _)| m.data).collect()
 }
 
 /// The relative error of two learners' actors and critics (the larger of the two).
@@ -776,7 +790,7 @@ pub fn check_against_cpu(device: &Device, updates: usize, precision: MatmulPreci
 /// of 50 steps), minibatches of 32 pairs, 3x256, predictions on 10k random rows; at 3 members a run (PEBBLE's
 /// and SURF's ensembles) and at 1 (QPA's). Before each of `minibatches` minibatches the device's model is
 /// given the CPU's parameters and Adam state; from there, one at a time: its predictions (the forward pass
-/// alone; on the 10k rows and on their first 1k), the minibatch's loss, the parameters after its step and
+/// alone; on the 10k rows and on their first 1k), the minibatch's loss, Adam's first moments (its gradient) and the parameters after its step and
 /// the predictions after it, each against the CPU's (on the 10k rows at the first and last minibatch only: the
 /// CPU side's predictions and steps are the check's cost). A second device model trains along its own trajectory
 /// beside them. Separate stages, so that a difference says where it arises (the parameters at the start are
@@ -837,6 +851,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             .collect();
         let (mut same, mut same_few, mut loss, mut params, mut after, mut control_params) =
             (Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default());
+        let (mut moments, mut control_moments) = (Drift::default(), Drift::default());
         // The CPU side is the check's cost (session 21's box: 82 s a 3-member minibatch, on one core): the 10k-row
         // predictions only where they are compared, at the first and the last minibatch (and after the last,
         // for the trajectories' end), the first 1k rows at every one; the control over the first
@@ -866,8 +881,11 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             }
             loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
             params.see(k, rel_err(&params_host(&step.mlp), &params_host(&reference.mlp)));
+            let m_ref = first_moments(&reference);
+            moments.see(k, rel_err(&first_moments(&step), &m_ref));
             if k < CONTROL_MINIBATCHES {
                 control_params.see(k, rel_err(&params_host(&control.mlp), &params_host(&reference.mlp)));
+                control_moments.see(k, rel_err(&first_moments(&control), &m_ref));
             }
             pc_few = reference.predict(&few);
             // the reference's 10k-row predictions where the next minibatch compares them, or the trajectories' end does
@@ -879,11 +897,12 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             }
             // every minibatch: a check cut by its limit still reports how far it got
             eprintln!(
-                "check vs cpu: reward model, {members} member(s), minibatch {k} at {:.1} s: max errors so far: predictions from the same parameters {:.2e} (1k rows {:.2e}), loss {:.2e}, parameters after one minibatch {:.2e}, predictions after it {:.2e}",
+                "check vs cpu: reward model, {members} member(s), minibatch {k} at {:.1} s: max errors so far: predictions from the same parameters {:.2e} (1k rows {:.2e}), loss {:.2e}, Adam's first moments after one minibatch {:.2e}, parameters after it {:.2e}, predictions after it {:.2e}",
                 t0.elapsed().as_secs_f64(),
                 same.max,
                 same_few.max,
                 loss.max,
+                moments.max,
                 params.max,
                 after.max
             );
@@ -893,22 +912,29 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             md,
             "- reward model, {members} member(s) a run ({minibatches} minibatches of 32 pairs, 3x256; predicted rewards on \
              10k rows), from the same state before each minibatch: max relative error of the predictions from the same \
-             parameters **{:.2e}** (on 10k rows at the first and last minibatch; on the first 1k rows, at every one, **{:.2e}**), of the minibatch's loss **{:.2e}**, of the \
-             parameters after its step **{:.2e}** and of the predictions after it **{:.2e}** (10k rows after the last two, 1k before) (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}); at the start (parameters \
+             parameters **{:.2e}** (on 10k rows at the first and last minibatch; on the first 1k rows, at every one, **{:.2e}**), of the minibatch's loss **{:.2e}**, of \
+             Adam's first moments after its step (the minibatch's gradient, β1-weighted into the moments before it) **{:.2e}** ({} of the {minibatches} \
+             at ≥ 1e-4), of the \
+             parameters after its step **{:.2e}** and of the predictions after it **{:.2e}** (10k rows after the last two, 1k before) (first minibatch at ≥ 1e-4: {}, {}, {}, {}, {}, {}); at the start (parameters \
              drawn on the host) parameters {start_params:.2e}, predictions {start_pred:.2e}; along each side's own training, \
-             predictions at the end **{along_pred:.2e}**; control (the first {CONTROL_MINIBATCHES} minibatches), the parameters after one minibatch CPU against CPU \
-             with every input moved by one ulp **{:.2e}**; op by op at the start on the 1k rows, each read back (unfused): \
+             predictions at the end **{along_pred:.2e}**; control (the first {CONTROL_MINIBATCHES} minibatches), CPU against CPU \
+             with every input moved by one ulp, Adam's first moments after one minibatch **{:.2e}** ({} of the {CONTROL_MINIBATCHES} at ≥ 1e-4) and the parameters **{:.2e}**; op by op at the start on the 1k rows, each read back (unfused): \
              {}",
             same.max,
             same_few.max,
             loss.max,
+            moments.max,
+            moments.over,
             params.max,
             after.max,
             same.first(),
             same_few.first(),
             loss.first(),
+            moments.first(),
             params.first(),
             after.first(),
+            control_moments.max,
+            control_moments.over,
             control_params.max,
             stages.join(", ")
         )?;
