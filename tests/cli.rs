@@ -271,20 +271,24 @@ fn bench_writes_a_table_with_every_workload() {
     for members in ["3 member(s)", "1 member(s)"] {
         let line =
             md.lines().find(|l| l.contains(&format!("reward model, {members} a run"))).unwrap_or_else(|| panic!("no {members} line: {md}"));
-        assert_eq!(line.matches("**0.00e0**").count(), 6, "{line}");
+        assert_eq!(line.matches("**0.00e0**").count(), 7, "{line}");
         assert!(
-            line.contains("(first minibatch at ≥ 1e-4: none, none, none, none, none)")
+            line.contains("(first minibatch at ≥ 1e-4: none, none, none, none, none, none)")
+                && line.contains("**0.00e0** (0 of the 1 at ≥ 1e-4)")
                 && line.contains("parameters 0.00e0, predictions 0.00e0"),
             "{line}"
         );
     }
     // the control's first batch differs from the others' by one ulp in every reward
     assert!(md.contains("control, CPU against CPU with every reward of the first batch moved by one ulp"), "{md}");
-    // and the reward model's control, inputs moved by one ulp, does move the parameters of one step
+    // and the reward model's control, inputs moved by one ulp, does move the gradient (Adam's first moments)
+    // and the parameters of one step
     for line in md.lines().filter(|l| l.contains("reward model, ")) {
-        let after = line.split("with every input moved by one ulp **").nth(1).unwrap_or_else(|| panic!("no control: {line}"));
-        let control: f64 = after.split("**").next().unwrap().parse().unwrap();
-        assert!(control > 0.0 && control < 1e-1, "{line}");
+        for figure in ["Adam's first moments after one minibatch **", ") and the parameters **"] {
+            let after = line.split(figure).nth(1).unwrap_or_else(|| panic!("no control {figure}: {line}"));
+            let control: f64 = after.split("**").next().unwrap().parse().unwrap();
+            assert!(control > 0.0 && control < 1e-1, "{figure}: {line}");
+        }
     }
     assert_eq!(md.matches("| reward minibatch").count(), 2);
     assert_eq!(md.matches("| relabel 10 transitions per run").count(), 2);
