@@ -658,15 +658,15 @@ impl Drift {
     }
 }
 
-/// A reward model's Adam first moments, every parameter's concatenated. After one step from the same state
+/// A reward model's Adam first moments (from its snapshot), every parameter's concatenated. After one step from the same state
 /// they differ by (1 - β1) times the difference of the minibatch's gradients: a measure of "the same update"
 /// that does not blow up rounding the way the step does (Adam moves a weight whose gradient is rounding-sized
 /// by about ±lr, whichever sign the rounding gave it). It is not continuous either: where a rounding-sized
 /// difference moves one pre-activation across a leaky ReLU's kink, that unit's slope on that row changes from
 /// 1 to 0.01 and the layers below it get another gradient (the CPU's one-ulp control, session 22: 1.59e-3 at
 /// one of 9 slots in one of 3 minibatches, the others at ≤ 7.1e-6).
-fn first_moments(model: &RewardModel) -> Vec<f32> {
-    model.snapshot().1.moments.into_iter().flatten().flat_map(|(m, _)| m.data).collect()
+fn first_moments(state: &qpa_learn::snapshot::AdamState) -> Vec<f32> {
+    state.moments.iter().flatten().flat_map(|(m, _)| m.data.iter().copied()).collect()
 }
 
 /// The relative error of two learners' actors and critics (the larger of the two).
@@ -857,8 +857,10 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         // for the trajectories' end), the first 1k rows at every one; the control over the first
         // CONTROL_MINIBATCHES
         let full = |k: usize| k == 0 || k + 1 == minibatches;
+        // the reference's state before each minibatch: its snapshot after the one before
+        let mut before = reference.snapshot();
         for k in 0..minibatches {
-            let (p, o) = reference.snapshot();
+            let (p, o) = before;
             step.restore(p.clone(), o.clone())?;
             if k < CONTROL_MINIBATCHES {
                 control.restore(p, o)?;
@@ -880,12 +882,13 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
                 );
             }
             loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
-            params.see(k, rel_err(&params_host(&step.mlp), &params_host(&reference.mlp)));
-            let m_ref = first_moments(&reference);
-            moments.see(k, rel_err(&first_moments(&step), &m_ref));
+            before = reference.snapshot();
+            let (p_ref, m_ref) = (params_host(&reference.mlp), first_moments(&before.1));
+            params.see(k, rel_err(&params_host(&step.mlp), &p_ref));
+            moments.see(k, rel_err(&first_moments(&step.snapshot().1), &m_ref));
             if k < CONTROL_MINIBATCHES {
-                control_params.see(k, rel_err(&params_host(&control.mlp), &params_host(&reference.mlp)));
-                control_moments.see(k, rel_err(&first_moments(&control), &m_ref));
+                control_params.see(k, rel_err(&params_host(&control.mlp), &p_ref));
+                control_moments.see(k, rel_err(&first_moments(&control.snapshot().1), &m_ref));
             }
             pc_few = reference.predict(&few);
             // the reference's 10k-row predictions where the next minibatch compares them, or the trajectories' end does
