@@ -658,7 +658,7 @@ impl Drift {
     }
 }
 
-/// A reward model's Adam first moments (from its snapshot), every parameter's concatenated. After one step from the same state
+/// A reward model's Adam first moments (from its optimizer state), every parameter's concatenated. After one step from the same state
 /// they differ by (1 - β1) times the difference of the minibatch's gradients: a measure of "the same update"
 /// that does not blow up rounding the way the step does (Adam moves a weight whose gradient is rounding-sized
 /// by about ±lr, whichever sign the rounding gave it). It is not continuous either: where a rounding-sized
@@ -885,10 +885,10 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             before = reference.snapshot();
             let (p_ref, m_ref) = (params_host(&reference.mlp), first_moments(&before.1));
             params.see(k, rel_err(&params_host(&step.mlp), &p_ref));
-            moments.see(k, rel_err(&first_moments(&step.snapshot().1), &m_ref));
+            moments.see(k, rel_err(&first_moments(&step.optimizer_state()), &m_ref));
             if k < CONTROL_MINIBATCHES {
                 control_params.see(k, rel_err(&params_host(&control.mlp), &p_ref));
-                control_moments.see(k, rel_err(&first_moments(&control.snapshot().1), &m_ref));
+                control_moments.see(k, rel_err(&first_moments(&control.optimizer_state()), &m_ref));
             }
             pc_few = reference.predict(&few);
             // the reference's 10k-row predictions where the next minibatch compares them, or the trajectories' end does

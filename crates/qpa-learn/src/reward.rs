@@ -125,7 +125,12 @@ impl RewardModel {
 
     /// Parameters and optimizer state on the host (checkpoints).
     pub fn snapshot(&self) -> (Vec<crate::snapshot::HostTensor>, crate::snapshot::AdamState) {
-        (crate::snapshot::module_to_host(&self.mlp), self.opt.state(&self.mlp))
+        (crate::snapshot::module_to_host(&self.mlp), self.optimizer_state())
+    }
+
+    /// The optimizer's state alone on the host (its moments and step counts), without the parameters.
+    pub fn optimizer_state(&self) -> crate::snapshot::AdamState {
+        self.opt.state(&self.mlp)
     }
 
     /// Continue from a [`RewardModel::snapshot`] of a model of the same config and runs.
