@@ -416,7 +416,7 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
     };
     let grads_of =
         |layer: &BatchedLinear| GradientsParams::from_grads((layer.forward(x.clone()).square().mean() * scale).backward(), layer);
-    let active = |k: usize| -> Vec<bool> { (0..r).map(|s| !(r > 1 && s == r - 1) && !(s == 0 && k % 2 == 1)).collect() };
+    let active = |k: usize| -> Vec<bool> { (0..r).map(|s| !((r > 1 && s == r - 1) || (s == 0 && k % 2 == 1))).collect() };
     let start = to_vec(fresh().weight.val());
     let stepped = |kernel: bool| -> Vec<f32> {
         set_adam_kernel(kernel);
@@ -1043,7 +1043,12 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
 fn first_difference(a: &[f32], b: &[f32], slots: usize, rows: usize) -> String {
     let scale = b.iter().fold(0f32, |m, x| m.max(x.abs())).max(f32::MIN_POSITIVE);
     let cols = a.len() / (slots * rows).max(1);
-    let bad: Vec<usize> = (0..a.len()).filter(|&i| !((a[i] - b[i]).abs() <= 1e-3 * scale)).collect();
+    // (a NaN on either side counts as a difference)
+    let differs = |i: usize| {
+        let d = (a[i] - b[i]).abs();
+        d.is_nan() || d > 1e-3 * scale
+    };
+    let bad: Vec<usize> = (0..a.len()).filter(|&i| differs(i)).collect();
     match bad.first() {
         None => "none".into(),
         Some(&i) => format!("{} of {} from (slot {}, row {}, col {})", bad.len(), a.len(), i / (rows * cols), i / cols % rows, i % cols),
