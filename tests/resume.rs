@@ -369,3 +369,45 @@ fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupt
         assert_eq!(assert_same_logs_as(&clean, &killed, &format!("{method}: ")), 6, "{method}: 2 runs x train, eval, sessions");
     }
 }
+
+/// The same on dm_control's walker (the cpu backend, through the Python bridge): a checkpoint in the middle of
+/// an episode holds the physics' whole integration state, solver warm start included, so the episode it cut
+/// goes on as if it had not been cut, to the last digit of its return.
+#[test]
+fn a_walker_sweep_on_dm_control_killed_after_a_checkpoint_mid_episode_resumes_to_the_uninterrupted_logs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
+    let sac = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
+    let path = write(tmp.path(), "walker_sac.toml", &sac);
+    // episodes of 400 steps: the checkpoint at step 500 is 100 steps into the second
+    let cfg: Vec<String> = ["--config", &path.display().to_string()]
+        .into_iter()
+        .chain(
+            "--set run.seeds=[0] --set run.total_steps=1200 --set run.seed_steps=200 --set run.eval_every=1200 \
+             --set run.eval_episodes=1 --set env.episode_len=400 --set env.backend=\"cpu\" --set sac.hidden_dim=16 \
+             --set sac.batch_size=16 --set sac.replay_capacity=2000"
+                .split_whitespace(),
+        )
+        .map(String::from)
+        .collect();
+    let out = spawn(&sweep_args(&cfg, 500, &clean)).wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+
+    let mut child = spawn(&sweep_args(&cfg, 500, &killed));
+    let ckpt = || {
+        std::fs::read_dir(killed.join(".checkpoints"))
+            .is_ok_and(|mut d| d.any(|e| e.unwrap().path().extension().is_some_and(|x| x == "ckpt")))
+    };
+    while !ckpt() && child.try_wait().unwrap().is_none() {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(child.try_wait().unwrap().is_none(), "the sweep finished before its checkpoint at step 500 was seen");
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+    let out = spawn(&resume).wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resumed 1 runs at step 500"), "the run went on from the mid-episode checkpoint: {stderr}");
+    assert_eq!(assert_same_logs_as(&clean, &killed, "walker, cpu backend: "), 2, "train.csv and eval.csv");
+}

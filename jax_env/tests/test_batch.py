@@ -62,7 +62,26 @@ def test_a_restored_batch_continues_with_the_same_steps_and_resets(backend):
     got = _replay(other, actions)
     for w, g in zip(want, got):
         for a, b in zip(w, g):
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_restored_dm_control_batch_steps_exactly_as_the_one_saved(threads):
+    # long enough for a warm start left out to show: 300 steps from the saved state, no reset on the way
+    env = BatchEnv("walker_walk", [3, 4], backend="cpu", episode_len=1000, threads=threads)
+    env.reset()
+    rng = np.random.default_rng(5)
+    _run(env, 50, rng)
+    blob = env.get_state()
+    actions = rng.uniform(-1, 1, size=(300, 2, env.act_dim)).astype(np.float32)
+    want = _replay(env, actions)
+    other = BatchEnv("walker_walk", [1, 2], backend="cpu", episode_len=1000, threads=threads)
+    other.reset()
+    other.set_state(blob)
+    got = _replay(other, actions)
+    for w, g in zip(want, got):
+        for a, b in zip(w, g):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_a_state_of_other_environments_is_refused_by_name():
