@@ -346,10 +346,12 @@ impl Prefs {
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
         let methods: Vec<QueryMethod> = self.query_methods.iter().map(|&m| if first { QueryMethod::Uniform } else { m }).collect();
         let selected = self.select(&sizes, &methods);
+        let t_selected = t0.elapsed().as_secs_f64();
 
         // Label.
         let mut trained = vec![false; runs];
         let loglik = self.log_likelihood(policy, &selected);
+        let t_loglik = t0.elapsed().as_secs_f64();
         let mut given = self.labellers.answer(&selected, self.label_window, self.obs_dim, step, &self.budgets)?;
         let mut gaps = vec![None; runs];
         for r in 0..runs {
@@ -410,7 +412,8 @@ impl Prefs {
         if log_phases {
             let iterations = stats.iterations.iter().max().copied().unwrap_or(0);
             eprintln!(
-                "session at step {step}: labelled in {t_labelled:.1} s, reward models trained ({iterations} iterations at most) in {:.1} s, relabelled in {:.1} s",
+                "session at step {step}: labelled in {t_labelled:.1} s (queries selected in {t_selected:.1} s, the policy's log-likelihood of them in {:.1} s), reward models trained ({iterations} iterations at most) in {:.1} s, relabelled in {:.1} s",
+                t_loglik - t_selected,
                 t_trained - t_labelled,
                 t0.elapsed().as_secs_f64() - t_trained
             );
