@@ -46,42 +46,35 @@ def _replay(env, actions):
 import pytest  # noqa: E402
 
 
-@pytest.mark.parametrize("backend", ["cpu", "mjx"])
-def test_a_restored_batch_continues_with_the_same_steps_and_resets(backend):
-    # episodes of 4 steps, so the continuation crosses resets drawn from the saved reset streams
-    env = BatchEnv("walker_walk", [7, 8], backend=backend, episode_len=4)
+def _assert_restored_batch_steps_as_saved(seed, before, after, **kw):
+    """Step a walker batch `before` times, save it, step it `after` more; a batch of other seeds given the
+    saved state must give the same steps, bit for bit."""
+    env = BatchEnv("walker_walk", [7, 8], **kw)
     env.reset()
-    rng = np.random.default_rng(2)
-    _run(env, 3, rng)
+    rng = np.random.default_rng(seed)
+    _run(env, before, rng)
     blob = env.get_state()
-    actions = rng.uniform(-1, 1, size=(6, 2, env.act_dim)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(after, 2, env.act_dim)).astype(np.float32)
     want = _replay(env, actions)
-    other = BatchEnv("walker_walk", [1, 2], backend=backend, episode_len=4)
+    other = BatchEnv("walker_walk", [1, 2], **kw)
     other.reset()
     other.set_state(blob)
     got = _replay(other, actions)
     for w, g in zip(want, got):
         for a, b in zip(w, g):
             np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("backend", ["cpu", "mjx"])
+def test_a_restored_batch_continues_with_the_same_steps_and_resets(backend):
+    # episodes of 4 steps, so the continuation crosses resets drawn from the saved reset streams
+    _assert_restored_batch_steps_as_saved(2, 3, 6, backend=backend, episode_len=4)
 
 
 @pytest.mark.parametrize("threads", [1, 2])
 def test_a_restored_dm_control_batch_steps_exactly_as_the_one_saved(threads):
     # long enough for a warm start left out to show: 300 steps from the saved state, no reset on the way
-    env = BatchEnv("walker_walk", [3, 4], backend="cpu", episode_len=1000, threads=threads)
-    env.reset()
-    rng = np.random.default_rng(5)
-    _run(env, 50, rng)
-    blob = env.get_state()
-    actions = rng.uniform(-1, 1, size=(300, 2, env.act_dim)).astype(np.float32)
-    want = _replay(env, actions)
-    other = BatchEnv("walker_walk", [1, 2], backend="cpu", episode_len=1000, threads=threads)
-    other.reset()
-    other.set_state(blob)
-    got = _replay(other, actions)
-    for w, g in zip(want, got):
-        for a, b in zip(w, g):
-            np.testing.assert_array_equal(a, b)
+    _assert_restored_batch_steps_as_saved(5, 50, 300, backend="cpu", episode_len=1000, threads=threads)
 
 
 def test_a_state_of_other_environments_is_refused_by_name():
