@@ -107,7 +107,20 @@ export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
 # JAX's persistent compilation cache (jax_env/compile_cache.py) the same way: the MJX programs of each task and
 # batch size (30-110 s of compile each on this box) travel in the same archive.
 export QPA_KERNEL_CACHE=/tmp/qpa-kernels QPA_JAX_CACHE=/tmp/qpa-jax
-for k in .gpubuild/kernels*.tar.xz; do [ -f "$k" ] && tar -C / -xJf "$k"; done
+# Only where the cache is not there yet: on a warm box (a later call of the same lease) the cache grew from the
+# carried one during the earlier calls, and unpacking the archive over it would put the older kernels back
+# (session 23: each of three calls on one H100 started again from the carried cache, 23-24 MB back to 17 MB,
+# and recompiled what the call before had compiled).
+for k in .gpubuild/kernels*.tar.xz; do
+  [ -f "$k" ] || continue
+  top=$(tar -tJf "$k" 2>/dev/null | head -n 1)
+  top=${top%/}
+  if [ -n "$top" ] && [ -d "/$top" ] && [ -n "$(ls -A "/$top" 2>/dev/null)" ]; then
+    echo "kernel cache /$top is already here (a warm box): $k not unpacked over it" >&2
+  else
+    tar -C / -xJf "$k"
+  fi
+done
 # every stage leaves the caches as they are at its end in $OUT, one archive each (a returned file may have at
 # most 16 MiB; session 9's single archive of all three was 19-26 MB and did not come back): kernels-cubecl
 # (burn's compiled kernels and autotune results), kernels-nvidia (the driver's pipeline cache), kernels-jax
