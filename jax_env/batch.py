@@ -131,7 +131,6 @@ class _DmControl:
             return self.pool.get_state()
         return {
             "t": self.t.copy(),
-            "physics": [e.physics.get_state().copy() for e in self.envs],
             "integration": [_integration_state(e.physics) for e in self.envs],
             "random": [e.task.random.get_state() for e in self.envs],
             "env_steps": [(e._step_count, e._reset_next_step) for e in self.envs],
@@ -141,15 +140,16 @@ class _DmControl:
         if self.pool is not None:
             return self.pool.set_state(s)
         self.t = s["t"].copy()
-        # (states saved before the integration state was: qpos, qvel and act alone, which resume close to,
-        # not exactly on, the run that was saved)
-        integration = s.get("integration", [None] * len(self.envs))
-        for e, p, full, r, (count, reset_next) in zip(self.envs, s["physics"], integration, s["random"], s["env_steps"]):
-            if full is None:
+        if "integration" in s:
+            for e, full in zip(self.envs, s["integration"]):
+                _set_integration_state(e.physics, full)
+        else:
+            # a state saved before the integration state was: dm_control's qpos, qvel and act alone, which
+            # resume close to, not exactly on, the run that was saved
+            for e, p in zip(self.envs, s["physics"]):
                 with e.physics.reset_context():
                     e.physics.set_state(p)
-            else:
-                _set_integration_state(e.physics, full)
+        for e, r, (count, reset_next) in zip(self.envs, s["random"], s["env_steps"]):
             e.task.random.set_state(r)
             e._step_count, e._reset_next_step = count, reset_next
 
