@@ -883,7 +883,9 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             }
             loss.see(k, rel_err(&as_f32(&ls.loss), &as_f32(&lc.loss)));
             before = reference.snapshot();
-            let (p_ref, m_ref) = (params_host(&reference.mlp), first_moments(&before.1));
+            // (the snapshot's parameters, in the module's visiting order as `params_host` reads them: no second read)
+            let p_ref: Vec<f32> = before.0.iter().flat_map(|t| t.data.iter().copied()).collect();
+            let m_ref = first_moments(&before.1);
             params.see(k, rel_err(&params_host(&step.mlp), &p_ref));
             moments.see(k, rel_err(&first_moments(&step.optimizer_state()), &m_ref));
             if k < CONTROL_MINIBATCHES {
