@@ -97,11 +97,14 @@ class CpuPool:
         python = _python()
         # the workers import what this process imports, from the same places
         child_env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        # and this jax_env first: `python -c` puts the working directory ahead of PYTHONPATH, so a checkout's
+        # jax_env there would shadow the installed one this process runs (on the GPU box: the package's)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         self.bounds = [(int(a[0]), int(a[-1]) + 1) for a in np.array_split(np.arange(len(seeds)), workers)]
         self.conns, self.procs = [], []
         for lo, hi in self.bounds[1:]:
             parent, child = socket.socketpair()
-            code = f"from jax_env.cpu_pool import _worker; _worker({child.fileno()})"
+            code = f"import sys; sys.path.insert(0, {root!r}); from jax_env.cpu_pool import _worker; _worker({child.fileno()})"
             # process_group=0: a terminal's Ctrl-C or `timeout`'s signal to the group reaches the trainer
             # alone, which saves every worker's state in its checkpoint before the workers are closed
             p = subprocess.Popen(

@@ -59,3 +59,18 @@ def test_the_default_thread_count_uses_every_core_only_on_a_many_core_machine():
     assert resolve_workers(0, 64, cores=16) == 16
     assert resolve_workers(0, 15, cores=2) == 1, "a small machine steps the batch in the trainer's process"
     assert resolve_workers(2, 15, cores=2) == 2, "an explicit count is kept"
+
+
+def test_the_workers_import_the_jax_env_this_process_runs_not_one_in_the_working_directory(tmp_path, monkeypatch):
+    # on the GPU box the trainer runs the package's jax_env from a checkout of the repository; `python -c`
+    # puts the working directory first, so the workers had imported the checkout's jax_env, another version
+    # (session 24: its states lacked a key the package's pool joined, and every cheetah sweep failed)
+    decoy = tmp_path / "jax_env"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("raise ImportError('the decoy jax_env in the working directory')\n")
+    monkeypatch.chdir(tmp_path)
+    env = BatchEnv("walker_walk", [3, 4], backend="cpu", episode_len=20, threads=2)
+    assert env._impl.workers == 2
+    env.reset()
+    env.step(np.zeros((2, env.act_dim), np.float32))
+    env.set_state(env.get_state())
