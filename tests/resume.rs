@@ -38,6 +38,11 @@ fn sweep_args(cfg: &[String], every: u64, out: &Path) -> Vec<String> {
     a
 }
 
+/// `qpa sweep --quiet --resume DIR`: what a researcher types after a kill or a stop.
+fn resume_args(dir: &Path) -> Vec<String> {
+    vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), dir.display().to_string()]
+}
+
 fn spawn(args: &[String]) -> Child {
     Command::new(qpa()).args(args).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
 }
@@ -84,7 +89,7 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let clean_secs = t0.elapsed().as_secs_f64();
 
-    let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+    let resume = resume_args(&killed);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20);
     // 20 kill points at random, their waits adding up to a quarter of the uninterrupted sweep's time: every
     // restart also redoes the work since its checkpoint, so the sweep cannot finish before the 20th kill
@@ -171,7 +176,7 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
     assert_eq!(ckpts.len(), 1, "one checkpoint, of the group that was training: {ckpts:?}");
     assert!(!stopped.read_dir().unwrap().any(|e| e.unwrap().path().join("error.txt").exists()), "a stop is not an error");
 
-    let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), stopped.display().to_string()];
+    let resume = resume_args(&stopped);
     let out = spawn(&resume).wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
@@ -218,7 +223,7 @@ fn a_damaged_checkpoint_or_one_of_another_layout_is_refused_by_name_and_the_logs
         std::fs::write(&ck, &bytes).unwrap();
         let run = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().path()).find(|p| p.join("train.csv").exists()).unwrap();
         let before = std::fs::read(run.join("train.csv")).unwrap();
-        let res = Command::new(qpa()).args(["sweep", "--quiet", "--resume", out.to_str().unwrap()]).output().unwrap();
+        let res = Command::new(qpa()).args(resume_args(&out)).output().unwrap();
         assert!(!res.status.success(), "a checkpoint {what} was resumed");
         let err = String::from_utf8_lossy(&res.stderr);
         assert!(err.contains(refusal) && err.contains(&ck.display().to_string()), "a checkpoint {what}: {err}");
@@ -258,7 +263,7 @@ fn a_prefppo_sweep_killed_after_its_checkpoints_resumes_to_the_uninterrupted_log
         assert!(child.try_wait().unwrap().is_none(), "the sweep finished before kill {kills}: make it longer");
         child.kill().unwrap();
         child.wait().unwrap();
-        args = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+        args = resume_args(&killed);
     }
     let out = spawn(&args).wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -311,7 +316,7 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
             assert_eq!(out.status.code(), Some(128 + 15), "exit code of a SIGTERM stop; stderr:\n{stderr}");
             assert!(stderr.contains("stopped by SIGTERM at step"), "{stderr}");
             let here = stderr.contains(phase);
-            let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), stopped.display().to_string()];
+            let resume = resume_args(&stopped);
             let out = spawn(&resume).wait_with_output().unwrap();
             let resumed = String::from_utf8_lossy(&out.stderr);
             assert!(out.status.success(), "{resumed}");
@@ -361,7 +366,7 @@ fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupt
         assert!(child.try_wait().unwrap().is_none(), "{method}: the sweep finished before its checkpoint was seen");
         child.kill().unwrap(); // SIGKILL, some way past the checkpoint
         child.wait().unwrap();
-        let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+        let resume = resume_args(&killed);
         let out = spawn(&resume).wait_with_output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "{method}: {stderr}");
@@ -404,7 +409,7 @@ fn a_walker_sweep_on_dm_control_killed_after_a_checkpoint_mid_episode_resumes_to
     assert!(child.try_wait().unwrap().is_none(), "the sweep finished before its checkpoint at step 500 was seen");
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
-    let resume = vec!["sweep".to_string(), "--quiet".into(), "--resume".into(), killed.display().to_string()];
+    let resume = resume_args(&killed);
     let out = spawn(&resume).wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
