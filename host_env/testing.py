@@ -1,7 +1,7 @@
 """A Gymnasium environment that fails on purpose, for the host backend's failure tests:
 ``env.gym_id = "host_env.testing:Faulty-v0"`` with ``gym_kwargs = { fail_at = K, mode = "raise" | "hang" | "exit" }``
-raises, sleeps for an hour, or exits with status 3 at its K-th step (counted over all its episodes).
-Otherwise a 3-dimensional random walk pushed by a 1-dimensional action; reward -|x|_1."""
+raises, sleeps for an hour, or exits with status 3 at its K-th step (counted over all its episodes);
+``mode = "unpicklable"`` holds an open pipe, which pickle cannot save (checkpoints are refused). Otherwise a 3-dimensional random walk pushed by a 1-dimensional action; reward -|x|_1."""
 
 from __future__ import annotations
 
@@ -18,6 +18,9 @@ class Faulty(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.fail_at, self.mode, self.steps = int(fail_at), mode, 0
         self.x = np.zeros(3, np.float32)
+        if mode == "unpicklable":
+            self.pipe = os.pipe()
+            self.reader = os.fdopen(self.pipe[0], "rb")
 
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)

@@ -183,6 +183,121 @@ fn metaworld_door_unlock_runs_a_500_step_episode_and_reports_success() {
     assert_eq!(env.spec().eval_values(&[0.5]), vec![50.0], "success_rate is in percent, as B-Pref logs it");
 }
 
+/// Step `a` and `b` with the same actions and assert the same results, bit for bit.
+fn assert_same_steps(a: &mut dyn BatchEnv, b: &mut dyn BatchEnv, actions: &[Vec<f32>]) {
+    for (t, act) in actions.iter().enumerate() {
+        let (x, y) = (a.step(act).unwrap(), b.step(act).unwrap());
+        assert_eq!(x.next_obs, y.next_obs, "next_obs at step {t}");
+        assert_eq!(x.obs, y.obs, "obs at step {t}");
+        assert_eq!(x.reward, y.reward, "reward at step {t}");
+        assert_eq!((&x.terminated, &x.truncated, &x.info), (&y.terminated, &y.truncated, &y.info), "flags at step {t}");
+    }
+}
+
+/// `steps` rows of `n × act` actions in [-1, 1], the same for every call.
+fn wavy_actions(steps: usize, n: usize, act: usize) -> Vec<Vec<f32>> {
+    (0..steps).map(|t| (0..n * act).map(|i| ((t * n * act + i) as f32 * 0.37).sin()).collect()).collect()
+}
+
+/// Save a pool of `workers` mid-episode, step it on, and restore the state into a pool of another worker
+/// count made from other seeds: the restored one must step exactly as the saved one did.
+fn assert_restores_exactly(task: &str, opts: &HostOptions, episode_len: usize, before: usize, after: usize) {
+    let seeds = [5u64, 6, 7];
+    let mut saved = HostPool::new(task, opts, &seeds, episode_len, ROOT).unwrap();
+    let act = saved.spec().act_dim;
+    let actions = wavy_actions(before + after, seeds.len(), act);
+    saved.reset();
+    for a in &actions[..before] {
+        saved.step(a).unwrap();
+    }
+    let state = saved.save_state().unwrap();
+    let other = HostOptions { workers: if opts.workers == 1 { 3 } else { 1 }, ..opts.clone() };
+    let mut restored = HostPool::new(task, &other, &[90, 91, 92], episode_len, ROOT).unwrap();
+    restored.reset();
+    restored.step(&actions[0]).unwrap(); // somewhere else in its own episodes first
+    restored.load_state(&state).unwrap();
+    assert_same_steps(&mut saved, &mut restored, &actions[before..]);
+}
+
+#[test]
+fn a_gymnasium_pool_restored_from_its_saved_state_steps_exactly_as_the_saved_one() {
+    // 23-step episodes: 40 steps after the save cross a reset, whose draw comes from the saved RNG
+    assert_restores_exactly("gym", &gym("Pendulum-v1", json!({ "g": 9.5 }), 2), 23, 11, 40);
+}
+
+#[test]
+fn a_metaworld_pool_restored_from_its_saved_state_steps_exactly_as_the_saved_one() {
+    // MetaWorld moves the door and lock in its model at every reset and its solver warm-starts: both are in
+    // the state; 60-step episodes, so the 100 steps after the save cross a reset to a new random goal
+    let opts = HostOptions { workers: 1, ..HostOptions::default() };
+    assert_restores_exactly("metaworld_door-unlock", &opts, 60, 45, 100);
+}
+
+/// A MetaWorld env saved and restored in float64, as the worker does it, against the env it was saved from:
+/// the pool's float32 observations can hide a last-bit difference that the float64 rewards show.
+const METAWORLD_RESTORE_F64: &str = r#"
+import json, sys
+import numpy as np
+from host_env.worker import make_env
+cfg = json.load(sys.stdin)
+saved = make_env("metaworld", cfg["id"], {}, cfg["seed"], 200)
+saved.reset()
+actions = np.random.default_rng(0).uniform(-1, 1, size=(cfg["before"] + cfg["after"], saved.act_dim)).astype(np.float32)
+def step(env, a):
+    o, r, term, trunc, _ = env.step(a)
+    if term or trunc:
+        o = env.reset()
+    return o, r
+for a in actions[: cfg["before"]]:
+    step(saved, a)
+state = saved.get_state()
+restored = make_env("metaworld", cfg["id"], {}, cfg["seed"] + 1, 200)
+restored.reset()
+restored.set_state(state)
+first_difference = None
+for t, a in enumerate(actions[cfg["before"] :]):
+    (o1, r1), (o2, r2) = step(saved, a), step(restored, a)
+    if first_difference is None and (r1 != r2 or not np.array_equal(o1, o2)):
+        first_difference = t
+print(json.dumps({"first_difference": first_difference, "state_bytes": len(state["env"])}))
+"#;
+
+#[test]
+fn a_restored_metaworld_env_matches_the_saved_one_to_the_last_bit_of_its_float64_rewards() {
+    // the solver's warm start is what float32 hides: mj_forward after mj_setState moves it by ~1e-14, and
+    // without putting it back this run's rewards part at step 18
+    let opts = HostOptions::default();
+    let python = HostTask::resolve("metaworld_door-unlock", &opts).unwrap().python(&opts);
+    let out = python_json(&python, METAWORLD_RESTORE_F64, &json!({ "id": "door-unlock-v3", "seed": 7, "before": 150, "after": 400 }));
+    assert_eq!(out["first_difference"], Value::Null, "{out}");
+    assert!(out["state_bytes"].as_u64().unwrap() < 100_000, "the model and data are saved apart, not pickled whole: {out}");
+}
+
+#[test]
+fn a_host_state_of_another_task_or_size_is_refused_by_what_it_was_saved_for() {
+    let mut a = HostPool::new("gym", &gym("Pendulum-v1", json!({}), 1), &[1, 2], 50, ROOT).unwrap();
+    a.reset();
+    let state = a.save_state().unwrap();
+    let mut b = HostPool::new("gym", &gym("Pendulum-v1", json!({ "g": 3.0 }), 1), &[1, 2], 50, ROOT).unwrap();
+    let e = b.load_state(&state).unwrap_err().to_string();
+    assert!(e.starts_with("environment state: saved for the host environments") && e.contains(r#""g":3.0"#), "{e}");
+    let mut c = HostPool::new("gym", &gym("Pendulum-v1", json!({}), 1), &[1, 2, 3], 50, ROOT).unwrap();
+    assert!(c.load_state(&state).unwrap_err().to_string().contains(r#""envs":2"#));
+    assert!(c.load_state(b"not json").unwrap_err().to_string().starts_with("environment state: not a host pool's state"));
+    c.reset();
+    c.step(&[0.0; 3]).expect("a refused state leaves the pool as it was");
+}
+
+#[test]
+fn an_environment_pickle_cannot_save_is_refused_with_the_reason_and_the_pool_steps_on() {
+    let opts = gym("host_env.testing:Faulty-v0", json!({ "mode": "unpicklable" }), 1);
+    let mut env = HostPool::new("gym", &opts, &[1, 2], 50, ROOT).unwrap();
+    env.reset();
+    let e = env.save_state().unwrap_err().to_string();
+    assert!(e.starts_with("gymnasium `host_env.testing:Faulty-v0` (task gym) cannot be checkpointed: TypeError:"), "{e}");
+    env.step(&[0.5; 2]).expect("the pool goes on stepping");
+}
+
 #[test]
 fn a_killed_worker_ends_the_run_with_a_clear_error_and_no_zombies() {
     let mut env = HostPool::new("gym", &gym("Pendulum-v1", json!({}), 2), &[1, 2, 3, 4], 200, ROOT).unwrap();

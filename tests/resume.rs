@@ -380,19 +380,40 @@ fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupt
 /// goes on as if it had not been cut, to the last digit of its return.
 #[test]
 fn a_walker_sweep_on_dm_control_killed_after_a_checkpoint_mid_episode_resumes_to_the_uninterrupted_logs() {
+    assert_a_kill_mid_episode_resumes_exactly(
+        "walker_walk_sac.toml",
+        "--set env.backend=\"cpu\" --set sac.hidden_dim=16 --set sac.batch_size=16",
+        "walker, cpu backend: ",
+    );
+}
+
+/// The host backend the same way: each MetaWorld worker pickles its environments, with MuJoCo's model changes
+/// (the door and lock MetaWorld moved at the reset) and integration state saved apart.
+#[test]
+fn a_metaworld_sweep_on_the_host_backend_killed_after_a_checkpoint_mid_episode_resumes_to_the_uninterrupted_logs() {
+    assert_a_kill_mid_episode_resumes_exactly(
+        "metaworld_door-unlock_sac.toml",
+        "--set env.workers=2 --set sac.hidden_dim=16 --set sac.batch_size=16",
+        "MetaWorld door-unlock, host backend: ",
+    );
+}
+
+/// One seed of `config` (under configs/) with `sets`, in 400-step episodes, swept to step 1,200 twice: once
+/// whole, once SIGKILLed after its checkpoint at step 500 (100 steps into the second episode) and resumed.
+/// The two must write the same logs.
+fn assert_a_kill_mid_episode_resumes_exactly(config: &str, sets: &str, what: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
-    let sac = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
-    let path = write(tmp.path(), "walker_sac.toml", &sac);
-    // episodes of 400 steps: the checkpoint at step 500 is 100 steps into the second
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(config)).unwrap();
+    let path = write(tmp.path(), config, &text);
     let cfg: Vec<String> = ["--config", &path.display().to_string()]
         .into_iter()
         .chain(
             "--set run.seeds=[0] --set run.total_steps=1200 --set run.seed_steps=200 --set run.eval_every=1200 \
-             --set run.eval_episodes=1 --set env.episode_len=400 --set env.backend=\"cpu\" --set sac.hidden_dim=16 \
-             --set sac.batch_size=16 --set sac.replay_capacity=2000"
+             --set run.eval_episodes=1 --set env.episode_len=400 --set sac.replay_capacity=2000"
                 .split_whitespace(),
         )
+        .chain(sets.split_whitespace())
         .map(String::from)
         .collect();
     let out = spawn(&sweep_args(&cfg, 500, &clean)).wait_with_output().unwrap();
@@ -409,10 +430,9 @@ fn a_walker_sweep_on_dm_control_killed_after_a_checkpoint_mid_episode_resumes_to
     assert!(child.try_wait().unwrap().is_none(), "the sweep finished before its checkpoint at step 500 was seen");
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
-    let resume = resume_args(&killed);
-    let out = spawn(&resume).wait_with_output().unwrap();
+    let out = spawn(&resume_args(&killed)).wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("resumed 1 runs at step 500"), "the run went on from the mid-episode checkpoint: {stderr}");
-    assert_eq!(assert_same_logs_as(&clean, &killed, "walker, cpu backend: "), 2, "train.csv and eval.csv");
+    assert_eq!(assert_same_logs_as(&clean, &killed, what), 2, "train.csv and eval.csv");
 }

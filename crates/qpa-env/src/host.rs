@@ -13,6 +13,8 @@
 //! A worker that raises, dies or does not answer within `env.worker_timeout` ends the pool: the error names
 //! the worker, its environments and the task, and carries the Python traceback (for a hung worker, the
 //! stack `faulthandler` dumps on SIGUSR1 before it is killed). Every worker is killed and reaped on drop.
+//! Checkpoints: each worker pickles its environments (a MuJoCo environment's model changes and integration
+//! state apart from the rest, `host_env/worker.py`), and a restored pool steps exactly as the saved one.
 //! What this does not do: restart workers, or step some workers while others are slow.
 
 use std::collections::BTreeSet;
@@ -372,13 +374,30 @@ impl HostPool {
 
     /// Send `cmd` to every worker and wait for every answer.
     fn command(&mut self, cmd: &str) -> Result<()> {
+        let lines = vec![cmd.to_string(); self.workers.len()];
+        self.command_each(cmd, &lines, self.timeout).map(|_| ())
+    }
+
+    /// Send worker `w` the line `lines[w]` and wait, up to `timeout`, for every answer.
+    fn command_each(&mut self, what: &str, lines: &[String], timeout: Duration) -> Result<Vec<Value>> {
         if let Some(e) = &self.failed {
             return Err(EnvError::Host(e.clone()));
         }
-        for w in 0..self.workers.len() {
-            self.send(w, cmd)?;
+        for (w, line) in lines.iter().enumerate() {
+            self.send(w, line)?;
         }
-        self.gather(cmd, self.timeout).map(|_| ())
+        self.gather(what, timeout)
+    }
+
+    /// Saving or restoring a worker's environments (a pickle each) may take as long as making them.
+    fn state_timeout(&self) -> Duration {
+        let most = self.workers.iter().map(|w| w.hi - w.lo).max().unwrap_or(0) as u32;
+        self.timeout.max(MIN_START_TIMEOUT) + START_PER_ENV * most
+    }
+
+    /// What a saved state must match: the task as the workers make it, and the number of environments.
+    fn identity(&self) -> Value {
+        json!({ "kind": self.task.kind, "id": self.task.id, "kwargs": self.task.kwargs, "envs": self.layout.n })
     }
 
     /// One JSON answer per worker, within `timeout` of now.
@@ -572,6 +591,42 @@ impl BatchEnv for HostPool {
         let r = self.read_outputs()?;
         self.nan_resets += r.nan_reset.iter().filter(|x| **x).count() as u64;
         Ok(r)
+    }
+
+    /// Every environment pickled by its worker (`host_env/worker.py`, `save_env`), in environment order, so
+    /// a pool of another worker count can load it. An environment pickle cannot save is refused with the
+    /// reason, and the pool goes on stepping.
+    fn save_state(&mut self) -> Result<Vec<u8>> {
+        let lines = vec!["get_state".to_string(); self.workers.len()];
+        let answers = self.command_each("get_state", &lines, self.state_timeout())?;
+        let mut envs = Vec::with_capacity(self.layout.n);
+        for (w, a) in answers.iter().enumerate() {
+            if let Some(why) = a.get("unsaveable").and_then(Value::as_str) {
+                return Err(EnvError::Host(format!("{} (task {}) cannot be checkpointed: {why}", self.task.label(), self.spec.name)));
+            }
+            let want = self.workers[w].hi - self.workers[w].lo;
+            match a.get("envs").and_then(Value::as_array) {
+                Some(part) if part.len() == want => envs.extend(part.iter().cloned()),
+                _ => return Err(self.fail(w, "get_state", format!("answered without its {want} environment states"))),
+            }
+        }
+        let state = json!({ "host_pool": self.identity(), "envs": envs });
+        serde_json::to_vec(&state).map_err(|e| EnvError::Host(format!("cannot encode the host pool's state: {e}")))
+    }
+
+    fn load_state(&mut self, state: &[u8]) -> Result<()> {
+        let s: Value = serde_json::from_slice(state).map_err(|e| EnvError::BadState(format!("not a host pool's state: {e}")))?;
+        let mine = self.identity();
+        if s.get("host_pool") != Some(&mine) {
+            let theirs = s.get("host_pool").cloned().unwrap_or(Value::Null);
+            return Err(EnvError::BadState(format!("saved for the host environments {theirs}, these are {mine}")));
+        }
+        let envs = match s.get("envs").and_then(Value::as_array) {
+            Some(e) if e.len() == self.layout.n => e,
+            _ => return Err(EnvError::BadState(format!("a host pool's state without its {} environments", self.layout.n))),
+        };
+        let lines: Vec<String> = self.workers.iter().map(|w| format!("set_state {}", json!({ "envs": &envs[w.lo..w.hi] }))).collect();
+        self.command_each("set_state", &lines, self.state_timeout()).map(|_| ())
     }
 }
 
