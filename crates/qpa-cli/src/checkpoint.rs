@@ -26,7 +26,8 @@ use crate::train_ppo::{ObsNorm, PpoRollout};
 /// 3: `eval.csv` has a `diverged_episodes` column (a resumed run appends to its file); the replay buffer
 ///    keeps RUNE's bonus column.
 /// 4: a PrefPPO checkpoint keeps the rollout under way when a stop came inside one (`PpoCheckpoint::rollout`).
-pub(crate) const VERSION: u32 = 4;
+/// 5: the replay buffer keeps each run's stored transitions only, not its whole capacity.
+pub(crate) const VERSION: u32 = 5;
 
 /// Where and how often a group saves itself.
 #[derive(Debug, Clone, PartialEq)]
