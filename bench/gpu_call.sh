@@ -347,7 +347,11 @@ train)
     # budget sweep: QPA_TRAIN_SETS=""); each method is its own group, trained one after the other
     cfgs=(); for c in ${QPA_TRAIN_CONFIGS:-configs/walker_walk_qpa.toml}; do cfgs+=(--config "$c"); done
     sets=(); [ -n "${QPA_TRAIN_SETS-x}" ] && sets=(--set "${QPA_TRAIN_SETS:-sweep.query.max_feedback=[100,200,300]}")
-    cmd=(sweep "${cfgs[@]}" --checkpoint-every 100000000 --out "$sw" "${sets[@]}" "$@")
+    # QPA_CHECKPOINT_EVERY (steps a run, default 5000, ~2 min at paper sizes): a group still inside a long
+    # session when the grace after SIGTERM ends is killed (session 24: SURF's 114-134 s reward training) and
+    # loses only the steps since its last checkpoint. Checkpoints keep the stored transitions, not the
+    # replay's capacity: ~0.3 GB for 5 paper-size runs at step 50k, mostly networks and Adam.
+    cmd=(sweep "${cfgs[@]}" --checkpoint-every "${QPA_CHECKPOINT_EVERY:-5000}" --out "$sw" "${sets[@]}" "$@")
   fi
   # what comes back is at most 8 files: the runs' logs as one archive, with each group's log (the last
   # 200 lines: why a group failed; session 10's first sweep lost that) and any run's error.txt. It is
