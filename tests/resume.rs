@@ -348,31 +348,90 @@ fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupt
         let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));
         let preset = format!("{}/../../configs/nav2d_{method}.toml", env!("CARGO_MANIFEST_DIR"));
         let mut cfg = vec!["--config".to_string(), preset];
-        let common =
-            "--set run.total_steps=2000 --set run.seeds=[0,1] --set sac.hidden_dim=32 --set sac.batch_size=32 --set run.eval_every=1000";
+        let common = "--set run.total_steps=2000 --set run.seeds=[0,1] --set sac.hidden_dim=32 --set sac.batch_size=32 \
+                      --set run.eval_every=1000 --set query.every=5000";
         cfg.extend(common.split_whitespace().map(String::from));
-        // the presets' sessions are at steps 1001, 1501, ...: a checkpoint every 1002 steps lands one step
-        // after the first session, and the next would be after the run's end
+        // one session, at step 1001: the group checkpoints before it (step 1001) and, every 1002 steps, one
+        // step after it; no checkpoint comes later in the run's 2000 steps
         let out = spawn(&sweep_args(&cfg, 1_000_000, &clean)).wait_with_output().unwrap();
         assert!(out.status.success(), "{method}: {}", String::from_utf8_lossy(&out.stderr));
         let mut child = spawn(&sweep_args(&cfg, 1002, &killed));
-        let has_ckpt = || {
+        let sessions = killed.join(format!("nav2d__{method}__8__0/sessions.csv"));
+        let ckpt = || {
             std::fs::read_dir(killed.join(".checkpoints"))
-                .is_ok_and(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt")))
+                .ok()?
+                .flatten()
+                .find(|e| e.path().extension().is_some_and(|x| x == "ckpt"))
+                .and_then(|e| e.metadata().ok()?.modified().ok())
         };
-        while !has_ckpt() && child.try_wait().unwrap().is_none() {
+        // the checkpoint after the session: written after the session's row
+        let after_session = || {
+            let logged = std::fs::read_to_string(&sessions).is_ok_and(|t| t.lines().count() > 1);
+            logged && ckpt().zip(std::fs::metadata(&sessions).and_then(|m| m.modified()).ok()).is_some_and(|(c, s)| c > s)
+        };
+        while !after_session() && child.try_wait().unwrap().is_none() {
             std::thread::sleep(Duration::from_millis(2));
         }
         assert!(child.try_wait().unwrap().is_none(), "{method}: the sweep finished before its checkpoint was seen");
         child.kill().unwrap(); // SIGKILL, some way past the checkpoint
         child.wait().unwrap();
-        let resume = resume_args(&killed);
-        let out = spawn(&resume).wait_with_output().unwrap();
+        let out = spawn(&resume_args(&killed)).wait_with_output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "{method}: {stderr}");
         assert!(stderr.contains("resumed 2 runs at step 1002"), "{method}: went on from the checkpoint after the session: {stderr}");
         assert_eq!(assert_same_logs_as(&clean, &killed, &format!("{method}: ")), 6, "{method}: 2 runs x train, eval, sessions");
     }
+}
+
+/// A SURF session whose reward training takes seconds: a SIGTERM inside it ends the group at once, not after
+/// the training, and the resume, from the checkpoint the group made just before the session, runs the
+/// session again to the uninterrupted logs (on the GPU box SURF's training outlasted the stop's grace).
+#[test]
+fn a_sweep_sent_sigterm_inside_a_sessions_reward_training_stops_there_and_resumes_to_the_uninterrupted_logs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (clean, stopped) = (tmp.path().join("clean"), tmp.path().join("stopped"));
+    let preset = format!("{}/../../configs/nav2d_surf.toml", env!("CARGO_MANIFEST_DIR"));
+    let mut cfg = vec!["--config".to_string(), preset];
+    // one session, at step 1001, of ceil(60000 x 1 label / 16) = 3750 minibatches
+    let common = "--set run.total_steps=1100 --set run.seeds=[0,1] --set sac.hidden_dim=16 --set sac.batch_size=16 \
+                  --set run.eval_every=1100 --set query.every=5000 --set reward.update=60000 --set reward.batch_size=16";
+    cfg.extend(common.split_whitespace().map(String::from));
+    let out = spawn(&sweep_args(&cfg, 1_000_000, &clean)).wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let trained = |log: &str| -> Option<f64> {
+        let l = log.lines().find(|l| l.starts_with("session at step 1001: labelled"))?;
+        l.split(") in ").nth(1)?.split(" s").next()?.parse().ok()
+    };
+    let session_s = trained(&stderr).unwrap_or_else(|| panic!("no session line with its training time: {stderr}"));
+    assert!(session_s > 1.0, "the session's training took {session_s} s: too short to land a signal in; raise reward.update");
+
+    let mut child = spawn(&sweep_args(&cfg, 1_000_000, &stopped));
+    let has_ckpt = || {
+        std::fs::read_dir(stopped.join(".checkpoints"))
+            .is_ok_and(|d| d.flatten().any(|e| e.path().extension().is_some_and(|x| x == "ckpt")))
+    };
+    // with no periodic checkpoint in the run, the first is the one before the session
+    while !has_ckpt() && child.try_wait().unwrap().is_none() {
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    std::thread::sleep(Duration::from_secs_f64((0.25 * session_s).min(2.0)));
+    assert!(child.try_wait().unwrap().is_none(), "the sweep finished before the signal");
+    let t0 = Instant::now();
+    assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    let out = child.wait_with_output().unwrap();
+    let took = t0.elapsed().as_secs_f64();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(128 + 15), "exit code of a SIGTERM stop; stderr:\n{stderr}");
+    assert!(stderr.contains("stopped by SIGTERM at step 1001"), "{stderr}");
+    assert!(trained(&stderr).is_none(), "the session did not finish its training: {stderr}");
+    assert!(took < 0.5 * session_s, "stopped {took:.2} s after the signal, inside a {session_s:.2} s training");
+
+    let out = spawn(&resume_args(&stopped)).wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resumed 2 runs at step 1001"), "went on from the checkpoint before the session: {stderr}");
+    assert_eq!(assert_same_logs_as(&clean, &stopped, ""), 6, "2 runs x train, eval, sessions");
 }
 
 /// The same on dm_control's walker (the cpu backend, through the Python bridge): a checkpoint in the middle of

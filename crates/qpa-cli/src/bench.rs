@@ -817,6 +817,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         early_stop: 1.01,
         windows: WindowSpec { rounds: 1, min_len: 50, max_len: 50 },
         semi: None,
+        stop: None,
     };
     // The iterations schedule plans ceil(update x labelled / batch) minibatches a call: labelled = one batch makes
     // it one minibatch of 32 pairs drawn from the 256 (until session 22 it said 256 labelled, so each "minibatch"
@@ -1260,7 +1261,8 @@ fn time_reward_minibatches(
     }
     let data: Vec<RunData> = (0..runs).map(|_| RunData { prefs: &prefs, labeled: 128, unlabeled: None, train: true }).collect();
     // ceil(update · 128 / 128) = `update` minibatches; never stops early
-    let train_spec = TrainSpec { schedule: RewardSchedule::Iterations, update: k, batch_size: 128, early_stop: 1.01, windows, semi: None };
+    let train_spec =
+        TrainSpec { schedule: RewardSchedule::Iterations, update: k, batch_size: 128, early_stop: 1.01, windows, semi: None, stop: None };
     let mut rngs: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
     let t0 = Instant::now();
     model.train(&data, &train_spec, &mut rngs);

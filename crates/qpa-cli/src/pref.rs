@@ -82,6 +82,27 @@ pub struct Prefs {
     rune: Option<RuneConfig>,
     /// `reward.diagnostic_pairs`: r̂'s ranking accuracy after every session, where it is on.
     diag: Option<RewardDiag>,
+    /// A stop request may end a session inside its reward training ([`SessionStopped`]): set by a loop that
+    /// checkpoints before every session and so can run it again on resume. Only where every run's teacher
+    /// is scripted: a person's answers are not asked twice.
+    pub stop_inside_sessions: bool,
+}
+
+/// A stop request (SIGINT/SIGTERM) ended a session inside its reward training; the caller's checkpoint from
+/// just before the session is where a resume goes on, running the session again.
+#[derive(Debug)]
+pub struct SessionStopped;
+
+impl std::fmt::Display for SessionStopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "a stop request ended the feedback session inside its reward training")
+    }
+}
+
+impl std::error::Error for SessionStopped {}
+
+fn stop_requested() -> bool {
+    crate::stop::requested().is_some()
 }
 
 impl Prefs {
@@ -154,6 +175,7 @@ impl Prefs {
             label_window: Window { start: (stored_len - seg) / 2, len: seg },
             rune: (cfg.run.method == Method::Rune).then(|| cfg.rune.clone()),
             diag: None,
+            stop_inside_sessions: false,
             stored_len,
             cfg,
             obs_dim,
@@ -403,6 +425,9 @@ impl Prefs {
                 .collect();
             self.reward.train(&data, &spec, &mut self.rngs)
         };
+        if stats.stopped {
+            return Err(SessionStopped.into());
+        }
 
         let t_trained = t0.elapsed().as_secs_f64();
         // Relabel every run's whole replay buffer with its ensemble's mean (RUNE: plus the bonus).
@@ -460,6 +485,8 @@ impl Prefs {
             early_stop: c.reward.early_stop_accuracy,
             windows,
             semi,
+            stop: (self.stop_inside_sessions && (0..self.budgets.len()).all(|r| self.labellers.scripted(r)))
+                .then_some(stop_requested as fn() -> bool),
         }
     }
 

@@ -25,7 +25,7 @@ use qpa_learn::entropy::{RunningStd, knn_distance};
 
 use crate::checkpoint::{CheckpointParts, CheckpointSpec, GroupCheckpoint, LoopState, RunRecords, open_logs};
 use crate::csvlog::CsvLog;
-use crate::pref::{Prefs, uses_preferences};
+use crate::pref::{Prefs, SessionStopped, uses_preferences};
 
 /// One finished evaluation of one run.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -212,6 +212,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         (true, Some(Some(state))) => Some(Prefs::resumed(plans, dirs, o, a, spec.episode_len, device, state)?),
         _ => bail!("the checkpoint and the config disagree on whether this group learns from preferences"),
     };
+    // a sweep checkpoints before every session (below), so a stop request inside one may end it at once
+    if let Some(p) = prefs.as_mut() {
+        p.stop_inside_sessions = opts.checkpoint.is_some();
+    }
     // PEBBLE's schedule: seed steps, then unsupervised steps, then the first session; sessions follow
     // every `query.every` steps while budget is left.
     let pref_start = preference_start(cfg);
@@ -303,7 +307,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     // First session, relabel, reset the critic, `reset_update` uniform updates (B-Pref's
                     // `update_after_reset`); no regular update at this step.
                     let ts = Instant::now();
-                    let diverged = p.session(steps, true, &sac, &mut replay)?;
+                    let diverged = match p.session(steps, true, &sac, &mut replay) {
+                        Err(e) if e.is::<SessionStopped>() => {
+                            return Err(stopped_in_session(steps, opts, &bar, &mut train_logs, &mut eval_logs));
+                        }
+                        r => r?,
+                    };
                     stop_runs(diverged, &mut summaries)?;
                     t_sessions += ts.elapsed().as_secs_f64();
                     first_done = true;
@@ -317,7 +326,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     updates = 0;
                 } else if p.any_budget_left() && steps - last_session >= cfg.query.every {
                     let ts = Instant::now();
-                    let diverged = p.session(steps, false, &sac, &mut replay)?;
+                    let diverged = match p.session(steps, false, &sac, &mut replay) {
+                        Err(e) if e.is::<SessionStopped>() => {
+                            return Err(stopped_in_session(steps, opts, &bar, &mut train_logs, &mut eval_logs));
+                        }
+                        r => r?,
+                    };
                     stop_runs(diverged, &mut summaries)?;
                     t_sessions += ts.elapsed().as_secs_f64();
                     last_session = steps;
@@ -438,9 +452,16 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
             timing.eval += t_eval.elapsed().as_secs_f64();
         }
-        // SIGINT/SIGTERM: checkpoint now (a sweep) and stop; `qpa sweep --resume` goes on from here
+        // SIGINT/SIGTERM: checkpoint now (a sweep) and stop; `qpa sweep --resume` goes on from here. A sweep
+        // also checkpoints when the next step begins with a session: a stop request inside that session's
+        // reward training (minutes for SURF on the GPU) then ends it there, and the resume runs it again.
         let stop = crate::stop::requested();
-        if let Some(c) = opts.checkpoint.as_ref().filter(|_| (steps >= next_ckpt || stop.is_some()) && steps < total) {
+        let session_next = prefs.as_ref().is_some_and(|p| {
+            steps > cfg.run.seed_steps
+                && steps > pref_start
+                && (!first_done || (p.any_budget_left() && steps - last_session >= cfg.query.every))
+        });
+        if let Some(c) = opts.checkpoint.as_ref().filter(|_| (steps >= next_ckpt || stop.is_some() || session_next) && steps < total) {
             let state = LoopState {
                 steps,
                 next_eval,
@@ -771,6 +792,24 @@ pub(crate) fn preference_start(cfg: &Config) -> u64 {
 }
 
 /// The end of a training loop, finished or stopped: the progress bar cleared, every log flushed.
+/// The error a sweep group ends with when a stop request ended a session inside it
+/// ([`SessionStopped`]): its logs flushed, and its checkpoint the one made just before the session, at
+/// `steps`, where the resume runs the session again.
+fn stopped_in_session(
+    steps: u64,
+    opts: &TrainOptions,
+    bar: &ProgressBar,
+    train_logs: &mut [CsvLog],
+    eval_logs: &mut [CsvLog],
+) -> anyhow::Error {
+    if let Err(e) = close(bar, train_logs, eval_logs) {
+        return e;
+    }
+    let signal = crate::stop::requested().expect("a session stops inside only on a stop request");
+    let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
+    crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into()
+}
+
 pub(crate) fn close(bar: &ProgressBar, train_logs: &mut [CsvLog], eval_logs: &mut [CsvLog]) -> Result<()> {
     bar.finish_and_clear();
     for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {

@@ -51,7 +51,7 @@ pub struct SemiSupervised {
 }
 
 /// How one reward update runs.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct TrainSpec {
     pub schedule: RewardSchedule,
     pub update: u64,
@@ -61,6 +61,9 @@ pub struct TrainSpec {
     pub early_stop: f64,
     pub windows: WindowSpec,
     pub semi: Option<SemiSupervised>,
+    /// Asked before each minibatch: `true` ends the update there, with [`TrainStats::stopped`] set (a stop
+    /// request inside a session whose caller checkpointed before it and will run it again on resume).
+    pub stop: Option<fn() -> bool>,
 }
 
 /// One run's data for a reward update.
@@ -83,6 +86,8 @@ pub struct TrainStats {
     pub loss: Vec<f64>,
     /// Minibatches trained.
     pub iterations: Vec<u64>,
+    /// [`TrainSpec::stop`] ended the update before its plan: the models are half-trained.
+    pub stopped: bool,
 }
 
 /// Minibatches a reward update of one run plans (it may stop earlier on its accuracy): `Epochs`, `update`
@@ -306,9 +311,13 @@ impl RewardModel {
         let pairs = Labelled::new(data, &training, len, d, on_device_max, &device);
         let mut correct = vec![0f64; slots];
         let mut seen = vec![0f64; slots];
-        let mut stats = TrainStats { accuracy: vec![0.0; r_n], loss: vec![0.0; r_n], iterations: vec![0; r_n] };
+        let mut stats = TrainStats { accuracy: vec![0.0; r_n], loss: vec![0.0; r_n], iterations: vec![0; r_n], stopped: false };
 
         while active.iter().any(|a| *a) {
+            if spec.stop.is_some_and(|stop| stop()) {
+                stats.stopped = true;
+                break;
+            }
             // This minibatch's rows per slot.
             let mut rows: Vec<Vec<usize>> = vec![vec![]; slots];
             for s in 0..slots {
@@ -723,7 +732,7 @@ mod tests {
     }
 
     fn spec(schedule: RewardSchedule, update: u64, early_stop: f64, windows: WindowSpec) -> TrainSpec {
-        TrainSpec { schedule, update, batch_size: 16, early_stop, windows, semi: None }
+        TrainSpec { schedule, update, batch_size: 16, early_stop, windows, semi: None, stop: None }
     }
 
     #[test]
