@@ -303,11 +303,10 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                         pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
                     }
                     updates = 0;
-                } else if !first_done {
-                    // First session, relabel, reset the critic, `reset_update` uniform updates (B-Pref's
-                    // `update_after_reset`); no regular update at this step.
+                } else if session_due(cfg, steps, pref_start, first_done, last_session, p.any_budget_left()) {
+                    let first = !first_done;
                     let ts = Instant::now();
-                    let diverged = match p.session(steps, true, &sac, &mut replay) {
+                    let diverged = match p.session(steps, first, &sac, &mut replay) {
                         Err(e) if e.is::<SessionStopped>() => {
                             return Err(stopped_in_session(steps, opts, &bar, &mut train_logs, &mut eval_logs));
                         }
@@ -317,24 +316,17 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     t_sessions += ts.elapsed().as_secs_f64();
                     first_done = true;
                     last_session = steps;
-                    sac.reset_critic();
-                    for _ in 0..cfg.pebble.reset_update {
-                        let mut batch = replay.sample(b, &mut replay_rngs);
-                        p.weight_bonus(&mut batch, steps);
-                        pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
-                    }
-                    updates = 0;
-                } else if p.any_budget_left() && steps - last_session >= cfg.query.every {
-                    let ts = Instant::now();
-                    let diverged = match p.session(steps, false, &sac, &mut replay) {
-                        Err(e) if e.is::<SessionStopped>() => {
-                            return Err(stopped_in_session(steps, opts, &bar, &mut train_logs, &mut eval_logs));
+                    if first {
+                        // after the first session: reset the critic, `reset_update` uniform updates (B-Pref's
+                        // `update_after_reset`); no regular update at this step
+                        sac.reset_critic();
+                        for _ in 0..cfg.pebble.reset_update {
+                            let mut batch = replay.sample(b, &mut replay_rngs);
+                            p.weight_bonus(&mut batch, steps);
+                            pending = Some(sac_update(&mut sac, &batch, &mut replay_rngs, a, opts, &mut summaries));
                         }
-                        r => r?,
-                    };
-                    stop_runs(diverged, &mut summaries)?;
-                    t_sessions += ts.elapsed().as_secs_f64();
-                    last_session = steps;
+                        updates = 0;
+                    }
                 }
                 hybrid = Some(p.hybrid());
             }
@@ -457,9 +449,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         // reward training (minutes for SURF on the GPU) then ends it there, and the resume runs it again.
         let stop = crate::stop::requested();
         let session_next = prefs.as_ref().is_some_and(|p| {
-            steps > cfg.run.seed_steps
-                && steps > pref_start
-                && (!first_done || (p.any_budget_left() && steps - last_session >= cfg.query.every))
+            steps > cfg.run.seed_steps && session_due(cfg, steps, pref_start, first_done, last_session, p.any_budget_left())
         });
         if let Some(c) = opts.checkpoint.as_ref().filter(|_| (steps >= next_ckpt || stop.is_some() || session_next) && steps < total) {
             let state = LoopState {
@@ -791,7 +781,12 @@ pub(crate) fn preference_start(cfg: &Config) -> u64 {
     cfg.run.seed_steps + if uses_preferences(cfg) { cfg.pebble.unsup_steps } else { 0 }
 }
 
-/// The end of a training loop, finished or stopped: the progress bar cleared, every log flushed.
+/// Whether the step at `steps` (past the seed steps) runs a feedback session, by PEBBLE's schedule: the first
+/// once unsupervised pretraining is over, then one every `query.every` steps while budget is left.
+fn session_due(cfg: &Config, steps: u64, pref_start: u64, first_done: bool, last_session: u64, budget_left: bool) -> bool {
+    steps > pref_start && (!first_done || (budget_left && steps - last_session >= cfg.query.every))
+}
+
 /// The error a sweep group ends with when a stop request ended a session inside it
 /// ([`SessionStopped`]): its logs flushed, and its checkpoint the one made just before the session, at
 /// `steps`, where the resume runs the session again.
@@ -810,6 +805,7 @@ fn stopped_in_session(
     crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into()
 }
 
+/// The end of a training loop, finished or stopped: the progress bar cleared, every log flushed.
 pub(crate) fn close(bar: &ProgressBar, train_logs: &mut [CsvLog], eval_logs: &mut [CsvLog]) -> Result<()> {
     bar.finish_and_clear();
     for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
