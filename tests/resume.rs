@@ -168,6 +168,8 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(128 + 15), "exit code of a SIGTERM stop; stderr:\n{stderr}");
     assert!(stderr.contains("stopped by SIGTERM at step"), "{stderr}");
+    let until = stderr.lines().find(|l| l.starts_with("until the stop: ")).unwrap_or_else(|| panic!("no timing at the stop: {stderr}"));
+    assert!(until.contains(" steps per run in ") && until.contains("sessions "), "{until}");
     let ckpts: Vec<_> = std::fs::read_dir(stopped.join(".checkpoints"))
         .unwrap()
         .map(|e| e.unwrap().path())

@@ -308,6 +308,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     let ts = Instant::now();
                     let diverged = match p.session(steps, first, &sac, &mut replay) {
                         Err(e) if e.is::<SessionStopped>() => {
+                            timing.sessions += ts.elapsed().as_secs_f64();
+                            eprintln!("until the stop: {}", timing.so_far(t_start, steps - steps_from).line());
                             return Err(stopped_in_session(steps, opts, &bar, &mut train_logs, &mut eval_logs));
                         }
                         r => r?,
@@ -487,6 +489,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
         }
         if let Some(signal) = stop.filter(|_| steps < total) {
+            // where this process's time went, as a finished group says it (a GPU call's groups always stop)
+            eprintln!("until the stop: {}", timing.so_far(t_start, steps - steps_from).line());
             close(&bar, &mut train_logs, &mut eval_logs)?;
             let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
             return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
