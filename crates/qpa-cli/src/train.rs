@@ -308,9 +308,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                     let ts = Instant::now();
                     let diverged = match p.session(steps, first, &sac, &mut replay) {
                         Err(e) if e.is::<SessionStopped>() => {
+                            // the checkpoint is the one made just before this session: the resume runs it again
                             timing.sessions += ts.elapsed().as_secs_f64();
-                            eprintln!("until the stop: {}", timing.so_far(t_start, steps - steps_from).line());
-                            return Err(stopped_in_session(steps, opts, &bar, &mut train_logs, &mut eval_logs));
+                            let signal = crate::stop::requested().expect("a session stops inside only on a stop request");
+                            let so_far = timing.so_far(t_start, steps - steps_from);
+                            return Err(stopped(signal, steps, &so_far, opts, &bar, &mut train_logs, &mut eval_logs));
                         }
                         r => r?,
                     };
@@ -489,11 +491,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             }
         }
         if let Some(signal) = stop.filter(|_| steps < total) {
-            // where this process's time went, as a finished group says it (a GPU call's groups always stop)
-            eprintln!("until the stop: {}", timing.so_far(t_start, steps - steps_from).line());
-            close(&bar, &mut train_logs, &mut eval_logs)?;
-            let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
-            return Err(crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into());
+            let so_far = timing.so_far(t_start, steps - steps_from);
+            return Err(stopped(signal, steps, &so_far, opts, &bar, &mut train_logs, &mut eval_logs));
         }
         if let Some((r, at)) = opts.poison
             && steps == at
@@ -791,20 +790,22 @@ fn session_due(cfg: &Config, steps: u64, pref_start: u64, first_done: bool, last
     steps > pref_start && (!first_done || (budget_left && steps - last_session >= cfg.query.every))
 }
 
-/// The error a sweep group ends with when a stop request ended a session inside it
-/// ([`SessionStopped`]): its logs flushed, and its checkpoint the one made just before the session, at
-/// `steps`, where the resume runs the session again.
-fn stopped_in_session(
+/// The error a group ends with on a stop request at `steps`, its checkpoint (in a sweep) the one for that
+/// step: where this process's time went printed as a finished group prints it (a GPU call's groups always
+/// stop), the progress bar cleared and every log flushed.
+fn stopped(
+    signal: crate::stop::Signal,
     steps: u64,
+    so_far: &Timing,
     opts: &TrainOptions,
     bar: &ProgressBar,
     train_logs: &mut [CsvLog],
     eval_logs: &mut [CsvLog],
 ) -> anyhow::Error {
+    eprintln!("until the stop: {}", so_far.line());
     if let Err(e) = close(bar, train_logs, eval_logs) {
         return e;
     }
-    let signal = crate::stop::requested().expect("a session stops inside only on a stop request");
     let checkpoint = opts.checkpoint.as_ref().map(|c| c.path.clone());
     crate::stop::Stopped { signal, step: Some(steps), checkpoint, labelling: false }.into()
 }
