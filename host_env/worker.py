@@ -135,6 +135,15 @@ def save_env(env) -> bytes:
     mj = _mujoco(env)
     import gymnasium
 
+    if mj is not None:
+        import mujoco
+
+        # once, though the environment and its renderer both refer to the model and the data
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(mj[0], spec))
+        mujoco.mj_getState(mj[0], mj[1], state, spec)
+        saved = {id(mj[0]): ("mjmodel", _model_changes(mj[0], _reference(env))), id(mj[1]): ("mjdata", state)}
+
     class Saver(pickle.Pickler):
         def reducer_override(self, obj):
             # an environment or wrapper as its attributes: EzPickle's own pickling (MetaWorld's) saves only
@@ -144,15 +153,8 @@ def save_env(env) -> bytes:
             return NotImplemented
 
         def persistent_id(self, obj):
-            if mj is not None and obj is mj[0]:
-                return ("mjmodel", _model_changes(mj[0], _reference(env)))
-            if mj is not None and obj is mj[1]:
-                import mujoco
-
-                spec = mujoco.mjtState.mjSTATE_INTEGRATION
-                state = np.empty(mujoco.mj_stateSize(mj[0], spec))
-                mujoco.mj_getState(mj[0], mj[1], state, spec)
-                return ("mjdata", state)
+            if mj is not None and (obj is mj[0] or obj is mj[1]):
+                return saved[id(obj)]
             if _is_mujoco(obj, "MjModel") or _is_mujoco(obj, "MjData"):
                 raise pickle.PicklingError(f"a MuJoCo {type(obj).__name__} other than the environment's own")
             return None

@@ -98,7 +98,7 @@ fn a_gymnasium_env_steps_through_the_pool_exactly_as_stepped_directly() {
     let mut env = HostPool::new("gym", &opts, &seeds, ep, ROOT).unwrap();
     assert_eq!((env.spec().obs_dim, env.spec().act_dim, env.num_envs()), (3, 1, n));
     let first = env.reset();
-    let actions: Vec<Vec<f32>> = (0..steps).map(|t| (0..n).map(|i| ((t * n + i) as f32 * 0.37).sin()).collect()).collect();
+    let actions = wavy_actions(steps, n, 1);
     let results: Vec<_> = actions.iter().map(|a| env.step(a).unwrap()).collect();
 
     let input = json!({ "id": "Pendulum-v1", "kwargs": { "g": 9.5 }, "episode_len": ep, "seeds": seeds,
