@@ -6,8 +6,10 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
-#   bash bench/gpu_call.sh bench|micro|cache|reward|scan|matvec|sac|autotune|iteration|env|precision|train [extra args]
-# Stages:
+#   bash bench/gpu_call.sh compare|bench|micro|cache|reward|scan|matvec|sac|autotune|iteration|env|precision|train [extra args]
+# Stages (the networks on QPA_DEVICE, default cuda; vulkan is the portable path):
+#   compare  the SAC rows on cuda and vulkan beside PyTorch's in one call (QPA_REWARD=1: the reward rows too),
+#          then latest.csv (bench/latest.py)
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
 #          CPU check at f32) and f16: SAC rows R = 1, 5, 15, 45, the op floor, --micro parts, reward-model
@@ -102,6 +104,8 @@ fi
 export PYTHONPATH=/tmp/q/qpa-gpu:/tmp/site:$pylib PYTHONUNBUFFERED=1 QPA_PYTHON_PATH=/tmp/q/qpa-gpu
 export XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=disable
 export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
+# The networks' device for every stage (QPA_DEVICE: cuda, the fast path on NVIDIA, or vulkan, the portable one)
+dev=${QPA_DEVICE:-cuda}
 # A kernel cache an earlier call brought back (cubecl's under /tmp/qpa-kernels, the driver's pipelines
 # under ~/.cache/nvidia) starts this call's processes warm; the cache stage clears it for its cold pass.
 # JAX's persistent compilation cache (jax_env/compile_cache.py) the same way: the MJX programs of each task and
@@ -149,14 +153,14 @@ stamp() { while IFS= read -r l; do echo "$(date +%s) $l"; done; }
 # $QPA_CHECK_CPU`: N SAC updates at R = 3, 256x2, then the reward model), in the background for at most
 # LIMIT_S seconds, its pid in $check; its numbers do not depend on what else the box runs meanwhile
 start_check() {
-  timeout "$1" python -m qpa bench --device vulkan --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
+  timeout "$1" python -m qpa bench --device "$dev" --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
     --check-cpu "$QPA_CHECK_CPU" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log" &
   check=$!
 }
 # sac_f16_rows LIMIT_S ITERS: the f16 SAC rows at QPA_RUNS (default 15), each timed over ITERS calls, for at
 # most LIMIT_S seconds; each row saves itself with its device memory before the next, larger one
 sac_f16_rows() {
-  timeout "$1" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "$2" --precision f16 --no-reward \
+  timeout "$1" python -m qpa bench --device "$dev" --runs "${QPA_RUNS:-15}" --iters "$2" --precision f16 --no-reward \
     --matmul 1024 --row-cap-s 15 --out "$OUT/sac_f16.md" 2>&1 | stamp > "$OUT/sac_f16.log"
 }
 # start_compiles LIMIT_S PRECISION TASK... -- BATCH...: each task and batch compiles its MJX programs in its
@@ -174,17 +178,49 @@ start_compiles() {
 gather_compiles() { wait; cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log; }
 
 case "$stage" in
+compare)
+  # the GPU issue's rows side by side in one call on one card, each process in turn (never two at once): the
+  # PyTorch SAC baselines (batched fp32, TF32, bf16), then `qpa bench` on each of QPA_DEVICES (default
+  # "cuda vulkan") at each of QPA_PRECISION (default "f32 bf16 f16") and QPA_RUNS (default 1,5,15,45),
+  # QPA_COMPARE_S seconds a device (default 150); with QPA_REWARD=1 the reward-model and relabel rows too
+  # beside bench/torch_reward.py; then bench/latest.py writes latest.csv from all of it.
+  # What the CUDA backend loads (the driver, NVRTC, the headers) is listed first: the error qpa prints
+  # where one is missing says the same.
+  { ls -la /usr/local/cuda/include/crt/mma.h /usr/local/cuda/include/cuda_fp16.h 2>&1
+    python - <<'PY' 2>&1
+import glob, sys
+for p in sys.path:
+    for f in glob.glob(p + "/nvidia/*/lib/libnvrtc*"):
+        print(f)
+PY
+    ldconfig -p | grep -E 'libcuda.so|libnvrtc' ; nvcc --version | tail -2; } > "$OUT/cuda_install.txt" 2>&1
+  timeout "${QPA_TORCH_S:-150}" python bench/torch_sac.py --runs $(echo "${QPA_RUNS:-1,5,15,45}" | tr , ' ') --procs 1 --iters 20 \
+    --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
+  if [ -n "${QPA_REWARD:-}" ]; then
+    timeout "${QPA_TORCH_REWARD_S:-90}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
+  fi
+  reward=(--no-reward); [ -n "${QPA_REWARD:-}" ] && reward=()
+  for d in ${QPA_DEVICES:-cuda vulkan}; do
+    timeout "${QPA_COMPARE_S:-150}" python -m qpa bench --device "$d" --runs "${QPA_RUNS:-1,5,15,45}" --iters "${QPA_SAC_ITERS:-10}" \
+      --precision "$(echo ${QPA_PRECISION:-f32 bf16 f16} | tr ' ' ,)" "${reward[@]}" --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
+      --out "$OUT/bench_$d.md" "$@" 2>&1 | stamp > "$OUT/bench_$d.log"
+  done
+  if [ -n "${QPA_CHECK_CPU:-}" ]; then
+    dev=cuda start_check "${QPA_CHECK_S:-120}"; wait "$check"
+  fi
+  python bench/latest.py --out "$OUT/latest.csv" --commit "${QPA_COMMIT:-unknown}" "$OUT" 2>&1 | tee "$OUT/latest.log"
+  ;;
 bench)
   timeout 110 python bench/torch_sac.py --runs 1 5 15 45 --procs 1 15 --iters 20 --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
   timeout 90 python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
-  timeout "${QPA_BENCH_S:-420}" python -m qpa bench --device vulkan --runs 1,5,15,45 --iters 10 --precision f32,f16 --micro \
+  timeout "${QPA_BENCH_S:-420}" python -m qpa bench --device "$dev" --runs 1,5,15,45 --iters 10 --precision f32,f16 --micro \
     --row-cap-s 4 --matmul 4096 --check-cpu 300 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
 micro)
   printf '[compilation]\nlogger = { level = "basic", file = "%s/compile.log" }\n[autotune]\nlogger = { level = "minimal", file = "%s/autotune.log" }\n' "$OUT" "$OUT" > cubecl.toml
   (while sleep 2; do echo "$(date +%s) $(wc -l < "$OUT/compile.log" 2>/dev/null) $(wc -l < "$OUT/autotune.log" 2>/dev/null)"; done) > "$OUT/rate.txt" &
   sampler=$!
-  timeout 400 python -m qpa bench --device vulkan --runs 15 --iters 8 --precision f16,f32 --micro --row-cap-s 4 \
+  timeout 400 python -m qpa bench --device "$dev" --runs 15 --iters 8 --precision f16,f32 --micro --row-cap-s 4 \
     --no-reward --matmul 2048 --check-cpu 300 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   kill $sampler
   rm -f cubecl.toml
@@ -195,7 +231,7 @@ cache)
   # spent 187-190 s before its first paper-size update (session 4, H100), per precision and new shape.
   rm -rf /tmp/qpa-kernels /tmp/qpa-jax "$HOME/.cache/nvidia"
   for pass in cold warm; do
-    /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout "${QPA_PASS_S:-270}" python -m qpa bench --device vulkan \
+    /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout "${QPA_PASS_S:-270}" python -m qpa bench --device "$dev" \
       --runs 15 --iters 10 --precision f16 --no-reward --matmul 2048 --row-cap-s 5 --out "$OUT/bench_$pass.md" "$@" 2>&1 | stamp > "$OUT/bench_$pass.log"
   done
   du -sh /tmp/qpa-kernels "$HOME/.cache/nvidia" > "$OUT/cache_size.txt" 2>&1
@@ -211,7 +247,7 @@ reward)
   # (the reward model keeps f32 operands at every precision since session 10: one pass is enough)
   # (QPA_MATMUL_WAYS="pieces burn": each row set once per way of the f32 matmuls, side by side)
   for prec in ${QPA_PRECISION:-f32}; do for way in ${QPA_MATMUL_WAYS:-}""; do
-    env ${way:+QPA_MATMUL=$way} timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device vulkan --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
+    env ${way:+QPA_MATMUL=$way} timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device "$dev" --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
       --matmul 1024 --out "$OUT/reward_$prec${way:+_$way}.md" 2>&1 | stamp > "$OUT/reward_$prec${way:+_$way}.log"
   done; done
   # QPA_CHECK_CPU=N: then, in its own process (QPA_CHECK_S, default 90 s), the device at f32 against the CPU
@@ -232,7 +268,7 @@ scan)
   # the reward model's predictions on the device against the CPU backend's at QPA_SCAN_ROWS row counts,
   # whole, op by op and in 1k/2k/4k chunks (`qpa bench --predict-scan`; session 20: 10k rows differed where
   # 1k agreed)
-  timeout "${QPA_BENCH_S:-200}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
+  timeout "${QPA_BENCH_S:-200}" python -m qpa bench --device "$dev" --runs 1 --iters 1 --precision f32 --matmul 256 \
     --predict-scan "${QPA_SCAN_ROWS:-1000,1024,2048,3200,4096,5000,8192,10000,16384,20000}" --out "$OUT/scan.md" 2>&1 | stamp > "$OUT/scan.log"
   ;;
 matvec)
@@ -244,16 +280,16 @@ matvec)
   # under each QPA_MATMUL way in QPA_MATMUL_WAYS (none by default)
   check=
   [ -n "${QPA_CHECK_CPU:-}" ] && start_check "${QPA_CHECK_S:-200}"
-  timeout "${QPA_BENCH_S:-150}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32,f16 --matmul 256 \
+  timeout "${QPA_BENCH_S:-150}" python -m qpa bench --device "$dev" --runs 1 --iters 1 --precision f32,f16 --matmul 256 \
     --matmul-scan "${QPA_MATMUL_SHAPES:-9x7282x256x1,45x12800x256x1,45x12800x30x256,45x12800x256x256,90x1024x1024x1,64x1024x1024x12,256x1024x256x1,90x1024x1024x1024}" \
     --out "$OUT/matmul_scan.md" 2>&1 | stamp > "$OUT/matmul_scan.log"
   if [ -n "${QPA_BALANCED_SHAPES-x}" ]; then
     QPA_MATMUL=burn CUBECL_AUTOTUNE_LEVEL=balanced QPA_KERNEL_CACHE=/tmp/qpa-kernels-balanced timeout "${QPA_BALANCED_S:-80}" \
-      python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
+      python -m qpa bench --device "$dev" --runs 1 --iters 1 --precision f32 --matmul 256 \
       --matmul-scan "${QPA_BALANCED_SHAPES:-9x7282x256x1,45x12800x256x1,45x12800x30x256}" --out "$OUT/matmul_scan_balanced.md" 2>&1 | stamp > "$OUT/matmul_scan_balanced.log"
   fi
   for way in ${QPA_MATMUL_WAYS:-}; do
-    QPA_MATMUL=$way timeout "${QPA_SCAN_S:-60}" python -m qpa bench --device vulkan --runs 1 --iters 1 --precision f32 --matmul 256 \
+    QPA_MATMUL=$way timeout "${QPA_SCAN_S:-60}" python -m qpa bench --device "$dev" --runs 1 --iters 1 --precision f32 --matmul 256 \
       --predict-scan "${QPA_SCAN_ROWS:-5000,8192,16384,20000}" --out "$OUT/scan_$way.md" 2>&1 | stamp > "$OUT/scan_$way.log"
   done
   if [ -n "$check" ]; then wait "$check"; fi
@@ -261,7 +297,7 @@ matvec)
 sac)
   # one short process: the SAC rows alone at QPA_RUNS (default 15) and QPA_PRECISION (default f32), a small
   # matmul row first; fits a call's last few minutes (a fresh process's first paper-size update: ~190 s)
-  timeout "${QPA_BENCH_S:-300}" python -m qpa bench --device vulkan --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-5}" --precision "${QPA_PRECISION:-f32}" \
+  timeout "${QPA_BENCH_S:-300}" python -m qpa bench --device "$dev" --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-5}" --precision "${QPA_PRECISION:-f32}" \
     --no-reward --matmul 1024 --row-cap-s "${QPA_ROW_CAP_S:-3}" --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
 autotune)
@@ -274,7 +310,7 @@ autotune)
   for level in ${QPA_AUTOTUNE_LEVELS:-minimal balanced}; do
     t0=$(date +%s)
     CUBECL_AUTOTUNE_LEVEL=$level QPA_KERNEL_CACHE=/tmp/qpa-kernels-$level __GL_SHADER_DISK_CACHE_PATH=/tmp/nv-cache-$level \
-      timeout "${QPA_BENCH_S:-250}" python -m qpa bench --device vulkan --runs 15 --iters "${QPA_SAC_ITERS:-30}" --precision f16 \
+      timeout "${QPA_BENCH_S:-250}" python -m qpa bench --device "$dev" --runs 15 --iters "${QPA_SAC_ITERS:-30}" --precision f16 \
       --no-reward --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-10}" --out "$OUT/autotune_$level.md" "$@" 2>&1 | stamp > "$OUT/autotune_$level.log"
     echo "$level: $(( $(date +%s) - t0 )) s wall" >> "$OUT/autotune_wall.txt"
   done
@@ -287,7 +323,7 @@ iteration)
   # the call (session 8, H200, mjx: seed 1000 + unsupervised 1000 + 300 steps did not fit 535 s on a cold
   # box; 500 + 500 + 100 took 229 s on a warm one)
   for prec in ${QPA_PRECISION:-f32}; do
-    timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device vulkan --runs 15 --iters 5 --precision "$prec" --no-reward \
+    timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device "$dev" --runs 15 --iters 5 --precision "$prec" --no-reward \
       --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
       --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 \
       --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration_$prec.md" "$@" 2>&1 \
@@ -389,7 +425,7 @@ train)
     (sleep $((s + grace)) && { echo "$(date +%s) groups still running $grace s after the SIGTERM: killed"; pkill -KILL -f "$groups"; } >> "$OUT/sweep.log") &
     local watchdog=$!
     # (without the line MJX prints in each dm_control worker where MuJoCo Warp is missing: ~60 a call)
-    timeout -s TERM -k "$grace" "$s" python -m qpa "$@" "${par[@]}" --device vulkan --quiet 2>&1 | grep --line-buffered -v '^Failed to import' \
+    timeout -s TERM -k "$grace" "$s" python -m qpa "$@" "${par[@]}" --device "$dev" --quiet 2>&1 | grep --line-buffered -v '^Failed to import' \
       | stamp >> "$OUT/sweep.log"
     kill $watchdog 2>/dev/null
     touch "$sw".snapshots-stop; wait $snapshots
@@ -421,7 +457,7 @@ train)
   # shapes (kernels the sweep compiled, in the kernel cache), then the floor's (bench --kernels);
   # QPA_KERNELS_ARGS adds arguments (e.g. --adam-kernel: the Adam kernel's check and timings first)
   if [ -n "${QPA_KERNELS_S:-}" ]; then
-    timeout "$QPA_KERNELS_S" python -m qpa bench --device vulkan --runs 5 --iters 10 --precision f16 --no-reward --kernels ${QPA_KERNELS_ARGS:-} \
+    timeout "$QPA_KERNELS_S" python -m qpa bench --device "$dev" --runs 5 --iters 10 --precision f16 --no-reward --kernels ${QPA_KERNELS_ARGS:-} \
       --matmul 1024 --row-cap-s 5 --out "$OUT/kernels.md" 2>&1 | stamp > "$OUT/kernels.log"
   fi
   ;;

@@ -2,7 +2,7 @@
 # The shell of `bench/gpu_call.sh train` on this machine, before device time is spent on it: the stage's own
 # lines (taken from gpu_call.sh, not copied) run a short nav2d SURF sweep, stop it at QPA_TRAIN_S, resume it in
 # fresh processes for QPA_TRAIN_RESUME_S, and pack the runs archive; a stand-in `python` runs this checkout's
-# CPU build of qpa where the stage asks for `python -m qpa ... --device vulkan`. Fails unless the archive has
+# CPU build of qpa where the stage asks for `python -m qpa ... --device "$dev"` (here cpu). Fails unless the archive has
 # both parts' group logs, the second part resumed from where the first stopped, and the processes' ps.log.
 # With QPA_CHECK_CPU=N (e.g. 5) the stage's check beside the sweep runs too, and must save its SAC line.
 # Usage: bash bench/train_stage_on_cpu.sh [qpa binary] (default $CARGO_TARGET_DIR/debug/qpa, as `cargo test` builds it)
@@ -17,12 +17,12 @@ mkdir -p "$work/bin" "$work/out"
 cat > "$work/bin/python" <<EOF
 #!/usr/bin/env bash
 [ "\$1" = -m ] && shift 2
-args=(); for a in "\$@"; do [ "\$a" = vulkan ] && a=cpu; args+=("\$a"); done
-exec "$qpa" "\${args[@]}"
+exec "$qpa" "\$@"
 EOF
 chmod +x "$work/bin/python"
 {
   echo 'set -uo pipefail'
+  echo 'dev=cpu'
   sed -n '/^stamp()/p' bench/gpu_call.sh
   sed -n '/^start_check()/,/^}/p;/^sac_f16_rows()/,/^}/p' bench/gpu_call.sh
   echo 'case train in'

@@ -139,16 +139,18 @@ fn random(n: usize, seed: u64) -> Vec<f32> {
 
 /// Run the workloads and write the table.
 pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result<()> {
-    let on_a_gpu = choice != DeviceChoice::Cpu && cfg!(any(feature = "wgpu", feature = "vulkan"));
+    let on_a_gpu = choice != DeviceChoice::Cpu && cfg!(any(feature = "wgpu", feature = "vulkan", feature = "cuda"));
     if spec.kernels && !on_a_gpu {
         anyhow::bail!(
-            "--kernels lists the GPU kernels of an update: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)"
+            "--kernels lists the GPU kernels of an update: it needs --device cuda, vulkan or wgpu in a GPU build (cargo feature cuda, vulkan or wgpu)"
         );
     }
     if spec.adam_kernel && !on_a_gpu {
-        anyhow::bail!("--adam-kernel runs a GPU kernel: it needs --device wgpu or vulkan in a GPU build (cargo feature wgpu or vulkan)");
+        anyhow::bail!(
+            "--adam-kernel runs a GPU kernel: it needs --device cuda, vulkan or wgpu in a GPU build (cargo feature cuda, vulkan or wgpu)"
+        );
     }
-    let device = select(choice, false)?;
+    let device = crate::device_setup::select(choice)?;
     let name = describe(&device);
     let mut md = String::new();
     let argv: Vec<String> = std::env::args().collect();

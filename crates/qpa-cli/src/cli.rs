@@ -30,7 +30,7 @@ enum Command {
         /// Parent directory of the run directories.
         #[arg(long, default_value = "runs")]
         out: PathBuf,
-        /// Compute device: cpu (flex), wgpu or vulkan (GPU builds).
+        /// Compute device: cpu (flex), or in GPU builds cuda (NVIDIA), vulkan or wgpu.
         #[arg(long, default_value = "cpu")]
         device: String,
         /// No progress bar.
@@ -96,7 +96,7 @@ enum Command {
     /// Time fixed workloads on a device: matmul peak, batched SAC updates at paper sizes, reward-model
     /// training and whole-buffer relabelling. Writes a markdown table.
     Bench {
-        /// Compute device: cpu (flex), wgpu or vulkan (GPU builds).
+        /// Compute device: cpu (flex), or in GPU builds cuda (NVIDIA), vulkan or wgpu.
         #[arg(long, default_value = "cpu")]
         device: String,
         /// Run counts R to time the SAC update at.

@@ -5,6 +5,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod csvlog;
+pub mod device_setup;
 pub mod distribute;
 mod env_backend;
 pub mod human;
@@ -42,7 +43,7 @@ pub(crate) fn stderr_is_a_log() -> bool {
 pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
     let sources = sweep::read_sources(configs)?;
     let labelled = sweep::plans(&sources, sets)?;
-    let device = qpa_learn::device::select(device, false)?;
+    let device = device_setup::select(device)?;
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     human::check(&all)?;
     train::create_run_dirs(out, &all)?;
@@ -60,7 +61,7 @@ pub fn run_sweep(
     progress: bool,
     checkpoint_every: u64,
 ) -> Result<Vec<train::RunSummary>> {
-    let device = qpa_learn::device::select(device, false)?;
+    let device = device_setup::select(device)?;
     let labelled = prepare_sweep(configs, sets, out, checkpoint_every)?;
     train_groups(&labelled, out, &device, progress, Some(checkpoint_every), None)
 }
@@ -93,7 +94,7 @@ pub fn resume_sweep(dir: &Path, device: DeviceChoice, progress: bool, group: Opt
             anyhow::bail!("--group {k}: the sweep in {} has {n} groups (0 to {})", dir.display(), n - 1);
         }
     }
-    let device = qpa_learn::device::select(device, false)?;
+    let device = device_setup::select(device)?;
     train_groups(&labelled, dir, &device, progress, Some(manifest.checkpoint_every), group)
 }
 

@@ -1,6 +1,7 @@
-//! Device selection: the one place that turns `--device cpu|wgpu|vulkan` into a burn device, and refuses a
-//! software adapter (llvmpipe, lavapipe, SwiftShader) where a GPU was asked for: wgpu falls back to one
-//! silently on a machine without a Vulkan loader.
+//! Device selection: the one place that turns `--device cpu|cuda|vulkan|wgpu` into a burn device. It refuses a
+//! software adapter (llvmpipe, lavapipe, SwiftShader) where a GPU was asked for (wgpu falls back to one
+//! silently on a machine without a Vulkan loader), and a CUDA machine that lacks a piece the backend loads at
+//! run time ([`crate::cuda_install`]).
 
 use burn::tensor::Device;
 
@@ -13,8 +14,10 @@ pub enum DeviceChoice {
     Cpu,
     /// wgpu with the WGSL compiler (cargo feature `wgpu`).
     Wgpu,
-    /// wgpu pinned to Vulkan, SPIR-V compiler (cargo feature `vulkan`).
+    /// wgpu pinned to Vulkan, SPIR-V compiler (cargo feature `vulkan`): the portable GPU path (AMD, Intel).
     Vulkan,
+    /// burn's CUDA backend, CUDA C++ through NVRTC (cargo feature `cuda`): the fast path on NVIDIA GPUs.
+    Cuda,
 }
 
 impl std::str::FromStr for DeviceChoice {
@@ -24,7 +27,8 @@ impl std::str::FromStr for DeviceChoice {
             "cpu" => Ok(DeviceChoice::Cpu),
             "wgpu" => Ok(DeviceChoice::Wgpu),
             "vulkan" => Ok(DeviceChoice::Vulkan),
-            other => Err(LearnError::Device(format!("unknown device `{other}` (expected cpu, wgpu or vulkan)"))),
+            "cuda" => Ok(DeviceChoice::Cuda),
+            other => Err(LearnError::Device(format!("unknown device `{other}` (expected cpu, cuda, vulkan or wgpu)"))),
         }
     }
 }
@@ -41,8 +45,8 @@ pub fn select(choice: DeviceChoice, allow_software: bool) -> Result<Device> {
     let allow_software = allow_software || std::env::var_os(ALLOW_SOFTWARE_VAR).is_some();
     let device = match choice {
         DeviceChoice::Cpu => return Ok(Device::flex().autodiff()),
-        DeviceChoice::Wgpu => gpu_device(false)?,
-        DeviceChoice::Vulkan => gpu_device(true)?,
+        DeviceChoice::Wgpu | DeviceChoice::Vulkan => gpu_device(choice)?,
+        DeviceChoice::Cuda => return Ok(cuda_device()?.autodiff()),
     };
     let name = describe(&device);
     let lower = name.to_lowercase();
@@ -57,7 +61,7 @@ pub fn select(choice: DeviceChoice, allow_software: bool) -> Result<Device> {
 
 /// The adapter's name as burn reports it.
 pub fn describe(device: &Device) -> String {
-    #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+    #[cfg(feature = "gpu")]
     if let Some(id) = device.identity() {
         return format!("{id:?}");
     }
@@ -132,22 +136,42 @@ fn configure_cubecl() {
 #[cfg(not(feature = "kernel-cache"))]
 fn configure_cubecl() {}
 
-#[allow(unused_variables)]
-fn gpu_device(vulkan: bool) -> Result<Device> {
+/// The error of a build without `choice`'s backend.
+fn not_built(choice: DeviceChoice) -> LearnError {
+    let feature = format!("{choice:?}").to_lowercase();
+    LearnError::Device(format!("this build has no {feature} backend: rebuild with `--features {feature}`"))
+}
+
+fn gpu_device(choice: DeviceChoice) -> Result<Device> {
     configure_cubecl();
     #[cfg(feature = "vulkan")]
-    if vulkan {
+    if choice == DeviceChoice::Vulkan {
         return Ok(Device::vulkan(gpu_kind()?));
     }
     #[cfg(feature = "wgpu")]
-    if !vulkan {
+    if choice == DeviceChoice::Wgpu {
         return Ok(Device::wgpu(gpu_kind()?));
     }
-    Err(LearnError::Device(format!(
-        "this build has no {} backend: rebuild with `--features {}`",
-        if vulkan { "vulkan" } else { "wgpu" },
-        if vulkan { "vulkan" } else { "wgpu" }
-    )))
+    Err(not_built(choice))
+}
+
+/// The CUDA device `QPA_GPU` names (default 0). Call [`crate::cuda_install::locate`] (and load what it found)
+/// first: the backend opens the driver and NVRTC lazily, and panics on the first kernel where one is missing.
+fn cuda_device() -> Result<Device> {
+    configure_cubecl();
+    #[cfg(feature = "cuda")]
+    {
+        let index = match std::env::var(GPU_INDEX_VAR) {
+            Ok(v) => v
+                .trim()
+                .parse::<usize>()
+                .map_err(|_| LearnError::Device(format!("{GPU_INDEX_VAR}={v}: expected a GPU index (0, 1, ...)")))?,
+            Err(_) => 0,
+        };
+        Ok(Device::cuda(index))
+    }
+    #[cfg(not(feature = "cuda"))]
+    Err(not_built(DeviceChoice::Cuda))
 }
 
 /// The largest storage buffer wgpu binds, in bytes (wgpu-hal's cap; cubecl lifts it only with 64-bit shader
@@ -161,15 +185,16 @@ pub fn sac_largest_tensor_bytes(runs: usize, batch: usize, hidden: usize) -> u64
 }
 
 /// An error naming the group's size, the sizes that set it and the most runs that fit, where `runs` runs of
-/// SAC at `batch` × `hidden` need a tensor over [`MAX_GPU_BINDING`] on a GPU `device` (session 19: R = 256 at
-/// the paper's 1024 × 1024 failed inside burn with `can't allocate buffer`). The CPU has no such cap.
+/// SAC at `batch` × `hidden` need a tensor over [`MAX_GPU_BINDING`] on a wgpu (Vulkan) `device` (R = 256 at
+/// the paper's 1024 × 1024 fails inside burn with `can't allocate buffer`). The CPU has no such cap.
 pub fn check_sac_group_fits(device: &Device, runs: usize, batch: usize, hidden: usize) -> Result<()> {
+    // (wgpu's cap: a CUDA device, whose fingerprint is its PTX target, has none)
     let on_gpu = {
-        #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+        #[cfg(feature = "gpu")]
         {
-            device.identity().is_some()
+            device.identity().is_some_and(|id| !id.fingerprint.starts_with("ptx"))
         }
-        #[cfg(not(any(feature = "wgpu", feature = "vulkan")))]
+        #[cfg(not(feature = "gpu"))]
         {
             let _ = device;
             false
@@ -198,7 +223,7 @@ mod group_size_tests {
 
     #[test]
     fn a_group_whose_critic_activations_pass_the_gpu_binding_is_refused_with_its_sizes() {
-        // session 19 on an H100: R = 255 trained at the paper's sizes, R = 256 failed at exactly 2^31 bytes
+        // on an H100 over Vulkan R = 255 trained at the paper's sizes, R = 256 failed at exactly 2^31 bytes
         assert_eq!(sac_largest_tensor_bytes(256, 1024, 1024), 1 << 31);
         assert!(check_sac_group_bytes(true, 255, 1024, 1024).is_ok());
         let err = check_sac_group_bytes(true, 256, 1024, 1024).unwrap_err().to_string();

@@ -126,7 +126,7 @@ pub fn summarize(launches: &[Launch]) -> KernelSummary {
 /// [`phase`] each was launched in). `pass` must end with a read-back (so its kernels have run when it
 /// returns). Timing each launch costs the issuing thread a round trip, so time the same pass unobserved for
 /// its wall-clock.
-#[cfg(any(feature = "wgpu", feature = "vulkan"))]
+#[cfg(feature = "gpu")]
 pub fn profile<T>(phases: bool, pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
     use cubecl_runtime::logging::{LaunchObservation, LaunchObserver, ProfileDuration, TimingMethod, TimingRequest};
     use std::sync::Arc;
@@ -181,9 +181,9 @@ pub fn profile<T>(phases: bool, pass: impl FnOnce() -> T) -> crate::Result<(T, V
 }
 
 /// A CPU-only build launches no cubecl kernel: an error, and `pass` does not run.
-#[cfg(not(any(feature = "wgpu", feature = "vulkan")))]
+#[cfg(not(feature = "gpu"))]
 pub fn profile<T>(_phases: bool, _pass: impl FnOnce() -> T) -> crate::Result<(T, Vec<Launch>)> {
-    Err(crate::LearnError::Device("kernel profiles need a GPU build (cargo feature wgpu or vulkan)".into()))
+    Err(crate::LearnError::Device("kernel profiles need a GPU build (cargo feature cuda, vulkan or wgpu)".into()))
 }
 
 /// A kernel's type name without module paths (`burn_cubecl::kernel::Foo<F32, ...>` → `Foo<F32, ...>`).
@@ -204,7 +204,7 @@ pub fn short_name(full: &str) -> String {
 }
 
 /// Poll `fut` on this thread until it is ready, parking between polls.
-#[cfg(any(feature = "wgpu", feature = "vulkan"))]
+#[cfg(feature = "gpu")]
 fn block_on<F: std::future::Future>(fut: F) -> F::Output {
     use std::sync::Arc;
     use std::task::{Context, Poll, Wake, Waker};

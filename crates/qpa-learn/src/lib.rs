@@ -2,6 +2,7 @@
 //! parameter and optimizer state). Backend-agnostic: the device is a runtime value picked once, by the
 //! binary, through [`device::select`].
 
+pub mod cuda_install;
 pub mod device;
 pub mod entropy;
 pub mod error;

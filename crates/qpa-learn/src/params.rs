@@ -205,7 +205,7 @@ impl MaskedAdam {
             all_active,
             scale,
             cols: None,
-            #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+            #[cfg(feature = "gpu")]
             kernel_slots: None,
         };
         module.map(&mut mapper)
@@ -224,7 +224,7 @@ struct AdamMapper<'a> {
     /// (mask, lr_t, eps_t) as `[slots, 1, 1]` tensors, uploaded once per step.
     cols: Option<(Tensor<3>, Tensor<3>, Tensor<3>)>,
     /// The same coefficients for the hand-written kernel (see [`set_adam_kernel`]), uploaded once per step.
-    #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+    #[cfg(feature = "gpu")]
     kernel_slots: Option<qpa_kernels::AdamSlots>,
 }
 
@@ -241,12 +241,12 @@ pub fn set_adam_kernel(on: bool) {
     ADAM_KERNEL.store(if on { 2 } else { 1 }, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// Whether the hand-written Adam kernel can step on `device`: a GPU build (feature `wgpu` or `vulkan`) on a
+/// Whether the hand-written Adam kernel can step on `device`: a GPU build (feature `cuda`, `vulkan` or `wgpu`) on a
 /// cubecl device.
 pub fn adam_kernel_runs_on(#[allow(unused)] device: &burn::tensor::Device) -> bool {
-    #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+    #[cfg(feature = "gpu")]
     return qpa_kernels::runs_on(device);
-    #[cfg(not(any(feature = "wgpu", feature = "vulkan")))]
+    #[cfg(not(feature = "gpu"))]
     false
 }
 
@@ -275,7 +275,7 @@ impl ModuleMapper for AdamMapper<'_> {
         let (b1, b2) = (self.adam.beta1, self.adam.beta2);
         let grad = rank3(grad.detach());
         let (m, v) = self.adam.moments.remove(&id).unwrap_or_else(|| (grad.zeros_like(), grad.zeros_like()));
-        #[cfg(any(feature = "wgpu", feature = "vulkan"))]
+        #[cfg(feature = "gpu")]
         if adam_kernel() && adam_kernel_runs_on(&device) {
             let kernel_slots =
                 self.kernel_slots.get_or_insert_with(|| qpa_kernels::AdamSlots::new(&self.lr_t, &self.eps_t, &self.mask, &device));
