@@ -122,11 +122,14 @@ fn find_prefixed(dir: &Path, prefix: &str) -> Option<PathBuf> {
     names.into_iter().next()
 }
 
+/// The directories of `dirs` that exist, for an error message (the search tries more: every place a
+/// library could be, most of which a given machine does not have).
 fn listed(dirs: &[PathBuf]) -> String {
-    if dirs.is_empty() {
-        return "(nowhere: no directory to search)".into();
+    let existing: Vec<String> = dirs.iter().filter(|d| d.is_dir()).map(|d| d.display().to_string()).collect();
+    if existing.is_empty() {
+        return format!("none of the {} directories searched exists", dirs.len());
     }
-    dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+    existing.join(", ")
 }
 
 /// Find the driver, NVRTC and the CUDA headers along `search`; an error names every missing piece and where
@@ -135,18 +138,20 @@ pub fn locate(search: &SearchPath) -> Result<CudaInstall> {
     let mut missing: Vec<String> = Vec::new();
     let driver = find_in(&search.lib_dirs, "libcuda.so.1");
     if driver.is_none() {
-        missing.push(format!(
-            "the NVIDIA driver library libcuda.so.1 (is this a machine with an NVIDIA GPU and its driver?), looked in: {}",
-            listed(&search.lib_dirs)
-        ));
+        missing.push("the NVIDIA driver library libcuda.so.1 (is this a machine with an NVIDIA GPU and its driver?)".to_string());
     }
     let nvrtc_name = format!("libnvrtc.so.{NVRTC_MAJOR}");
     let nvrtc = find_in(&search.lib_dirs, &nvrtc_name);
     if nvrtc.is_none() {
         missing.push(format!(
             "NVRTC {nvrtc_name} (CUDA {NVRTC_MAJOR}'s run-time compiler: `pip install nvidia-cuda-nvrtc` for CUDA \
-             {NVRTC_MAJOR}, which PyTorch's CUDA {NVRTC_MAJOR} wheels already install, or a CUDA {NVRTC_MAJOR} toolkit), \
-             looked in: {}",
+             {NVRTC_MAJOR}, which PyTorch's CUDA {NVRTC_MAJOR} wheels already install, or a CUDA {NVRTC_MAJOR} toolkit)"
+        ));
+    }
+    if !missing.is_empty() {
+        missing.push(format!(
+            "(libraries are looked for in LD_LIBRARY_PATH, the nvidia/cu{NVRTC_MAJOR}/lib of Python's sys.path, the CUDA roots' \
+             lib64, the loader's cache and the driver's usual directories; of these, this machine has: {})",
             listed(&search.lib_dirs)
         ));
     }
@@ -160,7 +165,7 @@ pub fn locate(search: &SearchPath) -> Result<CudaInstall> {
             "the CUDA headers NVRTC compiles the kernels against (a CUDA {NVRTC_MAJOR} toolkit: its include/ needs {}): \
              CUDA_PATH is unset and none of {} exists; install the toolkit or set CUDA_PATH to its root",
             REQUIRED_HEADERS.join(", "),
-            listed(&search.default_roots)
+            search.default_roots.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
         )),
         Some(root) => {
             let include = root.join("include");
@@ -178,7 +183,7 @@ pub fn locate(search: &SearchPath) -> Result<CudaInstall> {
     }
     match (driver, nvrtc, cuda_root) {
         (Some(driver), Some(nvrtc), Some(cuda_root)) if missing.is_empty() => Ok(CudaInstall { driver, nvrtc, nvrtc_builtins, cuda_root }),
-        _ => Err(LearnError::Device(format!("--device cuda cannot start: missing {}", missing.join("; and ")))),
+        _ => Err(LearnError::Device(format!("--device cuda cannot start: missing {}", missing.join("; ")))),
     }
 }
 
@@ -234,13 +239,13 @@ mod tests {
         let search = SearchPath { lib_dirs: vec![drv.clone()], cuda_path: Some(root.clone()), default_roots: vec![] };
         let err = locate(&search).unwrap_err().to_string();
         assert!(err.contains("--device cuda cannot start"), "{err}");
-        assert!(err.contains("libnvrtc.so.13") && err.contains(&format!("looked in: {}", drv.display())), "{err}");
+        assert!(err.contains("libnvrtc.so.13") && err.contains(&format!("this machine has: {}", drv.display())), "{err}");
         assert!(err.contains("crt/mma.h") && err.contains("CUDA_PATH's include/"), "{err}");
         assert!(!err.contains("libcuda.so.1 ("), "the driver was found: {err}");
         // nothing at all: the driver too, and the default roots listed
         let none = SearchPath { lib_dirs: vec![], cuda_path: None, default_roots: vec![tmp.join("nowhere")] };
         let err = locate(&none).unwrap_err().to_string();
-        assert!(err.contains("libcuda.so.1") && err.contains("no directory to search"), "{err}");
+        assert!(err.contains("libcuda.so.1") && err.contains("none of the 0 directories searched exists"), "{err}");
         assert!(err.contains("CUDA_PATH is unset") && err.contains(&tmp.join("nowhere").display().to_string()), "{err}");
         std::fs::remove_dir_all(&tmp).unwrap();
     }

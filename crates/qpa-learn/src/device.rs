@@ -218,8 +218,32 @@ fn check_sac_group_bytes(on_gpu: bool, runs: usize, batch: usize, hidden: usize)
 }
 
 #[cfg(test)]
-mod group_size_tests {
+mod tests {
     use super::*;
+
+    #[test]
+    fn each_device_name_parses_and_an_unknown_one_is_refused_listing_them() {
+        let parsed: Vec<DeviceChoice> = ["cpu", "cuda", "vulkan", "wgpu"].iter().map(|d| d.parse().unwrap()).collect();
+        assert_eq!(parsed, [DeviceChoice::Cpu, DeviceChoice::Cuda, DeviceChoice::Vulkan, DeviceChoice::Wgpu]);
+        let err = "metal".parse::<DeviceChoice>().unwrap_err().to_string();
+        assert!(err.contains("unknown device `metal`") && err.contains("cpu, cuda, vulkan or wgpu"), "{err}");
+    }
+
+    #[test]
+    fn a_gpu_device_this_build_lacks_names_the_feature_to_rebuild_with() {
+        for (choice, feature, built) in [
+            (DeviceChoice::Cuda, "cuda", cfg!(feature = "cuda")),
+            (DeviceChoice::Vulkan, "vulkan", cfg!(feature = "vulkan")),
+            (DeviceChoice::Wgpu, "wgpu", cfg!(feature = "wgpu")),
+        ] {
+            if built {
+                continue;
+            }
+            let err = select(choice, false).unwrap_err().to_string();
+            assert!(err.contains(&format!("no {feature} backend: rebuild with `--features {feature}`")), "{err}");
+        }
+        assert!(select(DeviceChoice::Cpu, false).is_ok());
+    }
 
     #[test]
     fn a_group_whose_critic_activations_pass_the_gpu_binding_is_refused_with_its_sizes() {
