@@ -5,14 +5,13 @@
 //! The browser test needs Debian's `chromium` and `npm ci` in tests/browser (tests/run.sh does both).
 
 use std::io::{BufRead, BufReader};
-use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
 use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
-use qpa_human::client::{answer, request};
+use qpa_human::client::Page;
 
 use crate::util::{plans, qpa, write};
 
@@ -95,7 +94,12 @@ fn a_person_labels_whole_sessions_in_the_browser_and_the_buffer_holds_exactly_th
         .output()
         .expect("node runs");
     assert!(out.status.success(), "the browser script failed");
-    let clicks: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let (probes, clicks): (Vec<_>, Vec<_>) = lines.into_iter().partition(|l| l.get("refused").is_some());
+    // the page's own origin, without the token and with a wrong one: 403 to both answers and to the state
+    assert_eq!(probes.len(), 1, "{probes:?}");
+    assert_eq!(probes[0]["refused"], serde_json::json!([403, 403, 403]), "{probes:?}");
+    assert_eq!(probes[0]["answered_before"], probes[0]["answered_after"], "a refused answer is not counted");
     let chosen: Vec<&str> = clicks.iter().map(|c| c["choice"].as_str().unwrap()).collect();
     assert_eq!(chosen, ["left", "cant_tell", "right", "right", "left"]);
 
@@ -118,21 +122,21 @@ fn a_person_labels_whole_sessions_in_the_browser_and_the_buffer_holds_exactly_th
     assert_eq!(log, chosen, "every click is in the run's label log");
 }
 
-/// A `qpa train` child with the page on a free port; returns it and the page's address.
-fn spawn_trainer(cfg: &Path, out: &Path, labels: &Path) -> (Child, SocketAddr) {
+/// A `qpa train` child with the page on a free port; returns it and the page (address and token).
+fn spawn_trainer(cfg: &Path, out: &Path, labels: &Path) -> (Child, Page) {
     let mut cmd = Command::new(qpa());
     cmd.arg("--set").arg(format!("teacher.labels=\"{}\"", labels.display()));
     spawn(cmd, cfg, out)
 }
 
 /// `cmd` (the `qpa` binary with `--set`s and environment) training `cfg` into `out`.
-fn spawn(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketAddr) {
-    let (child, addr, _) = spawn_keeping_stderr(cmd, cfg, out);
-    (child, addr)
+fn spawn(cmd: Command, cfg: &Path, out: &Path) -> (Child, Page) {
+    let (child, page, _) = spawn_keeping_stderr(cmd, cfg, out);
+    (child, page)
 }
 
 /// [`spawn`], also collecting the child's later stderr lines.
-fn spawn_keeping_stderr(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketAddr, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
+fn spawn_keeping_stderr(cmd: Command, cfg: &Path, out: &Path) -> (Child, Page, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
     let mut full = Command::new(cmd.get_program());
     full.args(["train", "--quiet", "--config"]).arg(cfg).arg("--out").arg(out).args(cmd.get_args());
     for (k, v) in cmd.get_envs() {
@@ -142,10 +146,10 @@ fn spawn_keeping_stderr(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketA
     }
     let mut child = full.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr = loop {
+    let page = loop {
         let line = lines.next().expect("the trainer printed the page's address").unwrap();
-        if let Some(rest) = line.strip_prefix("labelling page: http://") {
-            break rest.split('/').next().unwrap().parse().unwrap();
+        if let Some(rest) = line.strip_prefix("labelling page: ") {
+            break Page::from_url(rest.split_whitespace().next().unwrap()).unwrap_or_else(|| panic!("an address with a token: {line}"));
         }
         assert!(!line.starts_with("error"), "{line}");
     };
@@ -153,14 +157,14 @@ fn spawn_keeping_stderr(cmd: Command, cfg: &Path, out: &Path) -> (Child, SocketA
     let kept = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
     let k = kept.clone();
     std::thread::spawn(move || lines.map_while(|l| l.ok()).for_each(|l| k.lock().unwrap().push(l)));
-    (child, addr, kept)
+    (child, page, kept)
 }
 
 /// The page's state, once a pair is open.
-fn next_pair(addr: SocketAddr) -> serde_json::Value {
+fn next_pair(page: &Page) -> serde_json::Value {
     let start = Instant::now();
     loop {
-        let r = request(addr, "GET", "/api/state", &[], None).unwrap();
+        let r = page.get("/api/state").unwrap();
         let v: serde_json::Value = serde_json::from_str(&r.body).unwrap();
         if !v["next"].is_null() {
             return v;
@@ -177,10 +181,10 @@ fn a_sigint_while_the_page_waits_withdraws_the_session_and_stops_the_trainer_kee
     let labels = tmp.path().join("labels.jsonl");
     let mut cmd = Command::new(qpa());
     cmd.arg("--set").arg(format!("teacher.labels=\"{}\"", labels.display()));
-    let (mut child, addr, stderr) = spawn_keeping_stderr(cmd, &cfg, &tmp.path().join("a"));
-    let v = next_pair(addr);
-    assert_eq!(answer(addr, v["next"]["id"].as_str().unwrap(), "left", None).unwrap().status, 200);
-    let open = next_pair(addr)["next"]["id"].as_str().unwrap().to_string();
+    let (mut child, page, stderr) = spawn_keeping_stderr(cmd, &cfg, &tmp.path().join("a"));
+    let v = next_pair(&page);
+    assert_eq!(page.answer(v["next"]["id"].as_str().unwrap(), "left").unwrap().status, 200);
+    let open = next_pair(&page)["next"]["id"].as_str().unwrap().to_string();
     assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
     let status = child.wait().unwrap();
     std::thread::sleep(Duration::from_millis(100)); // the last stderr lines
@@ -189,7 +193,7 @@ fn a_sigint_while_the_page_waits_withdraws_the_session_and_stops_the_trainer_kee
     assert!(said.contains("stopped by SIGINT at step") && said.contains("during a labelling session"), "{said}");
     assert_eq!(log_records(&labels).len(), 1, "the answer given is kept");
     // the page went with the trainer: the open pair can no longer be answered
-    assert!(answer(addr, &open, "right", None).is_err());
+    assert!(page.answer(&open, "right").is_err());
 }
 
 #[test]
@@ -198,12 +202,12 @@ fn a_killed_trainer_loses_no_acknowledged_label_and_is_not_asked_them_again() {
     let cfg = write(tmp.path(), "human.toml", HUMAN_NAV2D);
     let labels = tmp.path().join("labels.jsonl");
 
-    let (mut first, addr) = spawn_trainer(&cfg, &tmp.path().join("a"), &labels);
+    let (mut first, page) = spawn_trainer(&cfg, &tmp.path().join("a"), &labels);
     let mut acked = vec![];
     for choice in ["left", "right"] {
-        let v = next_pair(addr);
+        let v = next_pair(&page);
         let id = v["next"]["id"].as_str().unwrap().to_string();
-        assert_eq!(answer(addr, &id, choice, None).unwrap().status, 200);
+        assert_eq!(page.answer(&id, choice).unwrap().status, 200);
         acked.push(choice);
     }
     first.kill().unwrap(); // SIGKILL, mid-session (one pair of the first session is open)
@@ -211,16 +215,16 @@ fn a_killed_trainer_loses_no_acknowledged_label_and_is_not_asked_them_again() {
     let kept = log_records(&labels);
     assert_eq!(kept.iter().map(|r| r["choice"].as_str().unwrap()).collect::<Vec<_>>(), acked, "every acknowledged label is on disk");
 
-    let (mut second, addr) = spawn_trainer(&cfg, &tmp.path().join("b"), &labels);
-    let v = next_pair(addr);
+    let (mut second, page) = spawn_trainer(&cfg, &tmp.path().join("b"), &labels);
+    let v = next_pair(&page);
     assert_eq!(v["next"]["query"], 2, "the two answered pairs are not asked again");
     assert_eq!((v["sessions"][0]["reused"].as_u64(), v["sessions"][0]["answered"].as_u64()), (Some(2), Some(2)));
     let mut asked = 0;
     while second.try_wait().unwrap().is_none() {
-        let Ok(r) = request(addr, "GET", "/api/state", &[], None) else { break };
+        let Ok(r) = page.get("/api/state") else { break };
         let v: serde_json::Value = serde_json::from_str(&r.body).unwrap_or_default();
         if let Some(id) = v["next"]["id"].as_str() {
-            assert_eq!(answer(addr, id, "right", None).unwrap().status, 200);
+            assert_eq!(page.answer(id, "right").unwrap().status, 200);
             asked += 1;
         }
         std::thread::sleep(Duration::from_millis(20));
@@ -309,19 +313,19 @@ fn walker_segments_are_rendered_by_mujoco_and_served_from_the_run_directory() {
     ] {
         cmd.args(["--set", s]);
     }
-    let (mut child, addr) = spawn(cmd, &cfg, &tmp.path().join("runs"));
-    let v = next_pair(addr);
+    let (mut child, page) = spawn(cmd, &cfg, &tmp.path().join("runs"));
+    let v = next_pair(&page);
     let pair = &v["next"];
     assert_eq!((pair["left"]["kind"].as_str(), pair["left"]["frames"].as_u64()), (Some("strip"), Some(4)));
     let id = pair["id"].as_str().unwrap().to_string();
-    let img = request(addr, "GET", &format!("/media/{id}/left"), &[], None).unwrap();
+    let img = page.get(&format!("/media/{id}/left")).unwrap();
     assert_eq!(img.status, 200);
     assert!(img.body.contains("PNG\r\n"), "a PNG comes back");
     let run = tmp.path().join("runs").join(plans(&text, &["run.seeds=[0]", "query.max_feedback=2"])[0].dir_name());
     assert!(run.join("media/session-1/pair-0-left.png").is_file() && run.join("media/session-1/pair-1-right.png").is_file());
     for choice in ["left", "right"] {
-        let v = next_pair(addr);
-        assert_eq!(answer(addr, v["next"]["id"].as_str().unwrap(), choice, None).unwrap().status, 200);
+        let v = next_pair(&page);
+        assert_eq!(page.answer(v["next"]["id"].as_str().unwrap(), choice).unwrap().status, 200);
     }
     assert!(child.wait().unwrap().success());
     let s = sessions(&run);

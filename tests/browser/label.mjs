@@ -56,6 +56,20 @@ try {
       await page.screenshot({ path: opts.screenshot });
     }
     const before = Number(await page.evaluate(() => document.body.dataset.answered));
+    if (i === 0) {
+      // the same answer from this origin without the page's token, and with a wrong one: refused, nothing kept
+      const refused = await page.evaluate(async (pair) => {
+        const post = (headers) => fetch("/api/label", {
+          method: "POST",
+          headers: { "Content-Type": "application/json", ...headers },
+          body: JSON.stringify({ id: pair, choice: "left" }),
+        }).then((r) => r.status);
+        const state = await fetch("/api/state").then((r) => r.status);
+        return [await post({}), await post({ "X-Qpa-Token": "0".repeat(32) }), state];
+      }, id);
+      const after = Number(await page.evaluate(() => document.body.dataset.answered));
+      process.stdout.write(JSON.stringify({ refused, answered_before: before, answered_after: after }) + "\n");
+    }
     if (i % 2 === 0) await page.click(buttons[letter]);
     else await page.keyboard.press(keys[letter]);
     await page.waitForFunction((n) => Number(document.body.dataset.answered) > n, before);

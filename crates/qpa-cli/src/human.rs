@@ -54,9 +54,7 @@ fn page(bind: IpAddr, port: u16) -> Result<Arc<Hub>> {
     let hub = Arc::new(Hub::new());
     let server = PageServer::start(bind, port, hub.clone()).map_err(|e| anyhow::anyhow!("teacher.bind/teacher.port: {e}"))?;
     eprintln!("labelling page: {}  (training waits for each feedback session)", server.url());
-    if server.token().is_some() {
-        eprintln!("labelling page: listening on {bind}, so the page needs the token in that address");
-    }
+    eprintln!("labelling page: open that address as it is: the page refuses requests without its token");
     *page = Some(Page { hub: hub.clone(), server, bind, port });
     Ok(hub)
 }

@@ -33,12 +33,31 @@ pub fn request(addr: SocketAddr, method: &str, path: &str, headers: &[(&str, &st
     Ok(Reply { status, body: body.to_string() })
 }
 
-/// `POST /api/label` with `{"id": id, "choice": choice}` as JSON.
-pub fn answer(addr: SocketAddr, id: &str, choice: &str, token: Option<&str>) -> std::io::Result<Reply> {
-    let body = serde_json::json!({ "id": id, "choice": choice }).to_string();
-    let mut headers = vec![("Content-Type", "application/json")];
-    if let Some(t) = token {
-        headers.push(("X-Qpa-Token", t));
+/// A running labelling page as the address the trainer prints names it: where it listens and the token
+/// every request must carry.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Page {
+    pub addr: SocketAddr,
+    pub token: String,
+}
+
+impl Page {
+    /// From the page's address, `http://HOST:PORT/?token=TOKEN` (HOST an IP address).
+    pub fn from_url(url: &str) -> Option<Page> {
+        let rest = url.strip_prefix("http://")?;
+        let (host, query) = rest.split_once("/?")?;
+        let token = query.split('&').find_map(|kv| kv.strip_prefix("token="))?;
+        Some(Page { addr: host.parse().ok()?, token: token.to_string() })
     }
-    request(addr, "POST", "/api/label", &headers, Some(&body))
+
+    /// `GET path` with the token.
+    pub fn get(&self, path: &str) -> std::io::Result<Reply> {
+        request(self.addr, "GET", path, &[("X-Qpa-Token", &self.token)], None)
+    }
+
+    /// `POST /api/label` with `{"id": id, "choice": choice}` as JSON, with the token.
+    pub fn answer(&self, id: &str, choice: &str) -> std::io::Result<Reply> {
+        let body = serde_json::json!({ "id": id, "choice": choice }).to_string();
+        request(self.addr, "POST", "/api/label", &[("Content-Type", "application/json"), ("X-Qpa-Token", &self.token)], Some(&body))
+    }
 }

@@ -6,7 +6,7 @@
 //!   the export format and what `teacher.kind = "replay"` plays back.
 //! - [`hub`]: the state the trainer and the page share: open sessions, answers, progress.
 //! - [`server`]: the HTTP side (the page, its JSON API, rendered media), bound to 127.0.0.1 unless told
-//!   otherwise, with a random token on any other address.
+//!   otherwise; every request carries the random token of the page's printed address.
 //!
 //! This crate knows nothing about tasks or learners: the caller turns segments into [`hub::Clip`]s.
 

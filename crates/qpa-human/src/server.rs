@@ -3,10 +3,12 @@
 //! Routes: `GET /` the page; `GET /api/state` the [`View`](crate::hub::View) as JSON; `POST /api/label`
 //! with `{"id": "<pair id>", "choice": "left" | "right" | "cant_tell"}`; `GET /media/<pair id>/<left|right>`
 //! a rendered clip of an open pair. Safety:
-//! - it binds 127.0.0.1 unless told otherwise; on any non-loopback address every request must carry the
-//!   random token printed on the terminal (`?token=` or the `X-Qpa-Token` header), else 403;
-//! - on loopback the `Host` header must name the loopback address (a page elsewhere cannot reach it by
-//!   DNS rebinding); answers must be `application/json` (a cross-site form cannot post them);
+//! - every request must carry the random token printed on the terminal in the page's address (`?token=`
+//!   or the `X-Qpa-Token` header), else 403 and nothing recorded: on loopback too, where any other user or
+//!   program of the machine could otherwise feed the reward model;
+//! - it binds 127.0.0.1 unless told otherwise, and there the `Host` header must name the loopback address
+//!   as well (a page elsewhere cannot reach it by DNS rebinding); answers must be `application/json` (a
+//!   cross-site form cannot post them);
 //! - a malformed answer is 400, an unknown pair 404, a second answer to a pair 409; none changes anything;
 //! - media are looked up by pair, and the file must resolve inside its run directory ([`resolve_media`]).
 
@@ -32,7 +34,7 @@ const MAX_BODY: usize = 4096;
 pub struct PageServer {
     server: Arc<tiny_http::Server>,
     addr: SocketAddr,
-    token: Option<String>,
+    token: String,
     workers: Vec<JoinHandle<()>>,
 }
 
@@ -44,19 +46,19 @@ struct Answer {
 }
 
 impl PageServer {
-    /// Listen on `bind:port` (port 0: any free one). A non-loopback `bind` gets a random token.
+    /// Listen on `bind:port` (port 0: any free one), with a fresh random token.
     pub fn start(bind: IpAddr, port: u16, hub: Arc<Hub>) -> Result<Self> {
         let addr = SocketAddr::new(bind, port);
         let server = tiny_http::Server::http(addr).map_err(|e| HumanError::Bind { addr: addr.to_string(), reason: e.to_string() })?;
         let addr = server.server_addr().to_ip().expect("a TCP listener has an IP address");
-        let token = (!bind.is_loopback()).then(random_token).transpose()?;
+        let token = random_token()?;
         let server = Arc::new(server);
         let workers = (0..WORKERS)
             .map(|_| {
                 let (server, hub, token) = (server.clone(), hub.clone(), token.clone());
                 std::thread::spawn(move || {
                     while let Ok(rq) = server.recv() {
-                        handle(rq, &hub, addr, token.as_deref());
+                        handle(rq, &hub, addr, &token);
                     }
                 })
             })
@@ -68,11 +70,11 @@ impl PageServer {
         self.addr
     }
 
-    pub fn token(&self) -> Option<&str> {
-        self.token.as_deref()
+    pub fn token(&self) -> &str {
+        &self.token
     }
 
-    /// The page's address to open, with the token where one is needed. An unspecified bind address
+    /// The page's address to open, with its token. An unspecified bind address
     /// (0.0.0.0) is shown as this host's loopback; other machines use this host's name.
     pub fn url(&self) -> String {
         let host = match self.addr.ip() {
@@ -80,10 +82,7 @@ impl PageServer {
             IpAddr::V6(ip) => format!("[{ip}]"),
             ip => ip.to_string(),
         };
-        match &self.token {
-            Some(t) => format!("http://{host}:{}/?token={t}", self.addr.port()),
-            None => format!("http://{host}:{}/", self.addr.port()),
-        }
+        format!("http://{host}:{}/?token={}", self.addr.port(), self.token)
     }
 }
 
@@ -138,26 +137,20 @@ fn query_param<'a>(query: &'a str, key: &str) -> Option<&'a str> {
     query.split('&').find_map(|kv| kv.split_once('=').filter(|(k, _)| *k == key).map(|(_, v)| v))
 }
 
-fn handle(mut rq: Request, hub: &Hub, addr: SocketAddr, token: Option<&str>) {
+fn handle(mut rq: Request, hub: &Hub, addr: SocketAddr, token: &str) {
     let url = rq.url().to_string();
     let (path, query) = url.split_once('?').unwrap_or((&url, ""));
-    match token {
-        Some(t) => {
-            let given = header_value(&rq, "X-Qpa-Token").or_else(|| query_param(query, "token"));
-            if !given.is_some_and(|g| same(g, t)) {
-                return error(rq, 403, "missing or wrong token: open the address printed on the trainer's terminal");
-            }
-        }
-        None => {
-            let port = addr.port();
-            let ok = header_value(&rq, "Host").is_some_and(|h| {
-                [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}")]
-                    .iter()
-                    .any(|a| a.eq_ignore_ascii_case(h))
-            });
-            if !ok {
-                return error(rq, 403, "the Host header must be this machine's loopback address");
-            }
+    let given = header_value(&rq, "X-Qpa-Token").or_else(|| query_param(query, "token"));
+    if !given.is_some_and(|g| same(g, token)) {
+        return error(rq, 403, "missing or wrong token: open the address printed on the trainer's terminal");
+    }
+    if addr.ip().is_loopback() {
+        let port = addr.port();
+        let ok = header_value(&rq, "Host").is_some_and(|h| {
+            [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}")].iter().any(|a| a.eq_ignore_ascii_case(h))
+        });
+        if !ok {
+            return error(rq, 403, "the Host header must be this machine's loopback address");
         }
     }
     let method = rq.method().clone();
@@ -260,7 +253,7 @@ mod tests {
         }
     }
 
-    use crate::client::{answer, request};
+    use crate::client::{Page, request};
     use crate::hub::{Pair, SessionRequest};
 
     fn strip(file: &str) -> Clip {
@@ -292,36 +285,44 @@ mod tests {
         (hub, server, asker)
     }
 
+    /// The page as a client reaches it: from its printed address, on loopback.
+    fn page(server: &PageServer) -> Page {
+        let mut page = Page::from_url(&server.url()).unwrap();
+        page.addr = SocketAddr::new("127.0.0.1".parse().unwrap(), server.addr().port());
+        page
+    }
+
     #[test]
     fn bad_submissions_get_a_4xx_and_change_nothing() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(dir.path().join("media")).unwrap();
         std::fs::write(dir.path().join("media/a.png"), b"\x89PNG").unwrap();
         let (hub, server, asker) = serve(dir.path(), "127.0.0.1".parse().unwrap());
-        let addr = server.addr();
-        let json = [("Content-Type", "application/json")];
-        let post = |body: &str, headers: &[(&str, &str)]| request(addr, "POST", "/api/label", headers, Some(body)).unwrap().status;
+        let page = page(&server);
+        let json = [("Content-Type", "application/json"), ("X-Qpa-Token", server.token())];
+        let text = [("Content-Type", "text/plain"), ("X-Qpa-Token", server.token())];
+        let post = |body: &str, headers: &[(&str, &str)]| request(page.addr, "POST", "/api/label", headers, Some(body)).unwrap().status;
         let log = dir.path().join("labels.jsonl");
         let lines = || std::fs::read_to_string(&log).unwrap_or_default().lines().count();
-        assert_eq!(request(addr, "GET", "/", &[], None).unwrap().status, 200);
+        assert_eq!(page.get("/").unwrap().status, 200);
         assert_eq!(post("{\"id\": \"0-0\", \"choice\": \"left\"", &json), 400, "truncated JSON");
         assert_eq!(post("{\"id\": \"0-0\", \"choice\": \"up\"}", &json), 400, "unknown choice");
         assert_eq!(post("{\"id\": \"0-0\", \"choice\": \"left\", \"y\": 1}", &json), 400, "unknown field");
-        assert_eq!(post("{\"id\": \"0-0\", \"choice\": \"left\"}", &[("Content-Type", "text/plain")]), 415);
+        assert_eq!(post("{\"id\": \"0-0\", \"choice\": \"left\"}", &text), 415);
         assert_eq!(post(&format!("{{\"id\": \"{}\", \"choice\": \"left\"}}", "x".repeat(5000)), &json), 413);
-        assert_eq!(answer(addr, "7-0", "left", None).unwrap().status, 404, "unknown pair");
+        assert_eq!(page.answer("7-0", "left").unwrap().status, 404, "unknown pair");
         assert_eq!((lines(), hub.view().sessions[0].answered), (0, 0), "nothing changed");
-        assert_eq!(answer(addr, "0-0", "right", None).unwrap().status, 200);
-        assert_eq!(answer(addr, "0-0", "left", None).unwrap().status, 409, "duplicate");
+        assert_eq!(page.answer("0-0", "right").unwrap().status, 200);
+        assert_eq!(page.answer("0-0", "left").unwrap().status, 409, "duplicate");
         assert_eq!((lines(), hub.view().sessions[0].answered), (1, 1));
         // media: the pair's left clip is inside the run directory, its right one is not
-        assert_eq!(request(addr, "GET", "/media/0-1/left", &[], None).unwrap().status, 200);
-        assert_eq!(request(addr, "GET", "/media/0-1/right", &[], None).unwrap().status, 404);
-        assert_eq!(request(addr, "GET", "/media/0-1/../../labels.jsonl", &[], None).unwrap().status, 404);
-        assert_eq!(request(addr, "GET", "/media/0-1/middle", &[], None).unwrap().status, 404);
-        assert_eq!(answer(addr, "0-1", "cant_tell", None).unwrap().status, 200);
+        assert_eq!(page.get("/media/0-1/left").unwrap().status, 200);
+        assert_eq!(page.get("/media/0-1/right").unwrap().status, 404);
+        assert_eq!(page.get("/media/0-1/../../labels.jsonl").unwrap().status, 404);
+        assert_eq!(page.get("/media/0-1/middle").unwrap().status, 404);
+        assert_eq!(page.answer("0-1", "cant_tell").unwrap().status, 200);
         assert_eq!(asker.join().unwrap(), vec![vec![Choice::Right, Choice::CantTell]]);
-        assert_eq!(answer(addr, "0-1", "left", None).unwrap().status, 409, "answered, in a closed session");
+        assert_eq!(page.answer("0-1", "left").unwrap().status, 409, "answered, in a closed session");
         assert_eq!(lines(), 2);
     }
 
@@ -331,25 +332,42 @@ mod tests {
         let (_hub, server, _asker) = serve(dir.path(), "127.0.0.1".parse().unwrap());
         let mut s = std::net::TcpStream::connect(server.addr()).unwrap();
         use std::io::Write;
-        s.write_all(b"GET /api/state HTTP/1.1\r\nHost: evil.example\r\nConnection: close\r\n\r\n").unwrap();
+        let rq = format!("GET /api/state HTTP/1.1\r\nHost: evil.example\r\nX-Qpa-Token: {}\r\nConnection: close\r\n\r\n", server.token());
+        s.write_all(rq.as_bytes()).unwrap();
         let mut out = String::new();
         s.read_to_string(&mut out).unwrap();
         assert!(out.starts_with("HTTP/1.1 403"), "{out}");
     }
 
     #[test]
-    fn any_other_address_needs_the_token() {
-        let dir = tempfile::tempdir().unwrap();
-        let (hub, server, _asker) = serve(dir.path(), "0.0.0.0".parse().unwrap());
-        let token = server.token().expect("a non-loopback bind has a token").to_string();
-        assert!(server.url().ends_with(&format!("/?token={token}")));
-        let addr = SocketAddr::new("127.0.0.1".parse().unwrap(), server.addr().port());
-        assert_eq!(request(addr, "GET", "/", &[], None).unwrap().status, 403);
-        assert_eq!(answer(addr, "0-0", "left", Some("0123")).unwrap().status, 403);
-        assert_eq!(hub.view().sessions[0].answered, 0);
-        assert_eq!(request(addr, "GET", &format!("/api/state?token={token}"), &[], None).unwrap().status, 200);
-        assert_eq!(answer(addr, "0-0", "left", Some(&token)).unwrap().status, 200);
-        assert_eq!(hub.view().sessions[0].answered, 1);
+    fn every_request_needs_the_token_on_loopback_and_on_any_other_address_and_a_refused_answer_records_nothing() {
+        for bind in ["127.0.0.1", "0.0.0.0"] {
+            let dir = tempfile::tempdir().unwrap();
+            let (hub, server, _asker) = serve(dir.path(), bind.parse().unwrap());
+            let token = server.token().to_string();
+            assert!(server.url().ends_with(&format!("/?token={token}")), "{bind}: {}", server.url());
+            let page = page(&server);
+            let wrong = Page { addr: page.addr, token: "0".repeat(token.len()) };
+            let none = Page { addr: page.addr, token: String::new() };
+            for p in [&wrong, &none] {
+                assert_eq!(p.get("/").unwrap().status, 403, "{bind}");
+                assert_eq!(p.get("/api/state").unwrap().status, 403, "{bind}");
+                assert_eq!(p.get("/media/0-0/left").unwrap().status, 403, "{bind}");
+                assert_eq!(p.answer("0-0", "left").unwrap().status, 403, "{bind}");
+            }
+            // no token at all, neither header nor query
+            assert_eq!(request(page.addr, "GET", "/api/state", &[], None).unwrap().status, 403, "{bind}");
+            let body = r#"{"id": "0-0", "choice": "left"}"#;
+            let json = [("Content-Type", "application/json")];
+            assert_eq!(request(page.addr, "POST", "/api/label", &json, Some(body)).unwrap().status, 403, "{bind}");
+            assert_eq!(hub.view().sessions[0].answered, 0, "{bind}: a refused answer changes nothing");
+            assert!(
+                !dir.path().join("labels.jsonl").exists() || std::fs::read_to_string(dir.path().join("labels.jsonl")).unwrap().is_empty()
+            );
+            assert_eq!(request(page.addr, "GET", &format!("/api/state?token={token}"), &[], None).unwrap().status, 200, "{bind}");
+            assert_eq!(page.answer("0-0", "left").unwrap().status, 200, "{bind}");
+            assert_eq!(hub.view().sessions[0].answered, 1, "{bind}");
+        }
     }
 
     #[test]
