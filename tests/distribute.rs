@@ -200,6 +200,45 @@ fn a_group_started_twice_trains_once_while_the_second_waits_for_its_lock() {
     }
 }
 
+/// The first group attempt a log names, as (group, node, pid of its qpa process), that process stopped
+/// (SIGSTOP) as soon as it is seen; `None` before any attempt's qpa process exists.
+fn first_attempt(dir: &Path) -> Option<(u64, String, u32)> {
+    let logs = std::fs::read_dir(dir.join(".checkpoints")).ok()?;
+    for entry in logs.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(group) = name.strip_prefix("group-").and_then(|n| n.strip_suffix(".log")).and_then(|n| n.parse::<u64>().ok()) else {
+            continue;
+        };
+        let text = std::fs::read_to_string(entry.path()).ok()?;
+        // `qpa_ray: group G attempt on node NODE (IP, pid WORKER)`: the qpa process is the Ray worker's child
+        let Some(line) = text.lines().find(|l| l.contains(" attempt on node ")) else { continue };
+        let node = line.split(" attempt on node ").nth(1)?.split(' ').next()?.to_string();
+        let worker: u32 = line.rsplit_once("pid ")?.1.trim_end_matches(')').parse().ok()?;
+        if let Some(pid) = child_named(worker, "qpa") {
+            signal(pid, "STOP");
+            return Some((group, node, pid));
+        }
+    }
+    None
+}
+
+/// A child process of `parent` whose command name is `comm` (from /proc).
+fn child_named(parent: u32, comm: &str) -> Option<u32> {
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: u32 = e.file_name().to_string_lossy().parse().ok()?;
+        let stat = std::fs::read_to_string(e.path().join("stat")).ok()?;
+        // `PID (COMM) STATE PPID ...`; COMM may hold spaces and parentheses
+        let (head, tail) = stat.rsplit_once(") ")?;
+        let ppid: u32 = tail.split(' ').nth(1)?.parse().ok()?;
+        (ppid == parent && head.split_once(" (")?.1 == comm).then_some(pid)
+    })
+}
+
+/// `kill -SIG pid` (a process that has exited already is no error).
+fn signal(pid: u32, sig: &str) {
+    let _ = Command::new("kill").arg(format!("-{sig}")).arg(pid.to_string()).stderr(Stdio::null()).status();
+}
+
 /// The Python with `ray` (tests/run.sh installs it into the venv it names as PYO3_PYTHON).
 fn python() -> PathBuf {
     std::env::var_os("QPA_PYTHON").or_else(|| std::env::var_os("PYO3_PYTHON")).unwrap_or("python3".into()).into()
@@ -287,35 +326,43 @@ fn a_sweep_on_a_two_node_ray_cluster_that_loses_a_node_mid_group_matches_a_singl
         .stderr(std::fs::File::create(&driver_log).unwrap())
         .spawn()
         .unwrap();
-    // Once a group has checkpointed, kill the node that trains it.
-    let ck_dir = out.join(".checkpoints");
-    let (victim, node) = loop {
-        assert!(
-            t1.elapsed() < Duration::from_secs(120),
-            "no group checkpointed: {}",
-            std::fs::read_to_string(&driver_log).unwrap_or_default()
-        );
+    // The first group to start: its qpa process is held stopped, and let run only in slices of a few
+    // milliseconds, until it has checkpointed; then the node that trains it is killed. The loss lands
+    // mid-group however fast this machine trains (unpaced, a group finished its 1,800 steps in 0.8 s, before
+    // a node could be removed).
+    let (victim, node, pid) = loop {
+        assert!(t1.elapsed() < Duration::from_secs(120), "no group started: {}", std::fs::read_to_string(&driver_log).unwrap_or_default());
         assert!(
             sweep.try_wait().unwrap().is_none(),
-            "the sweep ended before any group checkpointed: {}",
+            "the sweep ended before a group started: {}",
             std::fs::read_to_string(&driver_log).unwrap()
         );
-        let ck = std::fs::read_dir(&ck_dir)
-            .into_iter()
-            .flatten()
-            .map(|e| e.unwrap().path())
-            .find(|p| p.extension().is_some_and(|e| e == "ckpt"));
-        if let Some(ck) = ck {
-            let first_run = ck.file_stem().unwrap().to_string_lossy().rsplit_once('+').unwrap().0.to_string();
-            let g = groups(&out).into_iter().find(|g| g["runs"][0] == first_run.as_str()).unwrap()["group"].as_u64().unwrap();
-            let log = std::fs::read_to_string(group_log(&out, g)).unwrap();
-            let node = log.lines().find_map(|l| l.split(" attempt on node ").nth(1)).unwrap().split(' ').next().unwrap().to_string();
-            break (g, node);
+        if let Some(started) = first_attempt(&out) {
+            break started;
         }
-        std::thread::sleep(Duration::from_millis(10));
+        std::thread::sleep(Duration::from_millis(2));
     };
+    let first_run = groups(&out).into_iter().find(|g| g["group"] == victim).unwrap()["runs"][0].as_str().unwrap().to_string();
+    let checkpointed = || {
+        std::fs::read_dir(out.join(".checkpoints")).into_iter().flatten().map(|e| e.unwrap().path()).any(|p| {
+            p.extension().is_some_and(|e| e == "ckpt") && p.file_stem().unwrap().to_string_lossy().rsplit_once('+').unwrap().0 == first_run
+        })
+    };
+    while !checkpointed() {
+        assert!(
+            t1.elapsed() < Duration::from_secs(120),
+            "group {victim} never checkpointed: {}",
+            std::fs::read_to_string(group_log(&out, victim)).unwrap()
+        );
+        signal(pid, "CONT");
+        std::thread::sleep(Duration::from_millis(3));
+        signal(pid, "STOP");
+    }
+    assert!(!out.join(&first_run).join("finished").exists(), "group {victim} is held mid-group");
     assert!(cluster.nodes.contains(&node), "{node} is one of {:?}", cluster.nodes);
     cluster.remove_node(&node);
+    // (the lost machine's processes go with it: the held qpa process too, should its worker's death miss it)
+    signal(pid, "KILL");
     let status = loop {
         assert!(t1.elapsed() < Duration::from_secs(180), "the sweep did not finish: {}", std::fs::read_to_string(&driver_log).unwrap());
         if let Some(s) = sweep.try_wait().unwrap() {

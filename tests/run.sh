@@ -33,6 +33,7 @@ command -v npm >/dev/null || missing+=(npm)
 ldconfig -p | grep libOSMesa >/dev/null || missing+=(libosmesa6)
 if [ ${#missing[@]} -gt 0 ]; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    echo "tests: installing ${missing[*]} with apt-get (the labelling page's browser test drives Debian's chromium with node; MuJoCo renders through libOSMesa)" >&2
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
   else
     echo "the labelling-page tests need /usr/bin/chromium, node, npm and libOSMesa (Debian: apt-get install chromium nodejs npm libosmesa6)" >&2
@@ -40,16 +41,29 @@ if [ ${#missing[@]} -gt 0 ]; then
   fi
 fi
 export MUJOCO_GL=osmesa
-"$venv/bin/python" -m pytest jax_env/tests host_env/tests
 if ! cmp -s tests/browser/package-lock.json tests/browser/node_modules/.qpa-installed-lock; then
   npm ci --prefix tests/browser --no-audit --no-fund --loglevel=error
   cp tests/browser/package-lock.json tests/browser/node_modules/.qpa-installed-lock
 fi
+# Every stage runs, whatever an earlier one gave (a pytest failure must not hide the cargo tests, nor one
+# failing test binary the others); the last line says which failed.
+failed=()
+stage() {
+  local name=$1; shift
+  echo "tests: == $name" >&2
+  "$@" || failed+=("$name (exit $?)")
+}
+stage pytest "$venv/bin/python" -m pytest jax_env/tests host_env/tests bench/tests
 # default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
-cargo test --locked "$@"
+stage "cargo test" cargo test --locked --no-fail-fast "$@"
 # The GPU box's train stage (bench/gpu_call.sh: stop, in-call resume, the runs archive) on the CPU build that
 # cargo test just made, so a broken stage is found here rather than in a device call (~40 s; skipped when
-# arguments pick tests)
+# arguments pick cargo tests)
 if [ $# -eq 0 ]; then
-  bash bench/train_stage_on_cpu.sh "$CARGO_TARGET_DIR/debug/qpa"
+  stage "train stage" bash bench/train_stage_on_cpu.sh "$CARGO_TARGET_DIR/debug/qpa"
 fi
+if [ ${#failed[@]} -gt 0 ]; then
+  echo "tests: ${#failed[@]} stage(s) failed: ${failed[*]}" >&2
+  exit 1
+fi
+echo "tests: every stage passed" >&2
