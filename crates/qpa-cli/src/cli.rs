@@ -11,7 +11,11 @@ fn parse_precision(s: &str) -> Result<MatmulPrecision, String> {
 }
 
 #[derive(Parser)]
-#[command(name = "qpa", version, about = "Preference-based RL (QPA, PEBBLE, SURF, SAC) batched over runs")]
+#[command(
+    name = "qpa",
+    version,
+    about = "Preference-based RL batched over runs: QPA, PEBBLE, SURF, PrefPPO, MRN, RUNE and SAC on the true reward"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -47,6 +51,8 @@ enum Command {
         /// The TOML configs (as `train`); not with --resume, which reads them from the sweep directory.
         #[arg(long, required_unless_present_any = ["resume", "list_groups"], conflicts_with_all = ["resume", "list_groups"])]
         config: Vec<PathBuf>,
+        /// Override a key by its TOML path, as `train --set` (repeatable); not with --resume, which reads
+        /// them from the sweep directory.
         #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
         sets: Vec<String>,
         /// The sweep directory (parent of the run directories).
@@ -86,10 +92,13 @@ enum Command {
         /// The Python that has `ray` installed (runs the driver); default $QPA_PYTHON, else python3.
         #[arg(long, requires = "ray")]
         python: Option<PathBuf>,
+        /// Compute device: cpu (flex), or in GPU builds cuda (NVIDIA), vulkan or wgpu (every group's process).
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// No progress bar (each group's log gets timing lines instead).
         #[arg(long)]
         quiet: bool,
+        /// Operand precision of the networks' matmuls: f32, bf16 or f16 (tensor cores on a GPU).
         #[arg(long, default_value = "f32", value_parser = parse_precision)]
         matmul_precision: MatmulPrecision,
     },

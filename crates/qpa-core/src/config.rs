@@ -839,15 +839,19 @@ pub fn apply_override(root: &mut toml::Value, spec: &str) -> Result<()> {
     if parts.iter().any(|p| p.is_empty()) {
         return Err(CoreError::Override { spec: spec.into(), reason: "empty key in path".into() });
     }
-    let value = parse_scalar(raw);
+    let value = parse_scalar(raw).map_err(|reason| CoreError::Override { spec: spec.into(), reason })?;
     set_path(root, &parts, value).map_err(|reason| CoreError::Override { spec: spec.into(), reason })
 }
 
-fn parse_scalar(raw: &str) -> toml::Value {
+/// The value of a `--set`: TOML, or a bare string where it is not TOML (`run.task=nav2d`). A value that
+/// opens a TOML array, table or quoted string and does not parse is an error, not a string: `[0,` is a
+/// typo in a list, not the text `[0,`.
+fn parse_scalar(raw: &str) -> std::result::Result<toml::Value, String> {
     let doc = format!("v = {raw}");
     match toml::from_str::<toml::Table>(&doc) {
-        Ok(mut t) => t.remove("v").expect("key v was just written"),
-        Err(_) => toml::Value::String(raw.to_string()),
+        Ok(mut t) => Ok(t.remove("v").expect("key v was just written")),
+        Err(e) if raw.starts_with(['[', '{', '"', '\'']) => Err(format!("`{raw}` is not valid TOML: {}", one_line(e.message()))),
+        Err(_) => Ok(toml::Value::String(raw.to_string())),
     }
 }
 
@@ -1341,6 +1345,26 @@ mod tests {
     fn malformed_override_names_the_spec() {
         let e = err(MIN, &["sac.tau"]);
         assert_eq!(e, "--set sac.tau: expected table.key=value");
+    }
+
+    #[test]
+    fn a_list_or_table_that_does_not_parse_is_a_toml_error_not_a_string() {
+        let e = err(MIN, &["run.seeds=[0,"]);
+        assert!(e.starts_with("--set run.seeds=[0,: `[0,` is not valid TOML"), "{e}");
+        let e = err(MIN, &["sac.hidden_dim={a = "]);
+        assert!(e.contains("is not valid TOML"), "{e}");
+        // a bare word is still a string
+        assert_eq!(parse(MIN, &["run.task=nav2d".into()]).unwrap().run.task, "nav2d");
+    }
+
+    #[test]
+    fn a_very_long_key_is_cut_in_the_error_with_its_length() {
+        let long = "a".repeat(10_000);
+        for spec in [format!("run.{long}=1"), format!("{long}=1"), format!("sweep.\"{long}\"=[1]")] {
+            let e = err(MIN, &[spec.as_str()]);
+            assert!(e.len() < 600, "{} characters: {}", e.len(), &e[..200]);
+            assert!(e.contains("(10000 characters)"), "{e}");
+        }
     }
 
     #[test]
