@@ -74,6 +74,8 @@ fn a_sweep_trained_by_two_worker_processes_matches_a_single_process_one() {
     let g = groups(&out);
     assert_eq!(g.len(), 4);
     assert!(g.iter().all(|g| g["finished"] == true), "{g:?}");
+    let left: Vec<_> = std::fs::read_dir(out.join(".checkpoints")).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert!(left.iter().all(|n| !n.to_string_lossy().ends_with(".lock")), "a finished sweep keeps no lock files: {left:?}");
     assert_same_logs(&out);
 }
 

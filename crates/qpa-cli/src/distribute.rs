@@ -19,10 +19,17 @@ use crate::{sweep, train};
 /// The Ray driver, run with `python -c` so that the `qpa` binary needs no files beside it.
 const RAY_DRIVER: &str = include_str!("../../../python/qpa_ray.py");
 
-/// Take the lock of `group` in the sweep `dir` (`.checkpoints/<first-run>+<n>.lock`), waiting while another
-/// process holds it. The lock goes with the returned file (and with the process, however it ends).
+/// The lock file of `group` in the sweep `dir`: `.checkpoints/<first-run>+<n>.lock`.
+pub fn lock_path(dir: &Path, group: &[RunPlan]) -> PathBuf {
+    sweep::checkpoint_path(dir, group).with_extension("lock")
+}
+
+/// Take the lock of `group` in the sweep `dir` ([`lock_path`]), waiting while another process holds it. The
+/// lock goes with the returned file (and with the process, however it ends). A finished group's lock file is
+/// removed by its holder once the runs' `finished` markers are written: a process that still finds (or
+/// makes) one then finds the group finished and skips it.
 pub fn lock_group(dir: &Path, group: &[RunPlan]) -> Result<File> {
-    let path = sweep::checkpoint_path(dir, group).with_extension("lock");
+    let path = lock_path(dir, group);
     std::fs::create_dir_all(path.parent().expect("checkpoints live in a folder"))?;
     let file =
         File::options().create(true).truncate(false).write(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;

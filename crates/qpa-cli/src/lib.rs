@@ -122,6 +122,7 @@ fn train_groups(
             None => None,
         };
         if checkpoints.is_some() && dirs.iter().all(|d| d.join(sweep::FINISHED).exists()) {
+            let _ = std::fs::remove_file(distribute::lock_path(out, group));
             eprintln!("group {}/{}: finished before, skipped", g + 1, groups.len());
             continue;
         }
@@ -169,6 +170,7 @@ fn train_groups(
                 std::fs::write(d.join(sweep::FINISHED), "")?;
             }
             let _ = std::fs::remove_file(&c.path);
+            let _ = std::fs::remove_file(distribute::lock_path(out, group));
         }
         if let Some(first) = s.first() {
             eprintln!("group {}/{} timing: {}", g + 1, groups.len(), first.timing.line());
