@@ -72,9 +72,25 @@ fn report_tables_the_final_evaluations_and_draws_decodable_pngs() {
     assert!(table.contains("| Task - total feedback | SAC | PEBBLE (uniform) | QPA |"), "{table}");
     // QPA pooled 1..=20: mean 10.5, sample std √(665/19) = √35 = 5.916. Best non-SAC mean, so bold.
     // PEBBLE: ten 4s and five 2s: mean 50/15 = 3.333, std √((10·(2/3)² + 5·(4/3)²)/14) = 0.976.
-    assert!(table.contains("| toy-4 | 100.00 ± 0.00 | 3.33 ± 0.98† | **10.50 ± 5.92** |"), "{table}");
-    assert!(table.contains("| toy | 4 | PEBBLE (uniform) | 2 | 5–10 | 500–1200 | 3.33 ± 0.98 | unfinished: 2 of 3 runs; 1 of 3 runs without an evaluation yet, left out; fewer than 10 evaluations |"), "{table}");
-    assert!(table.contains("| toy | 4 | QPA | 2 | 10 | 1200 | 10.50 ± 5.92 | finished |"), "{table}");
+    // PEBBLE's seed 1 has 5 evaluations: all pooled, from its first (step 100) on, so ‡ as well as †
+    assert!(table.contains("| toy-4 | 100.00 ± 0.00 | 3.33 ± 0.98†‡ | **10.50 ± 5.92** |"), "{table}");
+    assert!(table.contains("| toy | 4 | PEBBLE (uniform) | 2 | 5–10 | 100–1200 | 500–1200 | 3.33 ± 0.98 | unfinished: 2 of 3 runs; 1 of 3 runs without an evaluation yet, left out; fewer than 10 evaluations: all pooled (‡) |"), "{table}");
+    assert!(table.contains("| toy | 4 | QPA | 2 | 10 | 300–1200 | 1200 | 10.50 ± 5.92 | finished |"), "{table}");
+    assert!(table.contains("† some runs are unfinished") && table.contains("‡ a run has fewer than 10 evaluations"), "{table}");
+    // the finished QPA runs alone: no row is marked, and the note promises no mark
+    let qpa_only = tmp.path().join("rep-qpa");
+    let runs = tmp.path().join("runs");
+    let out = Command::new(qpa())
+        .arg("report")
+        .arg(runs.join("toy__qpa__4__0"))
+        .arg(runs.join("toy__qpa__4__1"))
+        .arg("--out")
+        .arg(&qpa_only)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = std::fs::read_to_string(qpa_only.join("table.md")).unwrap();
+    assert!(!table.contains('†') && !table.contains('‡'), "{table}");
     let size = qpa_cli::report::FIGURE_SIZE;
     assert_eq!(png_size(&out_dir.join("curves_toy.png")), size);
     assert_eq!(png_size(&out_dir.join("loglik_toy.png")), size);
@@ -176,7 +192,7 @@ fn up_to_compares_every_run_as_it_was_at_that_step() {
     // evaluations at 400 and 500 only: QPA 2, 3 and 12, 13 → 7.5 ± √(101/3) = 5.80; PEBBLE 4, 4 and 2, 2 →
     // 3 ± √(4/3) = 1.15; every run is cut before its end (†)
     assert!(table.contains("| toy-4 | 100.00 ± 0.00† | 3.00 ± 1.15† | **7.50 ± 5.80**† |"), "{table}");
-    assert!(table.contains("| toy | 4 | QPA | 2 | 2 | 500 | 7.50 ± 5.80 | unfinished: 2 of 2 runs |"), "{table}");
+    assert!(table.contains("| toy | 4 | QPA | 2 | 2 | 400–500 | 500 | 7.50 ± 5.80 | unfinished: 2 of 2 runs |"), "{table}");
     let zero =
         Command::new(qpa()).arg("report").arg(tmp.path()).args(["--up-to", "0", "--out"]).arg(tmp.path().join("r0")).output().unwrap();
     assert!(!zero.status.success() && String::from_utf8_lossy(&zero.stderr).contains("--up-to"));

@@ -92,6 +92,8 @@ pub struct CellStats {
     pub evals: (usize, usize),
     /// Fewest and most steps a run reached.
     pub steps: (f64, f64),
+    /// The earliest and the latest step of the evaluations pooled.
+    pub pooled_steps: (f64, f64),
     pub unfinished: usize,
     pub stopped: usize,
 }
@@ -100,10 +102,13 @@ pub struct CellStats {
 pub fn cell_stats(g: &Group, last: usize) -> Option<CellStats> {
     let mut pooled = Vec::new();
     let (mut emin, mut emax, mut smin, mut smax) = (usize::MAX, 0, f64::INFINITY, 0.0f64);
+    let (mut pfirst, mut plast) = (f64::INFINITY, 0.0f64);
     for r in g.runs.iter().filter(|r| !r.evals.is_empty()) {
         let rets: Vec<f64> = r.evals.iter().map(|e| e.1).collect();
         let tail = stats::last_k(&rets, last);
         pooled.extend_from_slice(tail);
+        pfirst = pfirst.min(r.evals[r.evals.len() - tail.len()].0);
+        plast = plast.max(r.evals[r.evals.len() - 1].0);
         emin = emin.min(tail.len());
         emax = emax.max(tail.len());
         smin = smin.min(r.step_reached());
@@ -119,6 +124,7 @@ pub fn cell_stats(g: &Group, last: usize) -> Option<CellStats> {
         empty: g.runs.iter().filter(|r| r.evals.is_empty()).count(),
         evals: (emin, emax),
         steps: (smin, smax),
+        pooled_steps: (pfirst, plast),
         unfinished: g.runs.iter().filter(|r| r.stopped.is_none() && !r.finished()).count(),
         stopped: g.runs.iter().filter(|r| r.stopped.is_some()).count(),
     })
@@ -498,16 +504,10 @@ fn table_markdown(panels: &[Panel], last: usize, groups: &[Group]) -> String {
             columns.push(&g.label);
         }
     }
-    let mut md = String::new();
     let which = if last == 1 { "the final evaluation".to_string() } else { format!("the final {last} evaluations") };
-    let _ = writeln!(
-        md,
-        "Episode return: mean ± std over {which} of each run and all its seeds (sample std, n − 1, of the \
-         pooled values); bold: best non-SAC mean of the row; † some runs are unfinished (details below).\n"
-    );
-    let _ = writeln!(md, "| Task - total feedback | {} |", columns.join(" | "));
-    let _ = writeln!(md, "| --- |{}", " --- |".repeat(columns.len()));
+    let mut rows = String::new();
     let mut details = Vec::new();
+    let (mut any_unfinished, mut any_short) = (false, false);
     for p in panels {
         let cells: Vec<Option<(&Group, CellStats)>> =
             columns.iter().map(|c| p.groups.iter().find(|g| g.label == *c).and_then(|g| cell_stats(g, last).map(|s| (*g, s)))).collect();
@@ -518,16 +518,40 @@ fn table_markdown(panels: &[Panel], last: usize, groups: &[Group]) -> String {
                 None => "–".into(),
                 Some((g, s)) => {
                     let v = format!("{:.2} ± {:.2}", s.mean, s.std);
-                    let mark = if s.unfinished + s.stopped > 0 { "†" } else { "" };
+                    let (unfinished, short) = (s.unfinished + s.stopped > 0, s.evals.0 < last);
+                    any_unfinished |= unfinished;
+                    any_short |= short;
+                    let mark = format!("{}{}", if unfinished { "†" } else { "" }, if short { "‡" } else { "" });
                     if g.first().method != "sac" && s.mean == best { format!("**{v}**{mark}") } else { format!("{v}{mark}") }
                 }
             })
             .collect();
-        let _ = writeln!(md, "| {}-{} | {} |", p.task, p.budget, texts.join(" | "));
+        let _ = writeln!(rows, "| {}-{} | {} |", p.task, p.budget, texts.join(" | "));
         details.extend(cells.into_iter().flatten().map(|(g, s)| (p.task.clone(), p.budget, g.label.clone(), s)));
     }
-    let _ = writeln!(md, "\n| task | feedback | method | seeds | evaluations per run | step reached | mean ± std | status |");
-    let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- | --- |");
+    let mut md = String::new();
+    let _ = write!(
+        md,
+        "Episode return: mean ± std over {which} of each run and all its seeds (sample std, n − 1, of the \
+         pooled values; the steps pooled are in the details below); bold: best non-SAC mean of the row"
+    );
+    if any_unfinished {
+        let _ = write!(md, "; † some runs are unfinished");
+    }
+    if any_short {
+        let _ = write!(
+            md,
+            "; ‡ a run has fewer than {last} evaluations, so all of its evaluations are pooled, the early ones \
+             (the untrained policy's) too: read it beside the final evaluation (`--last 1`)"
+        );
+    }
+    let _ = writeln!(md, ".\n");
+    let _ = writeln!(md, "| Task - total feedback | {} |", columns.join(" | "));
+    let _ = writeln!(md, "| --- |{}", " --- |".repeat(columns.len()));
+    md.push_str(&rows);
+    let _ =
+        writeln!(md, "\n| task | feedback | method | seeds | evaluations per run | steps pooled | step reached | mean ± std | status |");
+    let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for (task, budget, label, s) in details {
         let evals = if s.evals.0 == s.evals.1 { format!("{}", s.evals.0) } else { format!("{}–{}", s.evals.0, s.evals.1) };
         let mut status = Vec::new();
@@ -542,13 +566,14 @@ fn table_markdown(panels: &[Panel], last: usize, groups: &[Group]) -> String {
             status.push(format!("{} of {n} runs without an evaluation yet, left out", s.empty));
         }
         if s.evals.0 < last {
-            status.push(format!("fewer than {last} evaluations"));
+            status.push(format!("fewer than {last} evaluations: all pooled (‡)"));
         }
         let status = if status.is_empty() { "finished".to_string() } else { status.join("; ") };
         let _ = writeln!(
             md,
-            "| {task} | {budget} | {label} | {} | {evals} | {} | {:.2} ± {:.2} | {status} |",
+            "| {task} | {budget} | {label} | {} | {evals} | {} | {} | {:.2} ± {:.2} | {status} |",
             s.seeds,
+            steps_text(s.pooled_steps),
             steps_text(s.steps),
             s.mean,
             s.std
