@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Build the qpa extension for a GPU box and lay it out as an importable package in dist/qpa-gpu/:
 #   dist/qpa-gpu/qpa/{__init__,__main__}.py, qpa/_qpa.abi3.so, jax_env/, host_env/
-# Usage: bash crates/qpa-py/package.sh [cargo features, default "vulkan,kernel-cache"]
+# Usage: bash crates/qpa-py/package.sh [cargo features, default "cuda,vulkan,kernel-cache"]
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-features="${1:-vulkan,kernel-cache}"
+features="${1:-cuda,vulkan,kernel-cache}"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/qpa-target}"
 export PYO3_PYTHON="${PYO3_PYTHON:-python3}"
 cargo build --release -p qpa-py --features "$features"
