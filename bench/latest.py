@@ -42,10 +42,23 @@ def card_name(folder):
 
 
 def load_json(path):
+    """The rows of a baseline's JSON file, else of the JSON lines it printed to its `.log` (a run cut by its
+    time limit prints its rows as it goes but never writes the file)."""
     try:
         return json.load(open(path))["rows"]
     except (OSError, ValueError, KeyError):
-        return []
+        pass
+    rows = []
+    try:
+        for line in open(os.path.splitext(path)[0] + ".log"):
+            if line.startswith("{"):
+                try:
+                    rows.append(json.loads(line))
+                except ValueError:
+                    pass
+    except OSError:
+        pass
+    return rows
 
 
 def call_rows(folder, commit):

@@ -75,3 +75,13 @@ def test_merging_a_call_replaces_the_rows_it_measured_again_and_keeps_the_rest(t
     assert by[("sac_update", "cuda", "bf16", "15")]["baseline"] == "2000"
     assert by[("reward_minibatch", "cuda", "f32", "15")]["commit"] == "old", "a row the new call did not measure stays"
     assert list(rows[0]) == ["row", "runs", "device", "precision", "card", "ours", "unit", "baseline_name", "baseline", "ratio", "commit"]
+
+
+def test_a_baseline_cut_by_its_time_limit_is_read_from_the_rows_it_printed(tmp_path):
+    folder = call_folder(tmp_path)
+    rows = json.load(open(folder / "torch.json"))["rows"]
+    (folder / "torch.json").unlink()
+    (folder / "torch.log").write_text("".join(json.dumps(r) + "\n" for r in rows) + "Traceback (most recent call last):\n")
+    run("--commit", "abc1234", folder)
+    sac = [r for r in csv.DictReader(open(folder / "latest.csv")) if r["device"] == "cuda" and r["row"] == "sac_update"]
+    assert sac[0]["baseline"] == "1788" and sac[0]["ratio"] == "2.40"
