@@ -72,17 +72,23 @@ pub fn describe(device: &Device) -> String {
 /// and the Ray driver for each group's process); unset, the adapter is wgpu's default.
 pub const GPU_INDEX_VAR: &str = "QPA_GPU";
 
-/// The adapter `QPA_GPU` names, or the default one.
+/// The GPU index `QPA_GPU` names (`None`: unset).
 #[allow(dead_code)]
-fn gpu_kind() -> Result<burn::tensor::DeviceKind> {
+fn gpu_index() -> Result<Option<usize>> {
     match std::env::var(GPU_INDEX_VAR) {
         Ok(v) => v
             .trim()
             .parse::<usize>()
-            .map(burn::tensor::DeviceKind::DiscreteGpu)
+            .map(Some)
             .map_err(|_| LearnError::Device(format!("{GPU_INDEX_VAR}={v}: expected a GPU index (0, 1, ...)"))),
-        Err(_) => Ok(burn::tensor::DeviceKind::DefaultDevice),
+        Err(_) => Ok(None),
     }
+}
+
+/// The adapter `QPA_GPU` names, or the default one.
+#[allow(dead_code)]
+fn gpu_kind() -> Result<burn::tensor::DeviceKind> {
+    Ok(gpu_index()?.map_or(burn::tensor::DeviceKind::DefaultDevice, burn::tensor::DeviceKind::DiscreteGpu))
 }
 
 /// Where a GPU build made with the `kernel-cache` feature keeps compiled kernels and autotune results
@@ -161,14 +167,7 @@ fn cuda_device() -> Result<Device> {
     configure_cubecl();
     #[cfg(feature = "cuda")]
     {
-        let index = match std::env::var(GPU_INDEX_VAR) {
-            Ok(v) => v
-                .trim()
-                .parse::<usize>()
-                .map_err(|_| LearnError::Device(format!("{GPU_INDEX_VAR}={v}: expected a GPU index (0, 1, ...)")))?,
-            Err(_) => 0,
-        };
-        Ok(Device::cuda(index))
+        Ok(Device::cuda(gpu_index()?.unwrap_or(0)))
     }
     #[cfg(not(feature = "cuda"))]
     Err(not_built(DeviceChoice::Cuda))
