@@ -29,7 +29,7 @@ import numpy as np
 
 # ``env.threads = 0`` (the default) uses every core from this many on; below, the batch steps in the
 # trainer's process: 15 workers stepped 15 walker_run environments 2.9x faster than one on a 16-core box
-# (bench/results/2026-12-12-h100-session6.md), while 2 workers on a shared 2-core machine were slower than
+# (bench/results/2026-12-12-h100-env-rows-and-cpu-crossover.md), while 2 workers on a shared 2-core machine were slower than
 # one (bench/results/2026-12-12-devbox-cpu-backend-threads.md).
 AUTO_MIN_CORES = 8
 
