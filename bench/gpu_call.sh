@@ -45,7 +45,7 @@ set -uo pipefail
 stage=${1:?stage: bench, micro, cache, reward, scan, matvec, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
 shift
 if [ "$stage" = prepare ]; then
-  # (dev machine, once a session: a fresh machine keeps nothing) every ignored folder the stages carry:
+  # (dev machine, once per fresh machine: it keeps nothing) every ignored folder the stages carry:
   # .gl (Vulkan loaders) and the MuJoCo/MJX wheels from ../shared/device/prepare.sh, the wheels unpacked
   # into .gpubuild/site.tar.xz, dm_control and its compiled needs for the box's Python 3.12 in .pylib/
   # (without the locomotion/dog assets and tests no task here reads: 25 MB instead of 65), and with
@@ -54,7 +54,7 @@ if [ "$stage" = prepare ]; then
   bash ../shared/device/prepare.sh
   grep -qx '/.pylib/' .git/info/exclude || echo '/.pylib/' >> .git/info/exclude
   grep -qx '/.gpubuild/' .git/info/exclude || echo '/.gpubuild/' >> .git/info/exclude
-  # (with trimesh: mujoco-mjx 3.17 imports it when it loads a model; session 21's first sweep failed without it)
+  # (with trimesh: mujoco-mjx 3.17 imports it when it loads a model, and a sweep on MJX fails without it)
   rm -rf .gpubuild/whl && mkdir -p .gpubuild/whl && cp .whl/mujoco*.whl .whl/trimesh*.whl .gpubuild/whl/
   bash bench/gpu_call.sh pack-site
   pins=$(grep -E '^dm_control==' jax_env/requirements.txt)
@@ -113,8 +113,8 @@ dev=${QPA_DEVICE:-cuda}
 export QPA_KERNEL_CACHE=/tmp/qpa-kernels QPA_JAX_CACHE=/tmp/qpa-jax
 # Only where the cache is not there yet: on a warm box (a later call of the same lease) the cache grew from the
 # carried one during the earlier calls, and unpacking the archive over it would put the older kernels back
-# (session 23: each of three calls on one H100 started again from the carried cache, 23-24 MB back to 17 MB,
-# and recompiled what the call before had compiled).
+# (bench/results/2026-12-22-h100-check-passes-and-walker-sweep.md: each of three calls on one H100 started again
+# from the carried cache, 23-24 MB back to 17 MB, and recompiled what the call before had compiled).
 for k in .gpubuild/kernels*.tar.xz; do
   [ -f "$k" ] || continue
   top=$(tar -tJf "$k" 2>/dev/null | head -n 1)
@@ -126,7 +126,7 @@ for k in .gpubuild/kernels*.tar.xz; do
   fi
 done
 # every stage leaves the caches as they are at its end in $OUT, one archive each (a returned file may have at
-# most 16 MiB; session 9's single archive of all three was 19-26 MB and did not come back): kernels-cubecl
+# most 16 MiB; a single archive of all three was 19-26 MB on an H200 and did not come back): kernels-cubecl
 # (burn's compiled kernels and autotune results), kernels-nvidia (the driver's pipeline cache), kernels-jax
 # (JAX's persistent compilation cache: the MJX programs). Carry as .gpubuild/kernels-*.tar.xz what fits the
 # 64 MiB beside the four files above (49 MiB).
@@ -228,7 +228,8 @@ micro)
   ;;
 cache)
   # Does a second process at the same precision start fast from the first's kernel cache? A fresh process
-  # spent 187-190 s before its first paper-size update (session 4, H100), per precision and new shape.
+  # spent 187-190 s before its first paper-size update, per precision and new shape (H100,
+  # bench/results/2026-12-12-h100-first-call-and-humanoid-env.md).
   rm -rf /tmp/qpa-kernels /tmp/qpa-jax "$HOME/.cache/nvidia"
   for pass in cold warm; do
     /usr/bin/time -f "%e s wall" -o "$OUT/time_$pass.txt" timeout "${QPA_PASS_S:-270}" python -m qpa bench --device "$dev" \
@@ -239,12 +240,13 @@ cache)
 reward)
   # the reward-model minibatch and whole-buffer relabel (500k transitions per run) rows alone (no SAC rows),
   # R = 1, 5, 15, at each of QPA_PRECISION (default f32); then the f16 SAC rows at QPA_RUNS (default 15)
-  # timed over QPA_SAC_ITERS calls (session 9: 5 calls gave 41.5 ms, where a whole training step of the same
-  # 15 runs took 19.6 ms). QPA_RUNS=240,480 makes those rows the largest-R measurement: each row saves itself
-  # with its device memory before the next, larger one, which may run out of memory
+  # timed over QPA_SAC_ITERS calls (H200, bench/results/2026-12-13-h200-f16-iteration-and-reward.md: 5 calls gave
+  # 41.5 ms, where a whole training step of the same 15 runs took 19.6 ms). QPA_RUNS=240,480 makes those rows
+  # the largest-R measurement: each row saves itself with its device memory before the next, larger one, which
+  # may run out of memory
   # the PyTorch baseline of the same two workloads first (batched bmm and the reference's loop over runs)
   timeout "${QPA_TORCH_REWARD_S:-120}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
-  # (the reward model keeps f32 operands at every precision since session 10: one pass is enough)
+  # (the reward model keeps f32 operands at every precision: one pass is enough)
   # (QPA_MATMUL_WAYS="pieces burn": each row set once per way of the f32 matmuls, side by side)
   for prec in ${QPA_PRECISION:-f32}; do for way in ${QPA_MATMUL_WAYS:-}""; do
     env ${way:+QPA_MATMUL=$way} timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device "$dev" --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
@@ -266,8 +268,8 @@ reward)
   ;;
 scan)
   # the reward model's predictions on the device against the CPU backend's at QPA_SCAN_ROWS row counts,
-  # whole, op by op and in 1k/2k/4k chunks (`qpa bench --predict-scan`; session 20: 10k rows differed where
-  # 1k agreed)
+  # whole, op by op and in 1k/2k/4k chunks (`qpa bench --predict-scan`; on an H200 10k rows differed where
+  # 1k agreed: bench/results/2026-12-21-h200-matmul-past-65535-rows.md)
   timeout "${QPA_BENCH_S:-200}" python -m qpa bench --device "$dev" --runs 1 --iters 1 --precision f32 --matmul 256 \
     --predict-scan "${QPA_SCAN_ROWS:-1000,1024,2048,3200,4096,5000,8192,10000,16384,20000}" --out "$OUT/scan.md" 2>&1 | stamp > "$OUT/scan.log"
   ;;
@@ -305,8 +307,8 @@ autotune)
   # balanced"), one fresh process each, with a kernel cache and a driver pipeline cache of its own (neither
   # reads the other's tuning nor a carried cache; that NVIDIA's Vulkan driver honours
   # __GL_SHADER_DISK_CACHE_PATH is assumed, not checked: it matters to the first-call times only). Every
-  # other stage runs at `minimal` to keep first calls short, and session 4's 4096² f16 matmul ran
-  # 24 TFLOP/s there against 116 at cubecl's default.
+  # other stage runs at `minimal` to keep first calls short, and a 4096² f16 matmul on an H100 ran 24 TFLOP/s
+  # there against 116 at cubecl's default (bench/results/2026-12-12-h100-first-call-and-humanoid-env.md).
   for level in ${QPA_AUTOTUNE_LEVELS:-minimal balanced}; do
     t0=$(date +%s)
     CUBECL_AUTOTUNE_LEVEL=$level QPA_KERNEL_CACHE=/tmp/qpa-kernels-$level __GL_SHADER_DISK_CACHE_PATH=/tmp/nv-cache-$level \
@@ -317,11 +319,12 @@ autotune)
   ;;
 iteration)
   # the whole-iteration row and the walker_walk-100 projection: 3 budgets x 5 seeds batched, physics on
-  # QPA_ENV_BACKEND (default auto: the cpu backend on every core at 15 environments; session 8 measured mjx),
+  # QPA_ENV_BACKEND (default auto: the cpu backend on every core at 15 environments; mjx measured in
+  # bench/results/2026-12-13-h200-iteration.md),
   # the networks at each of QPA_PRECISION (f32, f16, bf16; several one after another, each in its own
   # process with QPA_BENCH_S); seed steps and unsupervised pretraining shortened so the warm-up run fits
-  # the call (session 8, H200, mjx: seed 1000 + unsupervised 1000 + 300 steps did not fit 535 s on a cold
-  # box; 500 + 500 + 100 took 229 s on a warm one)
+  # the call (H200, mjx: seed 1000 + unsupervised 1000 + 300 steps did not fit 535 s on a cold box; 500 + 500 +
+  # 100 took 229 s on a warm one, bench/results/2026-12-13-h200-iteration.md)
   for prec in ${QPA_PRECISION:-f32}; do
     timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device "$dev" --runs 15 --iters 5 --precision "$prec" --no-reward \
       --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
@@ -345,8 +348,8 @@ env)
     --cpu-threads 1 0 --cpu-max-batch "${QPA_CPU_MAX_BATCH:-1024}" --cpu-serial-max-batch 64 --out "$OUT/env.json" 2>&1 | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/env.log"
   ;;
 precision)
-  # (~7 min) MJX at JAX's default matmul precision (TF32 on the H100: every GPU
-  # env row before session 7) against `highest` (jax_env's setting since): env rows of the tasks (default
+  # (~7 min) MJX at JAX's default matmul precision (TF32 on the H100: the GPU
+  # env rows of 2026-12-12 in bench/results/) against `highest` (jax_env's setting): env rows of the tasks (default
   # walker_walk, cheetah_run) at QPA_ENV_BATCHES (default 64 1024 8192), then the walker's divergences
   # (bench/divergence.py, B = 1024, five action policies, 1000 steps) at each precision, one after another
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(walker_walk cheetah_run)
@@ -384,20 +387,22 @@ train)
     cfgs=(); for c in ${QPA_TRAIN_CONFIGS:-configs/walker_walk_qpa.toml}; do cfgs+=(--config "$c"); done
     sets=(); [ -n "${QPA_TRAIN_SETS-x}" ] && sets=(--set "${QPA_TRAIN_SETS:-sweep.query.max_feedback=[100,200,300]}")
     # QPA_CHECKPOINT_EVERY (steps a run, default 5000, ~2 min at paper sizes): a group still inside a long
-    # session when the grace after SIGTERM ends is killed (session 24: SURF's 114-134 s reward training) and
-    # loses only the steps since its last checkpoint. Checkpoints keep the stored transitions, not the
-    # replay's capacity: ~0.3 GB for 5 paper-size runs at step 50k, mostly networks and Adam.
+    # session when the grace after SIGTERM ends is killed (SURF's reward training took 114-134 s in
+    # bench/results/2026-12-22-h100-cheetah-sweep.md) and loses only the steps since its last checkpoint.
+    # Checkpoints keep the stored transitions, not the replay's capacity: ~0.3 GB for 5 paper-size runs at step
+    # 50k, mostly networks and Adam.
     cmd=(sweep "${cfgs[@]}" --checkpoint-every "${QPA_CHECKPOINT_EVERY:-5000}" --out "$sw" "${sets[@]}" "$@")
   fi
   # what comes back is at most 8 files: the runs' logs as one archive, with each group's log (the last
-  # 200 lines: why a group failed; session 10's first sweep lost that) and any run's error.txt. It is
+  # 200 lines: why a group failed) and any run's error.txt. It is
   # rewritten every minute while the sweep trains, so a call killed at its limit (no exit trap runs then)
   # still brings back the runs as they were a minute before.
   snapshot_runs() {
     [ -f "$sw"/sweep.toml ] || return 0
     mkdir -p "$sw"-logs
     # at each snapshot, whether the groups' processes are busy or waiting (CPU %, state, threads) and what the
-    # card holds per process: tells a stuck group from a slow one (session 13's SURF and MRN after a resume)
+    # card holds per process: tells a stuck group from a slow one (as SURF and MRN after a resume in
+    # results/walker_walk-100-h100-2026-12-13-short-schedule/)
     # (and each group's children, its env workers: a group waiting on a worker looks idle too)
     { echo "== $(date +%s)"; command -v ps pgrep > /dev/null || echo "no ps or pgrep here"
       ps -eo pid,ppid,stat,pcpu,rss,nlwp,etimes,args --sort=-pcpu | grep -E 'qpa (sweep|train)|PID' | grep -v grep | cut -c1-200

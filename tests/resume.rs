@@ -302,7 +302,7 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let clean_secs = t0.elapsed().as_secs_f64();
         let mut landed = false;
-        // (up to 8 tries: under the whole suite's load on 2 cores, session 20's CI saw 4 miss the rollout phase)
+        // (up to 8 tries: under the whole suite's load on 2 cores, one CI run saw 4 miss the rollout phase)
         for attempt in 0..8 {
             let stopped = tmp.path().join(format!("stopped{attempt}"));
             let child = spawn(&sweep_args(&cfg, 1_000_000, &stopped));
@@ -343,8 +343,9 @@ fn a_prefppo_sweep_sent_sigterm_inside_a_rollout_or_its_update_stops_there_and_r
 
 #[test]
 fn surf_and_mrn_sweeps_killed_one_step_after_a_session_resume_to_the_uninterrupted_logs() {
-    // (the GPU sweep of session 13 left SURF and MRN stalled after a resume at a session; on the CPU their
-    // resumes from one step after a session must at least give the uninterrupted logs)
+    // (in the GPU sweep of results/walker_walk-100-h100-2026-12-13-short-schedule/ SURF and MRN stalled after a
+    // resume at a session; on the CPU their resumes from one step after a session must at least give the
+    // uninterrupted logs)
     for method in ["surf", "mrn"] {
         let tmp = tempfile::tempdir().unwrap();
         let (clean, killed) = (tmp.path().join("clean"), tmp.path().join("killed"));

@@ -63,8 +63,9 @@ def test_the_default_thread_count_uses_every_core_only_on_a_many_core_machine():
 
 def test_the_workers_import_the_jax_env_this_process_runs_not_one_in_the_working_directory(tmp_path, monkeypatch):
     # on the GPU box the trainer runs the package's jax_env from a checkout of the repository; `python -c`
-    # puts the working directory first, so the workers had imported the checkout's jax_env, another version
-    # (session 24: its states lacked a key the package's pool joined, and every cheetah sweep failed)
+    # puts the working directory first, so without the fix the workers import the checkout's jax_env, another
+    # version (bench/results/2026-12-22-h100-cheetah-sweep.md: its states lacked a key the package's pool joined,
+    # and every cheetah sweep failed)
     decoy = tmp_path / "jax_env"
     decoy.mkdir()
     (decoy / "__init__.py").write_text("raise ImportError('the decoy jax_env in the working directory')\n")

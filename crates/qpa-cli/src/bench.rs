@@ -101,9 +101,9 @@ struct Timed {
 /// The first call (reported on its own: compilation), then warm-up calls until one is no longer 20 %
 /// faster than the one before (at most 8, or `max(10 · cap_s, 30 s)`): on a GPU the calls after the first
 /// still compile (burn's fusion builds a fused kernel once an op stream has repeated) and autotune, and
-/// timing from the second call on mixed that in (session 9, H200: 5 calls of the f16 R = 15 SAC update gave
-/// 41.5 ms, 60 gave 17.7). Then up to `iters` timed calls within `cap_s`; none when a warm call takes
-/// longer than the cap.
+/// timing from the second call on mixed that in (H200, bench/results/2026-12-13-h200-f16-iteration-and-reward.md:
+/// 5 calls of the f16 R = 15 SAC update gave 41.5 ms, 60 gave 17.7). Then up to `iters` timed calls within
+/// `cap_s`; none when a warm call takes longer than the cap.
 fn time_capped<F: FnMut()>(iters: usize, cap_s: f64, mut f: F) -> Timed {
     let mut call = || {
         let t = Instant::now();
@@ -295,7 +295,8 @@ fn sac_rows(spec: &BenchSpec, device: &Device, peak: f64, md: &mut String, out: 
         }
         for (r, hidden, bt) in shapes {
             let cfg = SacConfig { hidden_dim: hidden, batch_size: bt, ..Default::default() };
-            // a group the GPU cannot hold is a row that says so (session 19: a panic inside burn at R = 256)
+            // a group the GPU cannot hold is a row that says so (on an H100, R = 256 panicked inside burn:
+            // bench/results/2026-12-21-h100-check-and-largest-r.md)
             if let Err(e) = qpa_learn::device::check_sac_group_fits(device, r, bt, hidden) {
                 writeln!(
                     md,
@@ -446,8 +447,8 @@ fn adam_kernel_rows(spec: &BenchSpec, device: &Device, p: MatmulPrecision, md: &
     writeln!(md, "| part (R = {r}, hidden {h}, batch {bt}) | matmul | first call ms | ms per call | calls | TFLOP/s |")?;
     writeln!(md, "|---|---|---:|---:|---:|---:|")?;
     // generic, kernel, generic again: the first rows of a process still warm up, so the kernel's ratio is taken
-    // against the generic row after it as well (session 13's order, generic then kernel, gave 12 % that the
-    // generic update measured right after did not keep)
+    // against the generic row after it as well (generic then kernel alone gave 12 % that the generic update
+    // measured right after did not keep: bench/results/2026-12-13-h100-adam-kernel-and-launches.md)
     let cfg = SacConfig { hidden_dim: h, batch_size: bt, ..Default::default() };
     let (critic_step, actor_step) = sac_step_flops(spec.obs, spec.act, h, 2, bt);
     let all = vec![true; r];
@@ -665,8 +666,9 @@ impl Drift {
 /// that does not blow up rounding the way the step does (Adam moves a weight whose gradient is rounding-sized
 /// by about ±lr, whichever sign the rounding gave it). It is not continuous either: where a rounding-sized
 /// difference moves one pre-activation across a leaky ReLU's kink, that unit's slope on that row changes from
-/// 1 to 0.01 and the layers below it get another gradient (the CPU's one-ulp control, session 22: 1.59e-3 at
-/// one of 9 slots in one of 3 minibatches, the others at ≤ 7.1e-6).
+/// 1 to 0.01 and the layers below it get another gradient (the CPU's one-ulp control,
+/// bench/results/2026-12-22-devbox-reward-check-minibatches.md: 1.59e-3 at one of 9 slots in one of 3
+/// minibatches, the others at ≤ 7.1e-6).
 fn first_moments(state: &qpa_learn::snapshot::AdamState) -> Vec<f32> {
     state.moments.iter().flatten().flat_map(|(m, _)| m.data.iter().copied()).collect()
 }
@@ -811,7 +813,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         prefs.push(&s0, &s1, label);
     }
     // one minibatch a call (32 pairs: 24 GFLOP for 9 nets, where 128 made 97, of which the box's CPU side
-    // did not finish 150 within 110 s in session 17)
+    // did not finish 150 within 110 s on an H200 box: bench/results/2026-12-14-h200-device-vs-cpu-check.md)
     let spec = TrainSpec {
         schedule: RewardSchedule::Iterations,
         update: 1,
@@ -822,8 +824,8 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         stop: None,
     };
     // The iterations schedule plans ceil(update x labelled / batch) minibatches a call: labelled = one batch makes
-    // it one minibatch of 32 pairs drawn from the 256 (until session 22 it said 256 labelled, so each "minibatch"
-    // was 8, and the parameters "after one minibatch" were compared after 8 steps)
+    // it one minibatch of 32 pairs drawn from the 256 (256 labelled would make each "minibatch" 8, and the
+    // parameters "after one minibatch" would be compared after 8 steps)
     let labeled = spec.batch_size as u64;
     let data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &prefs, labeled, unlabeled: None, train: true }).collect();
     let nudged_data: Vec<RunData> = (0..r).map(|_| RunData { prefs: &nudged, labeled, unlabeled: None, train: true }).collect();
@@ -855,7 +857,8 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         let (mut same, mut same_few, mut loss, mut params, mut after, mut control_params) =
             (Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default(), Drift::default());
         let (mut moments, mut control_moments) = (Drift::default(), Drift::default());
-        // The CPU side is the check's cost (session 21's box: 82 s a 3-member minibatch, on one core): the 10k-row
+        // The CPU side is the check's cost (82 s a 3-member minibatch on one core of an H200 box,
+        // bench/results/2026-12-22-h200-f16-matmul-pieces.md): the 10k-row
         // predictions only where they are compared, at the first and the last minibatch (and after the last,
         // for the trajectories' end), the first 1k rows at every one; the control over the first
         // CONTROL_MINIBATCHES
@@ -1243,9 +1246,9 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
 
 /// Time `k` reward-model minibatches of 128 labelled pairs of `len` steps (random data) for `runs` runs at
 /// `rc`'s sizes, after as many warm-up minibatches (on a GPU the first calls of new shapes compile, and
-/// fused kernels are built only once an op stream has repeated: session 9, H200, after 2 warm-up
-/// minibatches R = 1 still took 90 ms a minibatch where R = 5 then took 18). Gives the warm-up's seconds,
-/// the seconds per timed minibatch, and the trained model.
+/// fused kernels are built only once an op stream has repeated: on an H200, after 2 warm-up minibatches R = 1
+/// still took 90 ms a minibatch where R = 5 then took 18, bench/results/2026-12-13-h200-f16-iteration-and-reward.md).
+/// Gives the warm-up's seconds, the seconds per timed minibatch, and the trained model.
 fn time_reward_minibatches(
     rc: &RewardConfig,
     d: usize,
@@ -1353,7 +1356,7 @@ mod tests {
             &[],
         )
         .unwrap();
-        // sessions 2..8 at steps 700..3700 (< 5000), labelled 2..8: ceil(2000 · L / 128) each
+        // feedback sessions 2..8 at steps 700..3700 (< 5000), labelled 2..8: ceil(2000 · L / 128) each
         let by_hand: u64 = (2..=8u64).map(|l| (2000 * l).div_ceil(128)).sum();
         assert_eq!(by_hand, 32 + 47 + 63 + 79 + 94 + 110 + 125);
         assert_eq!(later_session_minibatches(&[&base], 200), by_hand);

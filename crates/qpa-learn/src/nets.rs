@@ -183,7 +183,7 @@ pub const MAX_MATMUL_ROWS: usize = 32_768;
 
 /// How a product `[S, M, K] · [S, K, N]` over many rows is computed.
 ///
-/// On the H200's Vulkan driver (session 20, `bench/results/2026-12-21-h200-matmul-past-65535-rows.md`) burn's f32 matmul
+/// On the H200's Vulkan driver (`bench/results/2026-12-21-h200-matmul-past-65535-rows.md`) burn's f32 matmul
 /// went wrong past 65,535 rows (slots × M): `[9, 7282, 256] · [9, 256, 1]` (65,538 rows) was off by O(1) in
 /// every slot but the first, where `[9, 7281, ..]` (65,529) was right; at `[45, 12800, 256]` the product's
 /// gradient with respect to `a` too, and at `[45, 12800, 30] · [45, 30, 256]` the one with respect to `b`.

@@ -102,10 +102,10 @@ pub fn planned_minibatches(schedule: RewardSchedule, update: u64, pairs: u64, la
 
 /// The reward ensembles of a batch of runs. Their matmuls keep f32 operands whatever the process's
 /// precision (`--matmul-precision` is for SAC's and PPO's networks). On an H100 with f16 operands
-/// (session 10), PrefPPO's reward loss went NaN in its fifth session, and every SAC-family walker_walk
-/// group failed within an episode of a session. Our guess is that a weight gradient summed over a
-/// minibatch's tens of thousands of steps left f16's range. The CPU backend's f16 did not reproduce it, so
-/// the cause is inferred, not shown. Sessions are a small share of a run's time.
+/// (`results/walker_walk-100-h100-2026-12-13-paper-schedule/`), PrefPPO's reward loss went NaN in its fifth
+/// session, and every SAC-family walker_walk group failed within an episode of a session. Our guess is that a
+/// weight gradient summed over a minibatch's tens of thousands of steps left f16's range. The CPU backend's f16
+/// did not reproduce it, so the cause is inferred, not shown. Sessions are a small share of a run's time.
 pub struct RewardModel {
     pub mlp: BatchedMlp,
     runs: usize,

@@ -284,12 +284,13 @@ mod tests {
         // a rising curve fills the lower left and the upper right: the legend goes lower right
         let rising = figure(vec![(0..=10).map(|i| (i as f64 * 10.0, i as f64 * 10.0)).collect()]);
         assert_eq!(corner_name(legend_corner(&rising, (0.0, 100.0), (0.0, 100.0), size).1), "lower right");
-        // session 10's figure: a low curve reaching the lower right, others up left: the legend goes upper right
-        let session10 = figure(vec![
+        // a low curve reaching the lower right, others up left (as PrefPPO's against the rest in
+        // results/walker_walk-100-h100-2026-12-13-paper-schedule/latest/): the legend goes upper right
+        let low_and_up_left = figure(vec![
             (1..=17).map(|i| (i as f64 * 10.0, 10.0 + i as f64 * 0.5)).collect(),
             vec![(10.0, 95.0), (20.0, 90.0), (30.0, 92.0)],
         ]);
-        assert_eq!(corner_name(legend_corner(&session10, (0.0, 175.0), (0.0, 100.0), size).1), "upper right");
+        assert_eq!(corner_name(legend_corner(&low_and_up_left, (0.0, 175.0), (0.0, 100.0), size).1), "upper right");
         // curves along the top and the bottom of the right half: the legend goes to the left side's free corner
         let right = figure(vec![
             (5..=10).map(|i| (i as f64 * 10.0, 95.0)).collect(),
