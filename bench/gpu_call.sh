@@ -176,6 +176,39 @@ start_compiles() {
   done; done
 }
 gather_compiles() { wait; cat "$OUT"/compile_*.log > "$OUT/compile.log" && rm -f "$OUT"/compile_*.log; }
+# cubecl_logs: cubecl's compile and autotune logs into $OUT/compile.log and $OUT/autotune.log, through a
+# cubecl.toml in the project root. qpa leaves cubecl's configuration to such a file when there is one, so
+# the file names the kernel cache and the autotune level too: without them the processes of the call
+# compiled and tuned from nothing, and brought nothing back (H200, 2026-12-24). Removed at the end of the call.
+cubecl_logs() {
+  cat > cubecl.toml <<EOF
+[environment]
+path = { directory = "$QPA_KERNEL_CACHE" }
+[compilation]
+cache = true
+logger = { level = "basic", file = "$OUT/compile.log" }
+[autotune]
+level = "${CUBECL_AUTOTUNE_LEVEL:-minimal}"
+logger = { level = "minimal", file = "$OUT/autotune.log" }
+EOF
+}
+# warm_kernels LIMIT_S DEVICE: one process per precision of QPA_PRECISION and row of QPA_RUNS, side by
+# side, each meeting its SAC row once, for at most LIMIT_S seconds: the first update's NVRTC compiles and
+# autotune trials (338 trials, 483 s, for 34 matmul keys of one process on an H200, 2026-12-24) run on
+# several cores at once and land in the shared kernel cache (its database takes several writers), so the
+# timed process after them starts warm. Each process's first-call seconds are in
+# $OUT/warm_DEVICE_PRECISION_R.md, measured with the others beside it; warm.txt has their exit statuses.
+warm_kernels() {
+  local p r pids=()
+  for p in ${QPA_PRECISION:-f32 bf16 f16}; do for r in $(echo "${QPA_RUNS:-1,5,15,45}" | tr , ' '); do
+    ( s=$(date +%s)
+      timeout "$1" python -m qpa bench --device "$2" --runs "$r" --iters 1 --precision "$p" --no-reward \
+        --matmul 256 --row-cap-s 1 --out "$OUT/warm_$2_${p}_$r.md" > "$OUT/warm_$2_${p}_$r.log" 2>&1
+      echo "warm $2 $p R=$r: exit $? after $(( $(date +%s) - s )) s" >> "$OUT/warm.txt" ) &
+    pids+=($!)
+  done; done
+  wait "${pids[@]}"
+}
 
 case "$stage" in
 compare)
@@ -183,7 +216,9 @@ compare)
   # PyTorch SAC baselines (batched fp32, TF32, bf16), then `qpa bench` on each of QPA_DEVICES (default
   # "cuda vulkan") at each of QPA_PRECISION (default "f32 bf16 f16") and QPA_RUNS (default 1,5,15,45),
   # QPA_COMPARE_S seconds a device (default 150); with QPA_REWARD=1 the reward-model and relabel rows too
-  # beside bench/torch_reward.py; then bench/latest.py writes latest.csv from all of it.
+  # beside bench/torch_reward.py; then bench/latest.py writes latest.csv from all of it. QPA_WARM_S=N first
+  # fills the kernel cache from one process per precision side by side (warm_kernels, at most N s a device);
+  # QPA_COMPILE_LOG=1 keeps cubecl's compile and autotune logs.
   # What the CUDA backend loads (the driver, NVRTC, the headers) is listed first: the error qpa prints
   # where one is missing says the same.
   { ls -la /usr/local/cuda/include/crt/mma.h /usr/local/cuda/include/cuda_fp16.h 2>&1
@@ -200,7 +235,9 @@ PY
     timeout "${QPA_TORCH_REWARD_S:-90}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
   fi
   reward=(--no-reward); [ -n "${QPA_REWARD:-}" ] && reward=()
+  [ -n "${QPA_COMPILE_LOG:-}" ] && cubecl_logs
   for d in ${QPA_DEVICES:-cuda vulkan}; do
+    [ "${QPA_WARM_S:-0}" -gt 0 ] && warm_kernels "$QPA_WARM_S" "$d"
     timeout "${QPA_COMPARE_S:-150}" python -m qpa bench --device "$d" --runs "${QPA_RUNS:-1,5,15,45}" --iters "${QPA_SAC_ITERS:-10}" \
       --precision "$(echo ${QPA_PRECISION:-f32 bf16 f16} | tr ' ' ,)" "${reward[@]}" --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
       --out "$OUT/bench_$d.md" "$@" 2>&1 | stamp > "$OUT/bench_$d.log"
@@ -208,6 +245,7 @@ PY
   if [ -n "${QPA_CHECK_CPU:-}" ]; then
     dev=cuda start_check "${QPA_CHECK_S:-120}"; wait "$check"
   fi
+  rm -f cubecl.toml
   python bench/latest.py --out "$OUT/latest.csv" --commit "${QPA_COMMIT:-unknown}" "$OUT" 2>&1 | tee "$OUT/latest.log"
   ;;
 bench)
@@ -217,7 +255,7 @@ bench)
     --row-cap-s 4 --matmul 4096 --check-cpu 300 --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
   ;;
 micro)
-  printf '[compilation]\nlogger = { level = "basic", file = "%s/compile.log" }\n[autotune]\nlogger = { level = "minimal", file = "%s/autotune.log" }\n' "$OUT" "$OUT" > cubecl.toml
+  cubecl_logs
   (while sleep 2; do echo "$(date +%s) $(wc -l < "$OUT/compile.log" 2>/dev/null) $(wc -l < "$OUT/autotune.log" 2>/dev/null)"; done) > "$OUT/rate.txt" &
   sampler=$!
   timeout 400 python -m qpa bench --device "$dev" --runs 15 --iters 8 --precision f16,f32 --micro --row-cap-s 4 \
