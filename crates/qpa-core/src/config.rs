@@ -419,6 +419,10 @@ pub enum RewardSchedule {
     /// QPA/SURF: ceil(`reward.update` × labelled / `reward.batch_size`) minibatches, stopping early once
     /// the accuracy exceeds `reward.early_stop_accuracy`.
     Iterations,
+    /// Exactly `reward.update` minibatches every feedback session, whatever the accuracy
+    /// (`reward.early_stop_accuracy` is not read). Neither reference has it: with few labels the other two
+    /// stop an untrained model after a minibatch or two, since it already orders a handful of pairs.
+    Minibatches,
 }
 
 /// `[reward]`: the learned reward r̂(s, a) (seed Eq. 2–3): an MLP with tanh output, Bradley–Terry loss.
@@ -435,9 +439,10 @@ pub struct RewardConfig {
     pub lr: f64,
     /// Pairs per minibatch. Default: 128.
     pub batch_size: usize,
-    /// Passes (epochs schedule) or passes-worth of minibatches (iterations schedule). Default: 200.
+    /// Passes (epochs schedule), passes-worth of minibatches (iterations schedule) or minibatches
+    /// (minibatches schedule) a feedback session. Default: 200.
     pub update: u64,
-    /// Default: `epochs`.
+    /// `epochs`, `iterations` or `minibatches` ([`RewardSchedule`]). Default: `epochs`.
     pub schedule: RewardSchedule,
     /// Stop training once the training accuracy exceeds this. Default: 0.97.
     pub early_stop_accuracy: f64,

@@ -2,7 +2,7 @@
 //! one batched MLP (3×256 LeakyReLU, tanh output, B-Pref's `gen_net`), trained with the Bradley–Terry loss
 //! on the run's own preference buffer, so one call trains all runs' ensembles.
 //!
-//! Training follows the references' two schedules (see `RewardSchedule`), in lockstep over runs: each run
+//! Training follows the references' two schedules or a fixed count (see `RewardSchedule`), in lockstep over runs: each run
 //! walks its own permutations and stops on its own; a stopped slot sits out of [`MaskedAdam`] untouched.
 //! QPA's snippets and SURF's crops are 0/1 windows over the stored segments, drawn afresh for every
 //! member and minibatch; the summed reward is taken over the window only, its 0/1 mask made on the device
@@ -90,13 +90,14 @@ pub struct TrainStats {
     pub stopped: bool,
 }
 
-/// Minibatches a reward update of one run plans (it may stop earlier on its accuracy): `Epochs`, `update`
-/// passes over its `pairs` stored pairs; `Iterations`, ceil(update · labelled / batch) (the references' two
-/// schedules).
+/// Minibatches a reward update of one run plans (`Epochs` and `Iterations` may stop earlier on their
+/// accuracy): `Epochs`, `update` passes over its `pairs` stored pairs; `Iterations`, ceil(update · labelled /
+/// batch) (the references' two schedules); `Minibatches`, `update`.
 pub fn planned_minibatches(schedule: RewardSchedule, update: u64, pairs: u64, labelled: u64, batch: u64) -> u64 {
     match schedule {
         RewardSchedule::Epochs => update * pairs.div_ceil(batch),
         RewardSchedule::Iterations => (update * labelled).div_ceil(batch),
+        RewardSchedule::Minibatches => update,
     }
 }
 
@@ -327,7 +328,7 @@ impl RewardModel {
                 }
                 let take = match spec.schedule {
                     RewardSchedule::Epochs => b.min(n[r] - pos[s]),
-                    RewardSchedule::Iterations => {
+                    RewardSchedule::Iterations | RewardSchedule::Minibatches => {
                         if pos[s] + b.min(n[r]) > n[r] {
                             perm[s] = shuffled(n[r], &mut rngs[r]);
                             pos[s] = 0;
@@ -403,6 +404,12 @@ impl RewardModel {
                         let a = acc(&correct, &seen);
                         stats.accuracy[r] = a;
                         if a >= spec.early_stop || stats.iterations[r] >= planned[r] {
+                            active[r] = false;
+                        }
+                    }
+                    RewardSchedule::Minibatches => {
+                        stats.accuracy[r] = acc(&correct, &seen);
+                        if stats.iterations[r] >= planned[r] {
                             active[r] = false;
                         }
                     }
@@ -837,9 +844,14 @@ mod tests {
 
     /// Minibatches one member trains on `n` synthetic labelled pairs (4 steps, dim 2) without early stop.
     fn iterations_trained(schedule: RewardSchedule, update: u64, n: usize) -> Vec<u64> {
+        iterations_trained_stopping_at(schedule, update, n, 1.01)
+    }
+
+    /// [`iterations_trained`] with the early stop at `early_stop`.
+    fn iterations_trained_stopping_at(schedule: RewardSchedule, update: u64, n: usize, early_stop: f64) -> Vec<u64> {
         let prefs = synthetic(n, 4, 2, 4);
         let mut model = RewardModel::new(&cfg(1), 2, &[0], &Device::flex().autodiff());
-        let spec = spec(schedule, update, 1.01, WindowSpec { rounds: 1, min_len: 4, max_len: 4 });
+        let spec = spec(schedule, update, early_stop, WindowSpec { rounds: 1, min_len: 4, max_len: 4 });
         let data = [RunData { prefs: &prefs, labeled: n as u64, unlabeled: None, train: true }];
         model.train(&data, &spec, &mut [stream(0, Stream::Feedback, 0)]).iterations
     }
@@ -848,6 +860,15 @@ mod tests {
     fn iterations_schedule_runs_ceil_update_times_labels_over_batch() {
         // ceil(7 · 10 / 16) = 5 minibatches
         assert_eq!(iterations_trained(RewardSchedule::Iterations, 7, 10), vec![5]);
+    }
+
+    #[test]
+    fn minibatches_schedule_runs_update_minibatches_whatever_the_accuracy() {
+        // an accuracy of 0 already meets the stop rule: the iterations schedule stops after one minibatch,
+        // the minibatches schedule trains its 12 on 3 labels (reshuffling as the labels run out)
+        assert_eq!(iterations_trained_stopping_at(RewardSchedule::Iterations, 200, 3, 0.0), vec![1]);
+        assert_eq!(iterations_trained_stopping_at(RewardSchedule::Minibatches, 12, 3, 0.0), vec![12]);
+        assert_eq!(iterations_trained(RewardSchedule::Minibatches, 12, 40), vec![12]);
     }
 
     #[test]
