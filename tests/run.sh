@@ -53,20 +53,9 @@ stage() {
   echo "tests: == $name" >&2
   "$@" || failed+=("$name (exit $?)")
 }
-# pytest runs beside cargo's build and tests, its output held until cargo's ends: most of pytest's time is
-# JAX tracing and compiling MJX programs on one core, most of a cold cargo test's is compiling on both, so
-# side by side they take about the longer of the two instead of their sum on a 2-core machine.
-pytest_log=$(mktemp "${TMPDIR:-/tmp}/qpa-pytest.XXXXXX")
-echo "tests: == pytest (beside cargo test; its output follows cargo's)" >&2
-"$venv/bin/python" -m pytest jax_env/tests host_env/tests bench/tests > "$pytest_log" 2>&1 &
-pytest_pid=$!
+stage pytest "$venv/bin/python" -m pytest jax_env/tests host_env/tests bench/tests
 # default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
 stage "cargo test" cargo test --locked --no-fail-fast "$@"
-echo "tests: == pytest" >&2
-pytest_rc=0
-wait "$pytest_pid" || pytest_rc=$?
-cat "$pytest_log" && rm -f "$pytest_log"
-[ "$pytest_rc" = 0 ] || failed+=("pytest (exit $pytest_rc)")
 # The GPU box's train stage (bench/gpu_call.sh: stop, in-call resume, the runs archive) on the CPU build that
 # cargo test just made, so a broken stage is found here rather than in a device call (~40 s; skipped when
 # arguments pick cargo tests)
