@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# The ablation from PEBBLE + policy-aligned queries towards QPA on nav2d-8 (configs/nav2d_paper_pebble.toml,
+# 30 seeds an arm): each arm adds one part of QPA; pebble_policy_aligned and qpa are the two ends, made with
+# the same binary. Usage: run.sh QPA_BINARY OUT_DIR [ARM...] (default: every arm; a finished arm is skipped)
+set -euo pipefail
+qpa=${1:?the qpa binary}; out=${2:?the output folder}; shift 2
+cd "$(dirname "$0")/../.."
+pebble=(--quiet --config configs/nav2d_paper_pebble.toml --set 'sweep.query.method=["policy_aligned"]')
+qpa_arm=(--quiet --config configs/nav2d_paper_qpa.toml)
+arm() {
+  local name=$1; shift
+  [ -f "$out/$name/done" ] && return 0
+  mkdir -p "$out/$name"
+  /usr/bin/time -f "%e s" -o "$out/$name/time.txt" "$qpa" train "${base[@]}" "$@" --out "$out/$name" > "$out/$name/log.txt" 2>&1
+  touch "$out/$name/done"
+}
+arms=("$@")
+[ ${#arms[@]} -gt 0 ] || arms=(hybrid single_model qpa_trainer query_buffer_10 pebble_policy_aligned qpa minibatches qpa_minibatches)
+for a in "${arms[@]}"; do
+  base=("${pebble[@]}")
+  case $a in
+    # the only part run.method = "qpa" switches: hybrid replay (qpa.hybrid_ratio = 0.5 by default)
+    hybrid) arm hybrid --set 'run.method="qpa"' ;;
+    # one reward model instead of PEBBLE's ensemble of 3
+    single_model) arm single_model --set reward.ensemble=1 ;;
+    # QPA's reward trainer and stop rule: 2000 iterations a session, stop at 98 % accuracy
+    qpa_trainer) arm qpa_trainer --set 'reward.schedule="iterations"' --set reward.update=2000 --set reward.early_stop_accuracy=0.98 ;;
+    # QPA's query buffer: the last 10 episodes instead of 100
+    query_buffer_10) arm query_buffer_10 --set query.buffer_episodes=10 ;;
+    # the two ends with this binary: PEBBLE + policy-aligned queries as the config has it, and QPA, each
+    # with reward_diag.csv (how often r̂ orders 200 fresh pairs as their true returns do, after every
+    # session; its own random stream, so training is the same with it on)
+    pebble_policy_aligned) arm pebble_policy_aligned --set reward.diagnostic_pairs=200 ;;
+    qpa) base=("${qpa_arm[@]}"); arm qpa --set reward.diagnostic_pairs=200 ;;
+    # a reward trainer that trains: 200 minibatches every session, no early stop (reward.schedule =
+    # "minibatches"), on both ends
+    minibatches) arm minibatches --set 'reward.schedule="minibatches"' --set reward.update=200 ;;
+    qpa_minibatches) base=("${qpa_arm[@]}")
+      arm qpa_minibatches --set 'reward.schedule="minibatches"' --set reward.update=200 ;;
+    *) echo "run.sh: unknown arm $a" >&2; exit 1 ;;
+  esac
+done
