@@ -1,4 +1,4 @@
-//! Hand-written CubeCL kernels for qpa's GPU path.
+//! qpa's GPU-only ops: hand-written CubeCL kernels, and cuBLAS for the networks' matmuls on CUDA.
 //!
 //! Each kernel does in one launch what a chain of burn's generic ops does in several, and each has a
 //! `qpa bench --micro` row that runs it beside that chain on the same device, with the largest difference
@@ -8,7 +8,11 @@
 //!   or a run's ensemble member) has its own bias-corrected step size and may sit the step out. qpa-learn's
 //!   `MaskedAdam` writes the same step as seven element-wise ops (unscale, two moment updates, square root,
 //!   division, product, subtraction), which burn's fusion merges as far as it can.
+//! - [`cublas`] (feature `cuda`): batched matmuls and their gradients through cuBLAS on burn's CUDA device,
+//!   in place of cubecl's matmul; `qpa bench --matmul-scan` checks them against float64 on the host.
 
 mod adam;
+#[cfg(feature = "cuda")]
+pub mod cublas;
 
 pub use adam::{AdamScalars, AdamSlots, masked_adam, runs_on};

@@ -1,17 +1,26 @@
 //! `--device` to a burn device, with what the CUDA backend needs put in place first: the driver, NVRTC
 //! and the CUDA headers located ([`qpa_learn::cuda_install`]), NVRTC loaded by its full path where it
 //! lies outside the loader's path (the `nvidia` pip wheels PyTorch and JAX install), so no environment
-//! variable is needed. A missing piece is an error naming it and where it was looked for.
+//! variable is needed; with `QPA_MATMUL=cublas` cuBLAS too, which is refused for any other device. A
+//! missing piece is an error naming it and where it was looked for.
 
 use anyhow::Result;
 use burn::tensor::Device;
+use qpa_learn::cuda_install::{SearchPath, locate, locate_cublas};
 use qpa_learn::device::DeviceChoice;
+use qpa_learn::nets::{MatmulWay, matmul_way_from_env};
 
 /// The burn device for `choice`, checked (see [`qpa_learn::device::select`]).
 pub fn select(choice: DeviceChoice) -> Result<Device> {
+    let way = matmul_way_from_env().map_err(anyhow::Error::msg)?;
+    qpa_learn::device::check_matmul_way(way, choice)?;
     if choice == DeviceChoice::Cuda && cfg!(feature = "cuda") {
-        let install = qpa_learn::cuda_install::locate(&qpa_learn::cuda_install::SearchPath::from_environment(&python_paths()))?;
-        preload(&install)?;
+        let search = SearchPath::from_environment(&python_paths());
+        preload(&locate(&search)?.preload())?;
+        if way == MatmulWay::Cublas {
+            preload(&locate_cublas(&search)?.preload())?;
+            qpa_learn::nets::cublas_loads().map_err(|e| anyhow::anyhow!("QPA_MATMUL=cublas: {e}"))?;
+        }
     }
     Ok(qpa_learn::device::select(choice, false)?)
 }
@@ -28,14 +37,15 @@ fn python_paths() -> Vec<std::path::PathBuf> {
     Vec::new()
 }
 
-/// Load NVRTC (and its builtins) by full path, globally, so that the backend's lookup by name finds them
-/// loaded. Through Python's `ctypes`; a build without Python relies on the loader's path alone.
-fn preload(install: &qpa_learn::cuda_install::CudaInstall) -> Result<()> {
+/// Load `libs` (NVRTC and its builtins, cuBLAS) by full path, in order, globally, so that the backend's
+/// lookup by name finds them loaded. Through Python's `ctypes`; a build without Python relies on the
+/// loader's path alone.
+fn preload(libs: &[std::path::PathBuf]) -> Result<()> {
     #[cfg(feature = "python-bridge")]
     {
         use pyo3::prelude::*;
         use pyo3::types::PyDict;
-        for lib in install.preload() {
+        for lib in libs {
             Python::attach(|py| -> PyResult<()> {
                 let ctypes = py.import("ctypes")?;
                 let kwargs = PyDict::new(py);
@@ -47,6 +57,6 @@ fn preload(install: &qpa_learn::cuda_install::CudaInstall) -> Result<()> {
         }
     }
     #[cfg(not(feature = "python-bridge"))]
-    let _ = install;
+    let _ = libs;
     Ok(())
 }

@@ -9,6 +9,10 @@
 //! for CUDA 13, `nvidia/cuda_nvrtc/lib` for CUDA 12's layout), which no loader path names: the caller loads
 //! the located files by full path before the backend starts (qpa-cli does, through Python's `ctypes`), and
 //! the backend's own lookup by name then finds them already loaded.
+//!
+//! cuBLAS (`QPA_MATMUL=cublas`: `libcublas.so.13`, which needs `libcublasLt.so.13`) is found the same way by
+//! [`locate_cublas`], both from one directory (one release: a `libcublas` of one CUDA release beside the
+//! `libcublasLt` of another fails to start), only when it is asked for.
 
 use std::path::{Path, PathBuf};
 
@@ -38,6 +42,23 @@ impl CudaInstall {
     /// The libraries to load by full path before the backend starts, in load order.
     pub fn preload(&self) -> Vec<PathBuf> {
         self.nvrtc_builtins.iter().cloned().chain([self.nvrtc.clone()]).collect()
+    }
+}
+
+/// cuBLAS as found: both libraries of one directory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CublasLibs {
+    /// `libcublas.so.13`.
+    pub cublas: PathBuf,
+    /// `libcublasLt.so.13`, which `libcublas` loads by name.
+    pub cublas_lt: PathBuf,
+}
+
+impl CublasLibs {
+    /// The libraries to load by full path, in load order (cuBLASLt first, so that cuBLAS's own lookup of it
+    /// by name finds it loaded).
+    pub fn preload(&self) -> Vec<PathBuf> {
+        vec![self.cublas_lt.clone(), self.cublas.clone()]
     }
 }
 
@@ -187,6 +208,23 @@ pub fn locate(search: &SearchPath) -> Result<CudaInstall> {
     }
 }
 
+/// Find cuBLAS along `search`'s library directories: the first that holds both `libcublas.so.13` and
+/// `libcublasLt.so.13`; an error names the files and the directories looked in.
+pub fn locate_cublas(search: &SearchPath) -> Result<CublasLibs> {
+    let (cublas, lt) = (format!("libcublas.so.{NVRTC_MAJOR}"), format!("libcublasLt.so.{NVRTC_MAJOR}"));
+    let found = search.lib_dirs.iter().find(|d| d.join(&cublas).is_file() && d.join(&lt).is_file());
+    match found {
+        Some(dir) => Ok(CublasLibs { cublas: dir.join(&cublas), cublas_lt: dir.join(&lt) }),
+        None => Err(LearnError::Device(format!(
+            "QPA_MATMUL=cublas: cuBLAS not found: no directory holds both {cublas} and {lt} (CUDA {NVRTC_MAJOR}'s \
+             cuBLAS: `pip install nvidia-cublas` for CUDA {NVRTC_MAJOR}, which PyTorch's CUDA {NVRTC_MAJOR} wheels already \
+             install, or a CUDA {NVRTC_MAJOR} toolkit); looked in LD_LIBRARY_PATH, the nvidia/cu{NVRTC_MAJOR}/lib of Python's \
+             sys.path, the CUDA roots' lib64 and the loader's cache, of which this machine has: {}",
+            listed(&search.lib_dirs)
+        ))),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -222,6 +260,25 @@ mod tests {
         // from_environment turns a sys.path entry into the wheel's lib directory
         let env = SearchPath::from_environment(std::slice::from_ref(&site));
         assert!(env.lib_dirs.contains(&wheel), "{:?}", env.lib_dirs);
+        std::fs::remove_dir_all(&tmp).unwrap();
+    }
+
+    #[test]
+    fn cublas_is_taken_from_the_first_directory_with_both_of_its_libraries() {
+        let tmp = std::env::temp_dir().join(format!("qpa-cublas-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        // a toolkit's lib64 with cuBLASLt alone, then the pip wheel with both, then another full one
+        let (lone, wheel, other) = (tmp.join("lib64"), tmp.join("site/nvidia/cu13/lib"), tmp.join("other"));
+        touch(&lone.join("libcublasLt.so.13"));
+        for d in [&wheel, &other] {
+            touch(&d.join("libcublas.so.13"));
+            touch(&d.join("libcublasLt.so.13"));
+        }
+        let search = SearchPath { lib_dirs: vec![lone.clone(), wheel.clone(), other], cuda_path: None, default_roots: vec![] };
+        let found = locate_cublas(&search).unwrap();
+        assert_eq!(found.preload(), vec![wheel.join("libcublasLt.so.13"), wheel.join("libcublas.so.13")]);
+        let err = locate_cublas(&SearchPath { lib_dirs: vec![lone.clone()], ..Default::default() }).unwrap_err().to_string();
+        assert!(err.contains("QPA_MATMUL=cublas") && err.contains("libcublas.so.13") && err.contains(&lone.display().to_string()), "{err}");
         std::fs::remove_dir_all(&tmp).unwrap();
     }
 

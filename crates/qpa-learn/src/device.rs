@@ -59,6 +59,25 @@ pub fn select(choice: DeviceChoice, allow_software: bool) -> Result<Device> {
     Ok(device.autodiff())
 }
 
+/// Whether the matmul way `way` can run on `choice` in this build: `QPA_MATMUL=cublas` needs `--device cuda`
+/// in a build with the `cuda` feature (elsewhere it would quietly be the product in pieces).
+pub fn check_matmul_way(way: crate::nets::MatmulWay, choice: DeviceChoice) -> Result<()> {
+    if way != crate::nets::MatmulWay::Cublas {
+        return Ok(());
+    }
+    let device = format!("{choice:?}").to_lowercase();
+    if choice != DeviceChoice::Cuda {
+        return Err(LearnError::Device(format!(
+            "QPA_MATMUL=cublas: cuBLAS runs on --device cuda only, not --device {device} (unset QPA_MATMUL, or set it to \
+             pieces or burn)"
+        )));
+    }
+    if !cfg!(feature = "cuda") {
+        return Err(LearnError::Device("QPA_MATMUL=cublas: this build has no cuda backend: rebuild with `--features cuda`".into()));
+    }
+    Ok(())
+}
+
 /// The adapter's name as burn reports it.
 pub fn describe(device: &Device) -> String {
     #[cfg(feature = "gpu")]
@@ -242,6 +261,22 @@ mod tests {
             assert!(err.contains(&format!("no {feature} backend: rebuild with `--features {feature}`")), "{err}");
         }
         assert!(select(DeviceChoice::Cpu, false).is_ok());
+    }
+
+    #[test]
+    fn cublas_is_refused_for_a_device_other_than_cuda_naming_the_key() {
+        use crate::nets::MatmulWay;
+        for choice in [DeviceChoice::Cpu, DeviceChoice::Vulkan, DeviceChoice::Wgpu] {
+            assert!(check_matmul_way(MatmulWay::Pieces, choice).is_ok());
+            let err = check_matmul_way(MatmulWay::Cublas, choice).unwrap_err().to_string();
+            let device = format!("{choice:?}").to_lowercase();
+            assert!(err.contains("QPA_MATMUL=cublas") && err.contains(&format!("not --device {device}")), "{err}");
+        }
+        let cuda = check_matmul_way(MatmulWay::Cublas, DeviceChoice::Cuda);
+        assert_eq!(cuda.is_ok(), cfg!(feature = "cuda"), "{cuda:?}");
+        if let Err(e) = cuda {
+            assert!(e.to_string().contains("QPA_MATMUL=cublas: this build has no cuda backend"), "{e}");
+        }
     }
 
     #[test]

@@ -199,6 +199,11 @@ pub enum MatmulWay {
     /// Pieces of at most [`MAX_MATMUL_ROWS`] rows (groups of whole slots, or rows of one slot), each burn's
     /// matmul at the precision, concatenated; the backward runs on the same pieces.
     Pieces,
+    /// On burn's CUDA device, cuBLAS (`qpa_kernels::cublas`, builds with the `cuda` feature): the product
+    /// and its gradients as strided batched GEMMs, operands at the precision, f32 accumulation and result,
+    /// whatever the row count. On any other device (the CPU side of `qpa bench --check-cpu`), or in a build
+    /// without `cuda`, [`MatmulWay::Pieces`]; the CLI refuses it for a run whose device is not CUDA.
+    Cublas,
 }
 
 impl std::str::FromStr for MatmulWay {
@@ -207,13 +212,14 @@ impl std::str::FromStr for MatmulWay {
         match s {
             "burn" => Ok(MatmulWay::Burn),
             "pieces" => Ok(MatmulWay::Pieces),
-            other => Err(format!("QPA_MATMUL={other:?}: expected burn or pieces")),
+            "cublas" => Ok(MatmulWay::Cublas),
+            other => Err(format!("QPA_MATMUL={other:?}: expected burn, pieces or cublas")),
         }
     }
 }
 
-/// `QPA_MATMUL` (burn, pieces) if set, else [`MatmulWay::Pieces`]; an unknown value is an error naming it
-/// (the CLI checks it before any work).
+/// `QPA_MATMUL` (burn, pieces, cublas) if set, else [`MatmulWay::Pieces`]; an unknown value is an error naming
+/// it (the CLI checks it before any work, and `cublas` against the run's device).
 pub fn matmul_way_from_env() -> std::result::Result<MatmulWay, String> {
     match std::env::var("QPA_MATMUL") {
         Ok(v) => v.parse(),
@@ -235,11 +241,22 @@ pub fn matmul_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision,
     let (m, k, n) = (ad[D - 2], ad[D - 1], bd[D - 1]);
     let s: usize = ad[..D - 2].iter().product();
     let sb: usize = bd[..D - 2].iter().product();
+    let mut out = ad;
+    out[D - 1] = n;
+    let how = match how {
+        MatmulWay::Cublas if sb != s && sb != 1 => MatmulWay::Burn,
+        MatmulWay::Cublas if cublas_runs_on(&a.device()) => {
+            // [S, M, K] · [S or 1, K, N] (for D = 3 the reshapes change nothing: a transposed view stays one,
+            // and cuBLAS reads it as it lies)
+            let (a3, b3): (Tensor<3>, Tensor<3>) = (a.reshape([s, m, k]), b.reshape([sb, k, n]));
+            return cublas_matmul(a3, b3, p).reshape(out);
+        }
+        MatmulWay::Cublas => MatmulWay::Pieces,
+        other => other,
+    };
     if how == MatmulWay::Burn || s * m <= MAX_MATMUL_ROWS || (sb != s && sb != 1) {
         return plain_matmul(a, b, p);
     }
-    let mut out = ad;
-    out[D - 1] = n;
     let (a3, b3): (Tensor<3>, Tensor<3>) = (a.reshape([s, m, k]), b.reshape([sb, k, n]));
     // b's slots s0.. s0 + c (all of them where b is one slot for every slot of a)
     let b_slots = |s0: usize, c: usize| if sb == 1 { b3.clone() } else { b3.clone().narrow(0, s0, c) };
@@ -266,6 +283,45 @@ pub fn matmul_as<const D: usize>(a: Tensor<D>, b: Tensor<D>, p: MatmulPrecision,
             .collect()
     };
     Tensor::cat(pieces, 0).reshape(out)
+}
+
+/// Whether [`MatmulWay::Cublas`] runs on `device` (burn's CUDA device, in a build with `cuda`).
+pub fn cublas_runs_on(device: &Device) -> bool {
+    #[cfg(feature = "cuda")]
+    {
+        qpa_kernels::cublas::runs_on(device)
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        let _ = device;
+        false
+    }
+}
+
+/// Whether cuBLAS loads in this process (after its libraries were loaded by full path: see
+/// [`crate::cuda_install::locate_cublas`]); `Err` says what is missing.
+pub fn cublas_loads() -> std::result::Result<(), String> {
+    #[cfg(feature = "cuda")]
+    {
+        qpa_kernels::cublas::library_loads()
+    }
+    #[cfg(not(feature = "cuda"))]
+    Err("this build has no cuda backend: rebuild with `--features cuda`".into())
+}
+
+/// `a · b` through cuBLAS on a CUDA device: `[S, M, K] · [S or 1, K, N]`, operands rounded to `p`, the
+/// result f32.
+#[cfg(feature = "cuda")]
+fn cublas_matmul(a: Tensor<3>, b: Tensor<3>, p: MatmulPrecision) -> Tensor<3> {
+    match p.dtype() {
+        None => qpa_kernels::cublas::matmul(a, b),
+        Some(dt) => qpa_kernels::cublas::matmul(a.cast(dt), b.cast(dt)),
+    }
+}
+
+#[cfg(not(feature = "cuda"))]
+fn cublas_matmul(_: Tensor<3>, _: Tensor<3>, _: MatmulPrecision) -> Tensor<3> {
+    unreachable!("cublas_runs_on is false in a build without cuda")
 }
 
 /// Hidden-layer activation.
@@ -488,8 +544,25 @@ mod tests {
             close(&got.2, &want.2, "∂b");
         }
         assert_eq!("pieces".parse::<MatmulWay>(), Ok(MatmulWay::Pieces));
+        assert_eq!("cublas".parse::<MatmulWay>(), Ok(MatmulWay::Cublas));
         let bad = "piece".parse::<MatmulWay>().unwrap_err();
-        assert!(bad.contains("QPA_MATMUL=\"piece\"") && bad.contains("pieces"), "{bad}");
+        assert!(bad.contains("QPA_MATMUL=\"piece\"") && bad.contains("pieces or cublas"), "{bad}");
+    }
+
+    #[test]
+    fn cublas_off_a_cuda_device_is_the_product_in_pieces() {
+        // (a product over more than MAX_MATMUL_ROWS rows, so the pieces are there to be taken)
+        let d = Device::flex().autodiff();
+        assert!(!cublas_runs_on(&d));
+        let (sl, m, k, n) = (2, 20_000, 3, 2);
+        let a: Tensor<3> = tensor3((0..sl * m * k).map(|i| (i as f32 * 0.53).cos()).collect(), [sl, m, k], &d).require_grad();
+        let b: Tensor<3> = tensor3((0..sl * k * n).map(|i| (i as f32 * 0.29).sin()).collect(), [sl, k, n], &d).require_grad();
+        let run = |how: MatmulWay| {
+            let y = matmul_as(a.clone(), b.clone(), MatmulPrecision::F32, how);
+            let g = y.clone().sum().backward();
+            (to_vec(y), to_vec(a.grad(&g).expect("∂a")), to_vec(b.grad(&g).expect("∂b")))
+        };
+        assert_eq!(run(MatmulWay::Cublas), run(MatmulWay::Pieces));
     }
 
     #[test]
