@@ -6,10 +6,13 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
-#   bash bench/gpu_call.sh compare|bench|micro|cache|reward|scan|matvec|sac|autotune|iteration|env|precision|train [extra args]
+#   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|autotune|iteration|env|precision|train [extra args]
 # Stages (the networks on QPA_DEVICE, default cuda; vulkan is the portable path):
-#   compare  the SAC rows on cuda and vulkan beside PyTorch's in one call (QPA_REWARD=1: the reward rows too),
-#          then latest.csv (bench/latest.py)
+#   compare  the SAC rows on cuda and vulkan beside PyTorch's in one call (QPA_REWARD=1: the reward rows too;
+#          QPA_MATMULS="pieces cublas": the cuda rows once per QPA_MATMUL way), then latest.csv (bench/latest.py)
+#   cublas the networks' matmuls through cuBLAS (QPA_MATMUL=cublas): products and gradients against float64 at
+#          the networks' shapes, the SAC update against the CPU backend, then the SAC rows with cuBLAS and
+#          with the default way (pieces), one process each
 #   bench  every row of the GPU issue's table that needs no physics, in one call: PyTorch SAC baselines
 #          (batched fp32/TF32/bf16 and one process per run), then `qpa bench` at f32 (with the device vs
 #          CPU check at f32) and f16: SAC rows R = 1, 5, 15, 45, the op floor, --micro parts, reward-model
@@ -42,7 +45,7 @@
 #          QPA_CHECK_CPU=N runs the device-vs-CPU check beside it, QPA_SAC_S the SAC rows at QPA_RUNS after it.
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
-stage=${1:?stage: bench, micro, cache, reward, scan, matvec, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
+stage=${1:?stage: compare, cublas, bench, micro, cache, reward, scan, matvec, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
 shift
 if [ "$stage" = prepare ]; then
   # (dev machine, once per fresh machine: it keeps nothing) every ignored folder the stages carry:
@@ -192,22 +195,36 @@ level = "${CUBECL_AUTOTUNE_LEVEL:-minimal}"
 logger = { level = "minimal", file = "$OUT/autotune.log" }
 EOF
 }
-# warm_kernels LIMIT_S DEVICE: one process per precision of QPA_PRECISION and row of QPA_RUNS, side by
+# warm_kernels LIMIT_S DEVICE [TAG]: one process per precision of QPA_PRECISION and row of QPA_RUNS, side by
 # side, each meeting its SAC row once, for at most LIMIT_S seconds: the first update's NVRTC compiles and
 # autotune trials (338 trials, 483 s, for 34 matmul keys of one process on an H200, 2026-12-24) run on
 # several cores at once and land in the shared kernel cache (its database takes several writers), so the
 # timed process after them starts warm. Each process's first-call seconds are in
-# $OUT/warm_DEVICE_PRECISION_R.md, measured with the others beside it; warm.txt has their exit statuses.
+# $OUT/warm_TAG_PRECISION_R.md (TAG: the device, or what the caller names), measured with the others beside
+# it; warm.txt has their exit statuses.
 warm_kernels() {
-  local p r pids=()
+  local p r pids=() tag=${3:-$2}
   for p in ${QPA_PRECISION:-f32 bf16 f16}; do for r in $(echo "${QPA_RUNS:-1,5,15,45}" | tr , ' '); do
     ( s=$(date +%s)
       timeout "$1" python -m qpa bench --device "$2" --runs "$r" --iters 1 --precision "$p" --no-reward \
-        --matmul 256 --row-cap-s 1 --out "$OUT/warm_$2_${p}_$r.md" > "$OUT/warm_$2_${p}_$r.log" 2>&1
-      echo "warm $2 $p R=$r: exit $? after $(( $(date +%s) - s )) s" >> "$OUT/warm.txt" ) &
+        --matmul 256 --row-cap-s 1 --out "$OUT/warm_${tag}_${p}_$r.md" > "$OUT/warm_${tag}_${p}_$r.log" 2>&1
+      echo "warm $tag $p R=$r: exit $? after $(( $(date +%s) - s )) s" >> "$OUT/warm.txt" ) &
     pids+=($!)
   done; done
   wait "${pids[@]}"
+}
+
+# cuda_install: what the CUDA backend loads (the driver, NVRTC, cuBLAS and cuBLASLt, the headers) as the box has
+# them, into $OUT/cuda_install.txt
+cuda_install() {
+  { ls -la /usr/local/cuda/include/crt/mma.h /usr/local/cuda/include/cuda_fp16.h 2>&1
+    python - <<'PY' 2>&1
+import glob, sys
+for p in sys.path:
+    for f in glob.glob(p + "/nvidia/*/lib/libnvrtc*") + glob.glob(p + "/nvidia/*/lib/libcublas*"):
+        print(f)
+PY
+    ldconfig -p | grep -E 'libcuda.so|libnvrtc|libcublas' ; nvcc --version | tail -2; } > "$OUT/cuda_install.txt" 2>&1
 }
 
 case "$stage" in
@@ -218,17 +235,13 @@ compare)
   # QPA_COMPARE_S seconds a device (default 150); with QPA_REWARD=1 the reward-model and relabel rows too
   # beside bench/torch_reward.py; then bench/latest.py writes latest.csv from all of it. QPA_WARM_S=N first
   # fills the kernel cache from one process per precision side by side (warm_kernels, at most N s a device);
-  # QPA_COMPILE_LOG=1 keeps cubecl's compile and autotune logs.
-  # What the CUDA backend loads (the driver, NVRTC, the headers) is listed first: the error qpa prints
+  # QPA_COMPILE_LOG=1 keeps cubecl's compile and autotune logs. QPA_MATMULS (e.g. "pieces cublas"): the cuda
+  # rows once per QPA_MATMUL way, each in its own process (and its own warm-up), bench_cuda.md for pieces (the
+  # default) and bench_cuda_WAY.md for the others (latest.csv's device `cuda_WAY`).
+  # What the CUDA backend loads (the driver, NVRTC, cuBLAS, the headers) is listed first: the error qpa prints
   # where one is missing says the same.
-  { ls -la /usr/local/cuda/include/crt/mma.h /usr/local/cuda/include/cuda_fp16.h 2>&1
-    python - <<'PY' 2>&1
-import glob, sys
-for p in sys.path:
-    for f in glob.glob(p + "/nvidia/*/lib/libnvrtc*"):
-        print(f)
-PY
-    ldconfig -p | grep -E 'libcuda.so|libnvrtc' ; nvcc --version | tail -2; } > "$OUT/cuda_install.txt" 2>&1
+  cuda_install
+
   timeout "${QPA_TORCH_S:-150}" python bench/torch_sac.py --runs $(echo "${QPA_RUNS:-1,5,15,45}" | tr , ' ') --procs 1 --iters 20 \
     --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
   if [ -n "${QPA_REWARD:-}" ]; then
@@ -237,15 +250,49 @@ PY
   reward=(--no-reward); [ -n "${QPA_REWARD:-}" ] && reward=()
   [ -n "${QPA_COMPILE_LOG:-}" ] && cubecl_logs
   for d in ${QPA_DEVICES:-cuda vulkan}; do
-    [ "${QPA_WARM_S:-0}" -gt 0 ] && warm_kernels "$QPA_WARM_S" "$d"
-    timeout "${QPA_COMPARE_S:-150}" python -m qpa bench --device "$d" --runs "${QPA_RUNS:-1,5,15,45}" --iters "${QPA_SAC_ITERS:-10}" \
-      --precision "$(echo ${QPA_PRECISION:-f32 bf16 f16} | tr ' ' ,)" "${reward[@]}" --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
-      --out "$OUT/bench_$d.md" "$@" 2>&1 | stamp > "$OUT/bench_$d.log"
+    ways=(pieces); [ "$d" = cuda ] && [ -n "${QPA_MATMULS:-}" ] && ways=(${QPA_MATMULS})
+    for way in "${ways[@]}"; do
+      tag=$d; [ "$way" != pieces ] && tag=${d}_$way
+      ( export QPA_MATMUL=$way
+        [ "${QPA_WARM_S:-0}" -gt 0 ] && warm_kernels "$QPA_WARM_S" "$d" "$tag"
+        timeout "${QPA_COMPARE_S:-150}" python -m qpa bench --device "$d" --runs "${QPA_RUNS:-1,5,15,45}" --iters "${QPA_SAC_ITERS:-10}" \
+          --precision "$(echo ${QPA_PRECISION:-f32 bf16 f16} | tr ' ' ,)" "${reward[@]}" --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
+          --out "$OUT/bench_$tag.md" "$@" 2>&1 | stamp > "$OUT/bench_$tag.log" )
+    done
   done
   if [ -n "${QPA_CHECK_CPU:-}" ]; then
     dev=cuda start_check "${QPA_CHECK_S:-120}"; wait "$check"
   fi
   rm -f cubecl.toml
+  python bench/latest.py --out "$OUT/latest.csv" --commit "${QPA_COMMIT:-unknown}" "$OUT" 2>&1 | tee "$OUT/latest.log"
+  ;;
+cublas)
+  # cuBLAS for the networks' matmuls (QPA_MATMUL=cublas, kernels/src/cublas), in one call on one card (~9 min
+  # with the defaults, inside a call's 10):
+  # 1. products and gradients against float64 on the host (`--matmul-scan`, f32 and bf16; cuBLAS's as given, with
+  #    `a` a transposed view and with `b` one slot broadcast, then burn's matmul and in pieces where it differs)
+  #    at the networks' shapes (QPA_MATMUL_SHAPES: the twin critics' hidden, last and first layers and the actor's
+  #    first at R = 15, the reward model's layers at 15 runs x 3 members, one past 65,535 rows), QPA_SCAN_S
+  # 2. the SAC update with cuBLAS against the CPU backend from the same start (`--check-cpu QPA_CHECK_CPU`, default
+  #    100 updates, f32, R = 3 at 256x2, then the reward model), QPA_CHECK_S
+  #    (the cuBLAS libraries this process loaded: each report's "cuBLAS mapped from" line, one path each)
+  # 3. the SAC rows at QPA_RUNS (default 15) and QPA_PRECISION (default "bf16 f32") with cuBLAS (QPA_CUBLAS_S),
+  #    then with the default way (pieces, cubecl's matmul: minutes of compiles and autotune without a carried
+  #    kernel cache; QPA_PIECES_S), bench_cuda_cublas.md and bench_cuda.md; PyTorch's rows; latest.csv
+  cuda_install
+  QPA_MATMUL=cublas timeout "${QPA_SCAN_S:-110}" python -m qpa bench --device cuda --runs 1 --iters 1 --precision f32,bf16 --matmul 256 \
+    --matmul-scan "${QPA_MATMUL_SHAPES:-30x1024x1024x1024,30x1024x1024x1,30x1024x30x1024,15x1024x24x1024,45x12800x30x256,45x12800x256x256,45x12800x256x1,9x7282x256x1}" \
+    --out "$OUT/matmul_scan_cublas.md" 2>&1 | stamp > "$OUT/matmul_scan_cublas.log"
+  QPA_MATMUL=cublas timeout "${QPA_CHECK_S:-90}" python -m qpa bench --device cuda --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
+    --check-cpu "${QPA_CHECK_CPU:-100}" --out "$OUT/check_cpu_cublas.md" 2>&1 | stamp > "$OUT/check_cpu_cublas.log"
+  for way in cublas pieces; do
+    tag=cuda; limit=${QPA_PIECES_S:-120}
+    [ "$way" = cublas ] && tag=cuda_cublas && limit=${QPA_CUBLAS_S:-150}
+    QPA_MATMUL=$way timeout "$limit" python -m qpa bench --device cuda --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-10}" \
+      --precision "$(echo ${QPA_PRECISION:-bf16 f32} | tr ' ' ,)" --no-reward --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
+      --out "$OUT/bench_$tag.md" "$@" 2>&1 | stamp > "$OUT/bench_$tag.log"
+  done
+  timeout "${QPA_TORCH_S:-60}" python bench/torch_sac.py --runs $(echo "${QPA_RUNS:-15}" | tr , ' ') --procs 1 --iters 20 --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
   python bench/latest.py --out "$OUT/latest.csv" --commit "${QPA_COMMIT:-unknown}" "$OUT" 2>&1 | tee "$OUT/latest.log"
   ;;
 bench)

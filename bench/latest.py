@@ -4,7 +4,9 @@
     python bench/latest.py --into bench/results/latest.csv OUT/latest.csv   # here: merge a call's rows in
 
 A call's folder holds `gpu.txt` (nvidia-smi's card name), `torch.json` (bench/torch_sac.py),
-`torch_reward.json` (bench/torch_reward.py, optional) and `bench_<device>.md` (`qpa bench --out`). Rows:
+`torch_reward.json` (bench/torch_reward.py, optional) and `bench_<device>.md` (`qpa bench --out`; a matmul way
+other than the default, `QPA_MATMUL=cublas`, in `bench_<device>_<way>.md`, whose rows' device is `<device>_<way>`).
+Rows:
 
 - `sac_update`: run-updates/s of the paper-size SAC update (obs 24, act 6, 1024x2, batch 1024) at each R and
   operand precision, against PyTorch's batched TF32 update at the same R (`torch_tf32_batched`);

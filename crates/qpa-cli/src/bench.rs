@@ -160,6 +160,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         let (bf16, f16) = (device.supports_dtype(BF16), device.supports_dtype(F16));
         writeln!(md, "Device dtype support (burn's `supports_dtype`): bf16 arithmetic: {bf16}, f16 arithmetic: {f16}\n")?;
     }
+    writeln!(md, "Networks' matmuls (QPA_MATMUL): {:?}{}\n", qpa_learn::nets::matmul_way(), cublas_mapped())?;
 
     if !spec.matmul_scan.is_empty() {
         let rows = matmul_scan(&device, &spec.matmul_scan, &spec.precisions, &md, out)?;
@@ -955,16 +956,22 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
 
 /// `qpa bench --matmul-scan SxMxKxN,...`: for each shape, random `a` `[S, M, K]`, `b` `[S, K, N]` and output
 /// weights `c` `[S, M, N]`; on the device `y = a · b` and the gradients of `Σ c ⊙ y` with respect to `a` and
-/// `b`, at each precision and each [`MatmulWay`] (pieces only where it differs: over one piece's rows); against a float64 product on the host on
+/// `b`, at each precision and each [`MatmulWay`] (pieces only where it differs: over one piece's rows;
+/// cuBLAS on a CUDA device under `QPA_MATMUL=cublas`, which loads it, also with `a` handed over as a
+/// transposed view and with `b` one slot broadcast over `a`'s); against a float64 product on the host on
 /// sampled rows (slots first, middle and last; 5 rows and 5 `k` of each). The largest relative error of
 /// each, scaled by the float64 values' largest magnitude. Each row is saved (after `head`) as it comes.
 fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision], head: &str, out: Option<&Path>) -> Result<String> {
     use burn::tensor::Int;
-    use qpa_learn::nets::{MAX_MATMUL_ROWS, MatmulWay, matmul_as};
+    use qpa_learn::nets::{MAX_MATMUL_ROWS, MatmulWay, cublas_runs_on, matmul_as, matmul_way};
     let mut md = String::from(
         "Batched matmuls on the device against float64 on the host, sampled rows (relative errors of y = a·b, of \
          ∂/∂a and ∂/∂b of Σ c⊙y):\n\n| S×M×K×N | S·M | precision | way | y | ∂a | ∂b | s |\n|---|---:|---|---|---:|---:|---:|---:|\n",
     );
+    let cublas = cublas_runs_on(device) && matmul_way() == MatmulWay::Cublas;
+    if cublas_runs_on(device) && !cublas {
+        md.insert_str(0, "(cuBLAS's rows need `QPA_MATMUL=cublas`, which loads it.)\n\n");
+    }
     let grad_device = device.clone().autodiff();
     for shape in shapes {
         let dims: Vec<usize> = shape
@@ -988,37 +995,71 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
             v
         };
         let (rows, ks) = (pick(m), pick(k));
-        // float64 on the host at the sampled places
-        let (mut y64, mut ga64, mut gb64) = (Vec::new(), Vec::new(), Vec::new());
-        for &s in &slots {
-            for &i in &rows {
-                for j in 0..n {
-                    y64.push((0..k).map(|q| ha[(s * m + i) * k + q] as f64 * hb[(s * k + q) * n + j] as f64).sum::<f64>());
+        // float64 on the host at the sampled places, `b` of `b_slots` slots (1: its first slot for every slot
+        // of `a`, and its gradient the sum over all of them)
+        let reference = |b_slots: usize| {
+            let bs = |s: usize| if b_slots == 1 { 0 } else { s };
+            let (mut y64, mut ga64, mut gb64) = (Vec::new(), Vec::new(), Vec::new());
+            for &s in &slots {
+                for &i in &rows {
+                    for j in 0..n {
+                        y64.push((0..k).map(|q| ha[(s * m + i) * k + q] as f64 * hb[(bs(s) * k + q) * n + j] as f64).sum::<f64>());
+                    }
+                    for &q in &ks {
+                        ga64.push((0..n).map(|j| hc[(s * m + i) * n + j] as f64 * hb[(bs(s) * k + q) * n + j] as f64).sum::<f64>());
+                    }
                 }
+            }
+            let gb_slots: Vec<Vec<usize>> = if b_slots == 1 { vec![(0..sl).collect()] } else { slots.iter().map(|&s| vec![s]).collect() };
+            for over in &gb_slots {
                 for &q in &ks {
-                    ga64.push((0..n).map(|j| hc[(s * m + i) * n + j] as f64 * hb[(s * k + q) * n + j] as f64).sum::<f64>());
+                    for j in 0..n {
+                        gb64.push(
+                            over.iter()
+                                .map(|&s| (0..m).map(|i| ha[(s * m + i) * k + q] as f64 * hc[(s * m + i) * n + j] as f64).sum::<f64>())
+                                .sum::<f64>(),
+                        );
+                    }
                 }
             }
-            for &q in &ks {
-                for j in 0..n {
-                    gb64.push((0..m).map(|i| ha[(s * m + i) * k + q] as f64 * hc[(s * m + i) * n + j] as f64).sum::<f64>());
-                }
-            }
-        }
+            (y64, ga64, gb64)
+        };
+        let (full, broadcast) = (reference(sl), if cublas { Some(reference(1)) } else { None });
         let err = |got: &[f32], want: &[f64]| {
             let scale = want.iter().fold(0f64, |a, x| a.max(x.abs())).max(f64::MIN_POSITIVE);
             got.iter().zip(want).fold(0f64, |a, (&g, &w)| if g.is_nan() { f64::INFINITY } else { a.max((g as f64 - w).abs()) }) / scale
         };
+        // (way, `a` as the transposed view of its transpose, `b` one slot; cuBLAS first: burn's matmul
+        // compiles and tunes its kernels for each new shape, minutes on a cold cache)
+        let mut cases = Vec::new();
+        if cublas {
+            cases.extend([(MatmulWay::Cublas, false, false), (MatmulWay::Cublas, true, false), (MatmulWay::Cublas, false, true)]);
+        }
+        cases.push((MatmulWay::Burn, false, false));
+        if sl * m > MAX_MATMUL_ROWS {
+            cases.push((MatmulWay::Pieces, false, false));
+        }
         for &p in precisions {
-            let ways: &[MatmulWay] = if sl * m > MAX_MATMUL_ROWS { &[MatmulWay::Burn, MatmulWay::Pieces] } else { &[MatmulWay::Burn] };
-            for way in ways {
+            for &(way, a_view, b_one) in &cases {
                 let t = Instant::now();
-                let a = Tensor::<3>::from_data(TensorData::new(ha.clone(), [sl, m, k]), &grad_device).require_grad();
-                let b = Tensor::<3>::from_data(TensorData::new(hb.clone(), [sl, k, n]), &grad_device).require_grad();
+                let a = if a_view {
+                    // stored [S, K, M], read as its transpose: cuBLAS takes it as it lies (column-major)
+                    let at: Vec<f32> = (0..sl * k * m).map(|idx| ha[(idx / (k * m) * m + idx % m) * k + idx / m % k]).collect();
+                    Tensor::<3>::from_data(TensorData::new(at, [sl, k, m]), &grad_device).require_grad()
+                } else {
+                    Tensor::<3>::from_data(TensorData::new(ha.clone(), [sl, m, k]), &grad_device).require_grad()
+                };
+                let b = match b_one {
+                    true => Tensor::<3>::from_data(TensorData::new(hb[..k * n].to_vec(), [1, k, n]), &grad_device),
+                    false => Tensor::<3>::from_data(TensorData::new(hb.clone(), [sl, k, n]), &grad_device),
+                }
+                .require_grad();
                 let c = Tensor::<3>::from_data(TensorData::new(hc.clone(), [sl, m, n]), &grad_device);
-                let y = matmul_as(a.clone(), b.clone(), p, *way);
+                let a_read = if a_view { a.clone().swap_dims(1, 2) } else { a.clone() };
+                let y = matmul_as(a_read, b.clone(), p, way);
                 let grads = (y.clone() * c).sum().backward();
                 let (ga, gb) = (a.grad(&grads).context("no gradient for a")?, b.grad(&grads).context("no gradient for b")?);
+                let ga = if a_view { ga.swap_dims(1, 2) } else { ga };
                 let inner = device.clone();
                 let idx = |v: &[usize]| {
                     Tensor::<1, Int>::from_data(TensorData::new(v.iter().map(|&x| x as i64).collect::<Vec<_>>(), [v.len()]), &inner)
@@ -1026,15 +1067,20 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
                 let (si, ri, ki) = (idx(&slots), idx(&rows), idx(&ks));
                 let y = to_vec(y.inner().select(0, si.clone()).select(1, ri.clone()));
                 let ga = to_vec(ga.select(0, si.clone()).select(1, ri).select(2, ki.clone()));
-                let gb = to_vec(gb.select(0, si).select(1, ki));
-                let name = format!("{way:?}");
+                let gb = to_vec(if b_one { gb.select(1, ki) } else { gb.select(0, si).select(1, ki) });
+                let (y64, ga64, gb64) = if b_one { broadcast.as_ref().expect("broadcast reference") } else { &full };
+                let name = match (a_view, b_one) {
+                    (true, _) => format!("{way:?}, a as aᵀ's view"),
+                    (_, true) => format!("{way:?}, b one slot"),
+                    _ => format!("{way:?}"),
+                };
                 let row = format!(
                     "| {shape} | {} | {} | {name} | {:.2e} | {:.2e} | {:.2e} | {:.2} |",
                     sl * m,
                     p.name(),
-                    err(&y, &y64),
-                    err(&ga, &ga64),
-                    err(&gb, &gb64),
+                    err(&y, y64),
+                    err(&ga, ga64),
+                    err(&gb, gb64),
                     t.elapsed().as_secs_f64()
                 );
                 eprintln!("matmul scan: {row}");
@@ -1043,7 +1089,20 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
             }
         }
     }
+    if cublas {
+        writeln!(md, "\nAfter the rows{}", cublas_mapped())?;
+    }
     Ok(md)
+}
+
+/// `; cuBLAS mapped from PATH, ...`: the cuBLAS libraries this process has loaded (its memory map), one path
+/// each: a second copy beside the located one would show here. Empty where none is loaded (or off Linux).
+fn cublas_mapped() -> String {
+    let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
+    let mut paths: Vec<&str> = maps.lines().filter_map(|l| l.split_whitespace().nth(5)).filter(|p| p.contains("libcublas")).collect();
+    paths.sort();
+    paths.dedup();
+    if paths.is_empty() { String::new() } else { format!("; cuBLAS mapped from {}", paths.join(", ")) }
 }
 
 /// Where two outputs of the same shape `[slots, rows, cols]` first differ by more than 1e-3 of `b`'s largest

@@ -172,7 +172,8 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         predict_scan: Vec<usize>,
         /// Instead of the rows: batched matmuls SxMxKxN (comma-separated) and their gradients on the device
-        /// against float64 on the host, on sampled rows, at each --precision.
+        /// against float64 on the host, on sampled rows, at each --precision (with QPA_MATMUL=cublas on cuda,
+        /// cuBLAS's too).
         #[arg(long, value_delimiter = ',')]
         matmul_scan: Vec<String>,
         /// Markdown file to write (also printed).
