@@ -1,7 +1,7 @@
 //! A run trained alone and the same run trained inside a batch give the same losses and returns.
 
 use burn::tensor::Device;
-use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
+use qpa_train::{TrainOptions, create_run_dirs, train_group};
 
 use crate::util::{TINY_NAV2D, plans};
 

@@ -2,8 +2,8 @@
 //! run on walker_walk through it. Needs the Python environment `tests/run.sh` sets up.
 
 use burn::tensor::Device;
-use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
 use qpa_env::EnvOptions;
+use qpa_train::{TrainOptions, create_run_dirs, train_group};
 
 use crate::util::plans;
 

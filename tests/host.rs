@@ -8,9 +8,9 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
-use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
 use qpa_env::BatchEnv;
 use qpa_env::host::{HostOptions, HostPool, HostTask};
+use qpa_train::{TrainOptions, create_run_dirs, train_group};
 use serde_json::{Value, json};
 
 use crate::util::{plans, qpa, write};

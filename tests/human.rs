@@ -10,8 +10,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
-use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
 use qpa_human::client::Page;
+use qpa_train::{TrainOptions, create_run_dirs, train_group};
 
 use crate::util::{plans, qpa, write};
 
@@ -79,7 +79,7 @@ fn a_person_labels_whole_sessions_in_the_browser_and_the_buffer_holds_exactly_th
     let trainer = std::thread::spawn(move || train_group(&p2, &d2, &Device::flex().autodiff(), &TrainOptions::default()));
     let start = Instant::now();
     let url = loop {
-        if let Some(u) = qpa_cli::human::page_url() {
+        if let Some(u) = qpa_train::human::page_url() {
             break u;
         }
         assert!(!trainer.is_finished(), "training ended without opening the page");

@@ -1,7 +1,7 @@
 //! SAC learns the fast task: on nav2d the deterministic policy ends its episodes at the goal.
 
 use burn::tensor::Device;
-use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
+use qpa_train::{TrainOptions, create_run_dirs, train_group};
 
 use crate::util::plans;
 

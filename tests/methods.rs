@@ -5,7 +5,7 @@
 //! with a return above −90.
 
 use burn::tensor::Device;
-use qpa_cli::train::{RunSummary, TrainOptions, create_run_dirs};
+use qpa_train::{RunSummary, TrainOptions, create_run_dirs};
 
 use crate::util::plans;
 
@@ -53,7 +53,7 @@ fn train(text: &str, sets: &[&str]) -> Vec<RunSummary> {
     let p = plans(text, sets);
     let tmp = tempfile::tempdir().unwrap();
     let dirs = create_run_dirs(tmp.path(), &p).unwrap();
-    qpa_cli::train_group(&p, &dirs, &Device::flex().autodiff(), &TrainOptions::default()).unwrap()
+    qpa_train::train_group(&p, &dirs, &Device::flex().autodiff(), &TrainOptions::default()).unwrap()
 }
 
 fn assert_reaches_the_goal(out: &[RunSummary]) {
@@ -123,7 +123,7 @@ fn alone_equals_in_a_batch(text: &str, sets: &[&str]) {
         all.push(seeds);
         let p = plans(text, &all);
         let dirs = create_run_dirs(&tmp.path().join(dir), &p).unwrap();
-        qpa_cli::train_group(&p, &dirs, &device, &opts).unwrap()
+        qpa_train::train_group(&p, &dirs, &device, &opts).unwrap()
     };
     let alone = run("run.seeds=[2]", "alone").remove(0);
     let batch = run("run.seeds=[0, 1, 2]", "batch");

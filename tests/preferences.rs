@@ -3,8 +3,8 @@
 //! the budget is spent.
 
 use burn::tensor::Device;
-use qpa_cli::pref::Prefs;
-use qpa_cli::train::{TrainOptions, create_run_dirs, train_group};
+use qpa_train::pref::Prefs;
+use qpa_train::{TrainOptions, create_run_dirs, train_group};
 
 use crate::util::plans;
 

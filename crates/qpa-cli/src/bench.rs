@@ -1135,7 +1135,7 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     use qpa_core::config::Method;
     let sources = crate::sweep::read_sources(&spec.iteration)?;
     let plans: Vec<_> = crate::sweep::plans(&sources, &spec.iteration_sets)?.into_iter().map(|(_, p)| p).collect();
-    let group = crate::train::group_plans(plans).into_iter().next().context("--iteration: the configs expand to no run")?;
+    let group = qpa_train::group_plans(plans).into_iter().next().context("--iteration: the configs expand to no run")?;
     let c = group[0].config.clone();
     if c.run.method == Method::Prefppo {
         anyhow::bail!("--iteration times the SAC loop; PrefPPO's iteration is a rollout and is not measured here");
@@ -1143,7 +1143,7 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     if spec.iteration_steps <= 10 {
         anyhow::bail!("--iteration-steps must be more than 10 (the warm-up run's steps past the start of preference learning)");
     }
-    let w = crate::train::preference_start(&c);
+    let w = qpa_train::train::preference_start(&c);
     let tmp = std::env::temp_dir().join(format!("qpa-bench-iteration-{}", std::process::id()));
     // One training to w + N, its loop's timing marked at w + 10: before the mark are start-up, every
     // compilation, the first session and a first evaluation (which compiles the evaluation batch) — the
@@ -1154,13 +1154,13 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
         p.config.run.total_steps = steps;
         p.config.run.eval_every = mark;
     }
-    let dirs = crate::train::create_run_dirs(&tmp, &g)?;
+    let dirs = qpa_train::create_run_dirs(&tmp, &g)?;
     let t0 = Instant::now();
-    let s = crate::train_group(
+    let s = qpa_train::train_group(
         &g,
         &dirs,
         device,
-        &crate::train::TrainOptions { mark_step: Some(mark), report_every: Some(250), ..Default::default() },
+        &qpa_train::TrainOptions { mark_step: Some(mark), report_every: Some(250), ..Default::default() },
     );
     let wall = t0.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&tmp);
@@ -1182,9 +1182,9 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     // bound: no early stop) at the cost of one minibatch of this config's reward model for these runs
     // (random pairs, the bench's --obs/--act dimensions; SURF's unlabelled pairs are not in it)
     let configs: Vec<&qpa_core::config::Config> = group.iter().map(|p| &p.config).collect();
-    let later = if crate::pref::uses_preferences(&c) { later_session_minibatches(&configs, w) } else { 0 };
+    let later = if qpa_train::pref::uses_preferences(&c) { later_session_minibatches(&configs, w) } else { 0 };
     let (later_cell, later_s) = if later > 0 {
-        let (len, windows) = crate::pref::segment_windows(&c);
+        let (len, windows) = qpa_train::pref::segment_windows(&c);
         let k = spec.iters.max(2) as u64;
         let (_, t_mb, _) = time_reward_minibatches(&c.reward, spec.obs + spec.act, group.len(), len, windows, k, device);
         let s = later as f64 * t_mb;

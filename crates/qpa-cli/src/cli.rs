@@ -218,7 +218,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
         return 2;
     }
     if matches!(cli.command, Command::Train { .. } | Command::Sweep { .. })
-        && let Err(e) = crate::stop::install()
+        && let Err(e) = qpa_train::stop::install()
     {
         eprintln!("warning: SIGINT/SIGTERM will end training without a checkpoint ({e})");
     }
@@ -349,7 +349,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
     };
     match result {
         Ok(()) => 0,
-        Err(e) => match e.downcast_ref::<crate::stop::Stopped>() {
+        Err(e) => match e.downcast_ref::<qpa_train::stop::Stopped>() {
             Some(s) => {
                 eprintln!("{s}");
                 s.signal.exit_code()

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use qpa_core::config::RunPlan;
 
-use crate::{sweep, train};
+use crate::sweep;
 
 /// The Ray driver, run with `python -c` so that the `qpa` binary needs no files beside it.
 const RAY_DRIVER: &str = include_str!("../../../python/qpa_ray.py");
@@ -61,7 +61,7 @@ pub struct GroupInfo {
 pub fn groups(dir: &Path) -> Result<Vec<GroupInfo>> {
     let manifest = sweep::Manifest::load(dir)?;
     let labelled = sweep::plans(&manifest.configs, &manifest.sets)?;
-    let groups = train::group_plans(labelled.into_iter().map(|(_, p)| p).collect());
+    let groups = qpa_train::group_plans(labelled.into_iter().map(|(_, p)| p).collect());
     Ok(groups
         .iter()
         .enumerate()
@@ -161,10 +161,10 @@ pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Res
     eprintln!("{} of {} groups to train on {} slots", todo.len(), all.len(), pins.len());
     let mut running: Vec<Option<(usize, Child)>> = (0..pins.len()).map(|_| None).collect();
     let mut failed: Vec<String> = Vec::new();
-    let mut stopping: Option<crate::stop::Signal> = None;
+    let mut stopping: Option<qpa_train::stop::Signal> = None;
     loop {
         if stopping.is_none()
-            && let Some(sig) = crate::stop::requested()
+            && let Some(sig) = qpa_train::stop::requested()
         {
             // start nothing more; each running group checkpoints and exits on the signal passed on once
             // (group processes have process groups of their own, so only this one reaches them)
@@ -221,7 +221,7 @@ pub fn run_pool(dir: &Path, slots: &Slots, device: &str, precision: &str) -> Res
         bail!("{} of the groups failed: {}; `qpa sweep --resume {}` continues them", failed.len(), failed.join("; "), dir.display());
     }
     if let Some(signal) = stopping {
-        return Err(crate::stop::Stopped { signal, step: None, checkpoint: Some(dir.join(".checkpoints")), labelling: false }.into());
+        return Err(qpa_train::stop::Stopped { signal, step: None, checkpoint: Some(dir.join(".checkpoints")), labelling: false }.into());
     }
     Ok(())
 }

@@ -1,30 +1,20 @@
-//! The `qpa` command's library half: configs in, run directories and CSV logs out. `main.rs` only parses
-//! flags and prints errors.
+//! The `qpa` command's library half: configs in, run directories out, through the loops of `qpa-train`;
+//! sweeps and their processes, reports and the benchmark. `main.rs` only parses flags and prints errors.
 
 pub mod bench;
-pub mod checkpoint;
 pub mod cli;
-pub mod csvlog;
 pub mod device_setup;
 pub mod distribute;
-mod env_backend;
-pub mod human;
-pub mod mrn;
-pub mod pref;
 pub mod report;
-pub mod reward_diag;
-pub mod stop;
 pub mod sweep;
-pub mod train;
-pub mod train_ppo;
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
-use burn::tensor::Device;
-use qpa_core::config::{Method, RunPlan};
+use qpa_core::config::RunPlan;
 use qpa_learn::device::DeviceChoice;
+use qpa_train::checkpoint::CheckpointSpec;
+use qpa_train::{RunSummary, TrainOptions, create_run_dirs, group_plans, human, stderr_is_a_log, stop, train_group};
 
 /// Read, override, type, expand and check a config file. Nothing is written.
 pub fn load_plans(path: &Path, sets: &[String]) -> Result<Vec<RunPlan>> {
@@ -32,21 +22,15 @@ pub fn load_plans(path: &Path, sets: &[String]) -> Result<Vec<RunPlan>> {
     Ok(sweep::plans(&sources, sets)?.into_iter().map(|(_, p)| p).collect())
 }
 
-/// Whether stderr is a file or pipe (a sweep group's log, a cluster job's) rather than a terminal: such a log
-/// gets timing lines in place of the progress bar, and a line per feedback session phase.
-pub(crate) fn stderr_is_a_log() -> bool {
-    !std::io::stderr().is_terminal()
-}
-
 /// `qpa train`: every run of every config, grouped into batches, under `out`. Prints one line per run and,
 /// per configuration (config file and swept values), the mean over seeds of the last evaluation.
-pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<train::RunSummary>> {
+pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: DeviceChoice, progress: bool) -> Result<Vec<RunSummary>> {
     let sources = sweep::read_sources(configs)?;
     let labelled = sweep::plans(&sources, sets)?;
     let device = device_setup::select(device)?;
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     human::check(&all)?;
-    train::create_run_dirs(out, &all)?;
+    create_run_dirs(out, &all)?;
     train_groups(&labelled, out, &device, progress, None, None)
 }
 
@@ -60,7 +44,7 @@ pub fn run_sweep(
     device: DeviceChoice,
     progress: bool,
     checkpoint_every: u64,
-) -> Result<Vec<train::RunSummary>> {
+) -> Result<Vec<RunSummary>> {
     let device = device_setup::select(device)?;
     let labelled = prepare_sweep(configs, sets, out, checkpoint_every)?;
     train_groups(&labelled, out, &device, progress, Some(checkpoint_every), None)
@@ -76,7 +60,7 @@ pub fn prepare_sweep(configs: &[PathBuf], sets: &[String], out: &Path, checkpoin
         anyhow::bail!("{} already holds a sweep: continue it with `qpa sweep --resume {}`", out.display(), out.display());
     }
     human::check(&all)?;
-    train::create_run_dirs(out, &all)?;
+    create_run_dirs(out, &all)?;
     manifest.save(out)?;
     Ok(labelled)
 }
@@ -85,11 +69,11 @@ pub fn prepare_sweep(configs: &[PathBuf], sets: &[String], out: &Path, checkpoin
 /// goes on from its last checkpoint (or starts over when it made none), its logs cut back to that point.
 /// With `group`, only that group (its index in `qpa sweep --list-groups DIR`) trains: groups of one sweep
 /// may run at the same time in separate processes (a pool, a Ray cluster).
-pub fn resume_sweep(dir: &Path, device: DeviceChoice, progress: bool, group: Option<usize>) -> Result<Vec<train::RunSummary>> {
+pub fn resume_sweep(dir: &Path, device: DeviceChoice, progress: bool, group: Option<usize>) -> Result<Vec<RunSummary>> {
     let manifest = sweep::Manifest::load(dir)?;
     let labelled = sweep::plans(&manifest.configs, &manifest.sets)?;
     if let Some(k) = group {
-        let n = train::group_plans(labelled.iter().map(|(_, p)| p.clone()).collect()).len();
+        let n = group_plans(labelled.iter().map(|(_, p)| p.clone()).collect()).len();
         if k >= n {
             anyhow::bail!("--group {k}: the sweep in {} has {n} groups (0 to {})", dir.display(), n - 1);
         }
@@ -107,9 +91,9 @@ fn train_groups(
     progress: bool,
     checkpoints: Option<u64>,
     only: Option<usize>,
-) -> Result<Vec<train::RunSummary>> {
+) -> Result<Vec<RunSummary>> {
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
-    let groups = train::group_plans(all);
+    let groups = group_plans(all);
     let mut summaries = Vec::new();
     for (g, group) in groups.iter().enumerate() {
         if only.is_some_and(|k| k != g) {
@@ -138,13 +122,13 @@ fn train_groups(
             Some(every) => {
                 let path = sweep::checkpoint_path(out, group);
                 std::fs::create_dir_all(path.parent().expect("checkpoints live in a folder"))?;
-                Some(checkpoint::CheckpointSpec { path, every })
+                Some(CheckpointSpec { path, every })
             }
             None => None,
         };
         // a log file shows no progress bar: it gets a line of the loop's timing every evaluation instead
         let report_every = (progress && stderr_is_a_log()).then_some(group[0].config.run.eval_every);
-        let opts = train::TrainOptions {
+        let opts = TrainOptions {
             progress,
             trace_losses: false,
             poison: None,
@@ -191,15 +175,7 @@ fn train_groups(
     Ok(summaries.into_iter().map(|(s, _)| s).collect())
 }
 
-/// Train one group with its method's loop: PrefPPO's on-policy loop, or the SAC loop for the others.
-pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &train::TrainOptions) -> Result<Vec<train::RunSummary>> {
-    match plans[0].config.run.method {
-        Method::Prefppo => train_ppo::train_group(plans, dirs, device, opts),
-        _ => train::train_group(plans, dirs, device, opts),
-    }
-}
-
-fn final_info(group: &[RunPlan], e: &train::EvalResult) -> String {
+fn final_info(group: &[RunPlan], e: &qpa_train::EvalResult) -> String {
     let spec_names = match group[0].config.run.task.as_str() {
         "nav2d" => vec![("final_distance", 1.0)],
         t if t.starts_with("metaworld_") => vec![("success_rate", 100.0)],
@@ -210,7 +186,7 @@ fn final_info(group: &[RunPlan], e: &train::EvalResult) -> String {
 
 /// Mean ± sample std (n − 1, as `qpa report`) over seeds of the last evaluation's return, per (config,
 /// method, swept values).
-fn print_means(labelled: &[(String, RunPlan)], done: &[(train::RunSummary, RunPlan)]) {
+fn print_means(labelled: &[(String, RunPlan)], done: &[(RunSummary, RunPlan)]) {
     let mut rows: Vec<(String, Vec<f64>)> = Vec::new();
     for (name, plan) in labelled {
         let label = std::iter::once(format!("{name} ({})", plan.config.run.method.name()))

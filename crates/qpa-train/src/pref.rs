@@ -1,6 +1,6 @@
 //! Preference learning inside the training loop: per-run query buffers, teachers, budgets, preference
 //! buffers and the batched reward ensembles, and what a feedback session does (select, label, train,
-//! relabel). The schedule (when a session happens) stays in `train.rs`.
+//! relabel). The schedule (when a session happens) stays with the loops.
 
 use std::collections::VecDeque;
 
@@ -359,7 +359,7 @@ impl Prefs {
         let runs = self.budgets.len();
         // (a log that is not a terminal, a sweep group's or a cluster job's, gets a line as each session starts
         // and one with its phases' times as it ends: a session that stalls shows which part it is in)
-        let log_phases = crate::stderr_is_a_log();
+        let log_phases = crate::progress::stderr_is_a_log();
         let t0 = std::time::Instant::now();
         if log_phases {
             eprintln!("session at step {step}: selecting queries and labelling");
@@ -658,7 +658,7 @@ pub fn uses_preferences(c: &Config) -> bool {
 
 /// The stored length of a queried segment and the windows the reward model trains on: SURF's temporal
 /// crops of its longer stored segments, QPA's `reward.snippets` snippets, else the whole segment (PEBBLE).
-pub(crate) fn segment_windows(c: &Config) -> (usize, WindowSpec) {
+pub fn segment_windows(c: &Config) -> (usize, WindowSpec) {
     let seg = c.query.segment_len;
     match c.run.method {
         Method::Surf => (c.surf.stored_len, WindowSpec { rounds: 1, min_len: c.surf.crop_min, max_len: c.surf.crop_max }),

@@ -67,7 +67,7 @@ pub fn check(plans: &[RunPlan]) -> Result<()> {
         match t.kind {
             TeacherKind::Human if p.config.run.task != "nav2d" => {
                 let task = &p.config.run.task;
-                if !cfg!(feature = "python-bridge") {
+                if !cfg!(feature = "python") {
                     bail!("teacher.kind: `human` on {task} renders frames through jax_env, which needs a build with the `python` feature");
                 }
                 let gl = std::env::var("MUJOCO_GL").unwrap_or_default().to_lowercase();
@@ -223,7 +223,7 @@ impl Labellers {
     }
 
     /// Frames of the label window of every query of run `r`'s session, as PNG strips in its directory.
-    #[cfg(feature = "python-bridge")]
+    #[cfg(feature = "python")]
     fn render(&self, r: usize, session: u64, s0: &Segments, s1: &Segments, w: Window) -> Result<(Vec<Clip>, Vec<Clip>)> {
         let k = s0.state_dim;
         if k == 0 || s1.state_dim != k {
@@ -238,21 +238,23 @@ impl Labellers {
             }
         }
         let paths: Vec<String> = files.iter().map(|f| self.dirs[r].join(f).display().to_string()).collect();
-        qpa_env::python::render_strips(&crate::train::python_path(), &self.task, &states, w.len, k, &paths, FRAME_W, FRAME_H)?;
+        qpa_env::python::render_strips(&crate::envs::python_path(), &self.task, &states, w.len, k, &paths, FRAME_W, FRAME_H)?;
         let mut clips: Vec<Clip> =
             files.into_iter().map(|file| Clip::Strip { file, frames: w.len, width: FRAME_W, height: FRAME_H }).collect();
         let right = clips.split_off(s0.n);
         Ok((clips, right))
     }
 
-    #[cfg(not(feature = "python-bridge"))]
+    #[cfg(not(feature = "python"))]
     fn render(&self, _r: usize, _session: u64, _s0: &Segments, _s1: &Segments, _w: Window) -> Result<(Vec<Clip>, Vec<Clip>)> {
         bail!("teacher.kind: `human` on {} needs a build with the `python` feature", self.task)
     }
 }
 
 /// Size of a rendered frame, in pixels.
+#[cfg(feature = "python")]
 const FRAME_W: u32 = 200;
+#[cfg(feature = "python")]
 const FRAME_H: u32 = 150;
 
 /// The label window's rows of query `q`.

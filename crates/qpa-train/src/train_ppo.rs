@@ -1,6 +1,6 @@
 //! PrefPPO's training loop (B-Pref's `train_PrefPPO.py` on stable-baselines3's `PPO_REWARD`): one group of
 //! runs, each with `run.envs_per_run` environments, collecting `ppo.n_steps` steps per environment before
-//! every PPO update. The preference sessions are `pref.rs`'s, shared with the SAC methods.
+//! every PPO update. The preference sessions are [`crate::pref`]'s, shared with the SAC methods.
 //!
 //! Schedule, as the reference: rollouts that start before `ppo.unsup_steps` are rewarded by the kNN state
 //! entropy (divided by its running std) and trained for `ppo.unsup_epochs` passes; the next rollout starts
@@ -14,22 +14,28 @@
 //! columns: `critic_loss`, `actor_loss` and `actor_entropy` hold the value loss, the policy-gradient loss
 //! and the policy's entropy at the last minibatch, `batch_reward` the mean reward of the last rollout.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
 use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
 
 use qpa_core::config::{PpoConfig, RunPlan};
 use qpa_core::rng::{Rng, Stream, stream};
 use qpa_learn::PolicyLogProb;
 use qpa_learn::entropy::{RunningStd, knn_distance};
-use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, gae};
+use qpa_learn::ppo::{Minibatch, Ppo, PpoMetrics, PpoState, gae};
 
-use crate::checkpoint::{PpoCheckpoint, PpoLoopState, RunRecords, open_logs};
-use crate::pref::Prefs;
-use crate::train::{RunLogs, RunSummary, Timing, TrainOptions, close, evaluate, make_envs, normals, progress_bar, report};
+use crate::checkpoint::{self, VERSION};
+use crate::envs::make_envs;
+use crate::eval::evaluate;
+use crate::options::TrainOptions;
+use crate::pref::{Prefs, PrefsState};
+use crate::progress::{Timing, close, progress_bar, report};
+use crate::runs::{RunLogs, RunRecords, RunSummary, contain_non_finite_actions, open_logs, stop_non_finite, stop_runs};
+use crate::train::normals;
 
 /// Train a group of PrefPPO runs that share a batch key, each writing into its own directory.
 pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
@@ -137,7 +143,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 records: RunRecords::capture(&summaries, &mut train_logs, &mut eval_logs)?,
             };
             let ck = PpoCheckpoint {
-                version: crate::checkpoint::VERSION,
+                version: VERSION,
                 runs: run_names.clone(),
                 state,
                 ppo: ppo.snapshot(),
@@ -183,7 +189,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
                 if !first_done && p.unsup_steps > 0 && steps >= p.unsup_steps {
                     let ts = Instant::now();
                     let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
-                    crate::train::stop_runs(diverged, &mut summaries)?;
+                    stop_runs(diverged, &mut summaries)?;
                     (first_done, last_session) = (true, steps);
                     ppo.reset_value();
                     timing.sessions += ts.elapsed().as_secs_f64();
@@ -205,7 +211,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             let nobs = norm.normalize(&raw, e);
             let acted = ppo.act(nobs.clone(), e, Some(&ro.noise));
             let mut clipped: Vec<f32> = acted.action.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
-            crate::train::contain_non_finite_actions(&mut clipped, e * a, steps, &mut summaries)?;
+            contain_non_finite_actions(&mut clipped, e * a, steps, &mut summaries)?;
             let t1 = Instant::now();
             timing.act += (t1 - t0).as_secs_f64();
             let res = env.step(&clipped)?;
@@ -277,11 +283,11 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             if any_done {
                 if !first_done && p.unsup_steps == 0 {
                     let diverged = prefs.session_with(steps, true, &Normalized(&ppo, &norm), None)?;
-                    crate::train::stop_runs(diverged, &mut summaries)?;
+                    stop_runs(diverged, &mut summaries)?;
                     (first_done, last_session) = (true, steps);
                 } else if first_done && prefs.any_budget_left() && steps - last_session >= cfg.query.every {
                     let diverged = prefs.session_with(steps, false, &Normalized(&ppo, &norm), None)?;
-                    crate::train::stop_runs(diverged, &mut summaries)?;
+                    stop_runs(diverged, &mut summaries)?;
                     last_session = steps;
                 }
             }
@@ -379,6 +385,58 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
     let timing = timing.so_far(t_start, steps - steps_from);
     summaries.iter_mut().for_each(|s| s.timing = timing.clone());
     Ok(summaries)
+}
+
+/// PrefPPO's loop state (a rollout in flight, when there is one, is the checkpoint's `rollout`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PpoLoopState {
+    pub steps: u64,
+    pub next_eval: u64,
+    pub first_done: bool,
+    pub last_session: u64,
+    pub episodes: Vec<u64>,
+    /// The id the next episode of each run gets (its preference recorder's episode ids).
+    pub next_id: Vec<u64>,
+    /// The environments' current observations (raw, before normalisation).
+    pub raw: Vec<f32>,
+    pub ep_reward: Vec<f64>,
+    pub ep_truth: Vec<f64>,
+    pub batch_reward: Vec<f32>,
+    pub last: Option<PpoMetrics>,
+    pub norm: ObsNorm,
+    pub act_rngs: Vec<Rng>,
+    pub mb_rngs: Vec<Rng>,
+    /// Observations of the unsupervised phase (its kNN state entropy's memory).
+    pub unsup_obs: Vec<Vec<f32>>,
+    pub ent_std: RunningStd,
+    pub records: RunRecords,
+}
+
+/// A PrefPPO group's checkpoint: the same file, version and guarantees as [`GroupCheckpoint`], with PPO's
+/// learner and loop instead of SAC's and no replay buffer.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PpoCheckpoint {
+    pub version: u32,
+    pub runs: Vec<String>,
+    pub state: PpoLoopState,
+    pub ppo: PpoState,
+    pub env: Vec<u8>,
+    pub eval_env: Vec<u8>,
+    pub prefs: PrefsState,
+    /// The rollout under way when a stop request came inside it (`None` for a checkpoint between rollouts).
+    pub rollout: Option<PpoRollout>,
+}
+
+impl PpoCheckpoint {
+    pub fn save(&self, path: &Path) -> Result<()> {
+        checkpoint::write_atomic(self, path)
+    }
+
+    pub fn load(path: &Path, runs: &[String]) -> Result<Self> {
+        let ck: PpoCheckpoint = checkpoint::read(path)?;
+        checkpoint::check(path, &ck.runs, runs)?;
+        Ok(ck)
+    }
 }
 
 /// A rollout under way, as a checkpoint made inside it keeps it: its steps so far (`t` of `ppo.n_steps`;
@@ -482,7 +540,7 @@ fn state_entropy(
 
 /// Stop every run whose last update produced a non-finite loss; record why in `error.txt`.
 fn stop_diverged_runs(m: &PpoMetrics, step: u64, summaries: &mut [RunSummary]) -> Result<()> {
-    crate::train::stop_non_finite(&[("value_loss", &m.value_loss), ("policy_loss", &m.policy_loss)], step, summaries)
+    stop_non_finite(&[("value_loss", &m.value_loss), ("policy_loss", &m.policy_loss)], step, summaries)
 }
 
 /// Running mean and variance of each run's observations (stable-baselines3's `VecNormalize`: pseudo-count

@@ -1,0 +1,64 @@
+//! A group's environments: the training and the evaluation batches, each environment's resets from its
+//! run's own stream, and which physics backend they get. `env.backend` is taken as written, except that
+//! `auto` on a DMC task is decided here, where the run batch is known and JAX can be asked for a GPU
+//! ([`qpa_core::config::EnvConfig::dmc_backend`]); each distinct decision is printed once per process.
+
+use std::sync::Mutex;
+
+use anyhow::Result;
+use rand::Rng as _;
+
+use qpa_core::config::Config;
+use qpa_core::rng::{Stream, stream};
+use qpa_env::BatchEnv;
+
+/// The training and the evaluation environments of a group: `run.envs_per_run` and `run.eval_episodes`
+/// per run, each environment's resets drawn from its run's own stream.
+pub(crate) fn make_envs(cfg: &Config, seeds: &[u64]) -> Result<(Box<dyn BatchEnv>, Box<dyn BatchEnv>)> {
+    let (e, n_eval) = (cfg.run.envs_per_run as u64, cfg.run.eval_episodes as u64);
+    let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e).map(move |i| env_seed(s, Stream::Env, i))).collect();
+    let eval_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..n_eval).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
+    let python_path = python_path();
+    let env_opts = qpa_env::EnvOptions {
+        task: &cfg.run.task,
+        // `auto` decides on the training batch; the evaluation environments follow it
+        backend: choose(cfg, env_seeds.len()),
+        solver: cfg.env.solver.name(),
+        episode_len: cfg.env.episode_len,
+        threads: cfg.env.threads,
+        python_path: &python_path,
+        host: (&cfg.env).into(),
+    };
+    Ok((qpa_env::make(&env_opts, &env_seeds)?, qpa_env::make(&env_opts, &eval_seeds)?))
+}
+
+/// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.
+pub(crate) fn python_path() -> String {
+    std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
+}
+
+pub(crate) fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {
+    stream(seed, s, i).random()
+}
+
+static LOGGED: Mutex<Vec<String>> = Mutex::new(Vec::new());
+
+/// The backend name for `batch` training environments of `cfg`'s task.
+fn choose(cfg: &Config, batch: usize) -> &'static str {
+    let choice = cfg.env.dmc_backend(&cfg.run.task, batch, || match qpa_env::jax_has_gpu() {
+        Ok(gpu) => gpu,
+        Err(e) => {
+            eprintln!("env.backend = auto: could not ask JAX for a GPU ({e}); taking none");
+            false
+        }
+    });
+    if !choice.reason.is_empty() {
+        let line = format!("env.backend = auto: {} for {} ({})", choice.backend.name(), cfg.run.task, choice.reason);
+        let mut logged = LOGGED.lock().unwrap_or_else(|p| p.into_inner());
+        if !logged.contains(&line) {
+            eprintln!("{line}");
+            logged.push(line);
+        }
+    }
+    choice.backend.name()
+}

@@ -1,0 +1,22 @@
+//! The options of a training call that are not part of the config.
+
+use crate::checkpoint::CheckpointSpec;
+
+/// Options of a training call that are not part of the config.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOptions {
+    pub progress: bool,
+    /// Record every update's (critic, actor) loss per run in [`RunSummary::loss_trace`].
+    pub trace_losses: bool,
+    /// Fault injection for tests: at environment step `.1`, overwrite run `.0`'s replay rewards with NaN.
+    pub poison: Option<(usize, u64)>,
+    /// Save the group every so many steps (and go on from that file when `resume` and it exists).
+    pub checkpoint: Option<CheckpointSpec>,
+    pub resume: bool,
+    /// Keep a copy of the loop's timing when it first reaches this step (`qpa bench --iteration`: the
+    /// steady cost per step is what the loop spends after the mark).
+    pub mark_step: Option<u64>,
+    /// Print the loop's timing so far to stderr every so many steps (a log that is not a terminal shows no
+    /// progress bar: `qpa bench --iteration` reports this way, so a cut-off call still says how far it got).
+    pub report_every: Option<u64>,
+}

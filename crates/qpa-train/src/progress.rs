@@ -1,0 +1,96 @@
+//! What a training loop shows while it runs and leaves when it ends: where its wall-clock time went
+//! ([`Timing`]), the progress bar, and the timing lines a log that is not a terminal gets instead.
+
+use std::io::IsTerminal;
+use std::time::Instant;
+
+use anyhow::Result;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::csvlog::CsvLog;
+use crate::options::TrainOptions;
+
+/// Where a group's wall-clock time went. A GPU computes asynchronously: queued update work is waited
+/// for by the next read-back (usually the next `act`), so `act` absorbs some of `updates` there.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Timing {
+    pub env: f64,
+    pub act: f64,
+    pub updates: f64,
+    pub sessions: f64,
+    pub eval: f64,
+    pub total: f64,
+    /// Environment steps per run this process trained (a resumed group counts from its checkpoint's step).
+    pub steps: u64,
+}
+
+impl Timing {
+    /// This timing with the loop's wall-clock since `start` and the `steps` per run it trained.
+    pub fn so_far(&self, start: Instant, steps: u64) -> Timing {
+        Timing { total: start.elapsed().as_secs_f64(), steps, ..self.clone() }
+    }
+
+    /// What the loop spent after `earlier` (a copy of this timing taken sooner), part by part.
+    pub fn since(&self, earlier: &Timing) -> Timing {
+        Timing {
+            env: self.env - earlier.env,
+            act: self.act - earlier.act,
+            updates: self.updates - earlier.updates,
+            sessions: self.sessions - earlier.sessions,
+            eval: self.eval - earlier.eval,
+            total: self.total - earlier.total,
+            steps: self.steps - earlier.steps,
+        }
+    }
+
+    pub fn line(&self) -> String {
+        let pct = |x: f64| 100.0 * x / self.total.max(1e-9);
+        format!(
+            "{} steps per run in {:.1} s ({:.0} steps/s per run): env {:.0}%, act {:.0}%, updates {:.0}%, sessions {:.0}%, eval {:.0}%",
+            self.steps,
+            self.total,
+            self.steps as f64 / self.total.max(1e-9),
+            pct(self.env),
+            pct(self.act),
+            pct(self.updates),
+            pct(self.sessions),
+            pct(self.eval)
+        )
+    }
+}
+
+/// The end of a training loop, finished or stopped: the progress bar cleared, every log flushed.
+pub(crate) fn close(bar: &ProgressBar, train_logs: &mut [CsvLog], eval_logs: &mut [CsvLog]) -> Result<()> {
+    bar.finish_and_clear();
+    for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
+        log.flush()?;
+    }
+    Ok(())
+}
+
+/// [`TrainOptions::report_every`]'s line, when `steps` (just advanced by `e`) crossed a multiple of it.
+pub(crate) fn report(opts: &TrainOptions, steps: u64, e: usize, total: u64, line: impl FnOnce() -> String) {
+    if opts.report_every.is_some_and(|k| k > 0 && steps / k != steps.saturating_sub(e as u64) / k) {
+        eprintln!("step {steps}/{total}: {}", line());
+    }
+}
+
+pub(crate) fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{elapsed_precise}} [{{bar:40}}] {{pos}}/{{len}} steps x {runs} runs  {{per_sec}}  eta {{eta}}"
+        ))
+        .expect("static template"),
+    );
+    bar
+}
+
+/// Whether stderr is a file or pipe (a sweep group's log, a cluster job's) rather than a terminal: such a log
+/// gets timing lines in place of the progress bar, and a line per feedback session phase.
+pub fn stderr_is_a_log() -> bool {
+    !std::io::stderr().is_terminal()
+}
