@@ -3,7 +3,7 @@
 //! the budget is spent.
 
 use burn::tensor::Device;
-use qpa_train::pref::Prefs;
+use qpa_train::feedback::Feedback;
 use qpa_train::{TrainOptions, create_run_dirs, train_group};
 
 use crate::util::plans;
@@ -109,7 +109,7 @@ fn qpa_hybrid_replay_stops_once_the_budget_is_spent() {
         plans(TINY_PREF, &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "qpa.policy_aligned_episodes=3"]);
     let tmp = tempfile::tempdir().unwrap();
     let dirs = create_run_dirs(tmp.path(), &p).unwrap();
-    let mut prefs = Prefs::new(&p, &dirs, 2, 2, 10, &Device::flex().autodiff()).unwrap();
+    let mut prefs = Feedback::new(&p, &dirs, 2, 2, 10, &Device::flex().autodiff()).unwrap();
     let (ratio, window) = prefs.hybrid();
     assert_eq!((ratio[0], window[0]), (0.5, 10), "no finished episode yet: a window of one episode");
     prefs.budgets[0].record(10, 10, 0);

@@ -1143,7 +1143,7 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     if spec.iteration_steps <= 10 {
         anyhow::bail!("--iteration-steps must be more than 10 (the warm-up run's steps past the start of preference learning)");
     }
-    let w = qpa_train::train::preference_start(&c);
+    let w = qpa_train::group::preference_start(&c);
     let tmp = std::env::temp_dir().join(format!("qpa-bench-iteration-{}", std::process::id()));
     // One training to w + N, its loop's timing marked at w + 10: before the mark are start-up, every
     // compilation, the first session and a first evaluation (which compiles the evaluation batch) — the
@@ -1182,9 +1182,9 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     // bound: no early stop) at the cost of one minibatch of this config's reward model for these runs
     // (random pairs, the bench's --obs/--act dimensions; SURF's unlabelled pairs are not in it)
     let configs: Vec<&qpa_core::config::Config> = group.iter().map(|p| &p.config).collect();
-    let later = if qpa_train::pref::uses_preferences(&c) { later_session_minibatches(&configs, w) } else { 0 };
+    let later = if qpa_train::feedback::uses_preferences(&c) { later_session_minibatches(&configs, w) } else { 0 };
     let (later_cell, later_s) = if later > 0 {
-        let (len, windows) = qpa_train::pref::segment_windows(&c);
+        let (len, windows) = qpa_train::feedback::segment_windows(&c);
         let k = spec.iters.max(2) as u64;
         let (_, t_mb, _) = time_reward_minibatches(&c.reward, spec.obs + spec.act, group.len(), len, windows, k, device);
         let s = later as f64 * t_mb;

@@ -128,15 +128,8 @@ fn train_groups(
         };
         // a log file shows no progress bar: it gets a line of the loop's timing every evaluation instead
         let report_every = (progress && stderr_is_a_log()).then_some(group[0].config.run.eval_every);
-        let opts = TrainOptions {
-            progress,
-            trace_losses: false,
-            poison: None,
-            checkpoint: checkpoint.clone(),
-            mark_step: None,
-            resume: checkpoints.is_some(),
-            report_every,
-        };
+        let opts =
+            TrainOptions { progress, checkpoint: checkpoint.clone(), resume: checkpoints.is_some(), report_every, ..Default::default() };
         let s = match train_group(group, &dirs, device, &opts) {
             Ok(s) => s,
             Err(e) if e.is::<stop::Stopped>() => return Err(e),

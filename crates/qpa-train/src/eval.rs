@@ -13,7 +13,7 @@ use crate::runs::zero_non_finite_actions;
 /// Where every episode diverged, `mean_return` is the mean of the returns up to the divergence and
 /// `mean_info` is NaN (no episode reached a final step).
 #[derive(Debug, Clone, PartialEq)]
-pub(crate) struct Evaluation {
+pub struct Evaluation {
     pub mean_return: f64,
     pub mean_info: Vec<f64>,
     pub episodes: usize,
@@ -25,7 +25,7 @@ pub(crate) struct Evaluation {
 /// it, so it would otherwise run past the time limit) and is left out of its run's means, as the
 /// simulator's failure and not the policy's return; only where every episode of a run diverged does the
 /// return fall back to the returns up to the divergence (the final info is then NaN).
-pub(crate) fn evaluate(
+pub fn evaluate(
     env: &mut dyn BatchEnv,
     spec: &EnvSpec,
     n: usize,
@@ -91,7 +91,7 @@ mod tests {
     use qpa_core::query::Budget;
 
     use super::*;
-    use crate::runs::{RunLogs, RunSummary, contain_non_finite_actions, open_logs};
+    use crate::runs::{RunLogs, RunRecords};
     use qpa_env::StepResult;
 
     /// Reward 1 a step, a 5-step time limit, one info value (the step of the episode); the environments in
@@ -158,42 +158,38 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let dirs: Vec<PathBuf> = (0..2).map(|r| tmp.path().join(format!("run{r}"))).collect();
         dirs.iter().for_each(|d| std::fs::create_dir(d).unwrap());
-        let (mut train, mut eval) = open_logs(&dirs, &spec.eval_columns(), None).unwrap();
-        let mut summaries: Vec<RunSummary> = dirs.iter().map(|d| RunSummary::new(d.clone(), 0)).collect();
-        summaries[0].nan_resets = 4; // from training
-        let mut logs = RunLogs { train: &mut train, eval: &mut eval, summaries: &mut summaries };
-        logs.evaluation(out, 100, &[7, 8], &[Budget::new(10, 5); 2], &spec).unwrap();
+        let mut logs = RunLogs::open(&dirs, &[0, 0], &spec.eval_columns(), None).unwrap();
+        let mut records = RunRecords::new(2);
+        records.nan_resets[0] = 4; // from training
+        logs.evaluation(&mut records, out, 100, &[7, 8], &[Budget::new(10, 5); 2], &spec).unwrap();
         let rows: Vec<String> = dirs.iter().map(|d| std::fs::read_to_string(d.join("eval.csv")).unwrap()).collect();
         assert_eq!(
             rows[0],
             "episode,step,episode_reward,true_episode_reward,total_feedback,labeled_feedback,diverged_episodes,final_t\n7,100,5,5,0,0,1,5\n"
         );
         assert_eq!(rows[1].lines().nth(1), Some("8,100,2,2,0,0,2,"));
-        assert_eq!((summaries[0].nan_resets, summaries[1].nan_resets), (5, 2));
-        assert_eq!(summaries[1].evals[0].true_return, 2.0);
+        assert_eq!(records.nan_resets, vec![5, 2]);
+        assert_eq!(records.evals[1][0].true_return, 2.0);
     }
 
     #[test]
     fn a_diverged_runs_nan_actions_step_the_physics_as_zeros_and_stop_that_run_alone() {
         let tmp = tempfile::tempdir().unwrap();
-        let mut summaries: Vec<RunSummary> = (0..3)
-            .map(|r| {
-                let d = tmp.path().join(format!("run{r}"));
-                std::fs::create_dir(&d).unwrap();
-                RunSummary::new(d, r as u64)
-            })
-            .collect();
+        let dirs: Vec<PathBuf> = (0..3).map(|r| tmp.path().join(format!("run{r}"))).collect();
+        dirs.iter().for_each(|d| std::fs::create_dir(d).unwrap());
+        let logs = RunLogs::open(&dirs, &[0, 1, 2], &[], None).unwrap();
+        let mut records = RunRecords::new(3);
         // 2 values a run; run 1's actor diverged, run 2 had stopped before
-        summaries[2].error = Some("stopped earlier".into());
+        records.errors[2] = Some("stopped earlier".into());
         let mut actions = vec![0.5, -0.25, f32::NAN, 0.75, f32::INFINITY, f32::NAN];
-        contain_non_finite_actions(&mut actions, 2, 1234, &mut summaries).unwrap();
+        logs.contain_non_finite_actions(&mut records, &mut actions, 2, 1234).unwrap();
         assert_eq!(actions, vec![0.5, -0.25, 0.0, 0.75, 0.0, 0.0]);
-        assert!(summaries[0].error.is_none());
-        let why = summaries[1].error.clone().unwrap();
+        assert!(records.errors[0].is_none());
+        let why = records.errors[1].clone().unwrap();
         assert!(why.contains("non-finite action at step 1234") && why.contains("seed 1"), "{why}");
-        assert_eq!(std::fs::read_to_string(summaries[1].dir.join("error.txt")).unwrap(), format!("{why}\n"));
-        assert_eq!(summaries[2].error.as_deref(), Some("stopped earlier"));
-        assert!(!summaries[2].dir.join("error.txt").exists());
+        assert_eq!(std::fs::read_to_string(dirs[1].join("error.txt")).unwrap(), format!("{why}\n"));
+        assert_eq!(records.errors[2].as_deref(), Some("stopped earlier"));
+        assert!(!dirs[2].join("error.txt").exists());
 
         // an evaluation of the batch goes on where one run's policy gives NaN (the physics raises on NaN)
         let spec = EnvSpec { name: "diverging".into(), obs_dim: 1, act_dim: 1, episode_len: 5, info_names: vec!["t".into()] };

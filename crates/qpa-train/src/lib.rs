@@ -1,23 +1,24 @@
 //! The training loops of qpa: a group of runs that share network shapes trains as one batch, each run
 //! writing into its own directory (`train.csv`, `eval.csv`, `sessions.csv`). The SAC methods' loop is
-//! [`train`], PrefPPO's is [`train_ppo`]; both take their feedback sessions from [`pref`] and save
-//! themselves through [`checkpoint`]. No argument parsing and no reports: the `qpa` binary (`qpa-cli`)
-//! does those.
+//! [`group`] (its [`group::Group::step`] is Algorithm 1's), PrefPPO's is [`prefppo`]; both take their
+//! feedback sessions from [`feedback`] and save themselves through [`checkpoint`]. No argument parsing and
+//! no reports: the `qpa` binary (`qpa-cli`) does those.
 
 pub mod checkpoint;
 pub mod csvlog;
 pub mod envs;
 pub mod eval;
+pub mod feedback;
+pub mod group;
 pub mod human;
 pub mod mrn;
+pub mod noise;
 pub mod options;
-pub mod pref;
+pub mod prefppo;
 pub mod progress;
 pub mod reward_diag;
 pub mod runs;
 pub mod stop;
-pub mod train;
-pub mod train_ppo;
 
 use std::path::{Path, PathBuf};
 
@@ -32,8 +33,8 @@ pub use runs::{EvalResult, RunSummary};
 /// Train one group with its method's loop: PrefPPO's on-policy loop, or the SAC loop for the others.
 pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
     match plans[0].config.run.method {
-        Method::Prefppo => train_ppo::train_group(plans, dirs, device, opts),
-        _ => train::train_group(plans, dirs, device, opts),
+        Method::Prefppo => prefppo::train_group(plans, dirs, device, opts),
+        _ => group::train_group(plans, dirs, device, opts),
     }
 }
 

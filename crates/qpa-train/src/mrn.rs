@@ -15,7 +15,7 @@ use qpa_core::rng::Rng;
 use qpa_learn::mrn::{BilevelBatch, bilevel_weights};
 use qpa_learn::sac::Sac;
 
-use crate::pref::Prefs;
+use crate::feedback::Feedback;
 
 /// Whether the step that brought the count from `steps − envs` to `steps` crosses a multiple of
 /// `mrn.num_meta_steps`, after PEBBLE's first session at `pref_start`.
@@ -26,7 +26,7 @@ pub fn due(cfg: &Config, steps: u64, envs: u64, pref_start: u64) -> bool {
 
 /// One bilevel reward step of every run with feedback left, on `batch` (the SAC minibatch of this step,
 /// whose rewards are replaced by the updated r̂ for those runs); their replay buffers are relabelled.
-pub fn bilevel_update(sac: &Sac, prefs: &mut Prefs, cfg: &Config, batch: &mut Batch, replay: &mut ReplayBuffer, rngs: &mut [Rng]) {
+pub fn bilevel_update(sac: &Sac, prefs: &mut Feedback, cfg: &Config, batch: &mut Batch, replay: &mut ReplayBuffer, rngs: &mut [Rng]) {
     let (runs, b) = (batch.runs, batch.batch);
     let per = cfg.query.per_session as usize;
     let active: Vec<bool> = (0..runs).map(|r| !prefs.budgets[r].spent() && !prefs.recent_pairs(r, per).1.is_empty()).collect();

@@ -8,7 +8,9 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Record every update's (critic, actor) loss per run in [`RunSummary::loss_trace`].
     pub trace_losses: bool,
-    /// Fault injection for tests: at environment step `.1`, overwrite run `.0`'s replay rewards with NaN.
+    /// Fault injection for tests: at environment step `.1`, overwrite run `.0`'s replay rewards with NaN
+    /// (the SAC loop). Only in builds with the `fault-injection` feature, which tests turn on.
+    #[cfg(feature = "fault-injection")]
     pub poison: Option<(usize, u64)>,
     /// Save the group every so many steps (and go on from that file when `resume` and it exists).
     pub checkpoint: Option<CheckpointSpec>,

@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::Result;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::csvlog::CsvLog;
 use crate::options::TrainOptions;
+use crate::runs::RunLogs;
 
 /// Where a group's wall-clock time went. A GPU computes asynchronously: queued update work is waited
 /// for by the next read-back (usually the next `act`), so `act` absorbs some of `updates` there.
@@ -60,12 +60,9 @@ impl Timing {
 }
 
 /// The end of a training loop, finished or stopped: the progress bar cleared, every log flushed.
-pub(crate) fn close(bar: &ProgressBar, train_logs: &mut [CsvLog], eval_logs: &mut [CsvLog]) -> Result<()> {
+pub(crate) fn close(bar: &ProgressBar, logs: &mut RunLogs) -> Result<()> {
     bar.finish_and_clear();
-    for log in train_logs.iter_mut().chain(eval_logs.iter_mut()) {
-        log.flush()?;
-    }
-    Ok(())
+    logs.flush()
 }
 
 /// [`TrainOptions::report_every`]'s line, when `steps` (just advanced by `e`) crossed a multiple of it.

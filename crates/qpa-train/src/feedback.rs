@@ -1,4 +1,4 @@
-//! Preference learning inside the training loop: per-run query buffers, teachers, budgets, preference
+//! The feedback side of a training loop (preference learning): per-run query buffers, teachers, budgets, preference
 //! buffers and the batched reward ensembles, and what a feedback session does (select, label, train,
 //! relabel). The schedule (when a session happens) stays with the loops.
 
@@ -15,7 +15,7 @@ use qpa_core::rng::{Rng, Stream, stream};
 use qpa_core::segments::{EpisodeFifo, EpisodeRecorder, SegRef, Segments, Window};
 use qpa_core::teacher::{Answer, Teacher};
 use qpa_learn::PolicyLogProb;
-use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, WindowSpec};
+use qpa_learn::reward::{RewardModel, RunData, SemiSupervised, TrainSpec, TrainStats, WindowSpec};
 use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
@@ -36,9 +36,9 @@ pub const SESSION_COLUMNS: &[&str] = &[
 ];
 
 /// The preference-learning state of a group of runs.
-/// [`Prefs`]' state on the host (checkpoints).
+/// [`Feedback`]' state on the host (checkpoints).
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-pub struct PrefsState {
+pub struct FeedbackState {
     reward: Vec<qpa_learn::snapshot::HostTensor>,
     reward_opt: qpa_learn::snapshot::AdamState,
     teachers: Vec<Teacher>,
@@ -54,7 +54,7 @@ pub struct PrefsState {
     log_offsets: Vec<u64>,
 }
 
-pub struct Prefs {
+pub struct Feedback {
     pub reward: RewardModel,
     query_methods: Vec<QueryMethod>,
     explore: Vec<f64>,
@@ -105,7 +105,7 @@ fn stop_requested() -> bool {
     crate::stop::requested().is_some()
 }
 
-impl Prefs {
+impl Feedback {
     pub fn new(
         plans: &[RunPlan],
         dirs: &[std::path::PathBuf],
@@ -131,7 +131,7 @@ impl Prefs {
         act_dim: usize,
         episode_len: usize,
         device: &Device,
-        state: PrefsState,
+        state: FeedbackState,
     ) -> Result<Self> {
         let mut p = Self::build(plans, vec![], Labellers::new(plans, dirs)?, obs_dim, act_dim, episode_len, device);
         p.restore(state, dirs)?;
@@ -156,7 +156,7 @@ impl Prefs {
         let stored_len = segment_windows(&cfg).0;
         let e = cfg.run.envs_per_run;
         let first_ids: Vec<u64> = (0..plans.len() * e).map(|i| (i % e) as u64).collect();
-        Prefs {
+        Feedback {
             reward: RewardModel::new(&cfg.reward, dim, &seeds, device),
             query_methods: plans.iter().map(|p| p.config.query.method).collect(),
             explore: plans.iter().map(|p| p.config.qpa.explore_fraction).collect(),
@@ -186,9 +186,9 @@ impl Prefs {
     }
 
     /// Everything a session changes, on the host (checkpoints), with the session logs' lengths.
-    pub fn snapshot(&mut self) -> Result<PrefsState> {
+    pub fn snapshot(&mut self) -> Result<FeedbackState> {
         let (reward, reward_opt) = self.reward.snapshot();
-        Ok(PrefsState {
+        Ok(FeedbackState {
             reward,
             reward_opt,
             teachers: self.teachers.clone(),
@@ -205,9 +205,9 @@ impl Prefs {
         })
     }
 
-    /// Continue from a [`Prefs::snapshot`]; `dirs` are the runs' directories (their `sessions.csv` is cut
+    /// Continue from a [`Feedback::snapshot`]; `dirs` are the runs' directories (their `sessions.csv` is cut
     /// back to the checkpoint's length).
-    fn restore(&mut self, s: PrefsState, dirs: &[std::path::PathBuf]) -> Result<()> {
+    fn restore(&mut self, s: FeedbackState, dirs: &[std::path::PathBuf]) -> Result<()> {
         if s.budgets.len() != self.budgets.len() || s.log_offsets.len() != dirs.len() {
             anyhow::bail!("checkpoint has preference state for {} runs, the group has {}", s.budgets.len(), self.budgets.len());
         }
@@ -237,7 +237,7 @@ impl Prefs {
 
     /// r̂ for every environment's (obs, act), `obs` `[R·E, o]`, `act` `[R·E, a]`: the ensemble's mean
     /// `[R·E]`, and for RUNE the ensemble's std `[R·E]` (the exploration bonus before its weight, which
-    /// [`Prefs::weight_bonus`] applies when a batch is sampled).
+    /// [`Feedback::weight_bonus`] applies when a batch is sampled).
     pub fn predict_step(&self, obs: &[f32], act: &[f32]) -> (Vec<f32>, Option<Vec<f32>>) {
         let (o, a, e) = (self.obs_dim, self.act_dim, self.envs_per_run);
         let runs = self.budgets.len();
@@ -347,7 +347,7 @@ impl Prefs {
         self.session_with(step, first, sac, Some(replay))
     }
 
-    /// [`Prefs::session`] for any policy (the log-likelihood diagnostic) and an optional replay buffer to
+    /// [`Feedback::session`] for any policy (the log-likelihood diagnostic) and an optional replay buffer to
     /// relabel (on-policy PrefPPO has none).
     pub fn session_with(
         &mut self,
@@ -364,7 +364,6 @@ impl Prefs {
         if log_phases {
             eprintln!("session at step {step}: selecting queries and labelling");
         }
-        let (l, d) = (self.stored_len, self.obs_dim + self.act_dim);
         let sizes: Vec<usize> = self.budgets.iter().map(|b| b.next_session() as usize).collect();
         let methods: Vec<QueryMethod> = self.query_methods.iter().map(|&m| if first { QueryMethod::Uniform } else { m }).collect();
         let selected = self.select(&sizes, &methods);
@@ -378,30 +377,7 @@ impl Prefs {
         let mut gaps = vec![None; runs];
         for r in 0..runs {
             let Some((s0, s1)) = &selected[r] else { continue };
-            let seg = self.cfg.query.segment_len;
-            let margin = match self.recent_returns[r].len() {
-                0 => 0.0,
-                k => self.recent_returns[r].iter().sum::<f64>() / k as f64 * seg as f64 / self.episode_len as f64,
-            };
-            self.teachers[r].set_margin(margin, first);
-            let (w0, w1) = (self.window_rewards(s0), self.window_rewards(s1));
-            gaps[r] = Some(qpa_core::replay_segments::mean_return_gap(&w0, &w1, seg));
-            let answers = match given[r].take() {
-                Some(a) => a,
-                None => self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]),
-            };
-            let rational = self.oracle.answer(&w0, &w1, seg, &mut self.rngs[r]);
-            let (mut answered, mut noisy) = (0, 0);
-            for (q, (a, o)) in answers.iter().zip(&rational).enumerate() {
-                if let Answer::Label(y) = a {
-                    self.prefs[r].push(&s0.sa[q * l * d..(q + 1) * l * d], &s1.sa[q * l * d..(q + 1) * l * d], *y);
-                    answered += 1;
-                    noisy += (Answer::Label(*y) != *o) as u64;
-                }
-            }
-            // a person's can't-tell is not counted against the budget (seed, human experiments)
-            let asked = if self.labellers.scripted(r) { s0.n as u64 } else { answered };
-            self.budgets[r].record(asked, answered, noisy);
+            gaps[r] = Some(self.label(r, s0, s1, given[r].take(), first));
             trained[r] = !self.prefs[r].is_empty();
             if self.cfg.run.method == Method::Surf {
                 self.add_unlabeled(r, sizes[r] * self.cfg.surf.inv_label_ratio);
@@ -447,7 +423,52 @@ impl Prefs {
             diag.record(step, &self.budgets, &trained, &gaps, &self.reward, replay)?;
         }
 
-        for r in 0..runs {
+        self.log_session(step, &selected, &trained, &stats, &loglik)?;
+        let sessions: Vec<u64> = self.budgets.iter().map(|b| b.sessions).collect();
+        Ok(diverged_reward_models(&stats.loss, &trained, &sessions, step))
+    }
+
+    /// Run `r`'s answers to its queries `s0`/`s1` (a person's or a label log's where `given`, else its
+    /// scripted teacher's) into its preference buffer and budget, with how many were noisy (differ from a
+    /// rational teacher's). Returns the queries' mean true-return gap (the reward diagnostic's).
+    fn label(&mut self, r: usize, s0: &Segments, s1: &Segments, given: Option<Vec<Answer>>, first: bool) -> f64 {
+        let (l, d, seg) = (self.stored_len, self.obs_dim + self.act_dim, self.cfg.query.segment_len);
+        let margin = match self.recent_returns[r].len() {
+            0 => 0.0,
+            k => self.recent_returns[r].iter().sum::<f64>() / k as f64 * seg as f64 / self.episode_len as f64,
+        };
+        self.teachers[r].set_margin(margin, first);
+        let (w0, w1) = (self.window_rewards(s0), self.window_rewards(s1));
+        let gap = qpa_core::replay_segments::mean_return_gap(&w0, &w1, seg);
+        let answers = match given {
+            Some(a) => a,
+            None => self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]),
+        };
+        let rational = self.oracle.answer(&w0, &w1, seg, &mut self.rngs[r]);
+        let (mut answered, mut noisy) = (0, 0);
+        for (q, (a, o)) in answers.iter().zip(&rational).enumerate() {
+            if let Answer::Label(y) = a {
+                self.prefs[r].push(&s0.sa[q * l * d..(q + 1) * l * d], &s1.sa[q * l * d..(q + 1) * l * d], *y);
+                answered += 1;
+                noisy += (Answer::Label(*y) != *o) as u64;
+            }
+        }
+        // a person's can't-tell is not counted against the budget (seed, human experiments)
+        let asked = if self.labellers.scripted(r) { s0.n as u64 } else { answered };
+        self.budgets[r].record(asked, answered, noisy);
+        gap
+    }
+
+    /// The `sessions.csv` row of every run that asked something in this session.
+    fn log_session(
+        &mut self,
+        step: u64,
+        selected: &[Option<(Segments, Segments)>],
+        trained: &[bool],
+        stats: &TrainStats,
+        loglik: &[Option<f64>],
+    ) -> Result<()> {
+        for r in 0..selected.len() {
             if selected[r].is_none() {
                 continue;
             }
@@ -465,8 +486,7 @@ impl Prefs {
             ])?;
             self.logs[r].flush()?;
         }
-        let sessions: Vec<u64> = self.budgets.iter().map(|b| b.sessions).collect();
-        Ok(diverged_reward_models(&stats.loss, &trained, &sessions, step))
+        Ok(())
     }
 
     fn train_spec(&self) -> TrainSpec {

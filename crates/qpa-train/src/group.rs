@@ -1,0 +1,707 @@
+//! The SAC methods' training loop (SAC, PEBBLE, SURF, QPA, MRN, RUNE): a [`Group`] of runs that share
+//! network shapes trains as one batch, owning the learner, the environments, the replay buffer and the
+//! feedback side. [`Group::step`] is one iteration of the paper's Algorithm 1 for every run; evaluation,
+//! checkpoints, stop requests and the progress bar wrap it ([`train_group`]), and each part of the step
+//! keeps its own time ([`Timing`]).
+//!
+//! Per iteration every run's `E` environments take one step; after `run.seed_steps` environment steps
+//! each step is preceded by `E × sac.updates_per_step` batched SAC updates. Evaluation runs all of a run's
+//! `run.eval_episodes` deterministic episodes in parallel every `run.eval_every` steps and at the end.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use indicatif::ProgressBar;
+use serde::{Deserialize, Serialize};
+
+use qpa_core::config::{Config, Method, RunPlan};
+use qpa_core::query::Budget;
+use qpa_core::replay::{Batch, ReplayBuffer};
+use qpa_core::rng::{Rng, Stream, stream};
+use qpa_env::{BatchEnv, EnvSpec, StepResult};
+use qpa_learn::entropy::{RunningStd, knn_distance};
+use qpa_learn::sac::{HostMetrics, Sac, SacState, UpdateMetrics};
+
+use crate::checkpoint::{self, CheckpointSpec, VERSION};
+use crate::envs::make_envs;
+use crate::eval::evaluate;
+use crate::feedback::{Feedback, FeedbackState, SessionStopped, uses_preferences};
+use crate::noise::{normals, uniform_actions};
+use crate::options::TrainOptions;
+use crate::progress::{Timing, close, progress_bar, report};
+use crate::runs::{RunLogs, RunRecords, RunSummary};
+use crate::stop::{self, Signal, Stopped};
+
+/// Train runs that share a batch key, each writing into its own directory (which must exist): from the
+/// checkpoint `opts.checkpoint` names where `opts.resume` and it exists, else from the start.
+pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Vec<RunSummary>> {
+    let mut group = match &opts.checkpoint {
+        Some(c) if opts.resume && c.path.exists() => {
+            let ck = GroupCheckpoint::load(&c.path, &plans.iter().map(|p| p.dir_name()).collect::<Vec<_>>())?;
+            Group::resume(plans, dirs, device, opts, ck)?
+        }
+        _ => Group::new(plans, dirs, device, opts)?,
+    };
+    let bar = progress_bar(opts.progress, group.cfg.run.total_steps, plans.len());
+    let mut at_mark = None;
+    while !group.done() {
+        if at_mark.is_none() && opts.mark_step.is_some_and(|m| group.state.steps >= m) {
+            at_mark = Some(group.timing());
+        }
+        if let Err(e) = group.step() {
+            if !e.is::<SessionStopped>() {
+                return Err(e);
+            }
+            // the checkpoint is the one made just before this session: the resume runs it again
+            let signal = stop::requested().expect("a session stops inside only on a stop request");
+            return Err(group.stopped(signal, &bar));
+        }
+        group.evaluate_if_due()?;
+        // SIGINT/SIGTERM: checkpoint now (a sweep) and stop; `qpa sweep --resume` goes on from here
+        let signal = stop::requested();
+        group.checkpoint_if_due(signal.is_some())?;
+        if let Some(signal) = signal.filter(|_| !group.done()) {
+            return Err(group.stopped(signal, &bar));
+        }
+        #[cfg(feature = "fault-injection")]
+        group.poison_if_due(opts);
+        let steps = group.state.steps;
+        report(opts, steps, group.cfg.run.envs_per_run, group.cfg.run.total_steps, || group.timing().line());
+        bar.set_position(steps.min(group.cfg.run.total_steps));
+    }
+    group.finish(&bar, at_mark)
+}
+
+/// Everything the loop changes that a checkpoint keeps, besides the networks, the buffers and the
+/// environments: the loop works on this struct in place, and a checkpoint writes it as it is.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LoopState {
+    /// Environment steps per run so far (each of a run's environments counts).
+    pub steps: u64,
+    pub next_eval: u64,
+    /// Whether PEBBLE's first feedback session is behind.
+    pub first_done: bool,
+    pub last_session: u64,
+    /// `[R]` finished training episodes.
+    pub episodes: Vec<u64>,
+    /// `[R·E, obs_dim]` the environments' current observations.
+    pub obs: Vec<f32>,
+    pub open: OpenEpisodes,
+    /// The running std of the kNN state-entropy reward (PEBBLE's pretraining).
+    pub ent_std: RunningStd,
+    pub act_rngs: Vec<Rng>,
+    pub replay_rngs: Vec<Rng>,
+    /// The last update's metrics read back (what `train.csv` logs).
+    pub last: Option<HostMetrics>,
+    /// The latest update's metrics, read back at the next episode's end.
+    pub pending: Option<Pending>,
+    pub records: RunRecords,
+}
+
+impl LoopState {
+    /// The state before the first step, the environments at `obs`.
+    fn new(cfg: &Config, seeds: &[u64], obs: Vec<f32>) -> Self {
+        let runs = seeds.len();
+        LoopState {
+            steps: 0,
+            next_eval: cfg.run.eval_every,
+            first_done: false,
+            last_session: 0,
+            episodes: vec![0; runs],
+            obs,
+            open: OpenEpisodes::new(runs, cfg.run.envs_per_run),
+            ent_std: RunningStd::new(runs),
+            act_rngs: seeds.iter().map(|&s| stream(s, Stream::Act, 0)).collect(),
+            replay_rngs: seeds.iter().map(|&s| stream(s, Stream::Replay, 0)).collect(),
+            last: None,
+            pending: None,
+            records: RunRecords::new(runs),
+        }
+    }
+}
+
+/// An update's metrics before they are read: on the device while training (the read waits for the GPU,
+/// so it comes once an episode ends, not after every update), on the host in a checkpoint, which stores
+/// them as [`HostMetrics`].
+#[derive(Debug, Clone)]
+pub enum Pending {
+    Device(UpdateMetrics),
+    Host(HostMetrics),
+}
+
+impl Pending {
+    pub fn to_host(&self) -> HostMetrics {
+        match self {
+            Pending::Device(m) => m.to_host(),
+            Pending::Host(h) => h.clone(),
+        }
+    }
+}
+
+impl Serialize for Pending {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        self.to_host().serialize(s)
+    }
+}
+
+impl<'de> Deserialize<'de> for Pending {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        HostMetrics::deserialize(d).map(Pending::Host)
+    }
+}
+
+/// r̂ of this step's transitions `[R·E]`, and for RUNE the ensemble's std `[R·E]` (the bonus before its weight).
+type Learned = (Vec<f32>, Option<Vec<f32>>);
+
+/// A group of runs that trains as one batch: its learner, environments, replay buffer, feedback side,
+/// state and logs.
+pub struct Group {
+    cfg: Config,
+    /// The run directories' names, in batch order (a checkpoint resumes only its own group).
+    names: Vec<String>,
+    spec: EnvSpec,
+    env: Box<dyn BatchEnv>,
+    eval_env: Box<dyn BatchEnv>,
+    sac: Sac,
+    replay: ReplayBuffer,
+    /// The preference side: teachers, query buffers, the reward model, the sessions (`None`: SAC on the
+    /// task's reward).
+    feedback: Option<Feedback>,
+    state: LoopState,
+    logs: RunLogs,
+    /// The step after which the first session comes: seed steps, then PEBBLE's unsupervised steps.
+    pref_start: u64,
+    checkpoint: Option<CheckpointSpec>,
+    next_checkpoint: u64,
+    /// `[R]` per-run losses of every update, where [`TrainOptions::trace_losses`] asks for them.
+    loss_trace: Option<Vec<Vec<[f32; 2]>>>,
+    /// `[R]` when each run's last `train.csv` row was written (its `duration` column).
+    last_row: Vec<Instant>,
+    timing: Timing,
+    started: Instant,
+    /// The step this process started at (a resumed group's checkpoint step).
+    steps_from: u64,
+}
+
+impl Group {
+    /// A group that starts from the beginning; its run directories get fresh logs.
+    pub fn new(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions) -> Result<Self> {
+        Self::build(plans, dirs, device, opts, None)
+    }
+
+    /// A group that goes on from its checkpoint `ck` as if never stopped; its logs are cut back to the
+    /// checkpoint's lengths.
+    pub fn resume(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions, ck: GroupCheckpoint) -> Result<Self> {
+        Self::build(plans, dirs, device, opts, Some(ck))
+    }
+
+    fn build(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &TrainOptions, mut ck: Option<GroupCheckpoint>) -> Result<Self> {
+        assert!(!plans.is_empty() && plans.len() == dirs.len());
+        let key = plans[0].batch_key();
+        assert!(plans.iter().all(|p| p.batch_key() == key), "a group shares its batch key");
+        let cfg = plans[0].config.clone();
+        let runs = plans.len();
+        let seeds: Vec<u64> = plans.iter().map(|p| p.seed).collect();
+        // (before the environments: an MJX task compiles for minutes)
+        qpa_learn::device::check_sac_group_fits(device, runs, cfg.sac.batch_size, cfg.sac.hidden_dim)?;
+        let (mut env, mut eval_env) = make_envs(&cfg, &seeds)?;
+        let spec = env.spec().clone();
+        let (o, a) = (spec.obs_dim, spec.act_dim);
+        let mut sac = Sac::new(&cfg.sac, o, a, &seeds, device);
+        let mut replay = ReplayBuffer::new(runs, cfg.sac.replay_capacity, o, a);
+        if cfg.run.method == Method::Rune {
+            replay.enable_bonus(); // the ensemble's std, weighted by β_t when sampled
+        }
+        if opts.checkpoint.is_some() {
+            // find out now, not at the first checkpoint hours later
+            env.save_state().with_context(|| {
+                format!("`qpa sweep` checkpoints every group, and {} cannot be saved: train it with `qpa train`", cfg.run.task)
+            })?;
+        }
+        let logs = RunLogs::open(dirs, &seeds, &spec.eval_columns(), ck.as_ref().map(|ck| &ck.state.records))?;
+        let mut feedback = match (uses_preferences(&cfg), ck.as_mut().map(|ck| ck.prefs.take())) {
+            (false, None | Some(None)) => None,
+            (true, None) => Some(Feedback::new(plans, dirs, o, a, spec.episode_len, device)?),
+            (true, Some(Some(state))) => Some(Feedback::resumed(plans, dirs, o, a, spec.episode_len, device, state)?),
+            _ => bail!("the checkpoint and the config disagree on whether this group learns from preferences"),
+        };
+        // a sweep checkpoints before every session, so a stop request inside one may end it at once
+        if let Some(f) = feedback.as_mut() {
+            f.stop_inside_sessions = opts.checkpoint.is_some();
+        }
+        let mut state = LoopState::new(&cfg, &seeds, env.reset());
+        if let Some(ck) = ck {
+            sac.restore(ck.sac)?;
+            replay = ck.replay;
+            env.load_state(&ck.env)?;
+            eval_env.load_state(&ck.eval_env)?;
+            state = ck.state;
+            eprintln!("resumed {runs} runs at step {}", state.steps);
+        }
+        let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
+        Ok(Group {
+            names: plans.iter().map(|p| p.dir_name()).collect(),
+            pref_start: preference_start(&cfg),
+            checkpoint: opts.checkpoint.clone(),
+            next_checkpoint: state.steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every),
+            loss_trace: opts.trace_losses.then(|| vec![vec![]; runs]),
+            last_row: vec![Instant::now(); runs],
+            timing: Timing::default(),
+            started: Instant::now(),
+            steps_from: state.steps,
+            cfg,
+            spec,
+            env,
+            eval_env,
+            sac,
+            replay,
+            feedback,
+            state,
+            logs,
+        })
+    }
+
+    /// One iteration of Algorithm 1 for every run: act; a feedback session if one is due; the agent's
+    /// minibatches and SAC updates; the environment step; the transitions stored. B-Pref's order: the
+    /// updates see the buffer as it is (`steps` transitions a run, counted before this step), so a queued
+    /// GPU update runs while the environment steps, and the next action waits for it. Updates start once
+    /// more than `run.seed_steps` transitions are stored.
+    pub fn step(&mut self) -> Result<()> {
+        let actions = self.act()?;
+        let mut reward = None;
+        if self.state.steps > self.cfg.run.seed_steps {
+            let mut updates = self.cfg.run.envs_per_run * self.cfg.sac.updates_per_step;
+            if self.pretraining() {
+                // PEBBLE's unsupervised pretraining, on the state entropy instead of r̂
+                self.pretrain(updates);
+                updates = 0;
+            } else if self.session_due() {
+                // select, label, train r̂, relabel the replay buffer
+                let first = self.feedback_session()?;
+                if first {
+                    // the critic reset and B-Pref's `update_after_reset` uniform updates; no regular update
+                    self.reset_critic();
+                    updates = 0;
+                }
+            }
+            for u in 0..updates {
+                let mut batch = self.agent_batch();
+                if u == 0 {
+                    // MRN's bilevel step on the first batch where due, then r̂ of this step's transitions,
+                    // before the SAC update is queued: its read-back does not wait for the update
+                    reward = self.reward_step(&mut batch, &actions);
+                }
+                self.sac_update(&batch);
+            }
+        }
+        // the agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat)
+        let reward = match reward {
+            Some(r) => Some(r),
+            None => self.learned_reward(&actions),
+        };
+        let res = self.env_step(&actions)?;
+        self.store(&actions, reward, res)
+    }
+
+    /// Every `run.eval_every` steps and at the end: every run's deterministic episodes, a row of its
+    /// `eval.csv`.
+    pub fn evaluate_if_due(&mut self) -> Result<()> {
+        let (steps, total) = (self.state.steps, self.cfg.run.total_steps);
+        if steps < self.state.next_eval && steps < total {
+            return Ok(());
+        }
+        let t0 = Instant::now();
+        let (n, runs) = (self.cfg.run.eval_episodes, self.names.len());
+        let sac = &self.sac;
+        let results = evaluate(self.eval_env.as_mut(), &self.spec, n, runs, |o| sac.act(o, n, None))?;
+        let budgets = self.feedback.as_ref().map_or_else(|| vec![Budget::default(); runs], |f| f.budgets.clone());
+        self.logs.evaluation(&mut self.state.records, results, steps, &self.state.episodes, &budgets, &self.spec)?;
+        while self.state.next_eval <= steps {
+            self.state.next_eval += self.cfg.run.eval_every;
+        }
+        self.timing.eval += t0.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Where the group checkpoints (a sweep), a checkpoint every `every` steps, at a stop request
+    /// (`stopping`), and before a step that begins with a feedback session: a stop request inside that
+    /// session's reward training (minutes for SURF on the GPU) then ends it there, and the resume runs it
+    /// again. None after the last step.
+    pub fn checkpoint_if_due(&mut self, stopping: bool) -> Result<()> {
+        let Some(path) = self.checkpoint.as_ref().map(|c| c.path.clone()) else { return Ok(()) };
+        let steps = self.state.steps;
+        let session_next = steps > self.cfg.run.seed_steps && self.session_due();
+        if self.done() || !(steps >= self.next_checkpoint || stopping || session_next) {
+            return Ok(());
+        }
+        self.logs.record_lengths(&mut self.state.records)?;
+        let prefs = self.feedback.as_mut().map(|f| f.snapshot()).transpose()?;
+        let (sac, env, eval_env) = (self.sac.snapshot(), self.env.save_state()?, self.eval_env.save_state()?);
+        let parts = CheckpointParts {
+            runs: &self.names,
+            state: &self.state,
+            sac: &sac,
+            replay: &self.replay,
+            env: &env,
+            eval_env: &eval_env,
+            prefs: prefs.as_ref(),
+        };
+        GroupCheckpoint::save(&parts, &path)?;
+        let every = self.checkpoint.as_ref().map_or(0, |c| c.every);
+        while self.next_checkpoint <= steps {
+            self.next_checkpoint += every;
+        }
+        Ok(())
+    }
+
+    /// Whether every step is taken.
+    pub fn done(&self) -> bool {
+        self.state.steps >= self.cfg.run.total_steps
+    }
+
+    /// The loop's timing so far (its `total`: this process's seconds in the loop).
+    pub fn timing(&self) -> Timing {
+        self.timing.so_far(self.started, self.state.steps - self.steps_from)
+    }
+
+    /// The error the group ends with on a stop request, its checkpoint (in a sweep) the one for this step:
+    /// where this process's time went printed as a finished group prints it (a GPU call's groups always
+    /// stop), the progress bar cleared and every log flushed.
+    pub fn stopped(&mut self, signal: Signal, bar: &ProgressBar) -> anyhow::Error {
+        eprintln!("until the stop: {}", self.timing().line());
+        if let Err(e) = close(bar, &mut self.logs) {
+            return e;
+        }
+        let checkpoint = self.checkpoint.as_ref().map(|c| c.path.clone());
+        Stopped { signal, step: Some(self.state.steps), checkpoint, labelling: false }.into()
+    }
+
+    /// The end of the loop: logs flushed, what every run leaves besides its files.
+    pub fn finish(mut self, bar: &ProgressBar, timing_at_mark: Option<Timing>) -> Result<Vec<RunSummary>> {
+        close(bar, &mut self.logs)?;
+        let mut out = self.logs.summaries(&self.state.records, &self.timing(), timing_at_mark.as_ref());
+        for (r, s) in out.iter_mut().enumerate() {
+            s.loss_trace = self.loss_trace.as_mut().map(|t| std::mem::take(&mut t[r])).unwrap_or_default();
+            s.labels = self.feedback.as_ref().map(|f| f.labels(r).to_vec()).unwrap_or_default();
+        }
+        Ok(out)
+    }
+
+    /// Fault injection for tests ([`TrainOptions::poison`]): at its step, run `r`'s replay rewards become NaN.
+    #[cfg(feature = "fault-injection")]
+    pub fn poison_if_due(&mut self, opts: &TrainOptions) {
+        if let Some((r, at)) = opts.poison
+            && self.state.steps == at
+        {
+            let n = self.replay.len(r);
+            self.replay.relabel(r, &vec![f32::NAN; n]);
+        }
+    }
+
+    /// Algorithm 1's act: uniform actions in [-1, 1] for the seed steps, then samples of the policy. A run
+    /// whose action is not finite stops (the physics steps it as zeros).
+    fn act(&mut self) -> Result<Vec<f32>> {
+        let t0 = Instant::now();
+        let (s, e) = (&mut self.state, self.cfg.run.envs_per_run);
+        let per_run = e * self.spec.act_dim;
+        let mut actions = if s.steps < self.cfg.run.seed_steps {
+            uniform_actions(&mut s.act_rngs, per_run)
+        } else {
+            self.sac.act(s.obs.clone(), e, Some(normals(&mut s.act_rngs, per_run)))
+        };
+        self.logs.contain_non_finite_actions(&mut s.records, &mut actions, per_run, s.steps)?;
+        self.timing.act += t0.elapsed().as_secs_f64();
+        Ok(actions)
+    }
+
+    /// Whether this step (past the seed steps) is still PEBBLE's unsupervised pretraining.
+    fn pretraining(&self) -> bool {
+        self.feedback.is_some() && self.state.steps <= self.pref_start
+    }
+
+    /// Whether this step (past the seed steps) runs a feedback session, by PEBBLE's schedule: the first once
+    /// unsupervised pretraining is over, then one every `query.every` steps while budget is left.
+    fn session_due(&self) -> bool {
+        let (Some(f), s) = (&self.feedback, &self.state) else { return false };
+        s.steps > self.pref_start && (!s.first_done || (f.any_budget_left() && s.steps - s.last_session >= self.cfg.query.every))
+    }
+
+    /// One feedback session of every run with budget left; `true` when it was the first (PEBBLE's: uniform
+    /// queries). A run whose reward model diverged in it stops.
+    fn feedback_session(&mut self) -> Result<bool> {
+        let t0 = Instant::now();
+        let first = !self.state.first_done;
+        let s = &mut self.state;
+        let f = self.feedback.as_mut().expect("a session needs the feedback side");
+        let diverged = f.session(s.steps, first, &self.sac, &mut self.replay);
+        self.timing.sessions += t0.elapsed().as_secs_f64();
+        self.logs.stop_runs(&mut s.records, diverged?)?;
+        (s.first_done, s.last_session) = (true, s.steps);
+        Ok(first)
+    }
+
+    /// PEBBLE's unsupervised pretraining: `updates` SAC updates on the kNN state-entropy reward, each row's
+    /// distance to its k-th nearest of the run's stored observations over the running std of those distances.
+    fn pretrain(&mut self, updates: usize) {
+        let (runs, b, o) = (self.names.len(), self.cfg.sac.batch_size, self.spec.obs_dim);
+        for _ in 0..updates {
+            let t0 = Instant::now();
+            let s = &mut self.state;
+            let mut batch = self.replay.sample(b, &mut s.replay_rngs);
+            let full: Vec<&[f32]> = (0..runs).map(|r| self.replay.observations(r)).collect();
+            let dist = knn_distance(&batch.obs, &full, runs, b, o, self.cfg.pebble.knn_k, self.sac.device());
+            for r in 0..runs {
+                s.ent_std.update(r, &dist[r * b..(r + 1) * b]);
+                let sd = s.ent_std.std(r).max(1e-8);
+                for j in 0..b {
+                    batch.reward[r * b + j] = (dist[r * b + j] as f64 / sd) as f32;
+                }
+            }
+            self.timing.updates += t0.elapsed().as_secs_f64();
+            self.sac_update(&batch);
+        }
+    }
+
+    /// After the first session: the critic reset and `pebble.reset_update` updates on uniform batches.
+    fn reset_critic(&mut self) {
+        self.sac.reset_critic();
+        for _ in 0..self.cfg.pebble.reset_update {
+            let t0 = Instant::now();
+            let mut batch = self.replay.sample(self.cfg.sac.batch_size, &mut self.state.replay_rngs);
+            if let Some(f) = &self.feedback {
+                f.weight_bonus(&mut batch, self.state.steps);
+            }
+            self.timing.updates += t0.elapsed().as_secs_f64();
+            self.sac_update(&batch);
+        }
+    }
+
+    /// The agent's minibatch of one update: QPA's hybrid experience replay where it is on, else uniform
+    /// over the whole buffer; RUNE's bonus weighted in.
+    fn agent_batch(&mut self) -> Batch {
+        let t0 = Instant::now();
+        let (b, rngs) = (self.cfg.sac.batch_size, &mut self.state.replay_rngs);
+        let batch = match &self.feedback {
+            None => self.replay.sample(b, rngs),
+            Some(f) => {
+                let (ratio, windows) = f.hybrid();
+                let mut batch = self.replay.sample_hybrid(b, &ratio, &windows, rngs);
+                f.weight_bonus(&mut batch, self.state.steps);
+                batch
+            }
+        };
+        self.timing.updates += t0.elapsed().as_secs_f64();
+        batch
+    }
+
+    /// The reward model's part of a step, on its first batch: MRN's bilevel reward step where due (the
+    /// batch's rewards become the updated r̂), then r̂ of this step's transitions. Nothing for SAC.
+    fn reward_step(&mut self, batch: &mut Batch, actions: &[f32]) -> Option<Learned> {
+        let f = self.feedback.as_mut()?;
+        let t0 = Instant::now();
+        let s = &mut self.state;
+        if crate::mrn::due(&self.cfg, s.steps, self.cfg.run.envs_per_run as u64, self.pref_start) {
+            crate::mrn::bilevel_update(&self.sac, f, &self.cfg, batch, &mut self.replay, &mut s.replay_rngs);
+        }
+        let learned = f.predict_step(&s.obs, actions);
+        self.timing.updates += t0.elapsed().as_secs_f64();
+        Some(learned)
+    }
+
+    /// r̂ of this step's transitions, for a step that took no regular update. Nothing for SAC.
+    fn learned_reward(&mut self, actions: &[f32]) -> Option<Learned> {
+        let t0 = Instant::now();
+        let learned = self.feedback.as_ref().map(|f| f.predict_step(&self.state.obs, actions));
+        self.timing.updates += t0.elapsed().as_secs_f64();
+        learned
+    }
+
+    /// One SAC update on `batch` with fresh policy noise from the runs' replay streams.
+    fn sac_update(&mut self, batch: &Batch) {
+        let t0 = Instant::now();
+        let (a, rngs) = (self.spec.act_dim, &mut self.state.replay_rngs);
+        let noise_next = normals(rngs, batch.batch * a);
+        let noise_pi = normals(rngs, batch.batch * a);
+        let metrics = self.sac.update(batch, noise_next, noise_pi);
+        if let Some(trace) = self.loss_trace.as_mut() {
+            let h = metrics.to_host();
+            for (r, t) in trace.iter_mut().enumerate() {
+                t.push([h.critic_loss[r], h.actor_loss.get(r).copied().unwrap_or(f32::NAN)]);
+            }
+        }
+        self.state.pending = Some(Pending::Device(metrics));
+        self.timing.updates += t0.elapsed().as_secs_f64();
+    }
+
+    /// Algorithm 1's environment step: every run's environments take `actions`; the steps are counted.
+    fn env_step(&mut self, actions: &[f32]) -> Result<StepResult> {
+        let t0 = Instant::now();
+        let res = self.env.step(actions)?;
+        self.state.steps += self.cfg.run.envs_per_run as u64;
+        self.timing.env += t0.elapsed().as_secs_f64();
+        Ok(res)
+    }
+
+    /// Algorithm 1's store: every environment's transition, under the agent's reward (`learned`, else the
+    /// truth), into the replay buffer and the run's query buffer. A transition whose state went non-finite
+    /// is dropped with its episode (the environment has reset itself).
+    fn store(&mut self, actions: &[f32], learned: Option<Learned>, res: StepResult) -> Result<()> {
+        let (e, o, a) = (self.cfg.run.envs_per_run, self.spec.obs_dim, self.spec.act_dim);
+        for i in 0..self.names.len() * e {
+            let (r, s) = (i / e, &mut self.state);
+            let (obs, act) = (&s.obs[i * o..(i + 1) * o], &actions[i * a..(i + 1) * a]);
+            let truth = res.reward[i];
+            let reward = learned.as_ref().map_or(truth, |l| l.0[i]);
+            let done = res.terminated[i] || res.truncated[i] || res.diverged(i);
+            if res.diverged(i) {
+                s.records.nan_resets[r] += 1;
+                if let Some(f) = self.feedback.as_mut() {
+                    f.discard_open_episode(i, s.open.next_id[r]);
+                }
+                s.open.restart(i, r);
+                continue;
+            }
+            let next_obs = &res.next_obs[i * o..(i + 1) * o];
+            self.replay.push(r, obs, act, reward, truth, next_obs, res.terminated[i], s.open.id[i]);
+            if let Some((_, Some(std))) = &learned {
+                self.replay.set_last_bonus(r, std[i]);
+            }
+            if let Some(f) = self.feedback.as_mut() {
+                let state = self.env.states().map_or(&[][..], |(x, k)| &x[i * k..(i + 1) * k]);
+                f.record(i, obs, act, truth, done, s.open.next_id[r], state);
+            }
+            s.open.reward[i] += reward as f64;
+            s.open.truth[i] += truth as f64;
+            if done {
+                self.end_episode(r, i)?;
+            }
+        }
+        self.state.obs = res.obs;
+        Ok(())
+    }
+
+    /// Environment `i` of run `r` ended its episode: the latest update's metrics are read back (a run whose
+    /// losses went non-finite stops) and the run's `train.csv` gets the episode's row.
+    fn end_episode(&mut self, r: usize, i: usize) -> Result<()> {
+        let s = &mut self.state;
+        s.episodes[r] += 1;
+        if let Some(m) = s.pending.take() {
+            let h = m.to_host();
+            let checks = [("critic_loss", &h.critic_loss[..]), ("actor_loss", &h.actor_loss[..]), ("alpha_value", &h.alpha_value[..])];
+            self.logs.stop_non_finite(&mut s.records, &checks, s.steps)?;
+            s.last = Some(h);
+        }
+        if !s.records.stopped(r) {
+            // (a stopped run logs nothing more; its slot keeps computing, contained to itself)
+            let pick = |v: Option<&Vec<f32>>| v.and_then(|v| v.get(r)).map(|x| *x as f64);
+            let m = s.last.as_ref();
+            let now = Instant::now();
+            let fb = self.feedback.as_ref().map(|f| f.budgets[r]).unwrap_or_default();
+            self.logs.train_row(
+                r,
+                &[
+                    Some(s.episodes[r] as f64),
+                    Some(s.steps as f64),
+                    Some(now.duration_since(self.last_row[r]).as_secs_f64()),
+                    Some(s.open.reward[i]),
+                    Some(s.open.truth[i]),
+                    Some(fb.total as f64),
+                    Some(fb.labeled as f64),
+                    Some(fb.noisy as f64),
+                    pick(m.map(|m| &m.batch_reward)),
+                    pick(m.map(|m| &m.critic_loss)),
+                    pick(m.map(|m| &m.actor_loss)),
+                    pick(m.map(|m| &m.alpha_loss)),
+                    pick(m.map(|m| &m.alpha_value)),
+                    pick(m.map(|m| &m.actor_entropy)),
+                ],
+            )?;
+            self.last_row[r] = now;
+        }
+        s.open.restart(i, r);
+        Ok(())
+    }
+}
+
+/// The episode each environment is in: running returns and run-local episode ids.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OpenEpisodes {
+    /// `[R·E]` return under the agent's reward so far.
+    reward: Vec<f64>,
+    /// `[R·E]` ground-truth return so far.
+    truth: Vec<f64>,
+    /// `[R·E]` run-local id of the episode.
+    id: Vec<u64>,
+    /// `[R]` the id the run's next episode gets.
+    next_id: Vec<u64>,
+}
+
+impl OpenEpisodes {
+    fn new(runs: usize, envs_per_run: usize) -> Self {
+        let n = runs * envs_per_run;
+        OpenEpisodes {
+            reward: vec![0.0; n],
+            truth: vec![0.0; n],
+            id: (0..n).map(|i| (i % envs_per_run) as u64).collect(),
+            next_id: vec![envs_per_run as u64; runs],
+        }
+    }
+
+    /// Env `i` (of run `r`) starts a new episode.
+    fn restart(&mut self, i: usize, r: usize) {
+        self.reward[i] = 0.0;
+        self.truth[i] = 0.0;
+        self.id[i] = self.next_id[r];
+        self.next_id[r] += 1;
+    }
+}
+
+/// A SAC-family group's checkpoint, as read back.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct GroupCheckpoint {
+    pub version: u32,
+    /// The run directories' names, in batch order: a checkpoint only resumes the group it was made by.
+    pub runs: Vec<String>,
+    pub state: LoopState,
+    pub sac: SacState,
+    pub replay: ReplayBuffer,
+    pub env: Vec<u8>,
+    pub eval_env: Vec<u8>,
+    pub prefs: Option<FeedbackState>,
+}
+
+/// What [`GroupCheckpoint`] holds, borrowed from the running group: saving copies nothing (the replay
+/// buffers are the bulk of a checkpoint). Preceded by the version, it has [`GroupCheckpoint`]'s fields in
+/// the same order, and postcard encodes a struct as its fields in order, so it reads back as one.
+#[derive(Serialize)]
+pub struct CheckpointParts<'a> {
+    pub runs: &'a [String],
+    pub state: &'a LoopState,
+    pub sac: &'a SacState,
+    pub replay: &'a ReplayBuffer,
+    pub env: &'a [u8],
+    pub eval_env: &'a [u8],
+    pub prefs: Option<&'a FeedbackState>,
+}
+
+impl GroupCheckpoint {
+    /// Write `parts` atomically, streamed: `path.tmp`, fsync, rename over `path`, fsync the directory.
+    pub fn save(parts: &CheckpointParts, path: &Path) -> Result<()> {
+        checkpoint::write_atomic(&(VERSION, parts), path)
+    }
+
+    /// Read a checkpoint made by the group whose run directories are `runs`.
+    pub fn load(path: &Path, runs: &[String]) -> Result<Self> {
+        let ck: GroupCheckpoint = checkpoint::read(path)?;
+        checkpoint::check(path, &ck.runs, runs)?;
+        Ok(ck)
+    }
+}
+
+/// The step of the first preference session: after the random seed steps and, for the methods that learn
+/// from preferences, PEBBLE's unsupervised pretraining.
+pub fn preference_start(cfg: &Config) -> u64 {
+    cfg.run.seed_steps + if uses_preferences(cfg) { cfg.pebble.unsup_steps } else { 0 }
+}
