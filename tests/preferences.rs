@@ -93,6 +93,7 @@ fn surf_and_qpa_run_their_schedules() {
         "query.method=\"policy_aligned\"",
         "qpa.policy_aligned_episodes=3",
         "qpa.explore_fraction=0.34",
+        "qpa.hybrid_ratio=0.5",
         "reward.snippets=4",
         "reward.snippet_min=2",
         "reward.snippet_max=3",
@@ -105,16 +106,15 @@ fn surf_and_qpa_run_their_schedules() {
 
 #[test]
 fn qpa_hybrid_replay_stops_once_the_budget_is_spent() {
-    let p =
-        plans(TINY_PREF, &["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "qpa.policy_aligned_episodes=3"]);
+    let sets = ["run.method=\"qpa\"", "reward.ensemble=1", "query.method=\"policy_aligned\"", "qpa.hybrid_ratio=0.5"];
+    let p = plans(TINY_PREF, &sets);
     let tmp = tempfile::tempdir().unwrap();
     let dirs = create_run_dirs(tmp.path(), &p).unwrap();
-    let mut prefs = Feedback::new(&p, &dirs, 2, 2, 10, &Device::flex().autodiff()).unwrap();
-    let (ratio, window) = prefs.hybrid();
-    assert_eq!((ratio[0], window[0]), (0.5, 10), "no finished episode yet: a window of one episode");
-    prefs.budgets[0].record(10, 10, 0);
-    let (ratio, window) = prefs.hybrid();
-    assert_eq!((ratio[0], window[0]), (0.0, 0));
+    let mut feedback = Feedback::new(&p, &dirs, 2, 2, 10, &Device::flex().autodiff()).unwrap();
+    // (qpa::hybrid_experience_replay's tests: no finished episode yet is a window of one episode)
+    assert_eq!(feedback.recent_episodes(), vec![Some(0)], "hybrid replay while the run asks for feedback");
+    feedback.budgets[0].record(10, 10, 0);
+    assert_eq!(feedback.recent_episodes(), vec![None], "uniform replay once its budget is spent");
 }
 
 /// Every CSV column but `duration` (wall-clock seconds between episodes).
@@ -135,6 +135,7 @@ fn same_config_and_seed_give_identical_logs_on_the_cpu() {
         "run.method=\"qpa\"",
         "reward.ensemble=1",
         "query.method=\"policy_aligned\"",
+        "qpa.hybrid_ratio=0.5",
         "reward.snippets=2",
         "reward.snippet_min=2",
         "reward.snippet_max=3",

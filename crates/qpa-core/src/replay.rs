@@ -260,28 +260,13 @@ impl ReplayBuffer {
     }
 
     /// `n` uniform indices (with replacement) among the last `window` transitions pushed to `run` (QPA's
-    /// policy-aligned transitions; like the reference, the current unfinished episode is included).
+    /// policy-aligned transitions, `qpa-train`'s hybrid replay; like the reference, the current unfinished
+    /// episode is included).
     pub fn recent_indices(&self, run: usize, window: usize, n: usize, rng: &mut Rng) -> Vec<usize> {
         let window = window.min(self.len[run]);
         assert!(window > 0, "no recent transitions in run {run}");
         let cap = self.capacity;
         (0..n).map(|_| (self.head[run] + cap - 1 - rng.random_range(0..window)) % cap).collect()
-    }
-
-    /// Minibatch where a `ratio` share of each run's rows comes from its last `windows[r]` transitions and
-    /// the rest uniformly from all of them (QPA's hybrid experience replay). `ratio[r] = 0` is uniform.
-    pub fn sample_hybrid(&self, batch: usize, ratio: &[f64], windows: &[usize], rngs: &mut [Rng]) -> Batch {
-        let indices: Vec<Vec<usize>> = (0..self.runs)
-            .map(|r| {
-                let recent = if windows[r] > 0 { (batch as f64 * ratio[r]) as usize } else { 0 };
-                let mut idx = self.uniform_indices(r, batch - recent, &mut rngs[r]);
-                if recent > 0 {
-                    idx.extend(self.recent_indices(r, windows[r], recent, &mut rngs[r]));
-                }
-                idx
-            })
-            .collect();
-        self.gather(&indices)
     }
 
     /// `run`'s stored observations `[len, obs_dim]` in slot order (the kNN entropy's reference set).
@@ -500,16 +485,6 @@ mod tests {
         let idx = b.recent_indices(0, 6, 500, &mut rng);
         let ts: std::collections::BTreeSet<u64> = idx.iter().map(|&i| b.true_reward(0, i) as u64 / 2).collect();
         assert_eq!(ts, (14..20).collect());
-    }
-
-    #[test]
-    fn hybrid_batch_draws_its_share_from_the_recent_window() {
-        let b = filled(2, 1000, 1000);
-        let mut rngs = vec![stream(0, Stream::Replay, 0), stream(1, Stream::Replay, 0)];
-        let batch = b.sample_hybrid(200, &[0.5, 0.0], &[10, 10], &mut rngs);
-        let recent = |r: usize| (0..200).filter(|&i| (batch.reward[r * 200 + i] as usize % 1000) >= 990).count();
-        assert!(recent(0) >= 100, "half of run 0's batch is recent, got {}", recent(0));
-        assert!(recent(1) < 10, "run 1 samples uniformly, got {}", recent(1));
     }
 
     #[test]

@@ -20,6 +20,7 @@ use qpa_learn::sac::Sac;
 
 use crate::csvlog::{CsvLog, columns};
 use crate::human::Labellers;
+use crate::qpa;
 use crate::reward_diag::RewardDiag;
 
 /// Columns of `sessions.csv`, one row per feedback session of a run.
@@ -326,18 +327,11 @@ impl Feedback {
         self.budgets.iter().any(|b| !b.spent())
     }
 
-    /// QPA's hybrid replay per run: (ratio, window in transitions); (0, 0) where it is off.
-    pub fn hybrid(&self) -> (Vec<f64>, Vec<usize>) {
-        (0..self.budgets.len())
-            .map(|r| {
-                if self.cfg.run.method == Method::Qpa && self.cfg.qpa.hybrid_ratio > 0.0 && !self.budgets[r].spent() {
-                    let n = self.cfg.qpa.policy_aligned_episodes.min(self.fifos[r].len()).max(1);
-                    (self.cfg.qpa.hybrid_ratio, n * self.episode_len)
-                } else {
-                    (0.0, 0)
-                }
-            })
-            .unzip()
+    /// Per run, how many finished episodes its query buffer holds while it still has feedback to ask for,
+    /// `None` once its budget is spent: where QPA's hybrid replay finds the policy-aligned transitions
+    /// ([`qpa::hybrid_experience_replay`]).
+    pub fn recent_episodes(&self) -> Vec<Option<usize>> {
+        (0..self.budgets.len()).map(|r| (!self.budgets[r].spent()).then(|| self.fifos[r].len())).collect()
     }
 
     /// One feedback session of every run with budget left: select, label, train the reward models, relabel
@@ -584,17 +578,7 @@ impl Feedback {
             };
             let c = match methods[r] {
                 QueryMethod::Uniform => pair(n, None, rng),
-                QueryMethod::PolicyAligned => {
-                    let explore = (n as f64 * self.explore[r]) as usize;
-                    match (pair(explore, None, rng), pair(n - explore, Some(n_pa), rng)) {
-                        (Some((mut a0, mut a1)), Some((b0, b1))) => {
-                            a0.extend(b0);
-                            a1.extend(b1);
-                            Some((a0, a1))
-                        }
-                        _ => None,
-                    }
-                }
+                QueryMethod::PolicyAligned => qpa::policy_aligned_queries(fifo, n, l, n_pa, self.explore[r], rng),
                 _ => pair(n * large, None, rng),
             };
             cands.push(c);
@@ -677,15 +661,13 @@ pub fn uses_preferences(c: &Config) -> bool {
 }
 
 /// The stored length of a queried segment and the windows the reward model trains on: SURF's temporal
-/// crops of its longer stored segments, QPA's `reward.snippets` snippets, else the whole segment (PEBBLE).
+/// crops of its longer stored segments, QPA's snippets where `reward.snippets` asks for them
+/// ([`qpa::snippets`]), else the whole segment (PEBBLE).
 pub fn segment_windows(c: &Config) -> (usize, WindowSpec) {
     let seg = c.query.segment_len;
     match c.run.method {
         Method::Surf => (c.surf.stored_len, WindowSpec { rounds: 1, min_len: c.surf.crop_min, max_len: c.surf.crop_max }),
-        _ if c.reward.snippets > 0 => {
-            (seg, WindowSpec { rounds: c.reward.snippets, min_len: c.reward.snippet_min, max_len: c.reward.snippet_max })
-        }
-        _ => (seg, WindowSpec { rounds: 1, min_len: seg, max_len: seg }),
+        _ => (seg, qpa::snippets(&c.reward).unwrap_or(WindowSpec { rounds: 1, min_len: seg, max_len: seg })),
     }
 }
 

@@ -31,6 +31,7 @@ use crate::feedback::{Feedback, FeedbackState, SessionStopped, uses_preferences}
 use crate::noise::{normals, uniform_actions};
 use crate::options::TrainOptions;
 use crate::progress::{Timing, close, progress_bar, report};
+use crate::qpa;
 use crate::runs::{RunLogs, RunRecords, RunSummary};
 use crate::stop::{self, Signal, Stopped};
 
@@ -478,20 +479,20 @@ impl Group {
         }
     }
 
-    /// The agent's minibatch of one update: QPA's hybrid experience replay where it is on, else uniform
-    /// over the whole buffer; RUNE's bonus weighted in.
+    /// The agent's minibatch of one update: QPA's hybrid experience replay where `qpa.hybrid_ratio` turns
+    /// it on, else uniform over the whole buffer; RUNE's bonus weighted in.
     fn agent_batch(&mut self) -> Batch {
         let t0 = Instant::now();
         let (b, rngs) = (self.cfg.sac.batch_size, &mut self.state.replay_rngs);
-        let batch = match &self.feedback {
-            None => self.replay.sample(b, rngs),
-            Some(f) => {
-                let (ratio, windows) = f.hybrid();
-                let mut batch = self.replay.sample_hybrid(b, &ratio, &windows, rngs);
-                f.weight_bonus(&mut batch, self.state.steps);
-                batch
+        let mut batch = match &self.feedback {
+            Some(f) if self.cfg.qpa.hybrid_ratio > 0.0 => {
+                qpa::hybrid_experience_replay(&self.replay, b, &self.cfg.qpa, self.spec.episode_len, &f.recent_episodes(), rngs)
             }
+            _ => self.replay.sample(b, rngs),
         };
+        if let Some(f) = &self.feedback {
+            f.weight_bonus(&mut batch, self.state.steps);
+        }
         self.timing.updates += t0.elapsed().as_secs_f64();
         batch
     }

@@ -1,7 +1,8 @@
 //! The training loops of qpa: a group of runs that share network shapes trains as one batch, each run
 //! writing into its own directory (`train.csv`, `eval.csv`, `sessions.csv`). The SAC methods' loop is
 //! [`group`] (its [`group::Group::step`] is Algorithm 1's), PrefPPO's is [`prefppo`]; both take their
-//! feedback sessions from [`feedback`] and save themselves through [`checkpoint`]. No argument parsing and
+//! feedback sessions from [`feedback`] and save themselves through [`checkpoint`]; what QPA adds to PEBBLE
+//! is [`qpa`]. No argument parsing and
 //! no reports: the `qpa` binary (`qpa-cli`) does those.
 
 pub mod checkpoint;
@@ -16,6 +17,7 @@ pub mod noise;
 pub mod options;
 pub mod prefppo;
 pub mod progress;
+pub mod qpa;
 pub mod reward_diag;
 pub mod runs;
 pub mod stop;
