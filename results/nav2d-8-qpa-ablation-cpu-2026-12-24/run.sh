@@ -19,8 +19,8 @@ arms=("$@")
 for a in "${arms[@]}"; do
   base=("${pebble[@]}")
   case $a in
-    # the only part run.method = "qpa" switches: hybrid replay (qpa.hybrid_ratio = 0.5 by default)
-    hybrid) arm hybrid --set 'run.method="qpa"' ;;
+    # hybrid replay at QPA's ratio (qpa.hybrid_ratio = 0.5; off by default, the QPA presets turn it on)
+    hybrid) arm hybrid --set qpa.hybrid_ratio=0.5 ;;
     # one reward model instead of PEBBLE's ensemble of 3
     single_model) arm single_model --set reward.ensemble=1 ;;
     # QPA's reward trainer and stop rule: 2000 iterations a session, stop at 98 % accuracy
