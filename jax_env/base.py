@@ -1,6 +1,7 @@
 """Shared pieces of the MJX tasks: the state pytree, model loading from dm_control's assets, solver
 settings, the physics implementation (MJX's JAX one, or MuJoCo Warp through MJX: ``impl``), and
-dm_control's reward shaping (``tolerance``) written for jax.numpy.
+dm_control's reward shaping (``tolerance``) written for jax.numpy. Importing it puts MuJoCo's contact
+geometry for three primitive pairs into MJX's collision (``mjx_collision``).
 
 What this module does not do: batching, auto-reset and time limits (``wrappers.py``), host transfer
 (``batch.py``).
@@ -18,7 +19,11 @@ import numpy as np
 import mujoco
 from mujoco import mjx
 
-from jax_env import compile_cache
+from jax_env import compile_cache, mjx_collision
+
+# MuJoCo's contact geometry for plane-capsule, sphere-capsule and capsule-capsule pairs in every MJX
+# program traced from here (``mjx_collision``)
+mjx_collision.install()
 
 
 def full_precision_matmuls() -> str:
