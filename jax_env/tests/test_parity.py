@@ -1,7 +1,7 @@
 """Cross-checks against dm_control (code nobody here wrote): for the same physics state, our MJX
 observation and reward equal ``dm_control.suite``'s; a short rollout from the same state and actions stays
 close. MJX runs with dm_control's solver settings here (the 'fast' settings change dynamics, not the
-observation or reward of a given state; their drift is measured in ``test_fast_solver_drift``)."""
+observation or reward of a given state; their drift is measured in ``test_contact_parity.py``)."""
 
 import numpy as np
 import pytest
@@ -9,7 +9,9 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from jax_env.base import make_data
+from mujoco import mjx
+
+from jax_env.base import State, make_data
 from jax_env.registry import DM_CONTROL_NAMES, make_task
 
 N_STATES = 16
@@ -48,10 +50,15 @@ def _dm_obs_reward(env, qpos, qvel):
 
 
 def _state_at(task, qpos, qvel):
-    """A task state whose physics is (qpos, qvel), forwarded."""
-    state = task.reset(jax.random.PRNGKey(0))
-    data = make_data(task.mx, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
-    return state.__class__(data=data, obs=state.obs, reward=state.reward, done=state.done, t=state.t)
+    """A task state whose physics is (qpos, qvel); ``mjx.step`` computes the rest from them. Built without
+    running MJX (an unjitted reset or forward pass runs op by op, hundreds of small compiles), with every
+    leaf committed to the device as the step's outputs are, so that the jitted step compiles once: the
+    program test_contact_parity compiles too, which JAX's persistent cache then serves to both."""
+    data = mjx.make_data(task.mx).replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
+    data = data.replace(time=jnp.zeros((), dtype=data.qpos.dtype))
+    zero = jnp.zeros((), jnp.float32)
+    state = State(data=data, obs=jnp.zeros(task.obs_dim, jnp.float32), reward=zero, done=zero, t=jnp.zeros((), jnp.int32))
+    return jax.device_put(state, jax.devices()[0])
 
 
 @pytest.mark.parametrize("name", sorted(DM_CONTROL_NAMES))
