@@ -7,7 +7,7 @@ use qpa_learn::device::DeviceChoice;
 use qpa_learn::nets::{MatmulPrecision, set_matmul_precision};
 
 fn parse_precision(s: &str) -> Result<MatmulPrecision, String> {
-    MatmulPrecision::parse(s).ok_or_else(|| format!("unknown matmul precision `{s}` (expected f32, bf16 or f16)"))
+    MatmulPrecision::parse(s).ok_or_else(|| format!("unknown matmul precision `{s}` (expected f32, tf32, bf16 or f16)"))
 }
 
 #[derive(Parser)]
@@ -40,7 +40,8 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
-        /// Operand precision of the networks' matmuls: f32, bf16 or f16 (tensor cores on a GPU).
+        /// Operand precision of the networks' matmuls: f32, tf32, bf16 or f16 (tensor cores on a GPU). tf32: f32
+        /// operands cuBLAS may round to TF32 (QPA_MATMUL=cublas); the other matmul ways compute it as f32.
         #[arg(long, default_value = "f32", value_parser = parse_precision)]
         matmul_precision: MatmulPrecision,
     },
@@ -98,7 +99,8 @@ enum Command {
         /// No progress bar (each group's log gets timing lines instead).
         #[arg(long)]
         quiet: bool,
-        /// Operand precision of the networks' matmuls: f32, bf16 or f16 (tensor cores on a GPU).
+        /// Operand precision of the networks' matmuls: f32, tf32, bf16 or f16 (tensor cores on a GPU). tf32: f32
+        /// operands cuBLAS may round to TF32 (QPA_MATMUL=cublas); the other matmul ways compute it as f32.
         #[arg(long, default_value = "f32", value_parser = parse_precision)]
         matmul_precision: MatmulPrecision,
     },

@@ -79,6 +79,12 @@ pub enum MatmulPrecision {
     F32,
     Bf16,
     F16,
+    /// f32 operands that the product may round to TF32 (10 mantissa bits) on the tensor cores, f32
+    /// accumulation: PyTorch's `set_float32_matmul_precision("high")`. Through cuBLAS
+    /// ([`MatmulWay::Cublas`]) that is `CUBLAS_COMPUTE_32F_FAST_TF32` where [`MatmulPrecision::F32`] is IEEE
+    /// f32; every other way computes it as f32 (cubecl's CUDA matmul already rounds f32 tiles to TF32, the
+    /// CPU backend does not round).
+    Tf32,
 }
 
 impl MatmulPrecision {
@@ -87,6 +93,7 @@ impl MatmulPrecision {
             "f32" => Some(Self::F32),
             "bf16" => Some(Self::Bf16),
             "f16" => Some(Self::F16),
+            "tf32" => Some(Self::Tf32),
             _ => None,
         }
     }
@@ -96,13 +103,14 @@ impl MatmulPrecision {
             Self::F32 => "f32",
             Self::Bf16 => "bf16",
             Self::F16 => "f16",
+            Self::Tf32 => "tf32",
         }
     }
 
-    /// The operand dtype, `None` for plain f32.
+    /// The operand dtype, `None` for f32 operands (f32 and tf32).
     pub fn dtype(self) -> Option<FloatDType> {
         match self {
-            Self::F32 => None,
+            Self::F32 | Self::Tf32 => None,
             Self::Bf16 => Some(FloatDType::BF16),
             Self::F16 => Some(FloatDType::F16),
         }
@@ -126,6 +134,7 @@ pub fn matmul_precision() -> MatmulPrecision {
     SCOPED.with(Cell::get).unwrap_or(match PRECISION.load(Ordering::Relaxed) {
         1 => MatmulPrecision::Bf16,
         2 => MatmulPrecision::F16,
+        3 => MatmulPrecision::Tf32,
         _ => MatmulPrecision::F32,
     })
 }
@@ -314,8 +323,8 @@ pub fn cublas_loads() -> std::result::Result<(), String> {
 #[cfg(feature = "cuda")]
 fn cublas_matmul(a: Tensor<3>, b: Tensor<3>, p: MatmulPrecision) -> Tensor<3> {
     match p.dtype() {
-        None => qpa_kernels::cublas::matmul(a, b),
-        Some(dt) => qpa_kernels::cublas::matmul(a.cast(dt), b.cast(dt)),
+        None => qpa_kernels::cublas::matmul(a, b, p == MatmulPrecision::Tf32),
+        Some(dt) => qpa_kernels::cublas::matmul(a.cast(dt), b.cast(dt), false),
     }
 }
 
@@ -563,6 +572,21 @@ mod tests {
             (to_vec(y), to_vec(a.grad(&g).expect("∂a")), to_vec(b.grad(&g).expect("∂b")))
         };
         assert_eq!(run(MatmulWay::Cublas), run(MatmulWay::Pieces));
+    }
+
+    #[test]
+    fn tf32_is_f32_off_cublas_and_every_precision_parses_back_from_its_name() {
+        for p in [MatmulPrecision::F32, MatmulPrecision::Tf32, MatmulPrecision::Bf16, MatmulPrecision::F16] {
+            assert_eq!(MatmulPrecision::parse(p.name()), Some(p));
+            let _scope = PrecisionScope::enter(p);
+            assert_eq!(matmul_precision(), p, "a scope keeps {}", p.name());
+        }
+        assert_eq!(MatmulPrecision::parse("fp32"), None);
+        let d = Device::flex().autodiff();
+        let a: Tensor<3> = tensor3((0..24).map(|i| 1.0 + i as f32 / 7.0).collect(), [2, 3, 4], &d);
+        let b: Tensor<3> = tensor3((0..16).map(|i| (i as f32 * 0.37).sin()).collect(), [2, 4, 2], &d);
+        let f32_product = to_vec(matmul_at(a.clone(), b.clone(), MatmulPrecision::F32));
+        assert_eq!(to_vec(matmul_at(a, b, MatmulPrecision::Tf32)), f32_product);
     }
 
     #[test]

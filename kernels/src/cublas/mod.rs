@@ -50,8 +50,9 @@
 //! qpa-cli loads them by full path first. Each call sets the handle's stream (`cublasSetStream`, which
 //! also puts the handle back on its default workspace); the default workspace is safe here because a
 //! handle belongs to one thread, which only ever works on one stream at a time. Compute type
-//! `CUBLAS_COMPUTE_32F` throughout: bf16/f16 operands run on tensor cores with f32 accumulation, f32
-//! operands as IEEE f32 (no TF32), what `--matmul-precision f32` means and what the CPU check compares.
+//! `CUBLAS_COMPUTE_32F`: bf16/f16 operands run on tensor cores with f32 accumulation, f32
+//! operands as IEEE f32 (no TF32), what `--matmul-precision f32` means and what the CPU check compares;
+//! `CUBLAS_COMPUTE_32F_FAST_TF32` for f32 operands under `--matmul-precision tf32` (PyTorch's TF32).
 
 pub mod plan;
 
@@ -96,15 +97,17 @@ pub fn library_loads() -> Result<(), String> {
 }
 
 /// `a · b` through cuBLAS: `a` `[S, M, K]`, `b` `[S, K, N]` (or either with one slot, broadcast), the same
-/// dtype (f32, bf16, f16); the result is f32 `[S, M, N]`, differentiable when the inputs are.
-pub fn matmul(a: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
-    gemm(a, b, false, false)
+/// dtype (f32, bf16, f16); the result is f32 `[S, M, N]`, differentiable when the inputs are. `tf32`: f32
+/// operands may be rounded to TF32 on the tensor cores (`CUBLAS_COMPUTE_32F_FAST_TF32`, forward and
+/// backward); otherwise f32 operands are multiplied as IEEE f32. Half-precision operands ignore it.
+pub fn matmul(a: Tensor<3>, b: Tensor<3>, tf32: bool) -> Tensor<3> {
+    gemm(a, b, false, false, tf32)
 }
 
 /// `op(a) · op(b)`, `op` the transpose of the last two dims where the flag says, computed by cuBLAS
-/// without materialising the transpose.
-pub fn gemm(a: Tensor<3>, b: Tensor<3>, trans_a: bool, trans_b: bool) -> Tensor<3> {
-    Tensor::from_dispatch(<Dispatch as CublasOps>::cublas_gemm(a.into_dispatch(), b.into_dispatch(), trans_a, trans_b))
+/// without materialising the transpose; `tf32` as [`matmul`] says.
+pub fn gemm(a: Tensor<3>, b: Tensor<3>, trans_a: bool, trans_b: bool, tf32: bool) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as CublasOps>::cublas_gemm(a.into_dispatch(), b.into_dispatch(), trans_a, trans_b, tf32))
 }
 
 /// The output shape of [`CublasOps::cublas_gemm`] (fusion registers it before the op runs).
@@ -116,25 +119,25 @@ fn gemm_shape(a: &Shape, b: &Shape, trans_a: bool, trans_b: bool) -> Shape {
 pub trait CublasOps: Backend {
     /// `op(a) · op(b)` as [`gemm`] says: rank-3 operands of one dtype, an f32 result.
     #[fusion(dtype = DType::F32, shape = gemm_shape(a, b, *trans_a, *trans_b))]
-    fn cublas_gemm(a: FloatTensor<Self>, b: FloatTensor<Self>, trans_a: bool, trans_b: bool) -> FloatTensor<Self>;
+    fn cublas_gemm(a: FloatTensor<Self>, b: FloatTensor<Self>, trans_a: bool, trans_b: bool, tf32: bool) -> FloatTensor<Self>;
 }
 
 #[derive(Debug)]
 struct GemmBackward;
 
 impl<B: CublasOps> Backward<B, 2> for GemmBackward {
-    /// `a` where `b` takes a gradient, `b` where `a` does (each in its operand dtype), the two flags and
-    /// the slots of `a` and `b`.
-    type State = (Option<FloatTensor<B>>, Option<FloatTensor<B>>, bool, bool, [usize; 2]);
+    /// `a` where `b` takes a gradient, `b` where `a` does (each in its operand dtype), the two flags, the
+    /// slots of `a` and `b`, and whether f32 operands run at TF32.
+    type State = (Option<FloatTensor<B>>, Option<FloatTensor<B>>, bool, bool, [usize; 2], bool);
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let (a, b, trans_a, trans_b, [slots_a, slots_b]) = ops.state;
+        let (a, b, trans_a, trans_b, [slots_a, slots_b], tf32) = ops.state;
         binary::<B, _, _>(
             ops.parents,
             ops.node,
             grads,
-            |g| grad_a::<B>(g, b.expect("b is kept where a takes a gradient"), trans_a, trans_b, slots_a),
-            |g| grad_b::<B>(g, a.expect("a is kept where b takes a gradient"), trans_a, trans_b, slots_b),
+            |g| grad_a::<B>(g, b.expect("b is kept where a takes a gradient"), [trans_a, trans_b], slots_a, tf32),
+            |g| grad_b::<B>(g, a.expect("a is kept where b takes a gradient"), [trans_a, trans_b], slots_b, tf32),
         );
     }
 }
@@ -152,30 +155,30 @@ fn cast_like<B: Backend>(g: FloatTensor<B>, like: &FloatTensor<B>) -> FloatTenso
 
 /// `∂L/∂a` of `c = op(a) · op(b)` from `g = ∂L/∂c` (`[S, M, N]`): `g · op(b)ᵀ`, or its transpose
 /// `op(b) · gᵀ` where `a` is stored transposed; summed over the slots where `a` was one slot broadcast.
-fn grad_a<B: CublasOps>(g: FloatTensor<B>, b: FloatTensor<B>, trans_a: bool, trans_b: bool, slots_a: usize) -> FloatTensor<B> {
+fn grad_a<B: CublasOps>(g: FloatTensor<B>, b: FloatTensor<B>, [trans_a, trans_b]: [bool; 2], slots_a: usize, tf32: bool) -> FloatTensor<B> {
     let g = cast_like::<B>(g, &b);
-    let d = if trans_a { B::cublas_gemm(b, g, trans_b, true) } else { B::cublas_gemm(g, b, false, !trans_b) };
+    let d = if trans_a { B::cublas_gemm(b, g, trans_b, true, tf32) } else { B::cublas_gemm(g, b, false, !trans_b, tf32) };
     if slots_a == 1 && dims::<B>(&d)[0] > 1 { B::float_sum_dim(d, 0) } else { d }
 }
 
 /// `∂L/∂b` from `g`: `op(a)ᵀ · g`, or its transpose `gᵀ · op(a)` where `b` is stored transposed; summed over
 /// the slots where `b` was one slot broadcast, as one product over all `S·M` rows where `a` lies row by row
 /// (`Σ_s a_sᵀ g_s = [S·M, K]ᵀ · [S·M, N]`).
-fn grad_b<B: CublasOps>(g: FloatTensor<B>, a: FloatTensor<B>, trans_a: bool, trans_b: bool, slots_b: usize) -> FloatTensor<B> {
+fn grad_b<B: CublasOps>(g: FloatTensor<B>, a: FloatTensor<B>, [trans_a, trans_b]: [bool; 2], slots_b: usize, tf32: bool) -> FloatTensor<B> {
     let g = cast_like::<B>(g, &a);
     let [s, m, n] = dims::<B>(&g);
     let broadcast = slots_b == 1 && s > 1;
     if broadcast && !trans_a {
         let k = dims::<B>(&a)[2];
         let (a, g) = (B::float_reshape(a, Shape::new([1, s * m, k])), B::float_reshape(g, Shape::new([1, s * m, n])));
-        return if trans_b { B::cublas_gemm(g, a, true, false) } else { B::cublas_gemm(a, g, true, false) };
+        return if trans_b { B::cublas_gemm(g, a, true, false, tf32) } else { B::cublas_gemm(a, g, true, false, tf32) };
     }
-    let d = if trans_b { B::cublas_gemm(g, a, true, trans_a) } else { B::cublas_gemm(a, g, !trans_a, false) };
+    let d = if trans_b { B::cublas_gemm(g, a, true, trans_a, tf32) } else { B::cublas_gemm(a, g, !trans_a, false, tf32) };
     if broadcast { B::float_sum_dim(d, 0) } else { d }
 }
 
 impl<B: CublasOps, C: CheckpointStrategy> CublasOps for Autodiff<B, C> {
-    fn cublas_gemm(a: FloatTensor<Self>, b: FloatTensor<Self>, trans_a: bool, trans_b: bool) -> FloatTensor<Self> {
+    fn cublas_gemm(a: FloatTensor<Self>, b: FloatTensor<Self>, trans_a: bool, trans_b: bool, tf32: bool) -> FloatTensor<Self> {
         let (a_tracked, b_tracked) = (a.is_tracked(), b.is_tracked());
         // (the operands themselves are kept for the backward, not checkpointed: a product is compute bound,
         // and they are what the backward multiplies, in their operand dtype)
@@ -183,10 +186,10 @@ impl<B: CublasOps, C: CheckpointStrategy> CublasOps for Autodiff<B, C> {
             OpsKind::Tracked(prep) => {
                 let (a, b) = (a.into_primitive(), b.into_primitive());
                 let slots = [dims::<B>(&a)[0], dims::<B>(&b)[0]];
-                let state = (b_tracked.then(|| a.clone()), a_tracked.then(|| b.clone()), trans_a, trans_b, slots);
-                prep.finish(state, B::cublas_gemm(a, b, trans_a, trans_b))
+                let state = (b_tracked.then(|| a.clone()), a_tracked.then(|| b.clone()), trans_a, trans_b, slots, tf32);
+                prep.finish(state, B::cublas_gemm(a, b, trans_a, trans_b, tf32))
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::cublas_gemm(a.into_primitive(), b.into_primitive(), trans_a, trans_b)),
+            OpsKind::UnTracked(prep) => prep.finish(B::cublas_gemm(a.into_primitive(), b.into_primitive(), trans_a, trans_b, tf32)),
         }
     }
 }
@@ -195,7 +198,7 @@ impl<B: CublasOps, C: CheckpointStrategy> CublasOps for Autodiff<B, C> {
 type CudaServer = <cubecl::cuda::CudaRuntime as Runtime>::Server;
 
 impl CublasOps for CubeBackend {
-    fn cublas_gemm(a: CubeTensor, b: CubeTensor, trans_a: bool, trans_b: bool) -> CubeTensor {
+    fn cublas_gemm(a: CubeTensor, b: CubeTensor, trans_a: bool, trans_b: bool, tf32: bool) -> CubeTensor {
         assert_eq!(a.dtype, b.dtype, "cublas gemm: operands of one dtype");
         assert!(matches!(a.device, cubecl::Device::Cuda(_)), "cublas gemm on a tensor off CUDA ({:?})", a.device);
         let dtype = a.dtype;
@@ -221,7 +224,7 @@ impl CublasOps for CubeBackend {
         };
         let (ra, rb, rc) = (resource(&a), resource(&b), resource(&out));
         let stream = rc.resource().stream;
-        launch(&call, rb.resource().ptr, ra.resource().ptr, rc.resource().ptr, dtype, stream).unwrap_or_else(|e| {
+        launch(&call, rb.resource().ptr, ra.resource().ptr, rc.resource().ptr, dtype, tf32, stream).unwrap_or_else(|e| {
             panic!(
                 "cublas gemm {:?} x {:?} (transposed: {trans_a}, {trans_b}): {e}",
                 [la.slots, la.rows, la.cols],
@@ -252,8 +255,9 @@ fn operand(t: CubeTensor) -> (CubeTensor, Layout) {
 }
 
 /// Enqueue `call` on `stream`: the product's `B` at address `x`, its `A` at `y` (both `dtype`), the f32 result
-/// at `c`.
-fn launch(call: &plan::Gemm, x: u64, y: u64, c: u64, dtype: DType, stream: cu::CUstream) -> Result<(), String> {
+/// at `c`; f32 operands at TF32 where `tf32`.
+#[allow(clippy::too_many_arguments)]
+fn launch(call: &plan::Gemm, x: u64, y: u64, c: u64, dtype: DType, tf32: bool, stream: cu::CUstream) -> Result<(), String> {
     use cublas::cudaDataType::{CUDA_R_16BF, CUDA_R_16F, CUDA_R_32F};
     let ty = match dtype {
         DType::F32 => CUDA_R_32F,
@@ -268,6 +272,11 @@ fn launch(call: &plan::Gemm, x: u64, y: u64, c: u64, dtype: DType, stream: cu::C
     let (ld_x, ld_y, ld_c) = (int(call.ld_x)?, int(call.ld_y)?, int(call.ld_c)?);
     let (stride_x, stride_y, stride_c) = (long(call.stride_x)?, long(call.stride_y)?, long(call.stride_c)?);
     let (alpha, beta) = (1f32, 0f32);
+    let compute = if tf32 && dtype == DType::F32 {
+        cublas::cublasComputeType_t::CUBLAS_COMPUTE_32F_FAST_TF32
+    } else {
+        cublas::cublasComputeType_t::CUBLAS_COMPUTE_32F
+    };
     with_handle(stream, |handle| {
         // SAFETY: `x`, `y` and `c` are live device buffers of this context held by the caller's resources,
         // sized for `call` (its dims come from the same tensors' shapes and strides); `alpha` and `beta` are
@@ -295,7 +304,7 @@ fn launch(call: &plan::Gemm, x: u64, y: u64, c: u64, dtype: DType, stream: cu::C
                 ld_c,
                 stride_c,
                 batch,
-                cublas::cublasComputeType_t::CUBLAS_COMPUTE_32F,
+                compute,
                 cublas::cublasGemmAlgo_t::CUBLAS_GEMM_DEFAULT,
             )
         }
