@@ -327,7 +327,7 @@ fn bench_scans_compare_products_and_predictions_with_references() {
         Command::new(qpa()).env("QPA_MATMUL", "piece").args(["bench", "--device", "cpu", "--matmul-scan", "3x100x16x1"]).output().unwrap();
     assert_eq!(way.status.code(), Some(2));
     assert!(
-        String::from_utf8_lossy(&way.stderr).contains("QPA_MATMUL=\"piece\": expected burn or pieces"),
+        String::from_utf8_lossy(&way.stderr).contains("QPA_MATMUL=\"piece\": expected burn, pieces or cublas"),
         "{}",
         String::from_utf8_lossy(&way.stderr)
     );

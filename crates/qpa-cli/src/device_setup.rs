@@ -1,28 +1,48 @@
 //! `--device` to a burn device, with what the CUDA backend needs put in place first: the driver, NVRTC
 //! and the CUDA headers located ([`qpa_learn::cuda_install`]), NVRTC loaded by its full path where it
 //! lies outside the loader's path (the `nvidia` pip wheels PyTorch and JAX install), so no environment
-//! variable is needed; with `QPA_MATMUL=cublas` cuBLAS too, which is refused for any other device. A
-//! missing piece is an error naming it and where it was looked for.
+//! variable is needed; on `cuda` cuBLAS too (the default matmul way there; `QPA_MATMUL=cublas` is refused
+//! for any other device). A missing piece is an error naming it and where it was looked for.
 
 use anyhow::Result;
 use burn::tensor::Device;
 use qpa_learn::cuda_install::{SearchPath, locate, locate_cublas};
 use qpa_learn::device::DeviceChoice;
-use qpa_learn::nets::{MatmulWay, matmul_way_from_env};
+use qpa_learn::nets::{MatmulWay, matmul_way_named, set_default_matmul_way};
 
-/// The burn device for `choice`, checked (see [`qpa_learn::device::select`]).
+/// The burn device for `choice`, checked (see [`qpa_learn::device::select`]). On `--device cuda` in a build
+/// with `cuda` the networks' matmuls go to cuBLAS unless `QPA_MATMUL` names another way: its first update
+/// takes seconds where cubecl's matmul compiles and tunes for minutes, and it is exact f32 where cubecl's
+/// rounds to TF32 (`bench/results/2026-12-24-h200-cublas-sac.md`). Where cuBLAS is not found that default
+/// falls back to cubecl's matmul with a warning; an explicit `QPA_MATMUL=cublas` is an error instead.
 pub fn select(choice: DeviceChoice) -> Result<Device> {
-    let way = matmul_way_from_env().map_err(anyhow::Error::msg)?;
+    let named = matmul_way_named().map_err(anyhow::Error::msg)?;
+    let way = named.unwrap_or(MatmulWay::Pieces);
     qpa_learn::device::check_matmul_way(way, choice)?;
     if choice == DeviceChoice::Cuda && cfg!(feature = "cuda") {
         let search = SearchPath::from_environment(&python_paths());
         preload(&locate(&search)?.preload())?;
-        if way == MatmulWay::Cublas {
-            preload(&locate_cublas(&search)?.preload())?;
-            qpa_learn::nets::cublas_loads().map_err(|e| anyhow::anyhow!("QPA_MATMUL=cublas: {e}"))?;
+        match named {
+            Some(MatmulWay::Cublas) => load_cublas(&search).map_err(|e| anyhow::anyhow!("QPA_MATMUL=cublas: {e}"))?,
+            Some(_) => {}
+            None => match load_cublas(&search) {
+                Ok(()) => {
+                    set_default_matmul_way(MatmulWay::Cublas);
+                }
+                Err(e) => eprintln!(
+                    "qpa: cuBLAS not loaded ({e}); the networks' matmuls use cubecl's, whose first update compiles \
+                     and tunes for minutes (QPA_MATMUL=pieces silences this)"
+                ),
+            },
         }
     }
     Ok(qpa_learn::device::select(choice, false)?)
+}
+
+/// cuBLAS and cuBLASLt located ([`locate_cublas`]), loaded by full path, and checked to load.
+fn load_cublas(search: &SearchPath) -> Result<()> {
+    preload(&locate_cublas(search)?.preload())?;
+    qpa_learn::nets::cublas_loads().map_err(anyhow::Error::msg)
 }
 
 /// Python's `sys.path` (where the `nvidia` wheels are), empty in a build without Python.

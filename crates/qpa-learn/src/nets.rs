@@ -230,17 +230,34 @@ impl std::str::FromStr for MatmulWay {
 /// `QPA_MATMUL` (burn, pieces, cublas) if set, else [`MatmulWay::Pieces`]; an unknown value is an error naming
 /// it (the CLI checks it before any work, and `cublas` against the run's device).
 pub fn matmul_way_from_env() -> std::result::Result<MatmulWay, String> {
+    Ok(matmul_way_named()?.unwrap_or(MatmulWay::Pieces))
+}
+
+/// The way `QPA_MATMUL` names, `None` where it is unset.
+pub fn matmul_way_named() -> std::result::Result<Option<MatmulWay>, String> {
     match std::env::var("QPA_MATMUL") {
-        Ok(v) => v.parse(),
-        Err(_) => Ok(MatmulWay::Pieces),
+        Ok(v) => v.parse().map(Some),
+        Err(_) => Ok(None),
     }
 }
 
-/// The process's [`MatmulWay`] ([`matmul_way_from_env`], read once). An unknown value panics at the first
-/// matmul, naming it.
+static WAY: std::sync::OnceLock<MatmulWay> = std::sync::OnceLock::new();
+
+/// The process's [`MatmulWay`]: the one [`set_default_matmul_way`] gave, else [`matmul_way_from_env`], read
+/// once. An unknown value panics at the first matmul, naming it.
 pub fn matmul_way() -> MatmulWay {
-    static CHOICE: std::sync::OnceLock<MatmulWay> = std::sync::OnceLock::new();
-    *CHOICE.get_or_init(|| matmul_way_from_env().unwrap_or_else(|e| panic!("{e}")))
+    *WAY.get_or_init(|| matmul_way_from_env().unwrap_or_else(|e| panic!("{e}")))
+}
+
+/// Make `way` the process's [`MatmulWay`] where `QPA_MATMUL` names none (the CLI's default for a device:
+/// cuBLAS on CUDA). Returns the way the process now has: `QPA_MATMUL`'s where it is set, or the one already
+/// fixed by an earlier call or matmul.
+pub fn set_default_matmul_way(way: MatmulWay) -> MatmulWay {
+    *WAY.get_or_init(|| match matmul_way_named() {
+        Ok(Some(named)) => named,
+        Ok(None) => way,
+        Err(e) => panic!("{e}"),
+    })
 }
 
 /// `a · b` (`[.., M, K] · [.., K, N]`, `b`'s batch dims equal to `a`'s or all 1) computed as `how` says,
