@@ -9,7 +9,7 @@
 #   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|autotune|iteration|env|precision|train [extra args]
 # Stages (the networks on QPA_DEVICE, default cuda; vulkan is the portable path):
 #   compare  the SAC rows on cuda and vulkan beside PyTorch's in one call (QPA_REWARD=1: the reward rows too;
-#          QPA_MATMULS="pieces cublas": the cuda rows once per QPA_MATMUL way), then latest.csv (bench/latest.py)
+#          QPA_MATMULS="pieces cublas": the cuda rows once per QPA_MATMUL way, default cublas), then latest.csv
 #   cublas the networks' matmuls through cuBLAS (QPA_MATMUL=cublas): products and gradients against float64 at
 #          the networks' shapes, the SAC update against the CPU backend, then the SAC rows with cuBLAS and
 #          with the default way (pieces), one process each
@@ -235,9 +235,10 @@ compare)
   # QPA_COMPARE_S seconds a device (default 150); with QPA_REWARD=1 the reward-model and relabel rows too
   # beside bench/torch_reward.py; then bench/latest.py writes latest.csv from all of it. QPA_WARM_S=N first
   # fills the kernel cache from one process per precision side by side (warm_kernels, at most N s a device);
-  # QPA_COMPILE_LOG=1 keeps cubecl's compile and autotune logs. QPA_MATMULS (e.g. "pieces cublas"): the cuda
-  # rows once per QPA_MATMUL way, each in its own process (and its own warm-up), bench_cuda.md for pieces (the
-  # default) and bench_cuda_WAY.md for the others (latest.csv's device `cuda_WAY`).
+  # QPA_COMPILE_LOG=1 keeps cubecl's compile and autotune logs. QPA_MATMULS (default cublas, the product's way
+  # on cuda; e.g. "pieces cublas"): the cuda rows once per QPA_MATMUL way, each in its own process (and its own
+  # warm-up), bench_cuda.md for pieces (cubecl's matmul) and bench_cuda_WAY.md for the others (latest.csv's
+  # device `cuda_WAY`).
   # What the CUDA backend loads (the driver, NVRTC, cuBLAS, the headers) is listed first: the error qpa prints
   # where one is missing says the same.
   cuda_install
@@ -250,7 +251,7 @@ compare)
   reward=(--no-reward); [ -n "${QPA_REWARD:-}" ] && reward=()
   [ -n "${QPA_COMPILE_LOG:-}" ] && cubecl_logs
   for d in ${QPA_DEVICES:-cuda vulkan}; do
-    ways=(pieces); [ "$d" = cuda ] && [ -n "${QPA_MATMULS:-}" ] && ways=(${QPA_MATMULS})
+    ways=(pieces); [ "$d" = cuda ] && ways=(${QPA_MATMULS:-cublas})
     for way in "${ways[@]}"; do
       tag=$d; [ "$way" != pieces ] && tag=${d}_$way
       ( export QPA_MATMUL=$way
