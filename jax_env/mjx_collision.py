@@ -23,8 +23,8 @@ only (MuJoCo may add a second; MJX has room for one per pair).
 
 What this does not change: the other pairs, whose geometry already agrees with MuJoCo on visited states
 (``jax_env/tests/test_contact_parity.py``), and MuJoCo Warp (``impl="warp"``), whose compiled plane–capsule
-kernel keeps MJX's 0.5 threshold (its sphere–capsule and capsule–capsule project as MuJoCo does; README,
-Environments).
+kernel keeps MJX's 0.5 threshold (its sphere–capsule and capsule–capsule project as MuJoCo does;
+``docs/environments.md``).
 
 The functions go into MJX's table of collision functions, which MJX reads when it traces a collision, so
 they apply to every MJX program traced after ``install`` in this process; ``jax_env.base`` installs them

@@ -53,7 +53,7 @@ pub fn select(choice: DeviceChoice, allow_software: bool) -> Result<Device> {
     if !allow_software && SOFTWARE_ADAPTERS.iter().any(|s| lower.contains(s)) {
         return Err(LearnError::Device(format!(
             "the {choice:?} adapter is a software renderer ({name}): install the GPU's Vulkan loader \
-             (see README, GPU install) or pass --device cpu ({ALLOW_SOFTWARE_VAR}=1 runs it anyway)"
+             (see docs/devices.md) or pass --device cpu ({ALLOW_SOFTWARE_VAR}=1 runs it anyway)"
         )));
     }
     Ok(device.autodiff())
