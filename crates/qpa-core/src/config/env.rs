@@ -73,7 +73,7 @@ pub struct EnvConfig {
     /// processes, each owning a slice of the batch), never more than one per environment; 1 steps the
     /// batch one environment after another in this process. 0 is one per CPU core on a machine with 8 or
     /// more, else 1: 15 workers stepped 15 walker_run environments 2.9× faster than one on a 16-core box
-    /// (bench/results/2026-12-12-h100-session6.md), while on a loaded 2-core machine 2 were slower than 1
+    /// (bench/results/2026-12-12-h100-env-rows-and-cpu-crossover.md), while on a loaded 2-core machine 2 were slower than 1
     /// and added 3–4 s of start-up (bench/results/2026-12-12-devbox-cpu-backend-threads.md). Every value
     /// gives the same steps bit for bit. Default: 0.
     pub threads: usize,
