@@ -246,21 +246,25 @@ impl Batch {
     }
 }
 
+/// A buffer of `runs` runs and capacity `cap` with `n` pushes each: every value of run r's step t is
+/// `r * 1000 + t` (observation `[v, -v]`, action `[v]`, next observation `[v + 1, 0]`), done every 7th step,
+/// episode `t / 3`. The buffers' tests start from it.
+#[cfg(test)]
+pub(crate) fn filled(runs: usize, cap: usize, n: usize) -> ReplayBuffer {
+    let mut b = ReplayBuffer::new(runs, cap, 2, 1);
+    for r in 0..runs {
+        for t in 0..n {
+            let v = (r * 1000 + t) as f32;
+            b.push(r, &[v, -v], &[v], v, 2.0 * v, &[v + 1.0, 0.0], t % 7 == 6, (t / 3) as u64);
+        }
+    }
+    b
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rng::{Stream, stream};
-
-    fn filled(runs: usize, cap: usize, n: usize) -> ReplayBuffer {
-        let mut b = ReplayBuffer::new(runs, cap, 2, 1);
-        for r in 0..runs {
-            for t in 0..n {
-                let v = (r * 1000 + t) as f32;
-                b.push(r, &[v, -v], &[v], v, 2.0 * v, &[v + 1.0, 0.0], t % 7 == 6, (t / 3) as u64);
-            }
-        }
-        b
-    }
 
     #[test]
     fn ring_overwrites_oldest_and_caps_length() {

@@ -135,17 +135,7 @@ impl<'de> serde::Deserialize<'de> for ReplayBuffer {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn filled(runs: usize, cap: usize, n: usize) -> ReplayBuffer {
-        let mut b = ReplayBuffer::new(runs, cap, 2, 1);
-        for r in 0..runs {
-            for t in 0..n {
-                let v = (r * 1000 + t) as f32;
-                b.push(r, &[v, -v], &[v], v, 2.0 * v, &[v + 1.0, 0.0], t % 7 == 6, (t / 3) as u64);
-            }
-        }
-        b
-    }
+    use crate::replay::filled;
 
     #[test]
     fn a_buffer_saved_and_read_back_is_the_same_and_saves_only_its_stored_transitions() {
