@@ -6,7 +6,9 @@
 //! 2. equal: if the undiscounted returns differ by less than `thres_equal`, y = ½;
 //! 3. myopia: returns are re-weighted with γ^(H−1−k) for step k (recent steps weigh more);
 //! 4. rationality: β > 0 draws y ~ Bernoulli(softmax(β·[R0, R1])₁); β ≤ 0 answers y = 1[R0 < R1];
-//! 5. mistakes: with probability ε the answer is flipped (before the equal override, as B-Pref does).
+//! 5. mistakes: with probability ε the answer is flipped (before the equal override, as B-Pref does);
+//! 6. ties: a pair whose myopic returns are exactly equal gets `ties`' answer (B-Pref's σ0 by default, ½, or
+//!    no answer; [`TieRule`]).
 //!
 //! Thresholds are `eps × margin`, the margin being the mean recent episode return scaled to a segment
 //! (`mean return × H / episode length`). B-Pref multiplies by ε a second time at every session after the
@@ -14,7 +16,7 @@
 
 use rand::Rng as _;
 
-use crate::config::TeacherConfig;
+use crate::config::{TeacherConfig, TieRule};
 use crate::rng::Rng;
 
 /// A teacher's answer to one query.
@@ -51,6 +53,14 @@ impl Teacher {
         (self.thres_skip, self.thres_equal)
     }
 
+    /// `self` with `other`'s tie rule (the rational teacher a run's answers are compared with to count the
+    /// noisy ones: a tie answered by the rule is not noise).
+    pub fn with_ties_of(&self, other: &Teacher) -> Teacher {
+        let mut t = self.clone();
+        t.cfg.ties = other.cfg.ties;
+        t
+    }
+
     /// Answer `n` queries; `r0` and `r1` are the pairs' ground-truth rewards `[n, h]`.
     pub fn answer(&self, r0: &[f32], r1: &[f32], h: usize, rng: &mut Rng) -> Vec<Answer> {
         assert_eq!(r0.len(), r1.len());
@@ -71,6 +81,10 @@ impl Teacher {
         let h = r0.len();
         let myopic = |r: &[f32]| r.iter().enumerate().map(|(k, &x)| x as f64 * c.gamma.powi((h - 1 - k) as i32)).sum::<f64>();
         let (m0, m1) = (myopic(r0), myopic(r1));
+        let tie = m0 == m1;
+        if tie && c.ties == TieRule::Skip {
+            return Answer::Skipped;
+        }
         let mut y = if c.beta > 0.0 {
             // softmax(β [m0, m1])₁ = σ(β (m1 − m0))
             let p1 = 1.0 / (1.0 + (-c.beta * (m1 - m0)).exp());
@@ -83,7 +97,7 @@ impl Teacher {
         if c.eps_mistake > 0.0 && rng.random::<f64>() <= c.eps_mistake {
             y = 1.0 - y;
         }
-        if equal {
+        if equal || (tie && c.ties == TieRule::Equal) {
             y = 0.5;
         }
         Answer::Label(y)
@@ -176,6 +190,38 @@ mod tests {
         });
         t.set_margin(10.0, true);
         assert_eq!(t.answer(&[3.0], &[3.5], 1, &mut rng()), vec![Answer::Label(0.5)]);
+    }
+
+    #[test]
+    fn an_exact_tie_gets_the_tie_rules_answer_and_nothing_else_changes() {
+        // pair 0: 3 vs 1; pair 1: a tie at 0 (both at a goal with reward 0); pair 2: a tie at 2
+        let (r0, r1) = ([1.0, 2.0, 0.0, 0.0, 1.0, 1.0], [0.5, 0.5, 0.0, 0.0, 0.5, 1.5]);
+        let answers = |ties| teacher(|c| c.ties = ties).answer(&r0, &r1, 2, &mut rng());
+        let l = Answer::Label;
+        assert_eq!(answers(TieRule::First), vec![l(0.0), l(0.0), l(0.0)]);
+        assert_eq!(answers(TieRule::Equal), vec![l(0.0), l(0.5), l(0.5)]);
+        assert_eq!(answers(TieRule::Skip), vec![l(0.0), Answer::Skipped, Answer::Skipped]);
+        // a tie of the myopic returns is what counts: γ = 0.5 splits [2, 0] from [0, 2]
+        let myopic = teacher(|c| {
+            c.ties = TieRule::Equal;
+            c.gamma = 0.5;
+        });
+        assert_eq!(myopic.answer(&[2.0, 0.0], &[0.0, 2.0], 2, &mut rng()), vec![l(1.0)]);
+        // ½ on a tie holds against a mistake, as the equal threshold's does
+        let flipped = teacher(|c| {
+            c.ties = TieRule::Equal;
+            c.eps_mistake = 1.0;
+        });
+        assert_eq!(flipped.answer(&r0, &r1, 2, &mut rng()), vec![l(1.0), l(0.5), l(0.5)]);
+    }
+
+    #[test]
+    fn the_rational_comparison_takes_the_runs_tie_rule() {
+        let oracle = Teacher::new(&TeacherConfig::default());
+        let skipping = teacher(|c| c.ties = TieRule::Skip);
+        let tie = ([0.0, 0.0], [0.0, 0.0]);
+        assert_eq!(oracle.answer(&tie.0, &tie.1, 2, &mut rng()), vec![Answer::Label(0.0)]);
+        assert_eq!(oracle.with_ties_of(&skipping).answer(&tie.0, &tie.1, 2, &mut rng()), vec![Answer::Skipped]);
     }
 
     #[test]

@@ -16,7 +16,7 @@ use serde::Serialize;
 ///    keeps RUNE's bonus column.
 /// 4: a PrefPPO checkpoint keeps the rollout under way when a stop came inside one (`train_ppo::PpoCheckpoint::rollout`).
 /// 5: the replay buffer keeps each run's stored transitions only, not its whole capacity.
-pub(crate) const VERSION: u32 = 5;
+pub(crate) const VERSION: u32 = 6;
 
 /// Where and how often a group saves itself.
 #[derive(Debug, Clone, PartialEq)]

@@ -438,7 +438,7 @@ impl Feedback {
             Some(a) => a,
             None => self.teachers[r].answer(&w0, &w1, seg, &mut self.rngs[r]),
         };
-        let rational = self.oracle.answer(&w0, &w1, seg, &mut self.rngs[r]);
+        let rational = self.oracle.with_ties_of(&self.teachers[r]).answer(&w0, &w1, seg, &mut self.rngs[r]);
         let (mut answered, mut noisy) = (0, 0);
         for (q, (a, o)) in answers.iter().zip(&rational).enumerate() {
             if let Answer::Label(y) = a {

@@ -41,7 +41,7 @@ pub use run::RunConfig;
 pub use rune::RuneConfig;
 pub use sac::SacConfig;
 pub use surf::SurfConfig;
-pub use teacher::{TeacherConfig, TeacherKind};
+pub use teacher::{TeacherConfig, TeacherKind, TieRule};
 
 /// Which algorithm a run trains. Every method is SAC underneath except PrefPPO.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

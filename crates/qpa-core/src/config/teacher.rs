@@ -14,6 +14,19 @@ pub enum TeacherKind {
     Replay,
 }
 
+/// What the scripted teacher answers for a pair whose (myopic) returns are exactly equal, e.g. two segments
+/// that both sit at nav2d's goal with reward 0 at every step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TieRule {
+    /// B-Pref's answer: σ0 preferred (y = 1[R0 < R1] = 0) for β ≤ 0, a fair draw for β > 0.
+    First,
+    /// y = ½, as for a pair within `eps_equal` (after mistakes, like it).
+    Equal,
+    /// Not answered, like a skipped query: it counts against the budget and adds no label.
+    Skip,
+}
+
 /// `[teacher]`: who labels, and B-Pref's scripted teacher's knobs. Defaults: the scripted oracle.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -42,6 +55,9 @@ pub struct TeacherConfig {
     pub eps_equal: f64,
     /// Reproduce B-Pref's bug of applying eps_skip/eps_equal twice after the first session. Default: false.
     pub reference_eps_twice: bool,
+    /// A pair whose returns tie exactly: `first` (B-Pref's σ0), `equal` (½) or `skip` ([`TieRule`]).
+    /// Default: `first`.
+    pub ties: TieRule,
 }
 
 impl Default for TeacherConfig {
@@ -57,6 +73,7 @@ impl Default for TeacherConfig {
             eps_skip: 0.0,
             eps_equal: 0.0,
             reference_eps_twice: false,
+            ties: TieRule::First,
         }
     }
 }

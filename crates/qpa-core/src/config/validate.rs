@@ -306,6 +306,10 @@ mod tests {
         assert!(e.starts_with("teacher.kind:"), "{e}");
         let e = err(MIN, &["teacher.port=70000"]);
         assert!(e.starts_with("teacher.port:"), "{e}");
+        let e = err(MIN, &["teacher.ties=\"half\""]);
+        assert!(e.starts_with("teacher.ties:") && e.contains("skip"), "{e}");
+        let ties = parse(MIN, &["run.method=\"pebble\"".into(), "teacher.ties=\"skip\"".into()]).unwrap();
+        assert_eq!(ties.teacher.ties, crate::config::TieRule::Skip);
         let ok = parse(MIN, &["run.method=\"pebble\"".into(), "teacher.kind=\"human\"".into(), "teacher.port=0".into()]).unwrap();
         assert_eq!((ok.teacher.kind, ok.teacher.port), (TeacherKind::Human, 0));
     }
