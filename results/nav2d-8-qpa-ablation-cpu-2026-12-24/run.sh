@@ -15,7 +15,8 @@ arm() {
   touch "$out/$name/done"
 }
 arms=("$@")
-[ ${#arms[@]} -gt 0 ] || arms=(hybrid single_model qpa_trainer query_buffer_10 pebble_policy_aligned qpa minibatches qpa_minibatches)
+[ ${#arms[@]} -gt 0 ] || arms=(hybrid single_model qpa_trainer query_buffer_10 pebble_policy_aligned qpa minibatches qpa_minibatches \
+  ties_equal ties_skip qpa_ties_equal)
 for a in "${arms[@]}"; do
   base=("${pebble[@]}")
   case $a in
@@ -37,6 +38,11 @@ for a in "${arms[@]}"; do
     minibatches) arm minibatches --set 'reward.schedule="minibatches"' --set reward.update=200 ;;
     qpa_minibatches) base=("${qpa_arm[@]}")
       arm qpa_minibatches --set 'reward.schedule="minibatches"' --set reward.update=200 ;;
+    # ties: a pair whose true returns are equal (both segments resting at the goal) answered ½ or not at
+    # all, instead of B-Pref's "σ0 preferred" (teacher.ties)
+    ties_equal) arm ties_equal --set 'teacher.ties="equal"' ;;
+    ties_skip) arm ties_skip --set 'teacher.ties="skip"' ;;
+    qpa_ties_equal) base=("${qpa_arm[@]}"); arm qpa_ties_equal --set 'teacher.ties="equal"' ;;
     *) echo "run.sh: unknown arm $a" >&2; exit 1 ;;
   esac
 done
