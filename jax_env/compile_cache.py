@@ -40,7 +40,8 @@ def enable() -> Path | None:
         return d
     d.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(d))
-    # every MJX program is worth keeping (JAX's default keeps only those that took over a second)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # every program is kept (JAX's default keeps only those that took over a second): with a threshold, one
+    # that compiled just under it in one process and just over it in a loaded one was compiled again every time
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     _done = True
     return d
