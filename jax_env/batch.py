@@ -63,6 +63,13 @@ class BatchEnv:
         """Every environment's state, mid-episode included, and what its later resets draw from."""
         return pickle.dumps({"task": self.task_name, "backend": self.backend, "n": self.n, "impl": self._impl.get_state()})
 
+    def get_state_of(self, lo: int, hi: int) -> bytes:
+        """``get_state`` of environments ``lo:hi`` alone, for ``set_state`` of a batch of ``hi - lo``."""
+        if not 0 <= lo < hi <= self.n:
+            raise ValueError(f"environments {lo}:{hi} of {self.n}")
+        part = self._impl.get_state_of(lo, hi)
+        return pickle.dumps({"task": self.task_name, "backend": self.backend, "n": hi - lo, "impl": part})
+
     def set_state(self, blob: bytes) -> None:
         s = pickle.loads(blob)
         mine = {"task": self.task_name, "backend": self.backend, "n": self.n}
@@ -135,6 +142,10 @@ class _DmControl:
             "random": [e.task.random.get_state() for e in self.envs],
             "env_steps": [(e._step_count, e._reset_next_step) for e in self.envs],
         }
+
+    def get_state_of(self, lo, hi):
+        # every entry is per environment, in batch order (the pool's too: it joins its workers' in order)
+        return {k: v[lo:hi] for k, v in self.get_state().items()}
 
     def set_state(self, s):
         if self.pool is not None:
@@ -251,6 +262,14 @@ class _Mjx:
     def get_state(self):
         leaves = self.jax.tree_util.tree_leaves(self.state) if self.state is not None else None
         return {"t": self.t.copy(), "keys": np.asarray(self.keys), "leaves": None if leaves is None else [np.asarray(x) for x in leaves]}
+
+    def get_state_of(self, lo, hi):
+        if self.task.warp_sizes:
+            # (Warp's contact buffer is one for the whole batch: no environment's part can be cut out of it)
+            raise NotImplementedError("the warp backend cannot save a part of its batch")
+        s = self.get_state()
+        leaves = s["leaves"]
+        return {"t": s["t"][lo:hi], "keys": s["keys"][lo:hi], "leaves": None if leaves is None else [x[lo:hi] for x in leaves]}
 
     def set_state(self, s):
         jnp = self.jax.numpy

@@ -11,4 +11,5 @@ mod methods;
 mod preferences;
 mod report;
 mod resume;
+mod saved;
 mod util;

@@ -81,3 +81,24 @@ def test_a_state_of_other_environments_is_refused_by_name():
     blob = BatchEnv("walker_walk", [0], backend="cpu").get_state()
     with pytest.raises(ValueError, match="walker_walk"):
         BatchEnv("cheetah_run", [0], backend="cpu").set_state(blob)
+
+
+@pytest.mark.parametrize("backend,threads", [("cpu", 1), ("cpu", 2), ("mjx", 1)])
+def test_a_part_of_a_batch_saved_alone_continues_in_a_batch_of_its_own_size(backend, threads):
+    # three environments, the middle two saved into a batch of two with other seeds; the steps cross resets
+    env = BatchEnv("walker_walk", [7, 8, 9], backend=backend, episode_len=4, threads=threads)
+    env.reset()
+    rng = np.random.default_rng(3)
+    _run(env, 3, rng)
+    blob = env.get_state_of(1, 3)
+    actions = rng.uniform(-1, 1, size=(6, 3, env.act_dim)).astype(np.float32)
+    want = _replay(env, actions)
+    part = BatchEnv("walker_walk", [1, 2], backend=backend, episode_len=4)
+    part.reset()
+    part.set_state(blob)
+    got = _replay(part, actions[:, 1:])
+    for w, g in zip(want, got):
+        for a, b in zip(w, g):
+            np.testing.assert_array_equal(a[1:], b)
+    with pytest.raises(ValueError, match="environments 2:5 of 3"):
+        env.get_state_of(2, 5)

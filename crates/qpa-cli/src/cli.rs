@@ -44,6 +44,38 @@ enum Command {
         /// operands cuBLAS may round to TF32 (QPA_MATMUL=cublas); the other matmul ways compute it as f32.
         #[arg(long, default_value = "f32", value_parser = parse_precision)]
         matmul_precision: MatmulPrecision,
+        /// Start every run from the saved agent of this run directory (or agent file): `run.init_from`. The
+        /// runs evaluate it at step 0.
+        #[arg(long, value_name = "RUN_DIR")]
+        init_from: Option<PathBuf>,
+        /// What --init-from gives, comma-separated: policy (SAC's actor, critics, their targets, log α) and/or
+        /// reward (the reward ensemble): `run.init_parts`. Default: policy.
+        #[arg(long, value_delimiter = ',', requires = "init_from", value_parser = ["policy", "reward"])]
+        init_parts: Vec<String>,
+    },
+    /// Evaluate the saved agents of runs again (`agent.safetensors` in each run directory). Without --seeds
+    /// or --episodes the final evaluation is replayed: on the CPU its returns are the last row of `eval.csv`.
+    /// Writes `eval_saved.csv` beside `eval.csv` and prints one line per run.
+    Eval {
+        /// Run directories, or agent files (`agent-<step>.safetensors` of `run.save_every`).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// Episodes per evaluation seed (default: the run's `run.eval_episodes`).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Evaluation seeds, comma-separated: fresh episodes whose environments are seeded as a run of that
+        /// seed seeds its own (default: the final evaluation replayed, from the state saved with the agent).
+        #[arg(long, value_delimiter = ',')]
+        seeds: Vec<u64>,
+        /// Actions sampled from the policy instead of its mean.
+        #[arg(long)]
+        stochastic: bool,
+        /// Segment pairs of the episodes on which a saved reward model is ranked against the true reward (0: none).
+        #[arg(long, default_value_t = 200)]
+        pairs: usize,
+        /// Compute device: cpu (flex), or in GPU builds cuda (NVIDIA), vulkan or wgpu.
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// `train` that survives being killed: checkpoints every group, and `--resume DIR` finishes a sweep
     /// (finished runs are skipped, unfinished groups continue from their last checkpoint). Groups may train
@@ -206,6 +238,18 @@ enum Command {
     },
 }
 
+/// `--set` overrides of `--init-from DIR --init-parts ...`: the directory as an absolute path where it exists
+/// (the resolved `config.toml` then names it from anywhere).
+fn init_sets(dir: &std::path::Path, parts: &[String]) -> Vec<String> {
+    let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
+    let mut sets = vec![format!("run.init_from={}", toml::Value::String(dir.display().to_string()))];
+    if !parts.is_empty() {
+        let list: Vec<toml::Value> = parts.iter().map(|p| toml::Value::String(p.clone())).collect();
+        sets.push(format!("run.init_parts={}", toml::Value::Array(list)));
+    }
+    sets
+}
+
 /// Run the `qpa` command line `args` (the first item is the program name); returns the exit code.
 /// Errors print as one line, `error: <chain>`.
 pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
@@ -226,12 +270,22 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
         eprintln!("warning: SIGINT/SIGTERM will end training without a checkpoint ({e})");
     }
     let result = match cli.command {
-        Command::Train { config, sets, out, device, quiet, matmul_precision } => {
+        Command::Train { config, mut sets, out, device, quiet, matmul_precision, init_from, init_parts } => {
             set_matmul_precision(matmul_precision);
+            if let Some(dir) = init_from {
+                sets.extend(init_sets(&dir, &init_parts));
+            }
             device
                 .parse::<DeviceChoice>()
                 .map_err(anyhow::Error::from)
                 .and_then(|d| crate::run_train(&config, &sets, &out, d, !quiet).map(|_| ()))
+        }
+        Command::Eval { runs, episodes, seeds, stochastic, pairs, device } => {
+            let spec = qpa_train::saved_eval::EvalSpec { episodes, seeds, stochastic, pairs };
+            (|| -> anyhow::Result<()> {
+                let d = crate::device_setup::select(device.parse::<DeviceChoice>()?)?;
+                crate::eval::run_eval(&runs, &spec, &d)
+            })()
         }
         Command::Sweep {
             config,

@@ -1,10 +1,11 @@
 //! The `qpa` command's library half: configs in, run directories out, through the loops of `qpa-train`;
-//! sweeps and their processes, reports and the benchmark. `main.rs` only parses flags and prints errors.
+//! sweeps and their processes, reports, the evaluation of saved agents and the benchmark. `main.rs` only parses flags and prints errors.
 
 pub mod bench;
 pub mod cli;
 pub mod device_setup;
 pub mod distribute;
+pub mod eval;
 pub mod report;
 pub mod sweep;
 
@@ -30,6 +31,7 @@ pub fn run_train(configs: &[PathBuf], sets: &[String], out: &Path, device: Devic
     let device = device_setup::select(device)?;
     let all: Vec<RunPlan> = labelled.iter().map(|(_, p)| p.clone()).collect();
     human::check(&all)?;
+    qpa_train::saved::check_init_from(&all)?;
     create_run_dirs(out, &all)?;
     train_groups(&labelled, out, &device, progress, None, None)
 }
@@ -60,6 +62,7 @@ pub fn prepare_sweep(configs: &[PathBuf], sets: &[String], out: &Path, checkpoin
         anyhow::bail!("{} already holds a sweep: continue it with `qpa sweep --resume {}`", out.display(), out.display());
     }
     human::check(&all)?;
+    qpa_train::saved::check_init_from(&all)?;
     create_run_dirs(out, &all)?;
     manifest.save(out)?;
     Ok(labelled)

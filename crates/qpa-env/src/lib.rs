@@ -107,6 +107,12 @@ pub trait BatchEnv {
     fn load_state(&mut self, _state: &[u8]) -> Result<()> {
         Err(EnvError::NoCheckpoint(self.spec().name.clone()))
     }
+    /// [`BatchEnv::save_state`] of the environments `envs` alone: what [`BatchEnv::load_state`] of a batch of
+    /// `envs.len()` environments of the same task and backend takes (one run's evaluation environments, kept
+    /// with its saved networks).
+    fn save_state_of(&mut self, _envs: std::ops::Range<usize>) -> Result<Vec<u8>> {
+        Err(EnvError::NoCheckpoint(self.spec().name.clone()))
+    }
     /// The physics state each environment's last step led to (before any auto-reset), `[envs, state_dim]`,
     /// and `state_dim`: what rendering a queried segment needs. `None` where the observation is the state
     /// (nav2d).

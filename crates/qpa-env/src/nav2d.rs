@@ -72,6 +72,13 @@ impl BatchEnv for Nav2d {
         Ok(out)
     }
 
+    fn save_state_of(&mut self, envs: std::ops::Range<usize>) -> Result<Vec<u8>> {
+        let all = self.save_state()?;
+        all.get(envs.start * 16..envs.end * 16)
+            .map(<[u8]>::to_vec)
+            .ok_or_else(|| EnvError::BadState(format!("environments {envs:?} of {}", self.pos.len())))
+    }
+
     fn load_state(&mut self, state: &[u8]) -> Result<()> {
         if state.len() != self.pos.len() * 16 {
             return Err(EnvError::BadState(format!("{} bytes for {} nav2d environments (16 each)", state.len(), self.pos.len())));

@@ -144,6 +144,11 @@ impl BatchEnv for PyBatchEnv {
         Python::attach(|py| -> PyResult<Vec<u8>> { self.obj.bind(py).call_method0("get_state")?.extract() }).map_err(py_err)
     }
 
+    fn save_state_of(&mut self, envs: std::ops::Range<usize>) -> Result<Vec<u8>> {
+        Python::attach(|py| -> PyResult<Vec<u8>> { self.obj.bind(py).call_method1("get_state_of", (envs.start, envs.end))?.extract() })
+            .map_err(py_err)
+    }
+
     fn load_state(&mut self, state: &[u8]) -> Result<()> {
         Python::attach(|py| -> PyResult<()> {
             self.obj.bind(py).call_method1("set_state", (pyo3::types::PyBytes::new(py, state),))?;

@@ -13,6 +13,9 @@ pub enum LearnError {
     /// A checkpoint does not fit the learner it is loaded into.
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// A saved network's tensor is missing or does not fit the network it is loaded into.
+    #[error("tensor `{name}`: {why}")]
+    Saved { name: String, why: String },
 }
 
 pub type Result<T> = std::result::Result<T, LearnError>;

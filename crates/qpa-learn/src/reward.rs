@@ -146,6 +146,25 @@ impl RewardModel {
         self.opt.load_state(&self.mlp, opt, &device)
     }
 
+    /// Run `r`'s ensemble, named `reward.layers.{i}.{weight,bias}` `[M, ..]` (slot m is member m).
+    pub fn run_members(&self, r: usize) -> Vec<(String, crate::snapshot::HostTensor)> {
+        crate::snapshot::mlp_slots(&self.mlp, "reward", r * self.members, self.members)
+    }
+
+    /// Run `r`'s ensemble replaced by a saved one (the names and shapes of [`RewardModel::run_members`]); a
+    /// missing tensor or one of other shapes (another member count included) is an error naming it. The
+    /// optimizer's state is left as it is.
+    pub fn load_run_members(&mut self, r: usize, get: &dyn Fn(&str) -> Option<crate::snapshot::HostTensor>) -> crate::Result<()> {
+        if let Some(w) = get("reward.layers.0.weight")
+            && w.shape.first() != Some(&self.members)
+        {
+            let why = format!("{} saved members, this ensemble has {} (reward.ensemble)", w.shape.first().unwrap_or(&0), self.members);
+            return Err(crate::LearnError::Saved { name: "reward.layers.0.weight".into(), why });
+        }
+        self.mlp = crate::snapshot::set_mlp_slots(self.mlp.clone(), "reward", r * self.members, get)?;
+        Ok(())
+    }
+
     /// Per-step rewards of every slot: `[R·M, N, dim] -> [R·M, N, 1]`.
     fn step_rewards(mlp: &BatchedMlp, x: Tensor<3>) -> Tensor<3> {
         mlp.forward(x).tanh()
@@ -705,6 +724,22 @@ mod tests {
         let want: Vec<f32> = model.predict(&refs).concat();
         let got = &stages.last().unwrap().1;
         assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6), "{got:?} against {want:?}");
+    }
+
+    #[test]
+    fn a_runs_saved_ensemble_predicts_in_another_model_as_it_did() {
+        let device = Device::flex();
+        let trained = RewardModel::new(&cfg(3), 4, &[0, 1], &device);
+        let saved: std::collections::BTreeMap<_, _> = trained.run_members(1).into_iter().collect();
+        assert_eq!(saved["reward.layers.0.weight"].shape[0], 3, "one slot per member");
+        let mut alone = RewardModel::new(&cfg(3), 4, &[5], &device);
+        alone.load_run_members(0, &|n| saved.get(n).cloned()).unwrap();
+        let rows: Vec<f32> = (0..6 * 4).map(|i| (i as f32 * 0.3).cos()).collect();
+        assert_eq!(alone.predict(&[&rows]), trained.predict(&[&rows, &rows])[1..]);
+        // another member count is named as such
+        let mut one = RewardModel::new(&cfg(1), 4, &[5], &device);
+        let err = one.load_run_members(0, &|n| saved.get(n).cloned()).unwrap_err().to_string();
+        assert!(err.contains("3 saved members, this ensemble has 1"), "{err}");
     }
 
     #[test]

@@ -19,7 +19,7 @@ use crate::kernel_profile::phase;
 use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
 use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, loss_scale, tensor3, to_vec};
 use crate::params::{MaskedAdam, clip_grad_norm_per_run, polyak_update, unscale};
-use crate::snapshot::{AdamState, HostTensor, module_from_host, module_to_host};
+use crate::snapshot::{AdamState, HostTensor, mlp_slots, module_from_host, module_to_host, param_slots, set_mlp_slots, set_param_slots};
 
 /// Per-run diagnostics of one update, still on the device: read them with [`UpdateMetrics::to_host`].
 #[derive(Debug, Clone)]
@@ -345,6 +345,37 @@ impl Sac {
     }
 }
 
+impl Sac {
+    /// Run `r`'s networks, named: `actor.layers.{i}.{weight,bias}` `[1, ..]`, the twin critics
+    /// `critic.layers.{i}.*` and their targets `critic_target.layers.{i}.*` `[2, ..]` (slot q is Q_{q+1}),
+    /// and `log_alpha` `[1, 1, 1]`. Optimizer states are not among them.
+    pub fn run_networks(&self, r: usize) -> Vec<(String, HostTensor)> {
+        let mut out = mlp_slots(&self.actor.trunk, "actor", r, 1);
+        out.extend(mlp_slots(&self.critic.twin, "critic", 2 * r, 2));
+        out.extend(mlp_slots(&self.critic_target.twin, "critic_target", 2 * r, 2));
+        out.push(("log_alpha".into(), param_slots(&self.temperature.log_alpha, r, 1)));
+        out
+    }
+
+    /// Run `r`'s networks replaced by saved ones (the names and shapes of [`Sac::run_networks`], which `get`
+    /// finds); a missing tensor or one of other shapes is an error naming it, and leaves the learner as it
+    /// was. Optimizer states and counts are left as they are.
+    pub fn load_run_networks(&mut self, r: usize, get: &dyn Fn(&str) -> Option<HostTensor>) -> crate::Result<()> {
+        let trunk = set_mlp_slots(self.actor.trunk.clone(), "actor", r, get)?;
+        let twin = set_mlp_slots(self.critic.twin.clone(), "critic", 2 * r, get)?;
+        let target = set_mlp_slots(self.critic_target.twin.clone(), "critic_target", 2 * r, get)?;
+        let log_alpha = match get("log_alpha") {
+            Some(v) => set_param_slots(self.temperature.log_alpha.clone(), r, &v, "log_alpha")?,
+            None => return Err(crate::LearnError::Saved { name: "log_alpha".into(), why: "not among the saved tensors".into() }),
+        };
+        self.actor.trunk = trunk;
+        self.critic.twin = twin;
+        self.critic_target.twin = target;
+        self.temperature.log_alpha = log_alpha;
+        Ok(())
+    }
+}
+
 impl crate::PolicyLogProb for Sac {
     fn log_prob(&self, obs: Vec<f32>, act: Vec<f32>, n: usize) -> Vec<f32> {
         Sac::log_prob(self, obs, act, n)
@@ -407,6 +438,34 @@ mod tests {
         let mut c = Sac::new(&SacConfig { hidden_dim: 4, ..cfg }, 2, 1, &[0, 1], &device);
         let err = c.restore(a.snapshot()).unwrap_err().to_string();
         assert!(err.contains("parameter 0") && err.contains("shape"), "{err}");
+    }
+
+    #[test]
+    fn a_runs_saved_networks_put_into_another_slot_act_as_they_did() {
+        let (cfg, batch) = tiny();
+        let device = Device::flex().autodiff();
+        let mut a = Sac::new(&cfg, 2, 1, &[0, 1], &device);
+        a.update(&batch, vec![0.3; 8], vec![-0.1; 8]);
+        let saved: std::collections::BTreeMap<String, HostTensor> = a.run_networks(1).into_iter().collect();
+        assert_eq!(saved["actor.layers.0.weight"].shape, vec![1, 2, 8]);
+        assert_eq!(saved["critic.layers.2.bias"].shape, vec![2, 1, 1]);
+        // run 1 of `a` into a lone learner, and into slot 0 of a pair
+        let get = |n: &str| saved.get(n).cloned();
+        let mut alone = Sac::new(&cfg, 2, 1, &[9], &device);
+        alone.load_run_networks(0, &get).unwrap();
+        let mut pair = Sac::new(&cfg, 2, 1, &[7, 8], &device);
+        pair.load_run_networks(0, &get).unwrap();
+        let obs: Vec<f32> = (0..12).map(|i| (i as f32 * 0.4).sin()).collect(); // [R, 3, 2]
+        let want = a.act(obs.clone(), 3, None)[3..].to_vec();
+        assert_eq!(alone.act(obs[6..].to_vec(), 3, None), want);
+        assert_eq!(pair.act(obs[6..].iter().chain(&obs[..6]).copied().collect(), 3, None)[..3], want[..]);
+        assert_eq!(alone.run_networks(0), a.run_networks(1));
+        // a network of other shapes refuses them, naming the tensor; a missing tensor is named
+        let mut wide = Sac::new(&SacConfig { hidden_dim: 4, ..cfg }, 2, 1, &[0], &device);
+        let err = wide.load_run_networks(0, &get).unwrap_err().to_string();
+        assert!(err.contains("actor.layers.0.weight") && err.contains("[1, 2, 8]"), "{err}");
+        let err = alone.load_run_networks(0, &|n| if n == "log_alpha" { None } else { get(n) }).unwrap_err().to_string();
+        assert!(err.contains("log_alpha") && err.contains("not among"), "{err}");
     }
 
     #[test]

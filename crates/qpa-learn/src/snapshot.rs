@@ -1,7 +1,8 @@
 //! Learner state on the host, for checkpoints: every parameter of a module in visiting order, and the
 //! moments and step counts of a [`MaskedAdam`]. Restoring writes the values back into an existing module
 //! of the same shapes, keeping its parameter ids (the optimizer state is keyed by them) and whether each
-//! parameter takes gradients.
+//! parameter takes gradients. Saved networks (a run's final agent) take one run's slots out of the
+//! batched parameters, named, and put them back into any slot of a network of the same shapes.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::{Tensor, TensorData};
@@ -103,4 +104,62 @@ pub(crate) fn param_ids<M: Module>(m: &M) -> Vec<ParamId> {
 pub struct AdamState {
     pub steps: Vec<u64>,
     pub moments: Vec<Option<(HostTensor, HostTensor)>>,
+}
+
+/// Slots `start..start + len` of a batched parameter (its leading dimension), on the host: `[len, ..]`.
+pub fn param_slots(p: &Param<Tensor<3>>, start: usize, len: usize) -> HostTensor {
+    HostTensor::of(p.val().narrow(0, start, len))
+}
+
+/// `p` with its slots `start..start + v.shape[0]` replaced by `v` (`[len, ..]`, the parameter's other
+/// dimensions); keeps the parameter's id and whether it takes gradients. `name` names it in the error.
+pub fn set_param_slots(p: Param<Tensor<3>>, start: usize, v: &HostTensor, name: &str) -> Result<Param<Tensor<3>>> {
+    let dims = p.val().dims();
+    let len = v.shape.first().copied().unwrap_or(0);
+    let want = [len, dims[1], dims[2]];
+    if v.shape != want || start + len > dims[0] || len == 0 {
+        let why = format!("saved shape {:?}, the network's slots {start}.. have shape [{len}, {}, {}]", v.shape, dims[1], dims[2]);
+        return Err(LearnError::Saved { name: name.to_string(), why });
+    }
+    let per = dims[1] * dims[2];
+    Ok(p.map(|t| {
+        let grad = t.is_require_grad();
+        let device = t.device();
+        let mut data = crate::nets::to_vec(t);
+        data[start * per..(start + len) * per].copy_from_slice(&v.data);
+        let fresh: Tensor<3> = Tensor::from_data(TensorData::new(data, dims), &device);
+        if grad { fresh.require_grad() } else { fresh }
+    }))
+}
+
+/// Slots `start..start + len` of every layer of `mlp`, named `{prefix}.layers.{i}.weight` (`[len, in, out]`)
+/// and `{prefix}.layers.{i}.bias` (`[len, 1, out]`).
+pub fn mlp_slots(mlp: &crate::nets::BatchedMlp, prefix: &str, start: usize, len: usize) -> Vec<(String, HostTensor)> {
+    let mut out = Vec::with_capacity(2 * mlp.layers.len());
+    for (i, l) in mlp.layers.iter().enumerate() {
+        out.push((format!("{prefix}.layers.{i}.weight"), param_slots(&l.weight, start, len)));
+        out.push((format!("{prefix}.layers.{i}.bias"), param_slots(&l.bias, start, len)));
+    }
+    out
+}
+
+/// `mlp` with slots from `start` on of every layer replaced by the tensors `get` finds under the names of
+/// [`mlp_slots`]; a missing tensor, or one of other shapes than the layer's, is an error naming it.
+pub fn set_mlp_slots(
+    mut mlp: crate::nets::BatchedMlp,
+    prefix: &str,
+    start: usize,
+    get: &dyn Fn(&str) -> Option<HostTensor>,
+) -> Result<crate::nets::BatchedMlp> {
+    let slot = |p: Param<Tensor<3>>, name: String| match get(&name) {
+        Some(v) => set_param_slots(p, start, &v, &name),
+        None => Err(LearnError::Saved { name, why: "not among the saved tensors".into() }),
+    };
+    let layers = std::mem::take(&mut mlp.layers);
+    for (i, l) in layers.into_iter().enumerate() {
+        let weight = slot(l.weight, format!("{prefix}.layers.{i}.weight"))?;
+        let bias = slot(l.bias, format!("{prefix}.layers.{i}.bias"))?;
+        mlp.layers.push(crate::nets::BatchedLinear { weight, bias });
+    }
+    Ok(mlp)
 }

@@ -15,21 +15,33 @@ use qpa_env::BatchEnv;
 /// The training and the evaluation environments of a group: `run.envs_per_run` and `run.eval_episodes`
 /// per run, each environment's resets drawn from its run's own stream.
 pub(crate) fn make_envs(cfg: &Config, seeds: &[u64]) -> Result<(Box<dyn BatchEnv>, Box<dyn BatchEnv>)> {
-    let (e, n_eval) = (cfg.run.envs_per_run as u64, cfg.run.eval_episodes as u64);
+    let e = cfg.run.envs_per_run as u64;
     let env_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..e).map(move |i| env_seed(s, Stream::Env, i))).collect();
-    let eval_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..n_eval).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
+    // `auto` decides on the training batch; the evaluation environments follow it
+    let backend = choose(cfg, env_seeds.len());
+    Ok((make(cfg, backend, &env_seeds)?, make_eval_env(cfg, Some(backend), seeds, cfg.run.eval_episodes)?))
+}
+
+/// `n` evaluation environments per seed of `seeds`, seeded as a run of that seed seeds its own, on `backend`
+/// (`None`: as `env.backend` decides for the training batch of one run).
+pub(crate) fn make_eval_env(cfg: &Config, backend: Option<&'static str>, seeds: &[u64], n: usize) -> Result<Box<dyn BatchEnv>> {
+    let backend = backend.unwrap_or_else(|| choose(cfg, cfg.run.envs_per_run));
+    let eval_seeds: Vec<u64> = seeds.iter().flat_map(|&s| (0..n as u64).map(move |i| env_seed(s, Stream::EvalEnv, i))).collect();
+    make(cfg, backend, &eval_seeds).map_err(Into::into)
+}
+
+fn make(cfg: &Config, backend: &str, env_seeds: &[u64]) -> qpa_env::Result<Box<dyn BatchEnv>> {
     let python_path = python_path();
     let env_opts = qpa_env::EnvOptions {
         task: &cfg.run.task,
-        // `auto` decides on the training batch; the evaluation environments follow it
-        backend: choose(cfg, env_seeds.len()),
+        backend,
         solver: cfg.env.solver.name(),
         episode_len: cfg.env.episode_len,
         threads: cfg.env.threads,
         python_path: &python_path,
         host: (&cfg.env).into(),
     };
-    Ok((qpa_env::make(&env_opts, &env_seeds)?, qpa_env::make(&env_opts, &eval_seeds)?))
+    qpa_env::make(&env_opts, env_seeds)
 }
 
 /// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.

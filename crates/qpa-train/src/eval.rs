@@ -4,7 +4,7 @@
 
 use anyhow::{Result, bail};
 
-use qpa_env::{BatchEnv, EnvSpec};
+use qpa_env::{BatchEnv, EnvSpec, StepResult};
 
 use crate::runs::zero_non_finite_actions;
 
@@ -30,7 +30,31 @@ pub fn evaluate(
     spec: &EnvSpec,
     n: usize,
     runs: usize,
+    policy: impl FnMut(Vec<f32>) -> Vec<f32>,
+) -> Result<Vec<Evaluation>> {
+    evaluate_observed(env, spec, n, runs, policy, |_| {})
+}
+
+/// One step of an evaluation, as [`evaluate_observed`] shows it.
+pub struct EvalStep<'a> {
+    /// `[R·n, obs_dim]` the observations acted on.
+    pub obs: &'a [f32],
+    /// `[R·n, act_dim]` the actions taken (non-finite ones as zeros).
+    pub actions: &'a [f32],
+    pub result: &'a StepResult,
+    /// `[R·n]` whether each environment's step belongs to its evaluation episode (it had not ended before,
+    /// and its physics did not diverge in this step).
+    pub counted: &'a [bool],
+}
+
+/// [`evaluate`], showing `observe` every step (`qpa eval` records the episodes to rank segment pairs of them).
+pub fn evaluate_observed(
+    env: &mut dyn BatchEnv,
+    spec: &EnvSpec,
+    n: usize,
+    runs: usize,
     mut policy: impl FnMut(Vec<f32>) -> Vec<f32>,
+    mut observe: impl FnMut(&EvalStep),
 ) -> Result<Vec<Evaluation>> {
     let k = spec.info_names.len();
     let mut obs = env.reset();
@@ -45,6 +69,8 @@ pub fn evaluate(
         let per_run = actions.len() / runs.max(1);
         zero_non_finite_actions(&mut actions, per_run);
         let res = env.step(&actions)?;
+        let counted: Vec<bool> = (0..runs * n).map(|i| !done[i] && !res.diverged(i)).collect();
+        observe(&EvalStep { obs: &obs, actions: &actions, result: &res, counted: &counted });
         for i in 0..runs * n {
             if done[i] {
                 continue;
@@ -92,7 +118,6 @@ mod tests {
 
     use super::*;
     use crate::runs::{RunLogs, RunRecords};
-    use qpa_env::StepResult;
 
     /// Reward 1 a step, a 5-step time limit, one info value (the step of the episode); the environments in
     /// `diverge_at` (env, step) go non-finite at that step of their episode and are reset by the environment

@@ -8,14 +8,14 @@
 //! each step is preceded by `E × sac.updates_per_step` batched SAC updates. Evaluation runs all of a run's
 //! `run.eval_episodes` deterministic episodes in parallel every `run.eval_every` steps and at the end.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use indicatif::ProgressBar;
 
-use qpa_core::config::{Config, Method, RunPlan};
+use qpa_core::config::{Config, InitPart, Method, RunPlan};
 use qpa_core::query::Budget;
 use qpa_core::replay::{Batch, ReplayBuffer};
 use qpa_env::{BatchEnv, EnvSpec, StepResult};
@@ -31,6 +31,7 @@ use crate::options::TrainOptions;
 use crate::progress::{Timing, close, progress_bar, report};
 use crate::qpa;
 use crate::runs::{RunLogs, RunSummary};
+use crate::saved::{self, SavedAgent};
 use crate::stop::{self, Signal, Stopped};
 
 mod state;
@@ -48,6 +49,8 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
         _ => Group::new(plans, dirs, device, opts)?,
     };
     let bar = progress_bar(opts.progress, group.cfg.run.total_steps, plans.len());
+    // (a group started from a saved agent evaluates it at step 0 first)
+    group.evaluate_if_due()?;
     let mut at_mark = None;
     while !group.done() {
         if at_mark.is_none() && opts.mark_step.is_some_and(|m| group.state.steps >= m) {
@@ -62,6 +65,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             return Err(group.stopped(signal, &bar));
         }
         group.evaluate_if_due()?;
+        group.save_if_due()?;
         // SIGINT/SIGTERM: checkpoint now (a sweep) and stop; `qpa sweep --resume` goes on from here
         let signal = stop::requested();
         group.checkpoint_if_due(signal.is_some())?;
@@ -86,6 +90,10 @@ pub struct Group {
     cfg: Config,
     /// The run directories' names, in batch order (a checkpoint resumes only its own group).
     names: Vec<String>,
+    /// The run directories, in batch order.
+    dirs: Vec<PathBuf>,
+    /// Each run's own config (its `config.toml`), kept with its saved networks.
+    configs: Vec<Config>,
     spec: EnvSpec,
     env: Box<dyn BatchEnv>,
     eval_env: Box<dyn BatchEnv>,
@@ -100,6 +108,11 @@ pub struct Group {
     pref_start: u64,
     checkpoint: Option<CheckpointSpec>,
     next_checkpoint: u64,
+    /// The step of the next `run.save_every` save of every run's networks (`u64::MAX`: none).
+    next_save: u64,
+    /// `[R]` each run's evaluation environments as the final evaluation began, where the backend can save
+    /// them: kept with the final networks, so `qpa eval` replays that evaluation.
+    final_eval_state: Vec<Option<Vec<u8>>>,
     /// `[R]` per-run losses of every update, where [`TrainOptions::trace_losses`] asks for them.
     loss_trace: Option<Vec<Vec<[f32; 2]>>>,
     /// `[R]` when each run's last `train.csv` row was written (its `duration` column).
@@ -157,6 +170,12 @@ impl Group {
             f.stop_inside_sessions = opts.checkpoint.is_some();
         }
         let mut state = LoopState::new(&cfg, &seeds, env.reset());
+        if ck.is_none() && !cfg.run.init_from.is_empty() {
+            let (agent, file) = SavedAgent::load_from(Path::new(&cfg.run.init_from)).context("run.init_from")?;
+            agent.check_dims(&file, &cfg.run.task, o, a)?;
+            agent.load_into(&file, &cfg.run.init_parts, &mut sac, feedback.as_mut().map(|f| &mut f.reward))?;
+            eprintln!("{runs} runs start from {} ({})", file.display(), parts_named(&cfg.run.init_parts));
+        }
         if let Some(ck) = ck {
             sac.restore(ck.sac)?;
             replay = ck.replay;
@@ -166,8 +185,13 @@ impl Group {
             eprintln!("resumed {runs} runs at step {}", state.steps);
         }
         let every = opts.checkpoint.as_ref().map_or(0, |c| c.every);
+        let save_every = cfg.run.save_every;
         Ok(Group {
             names: plans.iter().map(|p| p.dir_name()).collect(),
+            dirs: dirs.to_vec(),
+            configs: plans.iter().map(|p| p.config.clone()).collect(),
+            next_save: state.steps.checked_div(save_every).map_or(u64::MAX, |k| (k + 1) * save_every),
+            final_eval_state: vec![None; runs],
             pref_start: preference_start(&cfg),
             checkpoint: opts.checkpoint.clone(),
             next_checkpoint: state.steps.checked_div(every).map_or(u64::MAX, |k| (k + 1) * every),
@@ -239,6 +263,10 @@ impl Group {
         }
         let t0 = Instant::now();
         let (n, runs) = (self.cfg.run.eval_episodes, self.names.len());
+        if steps >= total {
+            // (a backend that cannot save part of its batch keeps none: `qpa eval` then runs fresh episodes)
+            self.final_eval_state = (0..runs).map(|r| self.eval_env.save_state_of(r * n..(r + 1) * n).ok()).collect();
+        }
         let sac = &self.sac;
         let results = evaluate(self.eval_env.as_mut(), &self.spec, n, runs, |o| sac.act(o, n, None))?;
         let budgets = self.feedback.as_ref().map_or_else(|| vec![Budget::default(); runs], |f| f.budgets.clone());
@@ -281,6 +309,37 @@ impl Group {
         Ok(())
     }
 
+    /// Every `run.save_every` steps: every run's networks, `agent-<step>.safetensors` in its directory.
+    pub fn save_if_due(&mut self) -> Result<()> {
+        let steps = self.state.steps;
+        if steps < self.next_save || self.done() {
+            return Ok(());
+        }
+        self.save_agents(|dir| saved::periodic_path(dir, steps), false)?;
+        while self.next_save <= steps {
+            self.next_save += self.cfg.run.save_every;
+        }
+        Ok(())
+    }
+
+    /// Every run's networks (of runs still going) to `path(run dir)`, with the final evaluation's
+    /// environment state where `final_save`.
+    fn save_agents(&self, path: impl Fn(&Path) -> PathBuf, final_save: bool) -> Result<()> {
+        let dims = (self.spec.obs_dim, self.spec.act_dim);
+        let reward = self.feedback.as_ref().map(|f| &f.reward);
+        for (r, dir) in self.dirs.iter().enumerate() {
+            if self.state.records.stopped(r) {
+                continue; // its networks diverged
+            }
+            let mut agent = SavedAgent::of_run(&self.configs[r], self.state.steps, dims, &self.sac, reward, r);
+            if final_save {
+                agent.eval_state = self.final_eval_state[r].clone();
+            }
+            agent.save(&path(dir))?;
+        }
+        Ok(())
+    }
+
     /// Whether every step is taken.
     pub fn done(&self) -> bool {
         self.state.steps >= self.cfg.run.total_steps
@@ -306,6 +365,7 @@ impl Group {
     /// The end of the loop: logs flushed, what every run leaves besides its files.
     pub fn finish(mut self, bar: &ProgressBar, timing_at_mark: Option<Timing>) -> Result<Vec<RunSummary>> {
         close(bar, &mut self.logs)?;
+        self.save_agents(|dir| dir.join(saved::FINAL), true)?;
         let mut out = self.logs.summaries(&self.state.records, &self.timing(), timing_at_mark.as_ref());
         for (r, s) in out.iter_mut().enumerate() {
             s.loss_trace = self.loss_trace.as_mut().map(|t| std::mem::take(&mut t[r])).unwrap_or_default();
@@ -548,6 +608,11 @@ impl Group {
         s.open.restart(i, r);
         Ok(())
     }
+}
+
+/// `run.init_parts` as a reader says them.
+fn parts_named(parts: &[InitPart]) -> String {
+    parts.iter().map(|p| if *p == InitPart::Policy { "policy" } else { "reward model" }).collect::<Vec<_>>().join(" and ")
 }
 
 /// The step of the first preference session: after the random seed steps and, for the methods that learn

@@ -2,7 +2,8 @@
 //! writing into its own directory (`train.csv`, `eval.csv`, `sessions.csv`). The SAC methods' loop is
 //! [`group`] (its [`group::Group::step`] is Algorithm 1's), PrefPPO's is [`prefppo`]; both take their
 //! feedback sessions from [`feedback`] and save themselves through [`checkpoint`]; what QPA adds to PEBBLE
-//! is [`qpa`]. No argument parsing and
+//! is [`qpa`]. Every run keeps its final networks ([`saved`]), which [`saved_eval`] evaluates again and
+//! `run.init_from` starts new runs from. No argument parsing and
 //! no reports: the `qpa` binary (`qpa-cli`) does those.
 
 pub mod checkpoint;
@@ -20,6 +21,8 @@ pub mod progress;
 pub mod qpa;
 pub mod reward_diag;
 pub mod runs;
+pub mod saved;
+pub mod saved_eval;
 pub mod stop;
 
 use std::path::{Path, PathBuf};

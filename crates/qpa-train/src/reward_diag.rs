@@ -91,28 +91,9 @@ impl RewardDiag {
                 Some([recent, all].concat())
             })
             .collect();
-        let rows: Vec<Vec<f32>> = slots
-            .iter()
-            .enumerate()
-            .map(|(r, s)| match s {
-                Some(s) => {
-                    let sa = replay.obs_act(r);
-                    let d = sa.len() / replay.len(r);
-                    s.iter().flat_map(|&i| sa[i * d..(i + 1) * d].iter().copied()).collect()
-                }
-                None => vec![],
-            })
-            .collect();
-        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
-        let predicted = reward.predict(&refs); // per run [4n · len]
-        for (r, s) in slots.iter().enumerate() {
-            let Some(s) = s else { continue };
-            let sums = |v: &mut dyn Iterator<Item = f64>| -> Vec<f64> {
-                let v: Vec<f64> = v.collect();
-                v.chunks(l).map(|c| c.iter().sum()).collect()
-            };
-            let pred = sums(&mut predicted[r].iter().map(|&x| x as f64)); // [4n]: recent pairs, then replay pairs
-            let truth = sums(&mut s.iter().map(|&i| replay.true_reward(r, i) as f64));
+        let returns = segment_returns(reward, replay, &slots, l);
+        for (r, ret) in returns.iter().enumerate() {
+            let Some((pred, truth)) = ret else { continue }; // [4n]: recent pairs, then replay pairs
             let recent = ranking_accuracy(&pred[..2 * n], &truth[..2 * n]);
             let all = ranking_accuracy(&pred[2 * n..], &truth[2 * n..]);
             let b = &budgets[r];
@@ -130,6 +111,51 @@ impl RewardDiag {
         }
         Ok(())
     }
+}
+
+/// The learned and the true returns `[2k]` of the segments `slots[r]` (`[2k, len]` slots of run r's replay
+/// buffer, pairs in order) for every run of `reward`; `None` where `slots[r]` is.
+pub fn segment_returns(
+    reward: &RewardModel,
+    replay: &ReplayBuffer,
+    slots: &[Option<Vec<usize>>],
+    len: usize,
+) -> Vec<Option<(Vec<f64>, Vec<f64>)>> {
+    let rows: Vec<Vec<f32>> = slots
+        .iter()
+        .enumerate()
+        .map(|(r, s)| match s {
+            Some(s) => {
+                let sa = replay.obs_act(r);
+                let d = sa.len() / replay.len(r);
+                s.iter().flat_map(|&i| sa[i * d..(i + 1) * d].iter().copied()).collect()
+            }
+            None => vec![],
+        })
+        .collect();
+    let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+    let predicted = reward.predict(&refs); // per run [2k · len]
+    let sums = |v: &mut dyn Iterator<Item = f64>| -> Vec<f64> {
+        let v: Vec<f64> = v.collect();
+        v.chunks(len).map(|c| c.iter().sum()).collect()
+    };
+    slots
+        .iter()
+        .enumerate()
+        .map(|(r, s)| {
+            let s = s.as_ref()?;
+            Some((sums(&mut predicted[r].iter().map(|&x| x as f64)), sums(&mut s.iter().map(|&i| replay.true_reward(r, i) as f64))))
+        })
+        .collect()
+}
+
+/// How well the one run of `reward` orders `pairs` segment pairs of `len` steps, drawn uniformly from the
+/// episodes of `replay` (one run), by their true returns: (accuracy, pairs counted). `None` where no
+/// episode holds a segment, or every pair's true returns tie.
+pub fn pair_ranking(reward: &RewardModel, replay: &ReplayBuffer, pairs: usize, len: usize, rng: &mut Rng) -> Option<(f64, usize)> {
+    let slots = ReplayEpisodes::new(replay, 0).sample(2 * pairs, len, None, rng)?;
+    let (pred, truth) = segment_returns(reward, replay, &[Some(slots)], len).pop().flatten()?;
+    ranking_accuracy(&pred, &truth)
 }
 
 /// The byte length of `path`'s (a `reward_diag.csv`) header and its rows of sessions `1..=sessions`: rows

@@ -37,7 +37,7 @@ pub use ppo::PpoConfig;
 pub use qpa::QpaConfig;
 pub use query::{QueryConfig, QueryMethod};
 pub use reward::{RewardConfig, RewardSchedule};
-pub use run::RunConfig;
+pub use run::{InitPart, RunConfig};
 pub use rune::RuneConfig;
 pub use sac::SacConfig;
 pub use surf::SurfConfig;

@@ -27,6 +27,26 @@ pub struct RunConfig {
     pub eval_episodes: usize,
     /// Parallel environments per run. Default: 1.
     pub envs_per_run: usize,
+    /// Also keep every run's networks every this many environment steps, as `agent-<step>.safetensors` in
+    /// its directory; the final ones (`agent.safetensors`) are always kept. 0: the final ones only. Default: 0.
+    pub save_every: u64,
+    /// A run directory whose final networks (its `agent.safetensors`) every run starts from instead of a
+    /// fresh initialisation: the parts `run.init_parts` names; the run evaluates them at step 0. Their shapes
+    /// must be this run's. Empty: none. Default: "".
+    pub init_from: String,
+    /// What `run.init_from` gives: `policy` (SAC's actor, twin critics, their targets and log α) and/or
+    /// `reward` (the reward ensemble, for the methods that learn one). Default: `["policy"]`.
+    pub init_parts: Vec<InitPart>,
+}
+
+/// A part of a saved agent that `run.init_from` starts a run from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitPart {
+    /// SAC's actor, twin critics, their targets and log α.
+    Policy,
+    /// The reward ensemble.
+    Reward,
 }
 
 impl Default for RunConfig {
@@ -40,6 +60,9 @@ impl Default for RunConfig {
             eval_every: 10_000,
             eval_episodes: 10,
             envs_per_run: 1,
+            save_every: 0,
+            init_from: String::new(),
+            init_parts: vec![InitPart::Policy],
         }
     }
 }

@@ -1,7 +1,7 @@
 //! The checks typing alone cannot make: ranges and relations between keys, each error naming its key
 //! (`query.segment_len: must be <= episode length (30)`).
 
-use crate::config::{Backend, Config, EnvConfig, KNOWN_TASKS, Method, QueryMethod, TeacherKind, is_host_task};
+use crate::config::{Backend, Config, EnvConfig, InitPart, KNOWN_TASKS, Method, QueryMethod, TeacherKind, is_host_task};
 use crate::error::{CoreError, Result};
 
 impl Config {
@@ -20,6 +20,7 @@ impl Config {
             return Err(CoreError::invalid("run.seed_steps", format!("must be <= run.total_steps ({})", r.total_steps)));
         }
         positive("env.episode_len", self.env.episode_len as f64)?;
+        self.validate_init()?;
         let backend = self.env.resolved_backend(&r.task);
         let fits = match r.task.as_str() {
             "nav2d" => backend == Backend::Native,
@@ -79,6 +80,23 @@ impl Config {
 }
 
 impl Config {
+    fn validate_init(&self) -> Result<()> {
+        let r = &self.run;
+        if r.init_from.is_empty() {
+            return Ok(());
+        }
+        if r.method == Method::Prefppo {
+            return Err(CoreError::invalid("run.init_from", "PrefPPO runs keep no saved agent to start from (the SAC methods do)"));
+        }
+        if r.init_parts.is_empty() {
+            return Err(CoreError::invalid("run.init_parts", "must name at least one of \"policy\", \"reward\" when run.init_from is set"));
+        }
+        if r.init_parts.contains(&InitPart::Reward) && r.method == Method::Sac {
+            return Err(CoreError::invalid("run.init_parts", "`reward`: SAC on the true reward has no reward model to start from"));
+        }
+        Ok(())
+    }
+
     fn validate_host(&self) -> Result<()> {
         let (task, env) = (self.run.task.as_str(), &self.env);
         if task == "gym" && env.gym_id.trim().is_empty() {
@@ -267,6 +285,20 @@ mod tests {
     fn unknown_task_lists_the_known_ones() {
         let e = err(MIN, &["run.task=walker"]);
         assert!(e.starts_with("run.task: unknown task `walker` (known: nav2d, walker_walk,"), "{e}");
+    }
+
+    #[test]
+    fn starting_from_a_saved_agent_needs_parts_its_method_has() {
+        let from = "run.init_from=\"runs/x\"";
+        assert_eq!(
+            err(MIN, &[from, "run.init_parts=[]"]),
+            "run.init_parts: must name at least one of \"policy\", \"reward\" when run.init_from is set"
+        );
+        assert!(err(MIN, &[from, "run.init_parts=[\"reward\"]"]).starts_with("run.init_parts: `reward`: SAC on the true reward"));
+        assert!(err(MIN, &[from, "run.method=\"prefppo\""]).starts_with("run.init_from: PrefPPO runs keep no saved agent"));
+        assert!(err(MIN, &[from, "run.init_parts=[\"value\"]"]).contains("run.init_parts"));
+        let ok = parse(MIN, &[from.into(), "run.method=\"pebble\"".into(), "run.init_parts=[\"policy\", \"reward\"]".into()]);
+        assert_eq!(ok.unwrap().expand().unwrap()[0].config.run.init_parts, vec![InitPart::Policy, InitPart::Reward]);
     }
 
     #[test]

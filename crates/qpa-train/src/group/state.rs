@@ -49,7 +49,8 @@ impl LoopState {
         let runs = seeds.len();
         LoopState {
             steps: 0,
-            next_eval: cfg.run.eval_every,
+            // a run started from a saved agent evaluates it first, at step 0
+            next_eval: if cfg.run.init_from.is_empty() { cfg.run.eval_every } else { 0 },
             first_done: false,
             last_session: 0,
             episodes: vec![0; runs],
