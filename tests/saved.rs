@@ -240,3 +240,57 @@ fn flip(bytes: &[u8], at: usize) -> Vec<u8> {
     b[at] ^= 0x01;
     b
 }
+
+/// A saved nav2d policy called from Python (`qpa.Policy`, the class the `qpa-py` extension exports) on numpy
+/// batches: its actions, stepped through nav2d's dynamics written in numpy float32, give the final
+/// evaluation's return of `eval.csv`.
+#[test]
+fn a_saved_policy_called_from_python_on_numpy_observations_replays_the_final_evaluation() {
+    use pyo3::prelude::*;
+    use pyo3::types::{PyDict, PyModule};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write(tmp.path(), "c.toml", TINY_NAV2D);
+    let out = tmp.path().join("runs");
+    train(&cfg, "run.seeds=[4]", &[], &out);
+    let dir = run_dirs(&out).pop().unwrap();
+    let want: f64 = rows(&dir.join("eval.csv")).pop().unwrap()["true_episode_reward"].parse().unwrap();
+    let code = cr#"
+import numpy as np
+policy = qpa.Policy(path)
+assert (policy.obs_dim, policy.act_dim, policy.task, policy.step) == (2, 2, "nav2d", 300), repr(policy)
+# nav2d: start (1, 1), goal (10, 10), moves clipped to [-1, 1] and the border to [-10, 10], reward -distance
+pos = np.full((2, 2), 1.0, np.float32)
+ret = np.zeros(2)
+for _ in range(30):
+    a = policy(pos / np.float32(10))
+    assert a.dtype == np.float32 and a.shape == (2, 2)
+    pos = np.clip(pos + np.clip(a, -1, 1), -10, 10).astype(np.float32)
+    ret += -np.sqrt(np.square(pos[:, 0] - 10) + np.square(pos[:, 1] - 10))
+ret = float(ret.mean())
+one = policy(np.array([0.1, 0.1])).shape
+sampled = policy(np.zeros((4, 2)), deterministic=False)
+spread = float(np.abs(sampled - policy(np.zeros((4, 2)))).max())
+try:
+    policy(np.zeros((3, 5)))
+    refused = ""
+except ValueError as e:
+    refused = str(e)
+"#;
+    Python::attach(|py| -> PyResult<()> {
+        let m = PyModule::new(py, "qpa")?;
+        m.add_class::<qpa_cli::py_policy::Policy>()?;
+        let locals = PyDict::new(py);
+        locals.set_item("qpa", m)?;
+        locals.set_item("path", dir.to_str().unwrap())?;
+        py.run(code, None, Some(&locals))?;
+        let get = |k: &str| locals.get_item(k).unwrap().expect(k);
+        assert_eq!(get("ret").extract::<f64>()?, want, "the final evaluation's return");
+        assert_eq!(get("one").extract::<Vec<usize>>()?, vec![2], "one observation, one action");
+        assert!(get("spread").extract::<f64>()? > 0.0, "sampled actions differ from the mean");
+        let refused: String = get("refused").extract()?;
+        assert!(refused.contains("[3, 5]") && refused.contains("takes [n, 2]"), "{refused}");
+        Ok(())
+    })
+    .unwrap();
+}

@@ -6,6 +6,8 @@ pub mod cli;
 pub mod device_setup;
 pub mod distribute;
 pub mod eval;
+#[cfg(feature = "python-bridge")]
+pub mod py_policy;
 pub mod report;
 pub mod sweep;
 
