@@ -10,8 +10,26 @@ use crate::util::{TINY_NAV2D, qpa, write};
 
 /// `qpa` with `args`; returns (success, stdout, stderr).
 fn run(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(qpa()).args(args).output().unwrap();
+    run_with(Command::new(qpa()).args(args))
+}
+
+fn run_with(cmd: &mut Command) -> (bool, String, String) {
+    let out = cmd.output().unwrap();
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+/// An animated PNG's frame count as its header says it, every frame decoded, and the first and last.
+fn apng_frames(path: &Path) -> (u32, Vec<Vec<u8>>) {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file)).read_info().unwrap();
+    let n = reader.info().animation_control.expect("an animated PNG").num_frames;
+    let mut frames = Vec::new();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    for _ in 0..n {
+        reader.next_frame(&mut buf).unwrap();
+        frames.push(buf.clone());
+    }
+    (n, frames)
 }
 
 /// `qpa train --quiet` of `config` (a file) with `--set` overrides `sets` (space-separated) and `extra`
@@ -99,6 +117,15 @@ fn eval_of_saved_nav2d_policies_reproduces_each_runs_final_evaluation() {
         assert_eq!((row["episodes"].as_str(), row["step"].as_str()), ("3", "150"));
         assert!(row["reward_accuracy"].is_empty(), "SAC has no reward model");
     }
+
+    // a drawn episode: one frame a step, the agent moving
+    let video = tmp.path().join("video");
+    let (ok, _, err) = run(&["eval", dirs[1].to_str().unwrap(), "--video", video.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let name = format!("{}__agent.png", dirs[1].file_name().unwrap().to_str().unwrap());
+    let (n, frames) = apng_frames(&video.join(&name));
+    assert_eq!((n, frames.len()), (30, 30), "nav2d's 30 steps");
+    assert_ne!(frames[0], frames[29]);
 }
 
 #[test]
@@ -135,6 +162,19 @@ fn eval_of_saved_walker_policies_on_dm_control_reproduces_each_runs_final_evalua
     let last = rows(&dirs[0].join("eval.csv")).pop().unwrap();
     assert_eq!(fresh["replayed"], "0");
     assert_ne!(fresh["true_episode_reward"], last["true_episode_reward"]);
+
+    // a rendered episode (MuJoCo through OSMesa): one frame a step
+    let video = tmp.path().join("video");
+    let (ok, _, err) = run_with(Command::new(qpa()).env("MUJOCO_GL", "osmesa").args([
+        "eval",
+        dirs[1].to_str().unwrap(),
+        "--video",
+        video.to_str().unwrap(),
+    ]));
+    assert!(ok, "{err}");
+    let (n, frames) = apng_frames(&video.join(format!("{}__agent.png", dirs[1].file_name().unwrap().to_str().unwrap())));
+    assert_eq!((n, frames.len()), (50, 50), "the episode's 50 steps");
+    assert_ne!(frames[0], frames[49]);
 
     // a walker agent does not fit nav2d: refused by its dimensions, naming the file
     let cfg = write(tmp.path(), "c.toml", TINY_NAV2D);

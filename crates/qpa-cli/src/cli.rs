@@ -76,6 +76,10 @@ enum Command {
         /// Compute device: cpu (flex), or in GPU builds cuda (NVIDIA), vulkan or wgpu.
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Also write the first episode of each run's evaluation as an animated PNG into DIR (DMC tasks are
+        /// rendered by MuJoCo: MUJOCO_GL=osmesa on a CPU machine, egl on a GPU one).
+        #[arg(long, value_name = "DIR")]
+        video: Option<PathBuf>,
     },
     /// `train` that survives being killed: checkpoints every group, and `--resume DIR` finishes a sweep
     /// (finished runs are skipped, unfinished groups continue from their last checkpoint). Groups may train
@@ -280,11 +284,11 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
                 .map_err(anyhow::Error::from)
                 .and_then(|d| crate::run_train(&config, &sets, &out, d, !quiet).map(|_| ()))
         }
-        Command::Eval { runs, episodes, seeds, stochastic, pairs, device } => {
-            let spec = qpa_train::saved_eval::EvalSpec { episodes, seeds, stochastic, pairs };
+        Command::Eval { runs, episodes, seeds, stochastic, pairs, device, video } => {
+            let spec = qpa_train::saved_eval::EvalSpec { episodes, seeds, stochastic, pairs, record_episode: false };
             (|| -> anyhow::Result<()> {
                 let d = crate::device_setup::select(device.parse::<DeviceChoice>()?)?;
-                crate::eval::run_eval(&runs, &spec, &d)
+                crate::eval::run_eval(&runs, &spec, &d, video.as_deref())
             })()
         }
         Command::Sweep {

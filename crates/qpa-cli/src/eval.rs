@@ -22,8 +22,13 @@ pub const EVAL_SAVED_COLUMNS: &[&str] =
     &["step", "eval_seed", "replayed", "stochastic", "episodes", "true_episode_reward", "diverged_episodes"];
 
 /// Evaluate the agent of every path (a run directory, or an agent file), write each directory's
-/// `eval_saved.csv` and print one line per agent.
-pub fn run_eval(paths: &[PathBuf], spec: &EvalSpec, device: &Device) -> Result<()> {
+/// `eval_saved.csv` and print one line per agent; with `video`, the first episode of each agent's first
+/// evaluation as `video/<run dir>__<agent file>.png` ([`crate::video`]).
+pub fn run_eval(paths: &[PathBuf], spec: &EvalSpec, device: &Device, video: Option<&Path>) -> Result<()> {
+    if let Some(v) = video {
+        std::fs::create_dir_all(v).with_context(|| format!("cannot create {}", v.display()))?;
+    }
+    let spec = &EvalSpec { record_episode: video.is_some(), ..spec.clone() };
     // per directory: its header and rows (agents of one directory share its file)
     type Rows = Vec<Vec<Option<f64>>>;
     let mut by_dir: Vec<(PathBuf, Vec<String>, Rows)> = Vec::new();
@@ -36,6 +41,12 @@ pub fn run_eval(paths: &[PathBuf], spec: &EvalSpec, device: &Device) -> Result<(
         header.extend(["reward_accuracy".to_string(), "reward_pairs".to_string()]);
         let rows: Vec<Vec<Option<f64>>> = evals.iter().map(|e| row(agent.step, spec.stochastic, e, &task)).collect();
         println!("{}", line(&file, &agent, spec, &evals, &dir));
+        if let (Some(v), Some(ep)) = (video, evals.first().and_then(|e| e.episode.as_ref())) {
+            let name = |p: &Path| p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let out = v.join(format!("{}__{}.png", name(&dir), name(&file)));
+            let frames = crate::video::write_episode(&out, &agent.config.run.task, ep)?;
+            eprintln!("wrote {} ({frames} frames)", out.display());
+        }
         match by_dir.iter_mut().find(|(d, h, _)| *d == dir && *h == header) {
             Some((_, _, r)) => r.extend(rows),
             None => by_dir.push((dir, header, rows)),

@@ -10,6 +10,7 @@ pub mod eval;
 pub mod py_policy;
 pub mod report;
 pub mod sweep;
+pub mod video;
 
 use std::path::{Path, PathBuf};
 

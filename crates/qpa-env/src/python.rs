@@ -161,6 +161,31 @@ impl BatchEnv for PyBatchEnv {
     }
 }
 
+/// Frames of `n` segments of `len` physics states (`states` `[n, len, state_dim]`, qpos then qvel) of `task`
+/// with MuJoCo (`jax_env.render.render_frames`, GL backend from `MUJOCO_GL`): 8-bit RGB
+/// `[n, len, height, width, 3]`.
+pub fn render_frames(
+    python_path: &str,
+    task: &str,
+    states: &[f32],
+    len: usize,
+    state_dim: usize,
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>> {
+    Python::attach(|py| -> PyResult<Vec<u8>> {
+        let path = py.import("sys")?.getattr("path")?;
+        if !path.contains(python_path)? {
+            path.call_method1("insert", (0, python_path))?;
+        }
+        let n = states.len() / (len * state_dim).max(1);
+        let arr = PyArray1::from_slice(py, states).reshape([n, len, state_dim])?;
+        let frames = py.import("jax_env.render")?.getattr("render_frames")?.call1((task, arr, width, height))?;
+        frames.call_method0("tobytes")?.extract()
+    })
+    .map_err(py_err)
+}
+
 /// Render `n` segments of `len` physics states (`states` `[n, len, state_dim]`, qpos then qvel) of `task`
 /// with MuJoCo (`jax_env.render`, GL backend from `MUJOCO_GL`), writing segment i's frames side by side
 /// as a PNG at `paths[i]`.

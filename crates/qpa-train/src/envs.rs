@@ -45,7 +45,7 @@ fn make(cfg: &Config, backend: &str, env_seeds: &[u64]) -> qpa_env::Result<Box<d
 }
 
 /// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.
-pub(crate) fn python_path() -> String {
+pub fn python_path() -> String {
     std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
 }
 

@@ -45,6 +45,8 @@ pub struct EvalStep<'a> {
     /// `[R·n]` whether each environment's step belongs to its evaluation episode (it had not ended before,
     /// and its physics did not diverge in this step).
     pub counted: &'a [bool],
+    /// The physics state each step led to, `[R·n, state_dim]`, and `state_dim` ([`BatchEnv::states`]).
+    pub states: Option<(&'a [f32], usize)>,
 }
 
 /// [`evaluate`], showing `observe` every step (`qpa eval` records the episodes to rank segment pairs of them).
@@ -70,7 +72,7 @@ pub fn evaluate_observed(
         zero_non_finite_actions(&mut actions, per_run);
         let res = env.step(&actions)?;
         let counted: Vec<bool> = (0..runs * n).map(|i| !done[i] && !res.diverged(i)).collect();
-        observe(&EvalStep { obs: &obs, actions: &actions, result: &res, counted: &counted });
+        observe(&EvalStep { obs: &obs, actions: &actions, result: &res, counted: &counted, states: env.states() });
         for i in 0..runs * n {
             if done[i] {
                 continue;

@@ -5,7 +5,8 @@
 //! that runs on across a run's evaluations, so seeds alone give a run's first evaluation, not its last.)
 //! With seeds, or another episode count, fresh environments seeded as a run of each seed seeds its own.
 //! Deterministic (`tanh(μ)`) or sampled actions; and how well the agent's reward model ranks segment pairs
-//! of those episodes by their true returns. No files: the caller writes the results.
+//! of those episodes by their true returns; the first episode step by step where asked (`qpa eval --video`
+//! draws it). No files: the caller writes the results.
 
 use std::path::Path;
 
@@ -39,6 +40,28 @@ pub struct EvalSpec {
     pub stochastic: bool,
     /// Segment pairs of the episodes the reward model is ranked on (0: not ranked).
     pub pairs: usize,
+    /// Keep each seed's first episode step by step ([`SavedEvaluation::episode`]).
+    pub record_episode: bool,
+}
+
+/// One evaluation episode step by step: the successor observation of every step `[T, obs_dim]` and, where
+/// the observation is not the state, the physics state it led to `[T, state_dim]` (qpos then qvel).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Episode {
+    pub obs_dim: usize,
+    pub next_obs: Vec<f32>,
+    pub state_dim: usize,
+    pub states: Vec<f32>,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.next_obs.len() / self.obs_dim.max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.next_obs.is_empty()
+    }
 }
 
 /// One evaluation of a saved agent.
@@ -52,6 +75,8 @@ pub struct SavedEvaluation {
     /// How well the reward model orders segment pairs of these episodes by their true returns: (accuracy,
     /// pairs counted); `None` without a reward model, or where every pair tied.
     pub reward_ranking: Option<(f64, usize)>,
+    /// The first episode, where [`EvalSpec::record_episode`] asks for it.
+    pub episode: Option<Episode>,
 }
 
 /// Evaluate the agent of `file` as `spec` asks, on `device` (with autodiff, as training's); returns the
@@ -79,8 +104,16 @@ pub fn evaluate_saved(agent: &SavedAgent, file: &Path, spec: &EvalSpec, device: 
         let mut noise: Vec<Rng> = vec![stream(s, Stream::Act, STOCHASTIC_SUBSTREAM)];
         // every counted step of every episode, episode i as run-local episode i (capacity: n whole episodes)
         let mut episodes = ReplayBuffer::new(1, n * (es.episode_len + 1), es.obs_dim, a);
+        let mut first = spec.record_episode.then(|| Episode { obs_dim: es.obs_dim, ..Default::default() });
         let record = |step: &EvalStep| {
             let (o, r) = (es.obs_dim, step.result);
+            if let Some(ep) = first.as_mut().filter(|_| step.counted[0]) {
+                ep.next_obs.extend_from_slice(&r.next_obs[..o]);
+                if let Some((x, k)) = step.states {
+                    ep.state_dim = k;
+                    ep.states.extend_from_slice(&x[..k]);
+                }
+            }
             for i in (0..n).filter(|&i| step.counted[i]) {
                 let (obs, act, next) = (&step.obs[i * o..(i + 1) * o], &step.actions[i * a..(i + 1) * a], &r.next_obs[i * o..(i + 1) * o]);
                 episodes.push(0, obs, act, r.reward[i], r.reward[i], next, r.terminated[i], i as u64);
@@ -95,7 +128,7 @@ pub fn evaluate_saved(agent: &SavedAgent, file: &Path, spec: &EvalSpec, device: 
             }
             _ => None,
         };
-        out.push(SavedEvaluation { eval_seed: s, replayed: replay, evaluation, reward_ranking });
+        out.push(SavedEvaluation { eval_seed: s, replayed: replay, evaluation, reward_ranking, episode: first });
         task = Some(es);
     }
     Ok((task.expect("at least one seed"), out))
