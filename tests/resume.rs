@@ -138,6 +138,12 @@ fn a_sweep_killed_at_twenty_random_points_and_resumed_matches_an_uninterrupted_o
     assert!(last.status.success(), "{}", String::from_utf8_lossy(&last.stderr));
 
     assert_eq!(assert_same_logs_as(&clean, &killed, ""), 12, "2 SAC runs x 2 logs + 2 QPA runs x 4 logs");
+    // and every run keeps the same networks as it would have, byte for byte
+    for run in std::fs::read_dir(&clean).unwrap().map(|e| e.unwrap().path()).filter(|p| p.join("config.toml").exists()) {
+        let name = run.file_name().unwrap();
+        let agent = |root: &Path| std::fs::read(root.join(name).join("agent.safetensors")).unwrap();
+        assert!(agent(&clean) == agent(&killed), "{name:?}: agent.safetensors differs from the uninterrupted sweep's");
+    }
     assert!(!finished_seen.is_empty(), "some run had finished before the last kill");
     eprintln!("20 kills, {} run logs found finished along the way, all unchanged; clean sweep {clean_secs:.1} s", finished_seen.len());
 }

@@ -1,8 +1,8 @@
 //! The SAC methods' training loop (SAC, PEBBLE, SURF, QPA, MRN, RUNE): a [`Group`] of runs that share
 //! network shapes trains as one batch, owning the learner, the environments, the replay buffer and the
 //! feedback side. [`Group::step`] is one iteration of the paper's Algorithm 1 for every run; evaluation,
-//! checkpoints, stop requests and the progress bar wrap it ([`train_group`]), and each part of the step
-//! keeps its own time ([`Timing`]).
+//! checkpoints, saves of every run's networks (`crate::saved`), stop requests and the progress bar wrap it
+//! ([`train_group`]), and each part of the step keeps its own time ([`Timing`]).
 //!
 //! Per iteration every run's `E` environments take one step; after `run.seed_steps` environment steps
 //! each step is preceded by `E × sac.updates_per_step` batched SAC updates. Evaluation runs all of a run's

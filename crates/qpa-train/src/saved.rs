@@ -27,7 +27,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow, bail};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 
 use burn::tensor::Device;
 use qpa_core::config::{Config, InitPart, Method, RunPlan};
@@ -82,10 +82,11 @@ impl SavedAgent {
         self.tensors.get(name).cloned()
     }
 
-    /// Write the file at `path` atomically: `path.tmp`, then renamed over `path`.
+    /// Write the file at `path` atomically: `path.tmp`, then renamed over `path`. The same agent always
+    /// gives the same bytes: metadata and tensors in name order (the evaluation state last).
     pub fn save(&self, path: &Path) -> Result<()> {
         let config = toml::to_string(&self.config).context("serialising the run's config")?;
-        let meta: HashMap<String, String> = [
+        let meta: BTreeMap<&str, String> = [
             ("format", FORMAT.to_string()),
             ("version", VERSION.to_string()),
             ("task", self.config.run.task.clone()),
@@ -98,20 +99,17 @@ impl SavedAgent {
             ("checksum", format!("{:016x}", checksum(&self.tensors, self.eval_state.as_deref()))),
         ]
         .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
         .collect();
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-            self.tensors.iter().map(|(n, t)| (n.clone(), t.shape.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect())).collect();
-        let mut views = Vec::with_capacity(bytes.len() + 1);
-        for (n, shape, b) in &bytes {
-            views.push((n.clone(), TensorView::new(Dtype::F32, shape.clone(), b).map_err(|e| anyhow!("tensor {n}: {e}"))?));
+        let mut parts: Vec<(&str, &str, Vec<usize>, Vec<u8>)> = self
+            .tensors
+            .iter()
+            .map(|(n, t)| (n.as_str(), "F32", t.shape.clone(), t.data.iter().flat_map(|x| x.to_le_bytes()).collect()))
+            .collect();
+        if let Some(st) = &self.eval_state {
+            parts.push((EVAL_STATE, "U8", vec![st.len()], st.clone()));
         }
-        if let Some(s) = &self.eval_state {
-            views.push((EVAL_STATE.to_string(), TensorView::new(Dtype::U8, vec![s.len()], s).map_err(|e| anyhow!("{EVAL_STATE}: {e}"))?));
-        }
-        let out = safetensors::serialize(views, Some(meta)).map_err(|e| anyhow!("cannot serialise {}: {e}", path.display()))?;
         let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, out).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::write(&tmp, safetensors_bytes(&meta, &parts)).with_context(|| format!("cannot write {}", tmp.display()))?;
         std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
     }
 
@@ -277,6 +275,38 @@ pub fn check_init_from(plans: &[RunPlan]) -> Result<()> {
     Ok(())
 }
 
+/// The safetensors layout of `meta` and `tensors` (name, dtype, shape, little-endian bytes), in the given
+/// order: the 8-byte header length, the JSON header padded with spaces to a multiple of 8 bytes, the data.
+/// (Written here rather than by `safetensors::serialize`, whose metadata map comes out in hash order, so
+/// that equal agents give equal files; the reader checks the layout.)
+fn safetensors_bytes(meta: &BTreeMap<&str, String>, tensors: &[(&str, &str, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
+    let json = |s: &str| serde_json::to_string(s).expect("a string serialises");
+    let fields: Vec<String> = meta.iter().map(|(k, v)| format!("{}:{}", json(k), json(v))).collect();
+    let mut header = format!("{{\"__metadata__\":{{{}}}", fields.join(","));
+    let mut offset = 0;
+    for (name, dtype, shape, bytes) in tensors {
+        let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
+        let end = offset + bytes.len();
+        header.push_str(&format!(
+            ",{}:{{\"dtype\":\"{dtype}\",\"shape\":[{}],\"data_offsets\":[{offset},{end}]}}",
+            json(name),
+            dims.join(",")
+        ));
+        offset = end;
+    }
+    header.push('}');
+    while header.len() % 8 != 0 {
+        header.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + header.len() + offset);
+    out.extend((header.len() as u64).to_le_bytes());
+    out.extend(header.as_bytes());
+    for (_, _, _, bytes) in tensors {
+        out.extend(bytes);
+    }
+    out
+}
+
 /// FNV-1a, 64 bits, over every network tensor's little-endian bytes, tensors in name order, then the
 /// evaluation environments' state.
 fn checksum(tensors: &BTreeMap<String, HostTensor>, eval_state: Option<&[u8]>) -> u64 {
@@ -316,6 +346,10 @@ mod tests {
         let meta = meta.metadata().clone().unwrap();
         assert_eq!((meta["format"].as_str(), meta["version"].as_str(), meta["step"].as_str()), ("qpa-agent", "1", "400"));
         assert!(meta["config"].contains("seeds = [3]"));
+        // the same agent, the same bytes
+        let again = tmp.path().join("again.safetensors");
+        a.save(&again).unwrap();
+        assert!(std::fs::read(&again).unwrap() == bytes);
     }
 
     #[test]
@@ -351,7 +385,7 @@ mod tests {
         };
         refuse(&replaced("\"version\":\"1\"", "\"version\":\"7\""), "layout version 7, this qpa reads 1");
         refuse(&replaced("qpa-agent", "qpa-other"), "not a qpa agent file");
-        let foreign = safetensors::serialize(Vec::<(String, TensorView)>::new(), None).unwrap();
+        let foreign = safetensors::serialize(Vec::<(String, safetensors::tensor::TensorView)>::new(), None).unwrap();
         refuse(&foreign, "metadata has no `format`");
     }
 }
