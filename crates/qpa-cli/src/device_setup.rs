@@ -26,9 +26,7 @@ pub fn select(choice: DeviceChoice) -> Result<Device> {
             Some(MatmulWay::Cublas) => load_cublas(&search).map_err(|e| anyhow::anyhow!("QPA_MATMUL=cublas: {e}"))?,
             Some(_) => {}
             None => match load_cublas(&search) {
-                Ok(()) => {
-                    set_default_matmul_way(MatmulWay::Cublas);
-                }
+                Ok(()) => set_default_matmul_way(MatmulWay::Cublas),
                 Err(e) => eprintln!(
                     "qpa: cuBLAS not loaded ({e}); the networks' matmuls use cubecl's, whose first update compiles \
                      and tunes for minutes (QPA_MATMUL=pieces silences this)"

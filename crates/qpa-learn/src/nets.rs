@@ -246,18 +246,18 @@ static WAY: std::sync::OnceLock<MatmulWay> = std::sync::OnceLock::new();
 /// The process's [`MatmulWay`]: the one [`set_default_matmul_way`] gave, else [`matmul_way_from_env`], read
 /// once. An unknown value panics at the first matmul, naming it.
 pub fn matmul_way() -> MatmulWay {
-    *WAY.get_or_init(|| matmul_way_from_env().unwrap_or_else(|e| panic!("{e}")))
+    *WAY.get_or_init(|| fixed_way(MatmulWay::Pieces))
 }
 
 /// Make `way` the process's [`MatmulWay`] where `QPA_MATMUL` names none (the CLI's default for a device:
-/// cuBLAS on CUDA). Returns the way the process now has: `QPA_MATMUL`'s where it is set, or the one already
-/// fixed by an earlier call or matmul.
-pub fn set_default_matmul_way(way: MatmulWay) -> MatmulWay {
-    *WAY.get_or_init(|| match matmul_way_named() {
-        Ok(Some(named)) => named,
-        Ok(None) => way,
-        Err(e) => panic!("{e}"),
-    })
+/// cuBLAS on CUDA). A way already fixed by an earlier call or matmul stays.
+pub fn set_default_matmul_way(way: MatmulWay) {
+    WAY.get_or_init(|| fixed_way(way));
+}
+
+/// `QPA_MATMUL`'s way, else `default`; an unknown value panics, naming it.
+fn fixed_way(default: MatmulWay) -> MatmulWay {
+    matmul_way_named().unwrap_or_else(|e| panic!("{e}")).unwrap_or(default)
 }
 
 /// `a · b` (`[.., M, K] · [.., K, N]`, `b`'s batch dims equal to `a`'s or all 1) computed as `how` says,
