@@ -98,10 +98,19 @@ pub trait InPlaceOps: Backend {
     fn copy_into(dst: FloatTensor<Self>, src: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
-/// A buffer written in place must be the tensor's whole, dense, f32 storage.
+/// A buffer written in place must hold the tensor densely, in f32. Its handle may be one tensor's share of a
+/// batched allocation (fused outputs are carved from one buffer, so the allocation is larger than the
+/// tensor); what counts is the range the handle's offsets leave, which must cover every element.
 fn writable(t: &CubeTensor, what: &str) {
     assert_eq!(t.dtype, DType::F32, "{what}: an f32 tensor");
-    assert!(t.is_contiguous() && t.is_contiguous_buffer() && !t.meta.is_tiled(), "{what}: written in place, so it must be contiguous");
+    let bytes = t.meta.shape().num_elements() * t.dtype.size();
+    assert!(
+        t.is_contiguous() && !t.meta.is_tiled() && t.handle.size_in_used() as usize >= bytes,
+        "{what}: written in place, so it must be dense (shape {:?}, strides {:?}, {} bytes in its range for {bytes})",
+        t.meta.shape(),
+        t.meta.strides(),
+        t.handle.size_in_used()
+    );
 }
 
 /// The launch geometry of an element-wise kernel over `total` elements in vectors of the widest size that
