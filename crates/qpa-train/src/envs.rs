@@ -44,9 +44,23 @@ fn make(cfg: &Config, backend: &str, env_seeds: &[u64]) -> qpa_env::Result<Box<d
     qpa_env::make(&env_opts, env_seeds)
 }
 
-/// Where `jax_env/` is imported from: `QPA_PYTHON_PATH`, else this source tree's root.
+/// Where `jax_env/` and `host_env/` are imported from: `QPA_PYTHON_PATH`; else the nearest folder at or above
+/// the working directory that holds both (the source tree one works in); else the tree this binary was
+/// built from. The working directory comes first because a cargo target dir shared between clones may
+/// hand one clone a build that recorded another clone's path.
 pub fn python_path() -> String {
-    std::env::var("QPA_PYTHON_PATH").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string())
+    source_tree(std::env::var("QPA_PYTHON_PATH").ok(), std::env::current_dir().ok().as_deref())
+}
+
+fn source_tree(chosen: Option<String>, cwd: Option<&std::path::Path>) -> String {
+    if let Some(path) = chosen {
+        return path;
+    }
+    let holds_both = |d: &std::path::Path| d.join("jax_env").is_dir() && d.join("host_env").is_dir();
+    match cwd.and_then(|cwd| cwd.ancestors().find(|d| holds_both(d))) {
+        Some(tree) => tree.display().to_string(),
+        None => concat!(env!("CARGO_MANIFEST_DIR"), "/../..").to_string(),
+    }
 }
 
 pub(crate) fn env_seed(seed: u64, s: Stream, i: u64) -> u64 {
@@ -73,4 +87,24 @@ fn choose(cfg: &Config, batch: usize) -> &'static str {
         }
     }
     choice.backend.name()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::source_tree;
+
+    #[test]
+    fn the_python_sources_come_from_the_tree_the_working_directory_is_in() {
+        let root = std::env::temp_dir().join(format!("qpa-source-tree-{}", std::process::id()));
+        let inner = root.join("crates/qpa-cli");
+        for d in ["jax_env", "host_env", "crates/qpa-cli"] {
+            std::fs::create_dir_all(root.join(d)).unwrap();
+        }
+        assert_eq!(source_tree(None, Some(&inner)), root.display().to_string());
+        assert_eq!(source_tree(Some("/chosen".into()), Some(&inner)), "/chosen");
+        // a working directory outside any tree: the tree this binary was built from
+        let built = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+        assert_eq!(source_tree(None, Some(std::path::Path::new("/"))), built);
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }
