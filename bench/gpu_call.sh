@@ -267,7 +267,9 @@ compare)
     done
   done
   if [ -n "${QPA_CHECK_CPU:-}" ]; then
-    dev=cuda start_check "${QPA_CHECK_S:-120}"; wait "$check"
+    # (with the update's CUDA graph when QPA_GRAPHS asks for it: the check's own trajectory then replays it)
+    graph=0; [[ " ${QPA_GRAPHS:-0} " == *" 1 "* ]] && graph=1
+    QPA_CUDA_GRAPH=$graph dev=cuda start_check "${QPA_CHECK_S:-120}"; wait "$check"
   fi
   rm -f cubecl.toml
   python bench/latest.py --out "$OUT/latest.csv" --commit "${QPA_COMMIT:-unknown}" "$OUT" 2>&1 | tee "$OUT/latest.log"

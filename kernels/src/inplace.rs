@@ -98,26 +98,51 @@ pub trait InPlaceOps: Backend {
     fn copy_into(dst: FloatTensor<Self>, src: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
-/// A buffer written in place must hold the tensor densely, in f32. Its handle may be one tensor's share of a
-/// batched allocation (fused outputs are carved from one buffer, so the allocation is larger than the
-/// tensor); what counts is the range the handle's offsets leave, which must cover every element.
+/// A buffer written in place: f32, no two elements at one address, the innermost stride 1. Its layout may
+/// be pitched (CUDA pads a row of 12 or 1 floats to 16) or one tensor's share of a batched allocation:
+/// the kernels address every tensor through its own strides.
 fn writable(t: &CubeTensor, what: &str) {
     assert_eq!(t.dtype, DType::F32, "{what}: an f32 tensor");
-    let bytes = t.meta.shape().num_elements() * t.dtype.size();
     assert!(
-        t.is_contiguous() && !t.meta.is_tiled() && t.handle.size_in_used() as usize >= bytes,
-        "{what}: written in place, so it must be dense (shape {:?}, strides {:?}, {} bytes in its range for {bytes})",
+        unit_inner_stride(t) && t.is_nonoverlapping() && !t.meta.is_tiled(),
+        "{what}: written in place, so its elements need addresses of their own and a unit innermost stride \
+         (shape {:?}, strides {:?})",
         t.meta.shape(),
-        t.meta.strides(),
-        t.handle.size_in_used()
+        t.meta.strides()
     );
 }
 
-/// The launch geometry of an element-wise kernel over `total` elements in vectors of the widest size that
-/// divides `divides` (elements per slot, so that no vector straddles two slots).
-fn geometry(t: &CubeTensor, total: usize, divides: usize) -> (usize, usize, CubeDim, cubecl::CubeCount) {
-    let client = &t.client;
-    let vector_size = client.io_optimized_vector_sizes(4).filter(|&n| divides % n == 0 && total % n == 0).max().unwrap_or(1);
+fn unit_inner_stride(t: &CubeTensor) -> bool {
+    let (shape, strides) = (t.meta.shape(), t.meta.strides());
+    shape.is_empty() || shape[shape.len() - 1] == 1 || strides[strides.len() - 1] == 1
+}
+
+/// A tensor the kernels read: as it is when its innermost stride is 1 (any other layout is addressed through
+/// its strides), else a contiguous copy.
+fn readable(t: CubeTensor) -> CubeTensor {
+    assert_eq!(t.dtype, DType::F32, "the in-place kernels read f32 tensors");
+    if unit_inner_stride(&t) && !t.meta.is_tiled() { t } else { burn_cubecl::kernel::into_contiguous(t) }
+}
+
+/// The launch geometry of an element-wise kernel over `tensors` (one shape) in vectors of the widest size
+/// that divides `divides` (elements per slot, so that no vector straddles two slots), the innermost
+/// dimension (no vector straddles two rows) and every outer stride of every tensor (each vector's first
+/// element is at a multiple of its size).
+fn geometry(tensors: &[&CubeTensor], divides: usize) -> (usize, usize, CubeDim, cubecl::CubeCount) {
+    let first = tensors[0];
+    let shape = first.meta.shape();
+    let total = shape.num_elements();
+    let inner = shape.last().copied().unwrap_or(1);
+    let fits = |n: usize| {
+        divides % n == 0
+            && inner % n == 0
+            && tensors.iter().all(|t| {
+                let strides = t.meta.strides();
+                strides[..strides.len().saturating_sub(1)].iter().all(|&s| s % n == 0)
+            })
+    };
+    let client = &first.client;
+    let vector_size = client.io_optimized_vector_sizes(4).filter(|&n| fits(n)).max().unwrap_or(1);
     let units = total / vector_size;
     let cube_dim = CubeDim::new(client, units);
     let cube_count = calculate_cube_count_elemwise(client, units, cube_dim);
@@ -141,15 +166,12 @@ impl InPlaceOps for CubeBackend {
         for (t, what) in [(&p, "adam p"), (&m, "adam m"), (&v, "adam v")] {
             writable(t, what);
         }
-        for t in [&grad, &coef] {
-            assert_eq!(t.dtype, DType::F32, "masked_adam_in_place reads f32 tensors");
-        }
-        let (grad, coef) = (burn_cubecl::kernel::into_contiguous(grad), burn_cubecl::kernel::into_contiguous(coef));
+        let (grad, coef) = (readable(grad), burn_cubecl::kernel::into_contiguous(readable(coef)));
         let shape = p.meta.shape().clone();
         let total = shape.num_elements();
         let per_slot = total / shape[0];
         let client = p.client.clone();
-        let (vector_size, units, cube_dim, cube_count) = geometry(&p, total, per_slot);
+        let (vector_size, units, cube_dim, cube_count) = geometry(&[&p, &grad, &m, &v], per_slot);
         kernel::masked_adam_in_place_kernel::launch(
             &client,
             cube_count,
@@ -171,10 +193,10 @@ impl InPlaceOps for CubeBackend {
 
     fn polyak_in_place(target: CubeTensor, online: CubeTensor, coef: CubeTensor) -> CubeTensor {
         writable(&target, "polyak target");
-        let (online, coef) = (burn_cubecl::kernel::into_contiguous(online), burn_cubecl::kernel::into_contiguous(coef));
+        let (online, coef) = (readable(online), burn_cubecl::kernel::into_contiguous(readable(coef)));
         let total = target.meta.shape().num_elements();
         let client = target.client.clone();
-        let (vector_size, units, cube_dim, cube_count) = geometry(&target, total, total);
+        let (vector_size, units, cube_dim, cube_count) = geometry(&[&target, &online], total);
         kernel::polyak_in_place_kernel::launch(
             &client,
             cube_count,
@@ -190,11 +212,10 @@ impl InPlaceOps for CubeBackend {
 
     fn copy_into(dst: CubeTensor, src: CubeTensor) -> CubeTensor {
         writable(&dst, "copy_into destination");
-        let src = burn_cubecl::kernel::into_contiguous(src);
-        assert_eq!(src.dtype, DType::F32, "copy_into reads f32");
+        let src = readable(src);
         let total = dst.meta.shape().num_elements();
         let client = dst.client.clone();
-        let (vector_size, units, cube_dim, cube_count) = geometry(&dst, total, total);
+        let (vector_size, units, cube_dim, cube_count) = geometry(&[&dst, &src], total);
         kernel::copy_kernel::launch(
             &client,
             cube_count,
@@ -210,6 +231,37 @@ impl InPlaceOps for CubeBackend {
 
 mod kernel {
     use cubecl::prelude::*;
+
+    /// Where vector `i` of the row-major order lies in `t`'s own layout (its strides, in vectors): the
+    /// tensors of one launch share a shape, not a layout.
+    #[cube]
+    fn at<N: Size>(t: &Tensor<Vector<f32, N>>, i: usize) -> usize {
+        let rank = t.rank();
+        let mut rest = i * t.vector_size();
+        let mut offset = 0;
+        for k in 0..rank {
+            let d = rank - k - 1;
+            let n = t.shape(d);
+            offset += (rest % n) * t.stride(d);
+            rest /= n;
+        }
+        offset / t.vector_size()
+    }
+
+    /// [`at`] for a tensor the kernel writes.
+    #[cube]
+    fn at_mut<N: Size>(t: &mut Tensor<Vector<f32, N>>, i: usize) -> usize {
+        let rank = t.rank();
+        let mut rest = i * t.vector_size();
+        let mut offset = 0;
+        for k in 0..rank {
+            let d = rank - k - 1;
+            let n = t.shape(d);
+            offset += (rest % n) * t.stride(d);
+            rest /= n;
+        }
+        offset / t.vector_size()
+    }
 
     /// [`crate::adam`]'s arithmetic, in place.
     #[cube(launch)]
@@ -233,14 +285,15 @@ mod kernel {
         let lr = Vector::new(coef[s * 3]);
         let eps = Vector::new(coef[s * 3 + 1]);
         let keep = Vector::new(coef[s * 3 + 2]);
-        let g = grad[i] / Vector::new(grad_scale);
-        let m0 = m[i];
-        let v0 = v[i];
+        let (ip, im, iv) = (at_mut(p, i), at_mut(m, i), at_mut(v, i));
+        let g = grad[at(grad, i)] / Vector::new(grad_scale);
+        let m0 = m[im];
+        let v0 = v[iv];
         let m1 = m0 + (g - m0) * keep * Vector::new(one_minus_beta1);
         let v1 = v0 + (g * g - v0) * keep * Vector::new(one_minus_beta2);
-        m[i] = m1;
-        v[i] = v1;
-        p[i] = p[i] - m1 / (Vector::sqrt(v1) + eps) * lr;
+        m[im] = m1;
+        v[iv] = v1;
+        p[ip] = p[ip] - m1 / (Vector::sqrt(v1) + eps) * lr;
     }
 
     #[cube(launch)]
@@ -254,7 +307,8 @@ mod kernel {
         if i >= units {
             terminate!();
         }
-        target[i] = target[i] * Vector::new(coef[0]) + online[i] * Vector::new(coef[1]);
+        let it = at_mut(target, i);
+        target[it] = target[it] * Vector::new(coef[0]) + online[at(online, i)] * Vector::new(coef[1]);
     }
 
     #[cube(launch)]
@@ -263,6 +317,7 @@ mod kernel {
         if i >= units {
             terminate!();
         }
-        dst[i] = src[i];
+        let id = at_mut(dst, i);
+        dst[id] = src[at(src, i)];
     }
 }
