@@ -238,8 +238,8 @@ compare)
   # QPA_COMPILE_LOG=1 keeps cubecl's compile and autotune logs. QPA_MATMULS (default cublas, the product's way
   # on cuda; e.g. "pieces cublas"): the cuda rows once per QPA_MATMUL way, each in its own process (and its own
   # warm-up), bench_cuda.md for pieces (cubecl's matmul) and bench_cuda_WAY.md for the others (latest.csv's
-  # device `cuda_WAY`). QPA_GRAPHS (default 0): the cuda rows with the update's CUDA graph (1:
-  # QPA_CUDA_GRAPH=1, tag suffix `_graph`) and/or without it (0, the product's default), each in its own process.
+  # device `cuda_WAY`). QPA_GRAPHS (default 1): the cuda rows with the update's CUDA graph (1, the product's
+  # default; tag suffix `_graph`) and/or without it (0: QPA_CUDA_GRAPH=0, eager), each in its own process.
   # What the CUDA backend loads (the driver, NVRTC, cuBLAS, the headers) is listed first: the error qpa prints
   # where one is missing says the same.
   cuda_install
@@ -253,7 +253,7 @@ compare)
   [ -n "${QPA_COMPILE_LOG:-}" ] && cubecl_logs
   for d in ${QPA_DEVICES:-cuda vulkan}; do
     ways=(pieces); [ "$d" = cuda ] && ways=(${QPA_MATMULS:-cublas})
-    graphs=(0); [ "$d" = cuda ] && graphs=(${QPA_GRAPHS:-0})
+    graphs=(0); [ "$d" = cuda ] && graphs=(${QPA_GRAPHS:-1})
     for way in "${ways[@]}"; do
       for graph in "${graphs[@]}"; do
         tag=$d; [ "$way" != pieces ] && tag=${d}_$way
@@ -268,7 +268,7 @@ compare)
   done
   if [ -n "${QPA_CHECK_CPU:-}" ]; then
     # (with the update's CUDA graph when QPA_GRAPHS asks for it: the check's own trajectory then replays it)
-    graph=0; [[ " ${QPA_GRAPHS:-0} " == *" 1 "* ]] && graph=1
+    graph=0; [[ " ${QPA_GRAPHS:-1} " == *" 1 "* ]] && graph=1
     QPA_CUDA_GRAPH=$graph dev=cuda start_check "${QPA_CHECK_S:-120}"; wait "$check"
   fi
   rm -f cubecl.toml

@@ -166,7 +166,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     writeln!(md, "Networks' matmuls (QPA_MATMUL): {:?}{}\n", qpa_learn::nets::matmul_way(), cublas_mapped())?;
     writeln!(
         md,
-        "The learner's update way ({}=1: one CUDA graph): {:?}\n",
+        "The learner's update way (Stable: one CUDA graph on cuda; {}=0: Eager): {:?}\n",
         qpa_learn::stable::CUDA_GRAPH_VAR,
         qpa_learn::stable::default_way(&device)
     )?;

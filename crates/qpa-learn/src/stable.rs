@@ -29,17 +29,16 @@ pub enum UpdateWay {
     Stable,
 }
 
-/// The environment variable that picks the update's way on a CUDA device: `1` for [`UpdateWay::Stable`]
-/// with a CUDA graph; `0`, or unset, [`UpdateWay::Eager`]. (Off by default until the graph's rows and its
-/// check against the CPU backend are measured on a GPU: `bash bench/gpu_call.sh compare` with
-/// `QPA_GRAPHS="1 0"` and `QPA_CHECK_CPU`.)
+/// The environment variable that picks the update's way on a CUDA device: `0` for [`UpdateWay::Eager`];
+/// unset, or anything else, [`UpdateWay::Stable`] with a CUDA graph (on an H100, 1.15x batched PyTorch TF32
+/// at R = 15 where the eager update is 0.81x: `bench/results/2026-12-24-h100-cuda-graph-sac.md`).
 pub const CUDA_GRAPH_VAR: &str = "QPA_CUDA_GRAPH";
 
-/// The way a new learner on `device` takes: [`UpdateWay::Stable`] on a CUDA device where [`CUDA_GRAPH_VAR`]
-/// is `1`; [`UpdateWay::Eager`] everywhere else.
+/// The way a new learner on `device` takes: [`UpdateWay::Stable`] on a CUDA device unless [`CUDA_GRAPH_VAR`]
+/// is `0`; [`UpdateWay::Eager`] everywhere else.
 pub fn default_way(#[allow(unused)] device: &Device) -> UpdateWay {
     #[cfg(feature = "cuda")]
-    if qpa_kernels::graph::runs_on(device) && std::env::var(CUDA_GRAPH_VAR).is_ok_and(|v| v.trim() == "1") {
+    if qpa_kernels::graph::runs_on(device) && !std::env::var(CUDA_GRAPH_VAR).is_ok_and(|v| v.trim() == "0") {
         return UpdateWay::Stable;
     }
     UpdateWay::Eager
