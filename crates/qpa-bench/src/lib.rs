@@ -1268,15 +1268,17 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
     };
     // where the steady steps' time went
     let pct = |x: f64| 100.0 * x / steady.max(1e-9);
-    let parts = [pct(after.env), pct(after.act), pct(after.updates), pct(after.sessions)];
-    let split = format!(
-        "env {:.0} %, act {:.0} %, updates {:.0} %, sessions {:.0} %, other {:.0} %",
-        parts[0],
-        parts[1],
-        parts[2],
-        parts[3],
-        100.0 - parts.iter().sum::<f64>()
-    );
+    let parts = [
+        ("env", after.env),
+        ("act", after.act),
+        ("sample", after.sample),
+        ("reward", after.reward),
+        ("updates", after.updates),
+        ("store", after.store),
+        ("sessions", after.sessions),
+    ];
+    let named: f64 = parts.iter().map(|(_, t)| pct(*t)).sum();
+    let split = parts.iter().map(|(name, t)| format!("{name} {:.0} %", pct(*t))).chain([format!("other {:.0} %", 100.0 - named)]).collect::<Vec<_>>().join(", ");
     writeln!(
         md,
         "| training iteration | matmul | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steady split | steps/s per run | run-updates/s | projected wall-clock of {} steps | later sessions' reward training | projected with it (at most) |",
@@ -1309,7 +1311,9 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
          are in it only as far as the {} timed steps span them, and the next column bounds their reward training \
          (every session's minibatches with no early stop, at the cost of one minibatch of this reward model timed \
          after the training; relabels are left out: 0.6 s for 15 runs × 500k transitions on an H200). The steady split is of the steady \
-         steps' time (other: the loop's own work, buffers and replay sampling included; a GPU computes asynchronously: the next read-back, usually `act`, absorbs queued update work).\n",
+         steps' time (sample: the agent's minibatches drawn; reward: r̂ of each step's transitions; updates: the SAC \
+         updates queued; store: the replay and query buffers; other: the loop's own checks. A GPU computes \
+         asynchronously: the next read-back, usually `act` or `reward`, absorbs queued update work).\n",
         steps - mark
     )?;
     Ok(())

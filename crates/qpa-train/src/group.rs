@@ -477,7 +477,7 @@ impl Group {
         if let Some(f) = &self.feedback {
             f.weight_bonus(&mut batch, self.state.steps);
         }
-        self.timing.updates += t0.elapsed().as_secs_f64();
+        self.timing.sample += t0.elapsed().as_secs_f64();
         batch
     }
 
@@ -491,7 +491,7 @@ impl Group {
             crate::mrn::bilevel_update(&self.sac, f, &self.cfg, batch, &mut self.replay, &mut s.replay_rngs);
         }
         let learned = f.predict_step(&s.obs, actions);
-        self.timing.updates += t0.elapsed().as_secs_f64();
+        self.timing.reward += t0.elapsed().as_secs_f64();
         Some(learned)
     }
 
@@ -499,7 +499,7 @@ impl Group {
     fn learned_reward(&mut self, actions: &[f32]) -> Option<Learned> {
         let t0 = Instant::now();
         let learned = self.feedback.as_ref().map(|f| f.predict_step(&self.state.obs, actions));
-        self.timing.updates += t0.elapsed().as_secs_f64();
+        self.timing.reward += t0.elapsed().as_secs_f64();
         learned
     }
 
@@ -533,6 +533,7 @@ impl Group {
     /// truth), into the replay buffer and the run's query buffer. A transition whose state went non-finite
     /// is dropped with its episode (the environment has reset itself).
     fn store(&mut self, actions: &[f32], learned: Option<Learned>, res: StepResult) -> Result<()> {
+        let t0 = Instant::now();
         let (e, o, a) = (self.cfg.run.envs_per_run, self.spec.obs_dim, self.spec.act_dim);
         for i in 0..self.names.len() * e {
             let (r, s) = (i / e, &mut self.state);
@@ -564,6 +565,7 @@ impl Group {
             }
         }
         self.state.obs = res.obs;
+        self.timing.store += t0.elapsed().as_secs_f64();
         Ok(())
     }
 

@@ -16,7 +16,14 @@ use crate::runs::RunLogs;
 pub struct Timing {
     pub env: f64,
     pub act: f64,
+    /// Drawing the agent's minibatches from the replay buffer (hybrid replay included).
+    pub sample: f64,
+    /// r̂ of each step's transitions (and MRN's bilevel step).
+    pub reward: f64,
+    /// Queuing the SAC updates (their noise drawn, inputs uploaded; PEBBLE's pretraining whole).
     pub updates: f64,
+    /// Algorithm 1's store: every transition into the replay and query buffers, episode ends logged.
+    pub store: f64,
     pub sessions: f64,
     pub eval: f64,
     pub total: f64,
@@ -35,7 +42,10 @@ impl Timing {
         Timing {
             env: self.env - earlier.env,
             act: self.act - earlier.act,
+            sample: self.sample - earlier.sample,
+            reward: self.reward - earlier.reward,
             updates: self.updates - earlier.updates,
+            store: self.store - earlier.store,
             sessions: self.sessions - earlier.sessions,
             eval: self.eval - earlier.eval,
             total: self.total - earlier.total,
@@ -46,13 +56,17 @@ impl Timing {
     pub fn line(&self) -> String {
         let pct = |x: f64| 100.0 * x / self.total.max(1e-9);
         format!(
-            "{} steps per run in {:.1} s ({:.0} steps/s per run): env {:.0}%, act {:.0}%, updates {:.0}%, sessions {:.0}%, eval {:.0}%",
+            "{} steps per run in {:.1} s ({:.0} steps/s per run): env {:.0}%, act {:.0}%, sample {:.0}%, reward {:.0}%, \
+             updates {:.0}%, store {:.0}%, sessions {:.0}%, eval {:.0}%",
             self.steps,
             self.total,
             self.steps as f64 / self.total.max(1e-9),
             pct(self.env),
             pct(self.act),
+            pct(self.sample),
+            pct(self.reward),
             pct(self.updates),
+            pct(self.store),
             pct(self.sessions),
             pct(self.eval)
         )
