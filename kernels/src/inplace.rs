@@ -232,36 +232,27 @@ impl InPlaceOps for CubeBackend {
 mod kernel {
     use cubecl::prelude::*;
 
-    /// Where vector `i` of the row-major order lies in `t`'s own layout (its strides, in vectors): the
-    /// tensors of one launch share a shape, not a layout.
-    #[cube]
-    fn at<N: Size>(t: &Tensor<Vector<f32, N>>, i: usize) -> usize {
-        let rank = t.rank();
-        let mut rest = i * t.vector_size();
-        let mut offset = 0;
-        for k in 0..rank {
-            let d = rank - k - 1;
-            let n = t.shape(d);
-            offset += (rest % n) * t.stride(d);
-            rest /= n;
-        }
-        offset / t.vector_size()
+    /// `$name(t, i)`: where vector `i` of the row-major order lies in `t`'s own layout (its strides, in
+    /// vectors); the tensors of one launch share a shape, not a layout. Made for `&` and `&mut` tensors.
+    macro_rules! offset_of {
+        ($name:ident, $($reference:tt)+) => {
+            #[cube]
+            fn $name<N: Size>(t: $($reference)+ Tensor<Vector<f32, N>>, i: usize) -> usize {
+                let rank = t.rank();
+                let mut rest = i * t.vector_size();
+                let mut offset = 0;
+                for k in 0..rank {
+                    let d = rank - k - 1;
+                    let n = t.shape(d);
+                    offset += (rest % n) * t.stride(d);
+                    rest /= n;
+                }
+                offset / t.vector_size()
+            }
+        };
     }
-
-    /// [`at`] for a tensor the kernel writes.
-    #[cube]
-    fn at_mut<N: Size>(t: &mut Tensor<Vector<f32, N>>, i: usize) -> usize {
-        let rank = t.rank();
-        let mut rest = i * t.vector_size();
-        let mut offset = 0;
-        for k in 0..rank {
-            let d = rank - k - 1;
-            let n = t.shape(d);
-            offset += (rest % n) * t.stride(d);
-            rest /= n;
-        }
-        offset / t.vector_size()
-    }
+    offset_of!(at, &);
+    offset_of!(at_mut, &mut);
 
     /// [`crate::adam`]'s arithmetic, in place.
     #[cube(launch)]
