@@ -364,9 +364,12 @@ impl Group {
 
     /// The end of the loop: logs flushed, what every run leaves besides its files.
     pub fn finish(mut self, bar: &ProgressBar, timing_at_mark: Option<Timing>) -> Result<Vec<RunSummary>> {
+        // the loop's timing ends with its last step and evaluation: the final save and the flush below are
+        // once a training, and counted in the loop's steps they would be spread over them
+        let timing = self.timing();
         close(bar, &mut self.logs)?;
         self.save_agents(|dir| dir.join(saved::FINAL), true)?;
-        let mut out = self.logs.summaries(&self.state.records, &self.timing(), timing_at_mark.as_ref());
+        let mut out = self.logs.summaries(&self.state.records, &timing, timing_at_mark.as_ref());
         for (r, s) in out.iter_mut().enumerate() {
             s.loss_trace = self.loss_trace.as_mut().map(|t| std::mem::take(&mut t[r])).unwrap_or_default();
             s.labels = self.feedback.as_ref().map(|f| f.labels(r).to_vec()).unwrap_or_default();
