@@ -15,7 +15,9 @@ fi
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
-"$venv/bin/python" -m pip install -q --disable-pip-version-check -r jax_env/requirements.txt -r host_env/requirements.txt -r python/requirements.txt
+# maturin: the wheel's build (tests/wheel.sh).
+"$venv/bin/python" -m pip install -q --disable-pip-version-check -r jax_env/requirements.txt -r host_env/requirements.txt -r python/requirements.txt \
+  -r crates/qpa-py/requirements-build.txt
 # MetaWorld runs in its own venv (host backend workers); made once, then this returns at once.
 bash host_env/setup_metaworld.sh
 site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
@@ -61,6 +63,9 @@ stage "cargo test" cargo test --locked --no-fail-fast "$@"
 # arguments pick cargo tests)
 if [ $# -eq 0 ]; then
   stage "train stage" bash bench/train_stage_on_cpu.sh "$CARGO_TARGET_DIR/debug/qpa"
+  # the wheel: built, installed into a fresh venv, a nav2d run trained from it and its policy loaded (~1 min
+  # after cargo test's build; skipped like the train stage)
+  stage wheel bash tests/wheel.sh "$venv/bin/python"
 fi
 if [ ${#failed[@]} -gt 0 ]; then
   echo "tests: ${#failed[@]} stage(s) failed: ${failed[*]}" >&2

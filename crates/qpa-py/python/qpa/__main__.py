@@ -2,4 +2,11 @@ import sys
 
 from qpa._qpa import main
 
-sys.exit(main(["qpa", *sys.argv[1:]]))
+
+def run():
+    """The `qpa` command of the wheel: the command line of `python -m qpa`."""
+    sys.exit(main(["qpa", *sys.argv[1:]]))
+
+
+if __name__ == "__main__":
+    run()
