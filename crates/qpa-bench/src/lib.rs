@@ -1278,7 +1278,12 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
         ("sessions", after.sessions),
     ];
     let named: f64 = parts.iter().map(|(_, t)| pct(*t)).sum();
-    let split = parts.iter().map(|(name, t)| format!("{name} {:.0} %", pct(*t))).chain([format!("other {:.0} %", 100.0 - named)]).collect::<Vec<_>>().join(", ");
+    let split = parts
+        .iter()
+        .map(|(name, t)| format!("{name} {:.0} %", pct(*t)))
+        .chain([format!("other {:.0} %", 100.0 - named)])
+        .collect::<Vec<_>>()
+        .join(", ");
     writeln!(
         md,
         "| training iteration | matmul | runs × envs | warm-up run to step {} s | first session s | per step ms (all runs) | steady split | steps/s per run | run-updates/s | projected wall-clock of {} steps | later sessions' reward training | projected with it (at most) |",
