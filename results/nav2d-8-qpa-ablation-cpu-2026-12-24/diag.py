@@ -12,6 +12,8 @@ import csv
 import os
 import sys
 
+from summarize import arm_dirs
+
 
 def rows(path):
     with open(path) as f:
@@ -23,13 +25,9 @@ def mean(xs):
 
 
 def main(argv):
-    root, arms = argv[0], argv[1:] or sorted(os.listdir(argv[0]))
     print("| arm | runs at the goal / not | session | recent pairs ordered right: goal / not | replay pairs: goal / not |")
     print("|---|---|---|---:|---:|")
-    for arm in arms:
-        d = os.path.join(root, arm)
-        if not os.path.isdir(d):
-            continue
+    for arm, d in arm_dirs(argv):
         groups = {True: [], False: []}
         for run in sorted(os.listdir(d)):
             diag, ev = os.path.join(d, run, "reward_diag.csv"), os.path.join(d, run, "eval.csv")

@@ -21,14 +21,19 @@ def final_rows(arm_dir):
                 yield rows[-1]
 
 
-def main(argv):
+def arm_dirs(argv):
+    """(arm, its folder) for each arm named after RUNS_DIR in `argv` (every folder of RUNS_DIR if none)."""
     root, arms = argv[0], argv[1:] or sorted(os.listdir(argv[0]))
-    print("| arm | runs | final return, mean ± SE | std | at the goal (distance 0) | within 1 | final step |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
     for arm in arms:
         d = os.path.join(root, arm)
-        if not os.path.isdir(d):
-            continue
+        if os.path.isdir(d):
+            yield arm, d
+
+
+def main(argv):
+    print("| arm | runs | final return, mean ± SE | std | at the goal (distance 0) | within 1 | final step |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for arm, d in arm_dirs(argv):
         rows = list(final_rows(d))
         if not rows:
             continue

@@ -6,22 +6,15 @@ Prints the difference of the means (A âˆ’ B), its standard error, t, the Welchâ€
 and the two-sided p-value (Student's t with scipy where it is installed, else the normal approximation).
 """
 
-import csv
 import math
 import os
 import sys
 
+from summarize import final_rows
+
 
 def finals(arm_dir, last_step=6500):
-    out = []
-    for run in sorted(os.listdir(arm_dir)):
-        path = os.path.join(arm_dir, run, "eval.csv")
-        if os.path.isfile(path):
-            with open(path) as f:
-                rows = list(csv.DictReader(f))
-            if rows and int(rows[-1]["step"]) >= last_step:
-                out.append(float(rows[-1]["true_episode_reward"]))
-    return out
+    return [float(r["true_episode_reward"]) for r in final_rows(arm_dir) if int(r["step"]) >= last_step]
 
 
 def welch(a, b):
