@@ -236,7 +236,11 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
     set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
     if spec.check_cpu > 0 {
         writeln!(md)?;
+        let before = qpa_learn::stable::recordings();
         check_against_cpu(&device, spec.check_cpu, spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32), &mut md, out)?;
+        // (whether the device side of the check replayed the update's CUDA graph or updated eagerly)
+        let after = qpa_learn::stable::recordings();
+        writeln!(md, "\nThe check's SAC update graphs: recorded {}, refused {}\n", after.0 - before.0, after.1 - before.1)?;
         save(out, &md)?;
     }
     if spec.no_reward {
