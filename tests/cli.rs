@@ -224,10 +224,17 @@ fn bench_times_a_whole_training_iteration_and_projects_the_run() {
     assert_eq!(cells[2], "f32", "the networks' matmul precision: {row}");
     assert_eq!(cells[3], "2 × 1", "the group's runs batched: {row}");
     // the steady steps' time split into its parts, none counted twice (the rest is the loop's own work)
-    let split: Vec<f64> = cells[7].split(", ").map(|p| p.split(' ').nth(1).unwrap().parse().unwrap()).collect();
-    assert_eq!(split.len(), 5, "{row}");
-    assert!(split.iter().all(|&p| p >= 0.0), "no part of a steady step is negative or counted twice: {row}");
-    assert!(split[2] > 50.0, "a steady step of this small network is mostly its update: {row}");
+    let split: Vec<(&str, f64)> = cells[7]
+        .split(", ")
+        .map(|p| {
+            let mut w = p.split(' ');
+            (w.next().unwrap(), w.next().unwrap().parse().unwrap())
+        })
+        .collect();
+    let names: Vec<&str> = split.iter().map(|(n, _)| *n).collect();
+    assert_eq!(names, ["env", "act", "sample", "reward", "updates", "store", "sessions", "other"], "{row}");
+    assert!(split.iter().all(|&(_, p)| p >= 0.0), "no part of a steady step is negative or counted twice: {row}");
+    assert!(split[4].1 > 50.0, "a steady step of this small network is mostly its update: {row}");
     assert!(md.contains("warm-up run to step 210 s"), "warm-up to seed + unsupervised steps + 10: {md}");
     let per_step: f64 = cells[6].parse().unwrap();
     assert!(per_step > 0.0, "a positive steady per-step cost: {row}");

@@ -13,16 +13,18 @@ trap 'rm -rf "$tmp"' EXIT
 rm -f dist/qpa-*.whl
 PYO3_PYTHON="$python" bash crates/qpa-py/wheel.sh "" dev
 wheel=$(ls dist/qpa-*-cp39-abi3-*.whl)
+# the installed package alone from here: no PYTHONPATH (tests/run.sh's names its venv, whose numpy pip would
+# then count as installed) and no QPA_PYTHON_PATH
+unset PYTHONPATH QPA_PYTHON_PATH
 python3 -m venv "$tmp/venv"
 "$tmp/venv/bin/python" -m pip install -q --disable-pip-version-check "$wheel"
 cd "$tmp"
-# (no PYTHONPATH and no QPA_PYTHON_PATH: the installed package alone)
-env -u PYTHONPATH -u QPA_PYTHON_PATH "$tmp/venv/bin/qpa" train --config "$repo/configs/nav2d_sac.toml" \
+"$tmp/venv/bin/qpa" train --config "$repo/configs/nav2d_sac.toml" \
   --set 'run.seeds=[0]' --set run.total_steps=1500 --set run.eval_every=750 --out "$tmp/runs" --quiet
 run=$(ls -d "$tmp"/runs/*/)
 rows=$(($(wc -l < "$run/eval.csv") - 1))
 [ "$rows" -ge 2 ] || { echo "tests/wheel.sh: $run/eval.csv has $rows evaluation rows, expected 2 or more" >&2; exit 1; }
-env -u PYTHONPATH -u QPA_PYTHON_PATH "$tmp/venv/bin/python" - "$run" <<'PY'
+"$tmp/venv/bin/python" - "$run" <<'PY'
 import sys
 
 import numpy as np
