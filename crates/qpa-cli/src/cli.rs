@@ -286,7 +286,7 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
     };
     match result {
         Ok(()) => 0,
-        Err(e) => match e.downcast_ref::<qpa_train::stop::Stopped>() {
+        Err(e) => match stopped_in(&e) {
             Some(s) => {
                 eprintln!("{s}");
                 s.signal.exit_code()
@@ -297,4 +297,10 @@ pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
             }
         },
     }
+}
+
+/// The stop request an error ends with: a [`qpa_train::stop::Stopped`] it was made from (a pool of group
+/// processes), or one inside the [`qpa_train::error::TrainError`] of a training, under any contexts.
+fn stopped_in(e: &anyhow::Error) -> Option<&qpa_train::stop::Stopped> {
+    e.downcast_ref::<qpa_train::stop::Stopped>().or_else(|| e.downcast_ref::<qpa_train::error::TrainError>().and_then(|t| t.stopped()))
 }

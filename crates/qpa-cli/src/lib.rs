@@ -16,7 +16,7 @@ use anyhow::Result;
 use qpa_core::config::RunPlan;
 use qpa_learn::device::DeviceChoice;
 use qpa_train::checkpoint::CheckpointSpec;
-use qpa_train::{RunSummary, TrainOptions, create_run_dirs, group_plans, human, stderr_is_a_log, stop, train_group};
+use qpa_train::{RunSummary, TrainOptions, create_run_dirs, group_plans, human, stderr_is_a_log, train_group};
 
 /// Read, override, type, expand and check a config file. Nothing is written.
 pub fn load_plans(path: &Path, sets: &[String]) -> Result<Vec<RunPlan>> {
@@ -136,14 +136,14 @@ fn train_groups(
             TrainOptions { progress, checkpoint: checkpoint.clone(), resume: checkpoints.is_some(), report_every, ..Default::default() };
         let s = match train_group(group, &dirs, device, &opts) {
             Ok(s) => s,
-            Err(e) if e.is::<stop::Stopped>() => return Err(e),
+            Err(e) if e.stopped().is_some() => return Err(e.into()),
             Err(e) => {
                 // The group ends here (an environment worker failed, a file could not be written): what its
                 // runs logged so far stays, and each run directory says why it stopped.
                 for d in &dirs {
                     let _ = std::fs::write(d.join("error.txt"), format!("{e:#}\n"));
                 }
-                return Err(e);
+                return Err(e.into());
             }
         };
         if let Some(c) = &checkpoint {

@@ -7,7 +7,8 @@
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
+use crate::bail;
+use crate::error::{Context, Result};
 use serde::Serialize;
 
 /// Bumped whenever the layout changes: an old checkpoint is refused by name, not misread.

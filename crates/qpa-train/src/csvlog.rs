@@ -5,7 +5,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use crate::error::{Context, Result};
 
 /// Columns of `train.csv`, one row per finished training episode (B-Pref's `train` format for SAC).
 pub const TRAIN_COLUMNS: &[&str] = &[
@@ -78,12 +78,12 @@ impl CsvLog {
             .with_context(|| format!("cannot reopen {} to resume", path.display()))?;
         let len = file.metadata()?.len();
         if len < offset {
-            anyhow::bail!("{} has {len} bytes, fewer than the {offset} its checkpoint recorded: it was changed since", path.display());
+            crate::bail!("{} has {len} bytes, fewer than the {offset} its checkpoint recorded: it was changed since", path.display());
         }
         let mut head = String::new();
         std::io::BufRead::read_line(&mut std::io::BufReader::new(&file), &mut head)?;
         if head.trim_end() != columns.join(",") {
-            anyhow::bail!("{}: header `{}` is not the one this run writes", path.display(), head.trim_end());
+            crate::bail!("{}: header `{}` is not the one this run writes", path.display(), head.trim_end());
         }
         file.set_len(offset)?;
         let mut file = file;

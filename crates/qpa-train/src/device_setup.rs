@@ -4,7 +4,7 @@
 //! variable is needed; on `cuda` cuBLAS too (the default matmul way there; `QPA_MATMUL=cublas` is refused
 //! for any other device). A missing piece is an error naming it and where it was looked for.
 
-use anyhow::Result;
+use crate::error::Result;
 use burn::tensor::Device;
 use qpa_learn::cuda_install::{SearchPath, locate, locate_cublas};
 use qpa_learn::device::DeviceChoice;
@@ -16,14 +16,14 @@ use qpa_learn::nets::{MatmulWay, matmul_way_named, set_default_matmul_way};
 /// rounds to TF32 (`bench/results/2026-12-24-h200-cublas-sac.md`). Where cuBLAS is not found that default
 /// falls back to cubecl's matmul with a warning; an explicit `QPA_MATMUL=cublas` is an error instead.
 pub fn select(choice: DeviceChoice) -> Result<Device> {
-    let named = matmul_way_named().map_err(anyhow::Error::msg)?;
+    let named = matmul_way_named().map_err(crate::error::TrainError::msg)?;
     let way = named.unwrap_or(MatmulWay::Pieces);
     qpa_learn::device::check_matmul_way(way, choice)?;
     if choice == DeviceChoice::Cuda && qpa_learn::device::cuda_built() {
         let search = SearchPath::from_environment(&python_paths());
         preload(&locate(&search)?.preload())?;
         match named {
-            Some(MatmulWay::Cublas) => load_cublas(&search).map_err(|e| anyhow::anyhow!("QPA_MATMUL=cublas: {e}"))?,
+            Some(MatmulWay::Cublas) => load_cublas(&search).map_err(|e| crate::err!("QPA_MATMUL=cublas: {e}"))?,
             Some(_) => {}
             None => match load_cublas(&search) {
                 Ok(()) => set_default_matmul_way(MatmulWay::Cublas),
@@ -40,7 +40,7 @@ pub fn select(choice: DeviceChoice) -> Result<Device> {
 /// cuBLAS and cuBLASLt located ([`locate_cublas`]), loaded by full path, and checked to load.
 fn load_cublas(search: &SearchPath) -> Result<()> {
     preload(&locate_cublas(search)?.preload())?;
-    qpa_learn::nets::cublas_loads().map_err(anyhow::Error::msg)
+    qpa_learn::nets::cublas_loads().map_err(crate::error::TrainError::msg)
 }
 
 /// Python's `sys.path` (where the `nvidia` wheels are), empty in a build without Python.
@@ -71,7 +71,7 @@ fn preload(libs: &[std::path::PathBuf]) -> Result<()> {
                 ctypes.getattr("CDLL")?.call((lib.to_string_lossy().into_owned(),), Some(&kwargs))?;
                 Ok(())
             })
-            .map_err(|e| anyhow::anyhow!("--device cuda: loading {} failed: {e}", lib.display()))?;
+            .map_err(|e| crate::err!("--device cuda: loading {} failed: {e}", lib.display()))?;
         }
     }
     #[cfg(not(feature = "python"))]

@@ -5,7 +5,7 @@
 
 use std::sync::Mutex;
 
-use anyhow::Result;
+use crate::error::Result;
 use rand::Rng as _;
 
 use qpa_core::config::Config;

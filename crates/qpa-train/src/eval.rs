@@ -2,7 +2,8 @@
 //! An episode whose physics diverged is left out of its run's means; the results go to `eval.csv`
 //! through [`crate::runs::RunLogs::evaluation`].
 
-use anyhow::{Result, bail};
+use crate::bail;
+use crate::error::Result;
 
 use qpa_env::{BatchEnv, EnvSpec, StepResult};
 

@@ -4,7 +4,7 @@
 
 use std::collections::VecDeque;
 
-use anyhow::Result;
+use crate::error::Result;
 use burn::tensor::Device;
 
 use qpa_core::config::{Config, Method, QueryMethod, RunPlan, RuneConfig};
@@ -210,7 +210,7 @@ impl Feedback {
     /// back to the checkpoint's length).
     fn restore(&mut self, s: FeedbackState, dirs: &[std::path::PathBuf]) -> Result<()> {
         if s.budgets.len() != self.budgets.len() || s.log_offsets.len() != dirs.len() {
-            anyhow::bail!("checkpoint has preference state for {} runs, the group has {}", s.budgets.len(), self.budgets.len());
+            crate::bail!("checkpoint has preference state for {} runs, the group has {}", s.budgets.len(), self.budgets.len());
         }
         self.reward.restore(s.reward, s.reward_opt)?;
         self.teachers = s.teachers;

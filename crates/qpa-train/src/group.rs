@@ -11,7 +11,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use crate::bail;
+use crate::error::{Context, Result};
 use burn::tensor::Device;
 use indicatif::ProgressBar;
 
@@ -25,7 +26,7 @@ use qpa_learn::sac::Sac;
 use crate::checkpoint::CheckpointSpec;
 use crate::envs::make_envs;
 use crate::eval::evaluate;
-use crate::feedback::{Feedback, SessionStopped, uses_preferences};
+use crate::feedback::{Feedback, uses_preferences};
 use crate::noise::{normals, uniform_actions};
 use crate::options::TrainOptions;
 use crate::progress::{Timing, close, progress_bar, report};
@@ -57,7 +58,7 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
             at_mark = Some(group.timing());
         }
         if let Err(e) = group.step() {
-            if !e.is::<SessionStopped>() {
+            if !e.is_session_stop() {
                 return Err(e);
             }
             // the checkpoint is the one made just before this session: the resume runs it again
@@ -353,7 +354,7 @@ impl Group {
     /// The error the group ends with on a stop request, its checkpoint (in a sweep) the one for this step:
     /// where this process's time went printed as a finished group prints it (a GPU call's groups always
     /// stop), the progress bar cleared and every log flushed.
-    pub fn stopped(&mut self, signal: Signal, bar: &ProgressBar) -> anyhow::Error {
+    pub fn stopped(&mut self, signal: Signal, bar: &ProgressBar) -> crate::error::TrainError {
         eprintln!("until the stop: {}", self.timing().line());
         if let Err(e) = close(bar, &mut self.logs) {
             return e;

@@ -14,7 +14,8 @@ use std::net::IpAddr;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
-use anyhow::{Result, bail};
+use crate::bail;
+use crate::error::Result;
 
 use qpa_core::config::{RunPlan, TeacherKind};
 use qpa_core::query::Budget;
@@ -52,7 +53,7 @@ fn page(bind: IpAddr, port: u16) -> Result<Arc<Hub>> {
         return Ok(p.hub.clone());
     }
     let hub = Arc::new(Hub::new());
-    let server = PageServer::start(bind, port, hub.clone()).map_err(|e| anyhow::anyhow!("teacher.bind/teacher.port: {e}"))?;
+    let server = PageServer::start(bind, port, hub.clone()).map_err(|e| crate::err!("teacher.bind/teacher.port: {e}"))?;
     eprintln!("labelling page: {}  (training waits for each feedback session)", server.url());
     eprintln!("labelling page: open that address as it is: the page refuses requests without its token");
     *page = Some(Page { hub: hub.clone(), server, bind, port });
@@ -78,7 +79,7 @@ pub fn check(plans: &[RunPlan]) -> Result<()> {
                 }
             }
             TeacherKind::Replay => {
-                LabelStore::read(std::path::Path::new(&t.labels)).map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
+                LabelStore::read(std::path::Path::new(&t.labels)).map_err(|e| crate::err!("teacher.labels: {e}"))?;
             }
             _ => {}
         }
@@ -118,7 +119,7 @@ impl Labellers {
             let path = labels_path(&t.labels, d);
             match t.kind {
                 TeacherKind::Replay if !replays.contains_key(&path) => {
-                    let store = LabelStore::read(&path).map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
+                    let store = LabelStore::read(&path).map_err(|e| crate::err!("teacher.labels: {e}"))?;
                     replays.insert(path.clone(), store);
                 }
                 _ => {}
@@ -127,7 +128,7 @@ impl Labellers {
             out.labels.push(path);
             out.names.push(p.dir_name());
             out.seeds.push(p.seed);
-            out.bind.push((t.bind.parse().map_err(|_| anyhow::anyhow!("teacher.bind: `{}` is not an IP address", t.bind))?, t.port));
+            out.bind.push((t.bind.parse().map_err(|_| crate::err!("teacher.bind: `{}` is not an IP address", t.bind))?, t.port));
         }
         out.replays = replays;
         let human: Vec<(IpAddr, u16)> = (0..plans.len()).filter(|&r| out.kinds[r] == TeacherKind::Human).map(|r| out.bind[r]).collect();
@@ -174,7 +175,7 @@ impl Labellers {
                 TeacherKind::Replay => {
                     let rows: Vec<(&[f32], &[f32])> = (0..s0.n).map(|q| (segment(s0, q), segment(s1, q))).collect();
                     let choices = replay(&self.replays[&self.labels[r]], &self.names[r], session, &rows)
-                        .map_err(|e| anyhow::anyhow!("teacher.labels: {e}"))?;
+                        .map_err(|e| crate::err!("teacher.labels: {e}"))?;
                     out[r] = Some(choices.into_iter().map(to_answer).collect());
                 }
                 TeacherKind::Human => {

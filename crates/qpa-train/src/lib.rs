@@ -11,6 +11,7 @@ pub mod configs;
 pub mod csvlog;
 pub mod device_setup;
 pub mod envs;
+pub mod error;
 pub mod eval;
 pub mod feedback;
 pub mod group;
@@ -29,7 +30,7 @@ pub mod stop;
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
+use crate::error::{Context, Result};
 use burn::tensor::Device;
 use qpa_core::config::{Method, RunPlan};
 

@@ -18,7 +18,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use crate::error::{Context, Result};
 use burn::tensor::Device;
 use indicatif::ProgressBar;
 use rand::seq::SliceRandom;
@@ -382,7 +382,7 @@ impl PpoGroup {
 
     /// The error the group ends with on a stop request: its checkpoint (in a sweep) written with the
     /// rollout under way, the progress bar cleared and every log flushed.
-    pub fn stopped(&mut self, signal: Signal, bar: &ProgressBar) -> anyhow::Error {
+    pub fn stopped(&mut self, signal: Signal, bar: &ProgressBar) -> crate::error::TrainError {
         if let Some(ro) = &self.rollout {
             eprintln!("{}", ro.position(&self.cfg.ppo));
         }

@@ -6,7 +6,8 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow};
+use crate::err;
+use crate::error::{Context, Result};
 
 use qpa_core::config::RunPlan;
 use qpa_core::query::Budget;
@@ -166,7 +167,7 @@ fn offset_after_session(path: &Path, sessions: u64) -> Result<u64> {
     for (i, line) in text.split_inclusive('\n').enumerate() {
         if i > 0 {
             let first = line.split(',').next().unwrap_or_default();
-            let session: f64 = first.parse().map_err(|_| anyhow!("{}:{}: session `{first}` is not a number", path.display(), i + 1))?;
+            let session: f64 = first.parse().map_err(|_| err!("{}:{}: session `{first}` is not a number", path.display(), i + 1))?;
             if session > sessions as f64 {
                 break;
             }

@@ -26,7 +26,9 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow, bail};
+use crate::bail;
+use crate::err;
+use crate::error::{Context, Result};
 use safetensors::tensor::{Dtype, SafeTensors};
 
 use burn::tensor::Device;
@@ -118,10 +120,10 @@ impl SavedAgent {
     pub fn load(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).with_context(|| format!("cannot read agent file {}", path.display()))?;
         let (_, header) = SafeTensors::read_metadata(&bytes)
-            .map_err(|e| anyhow!("{} is not a whole agent file ({e}): truncated, damaged or not a safetensors file", path.display()))?;
+            .map_err(|e| err!("{} is not a whole agent file ({e}): truncated, damaged or not a safetensors file", path.display()))?;
         let empty = HashMap::new();
         let meta = header.metadata().as_ref().unwrap_or(&empty);
-        let field = |k: &str| meta.get(k).ok_or_else(|| anyhow!("{} is not a qpa agent file: its metadata has no `{k}`", path.display()));
+        let field = |k: &str| meta.get(k).ok_or_else(|| err!("{} is not a qpa agent file: its metadata has no `{k}`", path.display()));
         if field("format")? != FORMAT {
             bail!("{} is not a qpa agent file (format `{}`)", path.display(), field("format")?);
         }
@@ -131,12 +133,12 @@ impl SavedAgent {
         }
         let number = |k: &str| -> Result<u64> {
             let v = field(k)?;
-            v.parse().map_err(|_| anyhow!("agent file {} is damaged: `{k}` = {v:?} is not a number", path.display()))
+            v.parse().map_err(|_| err!("agent file {} is damaged: `{k}` = {v:?} is not a number", path.display()))
         };
         let config =
             qpa_core::config::parse(field("config")?, &[]).with_context(|| format!("agent file {}: its config", path.display()))?;
         let st = SafeTensors::deserialize(&bytes)
-            .map_err(|e| anyhow!("{} is not a whole agent file ({e}): truncated or damaged", path.display()))?;
+            .map_err(|e| err!("{} is not a whole agent file ({e}): truncated or damaged", path.display()))?;
         let (mut tensors, mut eval_state) = (BTreeMap::new(), None);
         for (name, view) in st.iter() {
             match (name, view.dtype()) {
@@ -242,7 +244,7 @@ impl SavedAgent {
             self.check_names(file, prefix, &mine)?;
         }
         sac.load_run_networks(r, &|n| self.tensor(n))
-            .map_err(|e| anyhow!("agent file {}: {e} (another [sac] than this run's?)", file.display()))
+            .map_err(|e| err!("agent file {}: {e} (another [sac] than this run's?)", file.display()))
     }
 
     fn load_reward(&self, file: &Path, m: &mut RewardModel, r: usize) -> Result<()> {
@@ -251,7 +253,7 @@ impl SavedAgent {
         }
         self.check_names(file, "reward.", &m.run_members(r))?;
         m.load_run_members(r, &|n| self.tensor(n))
-            .map_err(|e| anyhow!("agent file {}: {e} (another [reward] than this run's?)", file.display()))
+            .map_err(|e| err!("agent file {}: {e} (another [reward] than this run's?)", file.display()))
     }
 }
 

@@ -10,7 +10,8 @@
 
 use std::path::Path;
 
-use anyhow::{Result, bail};
+use crate::bail;
+use crate::error::Result;
 use burn::tensor::Device;
 
 use qpa_core::replay::ReplayBuffer;
