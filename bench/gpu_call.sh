@@ -6,7 +6,7 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
-#   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|autotune|iteration|env|precision|train [extra args]
+#   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|profile|autotune|iteration|env|precision|train [extra args]
 # Stages (the networks on QPA_DEVICE, default cuda; vulkan is the portable path):
 #   compare  the SAC rows on cuda and vulkan beside PyTorch's in one call (QPA_REWARD=1: the reward rows too;
 #          QPA_MATMULS="pieces cublas": the cuda rows once per QPA_MATMUL way, default cublas), then latest.csv
@@ -28,6 +28,8 @@
 #   matvec batched matmuls and gradients vs float64 on the host (`--matmul-scan`), burn's and in pieces
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min); `sac --kernels` also
 #          lists the kernels of one update at the largest R (launches, device time each, the device's idle time)
+#   profile  every kernel of one SAC update from CUPTI (cuBLAS and graph-replayed ones too): launches and device
+#          time per kernel, graph and eager (bench/profile_update.py)
 #   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
 #          "minimal balanced"), a fresh process and kernel cache each (~8 min)
 #   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
@@ -394,6 +396,20 @@ sac)
   # matmul row first; fits a call's last few minutes (a fresh process's first paper-size update: ~190 s)
   timeout "${QPA_BENCH_S:-300}" python -m qpa bench --device "$dev" --runs "${QPA_RUNS:-15}" --iters "${QPA_SAC_ITERS:-5}" --precision "${QPA_PRECISION:-f32}" \
     --no-reward --matmul 1024 --row-cap-s "${QPA_ROW_CAP_S:-3}" --out "$OUT/bench.md" "$@" 2>&1 | stamp > "$OUT/bench.log"
+  ;;
+profile)
+  # every kernel of one SAC update at QPA_RUNS (default 15), cuBLAS's and a CUDA graph's included, from CUPTI
+  # (bench/profile_update.py), at each of QPA_PRECISION (default tf32), QPA_GRAPHS (default 1: the graph; 0:
+  # eager) and QPA_FUSED (default "lt kernel 0": a hidden layer's bias and ReLU in the product's cuBLASLt
+  # epilogue, as one kernel after it, as burn's ops: QPA_FUSED_RELU), one
+  # fresh process each for at most QPA_BENCH_S seconds; with QPA_CHECK_CPU=N the device-vs-CPU check after them
+  for prec in ${QPA_PRECISION:-tf32}; do for g in ${QPA_GRAPHS:-1}; do for f in ${QPA_FUSED:-lt kernel 0}; do
+    tag=${prec}_graph${g}_fused$f
+    QPA_CUDA_GRAPH=$g QPA_FUSED_RELU=$f timeout "${QPA_BENCH_S:-200}" python bench/profile_update.py --runs "${QPA_RUNS:-15}" \
+      --precision "$prec" --out "$OUT/update_kernels_$tag.md" --csv "$OUT/update_kernels_$tag.csv" "$@" 2>&1 \
+      | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_$tag.log"
+  done; done; done
+  if [ -n "${QPA_CHECK_CPU:-}" ]; then start_check "${QPA_CHECK_S:-200}"; wait "$check"; fi
   ;;
 autotune)
   # cubecl's autotune level: the f16 SAC row at R = 15 under each of QPA_AUTOTUNE_LEVELS (default "minimal

@@ -13,6 +13,7 @@
 //! - [`graph`] (feature `cuda`): CUDA graphs of burn's CUDA device (record once, replay as one dispatch).
 //! - [`cublas`] (feature `cuda`): batched matmuls and their gradients through cuBLAS on burn's CUDA device,
 //!   in place of cubecl's matmul; `qpa bench --matmul-scan` checks them against float64 on the host.
+//! - [`relu`] (feature `cuda`): a hidden layer's bias and ReLU in one kernel, its backward in one more.
 
 mod adam;
 #[cfg(feature = "cuda")]
@@ -20,5 +21,7 @@ pub mod cublas;
 #[cfg(feature = "cuda")]
 pub mod graph;
 pub mod inplace;
+#[cfg(feature = "cuda")]
+pub mod relu;
 
 pub use adam::{AdamScalars, AdamSlots, masked_adam, runs_on};

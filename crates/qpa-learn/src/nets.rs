@@ -350,6 +350,56 @@ fn cublas_matmul(_: Tensor<3>, _: Tensor<3>, _: MatmulPrecision) -> Tensor<3> {
     unreachable!("cublas_runs_on is false in a build without cuda")
 }
 
+/// How a hidden ReLU layer's bias and activation run (`QPA_FUSED_RELU`, read once): on burn's CUDA device in
+/// a build with `cuda`, in the product's epilogue (`lt`, the default: one cuBLASLt call for the layer) or as
+/// one kernel after the product (`kernel`), both with one kernel for the backward (`qpa_kernels::relu`);
+/// `0`, and every other device, burn's ops. The three give the same values and gradients up to the product's
+/// own rounding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FusedRelu {
+    Off,
+    Kernel,
+    Epilogue,
+}
+
+/// The process's [`FusedRelu`] from `QPA_FUSED_RELU` (`lt`, `kernel`, `0`; unset: `lt`); another value panics,
+/// naming it.
+pub fn fused_relu() -> FusedRelu {
+    static WAY: std::sync::OnceLock<FusedRelu> = std::sync::OnceLock::new();
+    *WAY.get_or_init(|| match std::env::var("QPA_FUSED_RELU").as_deref() {
+        Err(_) | Ok("lt") => FusedRelu::Epilogue,
+        Ok("kernel") => FusedRelu::Kernel,
+        Ok("0") => FusedRelu::Off,
+        Ok(other) => panic!("QPA_FUSED_RELU={other:?}: expected lt, kernel or 0"),
+    })
+}
+
+/// The [`FusedRelu`] a hidden ReLU layer on `device` takes: [`fused_relu`] where cuBLAS runs the products
+/// ([`MatmulWay::Cublas`] on burn's CUDA device), else [`FusedRelu::Off`].
+pub fn fused_relu_on(device: &Device) -> FusedRelu {
+    if matmul_way() == MatmulWay::Cublas && cublas_runs_on(device) { fused_relu() } else { FusedRelu::Off }
+}
+
+/// `max(x · w + b, 0)` at the process's matmul precision as `how` says (not [`FusedRelu::Off`]).
+#[cfg(feature = "cuda")]
+fn fused_layer(x: Tensor<3>, w: Tensor<3>, b: Tensor<3>, how: FusedRelu) -> Tensor<3> {
+    match how {
+        FusedRelu::Kernel => qpa_kernels::relu::bias_relu(matmul(x, w), b),
+        _ => {
+            let p = matmul_precision();
+            match p.dtype() {
+                None => qpa_kernels::cublas::linear_relu(x, w, b, p == MatmulPrecision::Tf32),
+                Some(dt) => qpa_kernels::cublas::linear_relu(x.cast(dt), w.cast(dt), b, false),
+            }
+        }
+    }
+}
+
+#[cfg(not(feature = "cuda"))]
+fn fused_layer(_: Tensor<3>, _: Tensor<3>, _: Tensor<3>, _: FusedRelu) -> Tensor<3> {
+    unreachable!("fused_relu_on is Off in a build without cuda")
+}
+
 /// Hidden-layer activation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
@@ -391,11 +441,15 @@ impl BatchedMlp {
     /// `[R, B, in] -> [R, B, out]`, no activation after the last layer.
     pub fn forward(&self, mut x: Tensor<3>) -> Tensor<3> {
         let last = self.layers.len() - 1;
+        let fused = if self.tanh || self.leaky { FusedRelu::Off } else { fused_relu_on(&x.device()) };
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(x);
-            if i < last {
-                x = self.activation(x);
-            }
+            x = if i < last && fused != FusedRelu::Off {
+                fused_layer(x, layer.weight.val(), layer.bias.val(), fused)
+            } else if i < last {
+                self.activation(layer.forward(x))
+            } else {
+                layer.forward(x)
+            };
         }
         x
     }

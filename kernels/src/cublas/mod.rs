@@ -55,6 +55,7 @@
 //! operands as IEEE f32 (no TF32), what `--matmul-precision f32` means and what the CPU check compares;
 //! `CUBLAS_COMPUTE_32F_FAST_TF32` for f32 operands under `--matmul-precision tf32` (PyTorch's TF32).
 
+pub mod lt;
 pub mod plan;
 
 use std::cell::RefCell;
@@ -121,6 +122,56 @@ pub trait CublasOps: Backend {
     /// `op(a) · op(b)` as [`gemm`] says: rank-3 operands of one dtype, an f32 result.
     #[fusion(dtype = DType::F32, shape = gemm_shape(a, b, *trans_a, *trans_b))]
     fn cublas_gemm(a: FloatTensor<Self>, b: FloatTensor<Self>, trans_a: bool, trans_b: bool, tf32: bool) -> FloatTensor<Self>;
+
+    /// `max(x · w + b, 0)` as [`linear_relu`] says: `x` `[S, M, K]` and `w` `[S, K, N]` of one dtype, `b`
+    /// `[S, 1, N]` f32, an f32 result.
+    #[fusion(dtype = DType::F32, shape = gemm_shape(x, w, false, false))]
+    fn cublas_linear_relu(x: FloatTensor<Self>, w: FloatTensor<Self>, b: FloatTensor<Self>, tf32: bool) -> FloatTensor<Self>;
+}
+
+/// A hidden layer, `max(x · w + b, 0)`, in one cuBLASLt call (the bias and ReLU in the GEMM's epilogue:
+/// [`lt`]), differentiable in all three: `x` `[S, M, K]` and `w` `[S, K, N]` of one dtype (f32, bf16, f16;
+/// one slot count), `b` `[S, 1, N]` f32; the result is f32 `[S, M, N]`. `tf32` as [`matmul`] says. The
+/// backward is `∂L/∂z` (0 where the output is 0: [`crate::relu`]'s kernel), its sum over the rows for `b`,
+/// and the two products of [`matmul`]'s backward.
+pub fn linear_relu(x: Tensor<3>, w: Tensor<3>, b: Tensor<3>, tf32: bool) -> Tensor<3> {
+    let ([s, _, k], [sw, kw, n], [sb, one, nb]) = (x.dims(), w.dims(), b.dims());
+    assert!(
+        s == sw && k == kw && sb == s && one == 1 && nb == n,
+        "linear_relu: x {:?}, w {:?} and a bias [S, 1, N] {:?}",
+        x.dims(),
+        w.dims(),
+        b.dims()
+    );
+    Tensor::from_dispatch(<Dispatch as CublasOps>::cublas_linear_relu(x.into_dispatch(), w.into_dispatch(), b.into_dispatch(), tf32))
+}
+
+#[derive(Debug)]
+struct LinearReluBackward;
+
+impl<B: CublasOps + crate::relu::ReluGradOps> Backward<B, 3> for LinearReluBackward {
+    /// `x` where `w` takes a gradient, `w` where `x` does (each in its operand dtype), the output, the slot
+    /// count, and whether f32 operands run at TF32.
+    type State = (Option<FloatTensor<B>>, Option<FloatTensor<B>>, FloatTensor<B>, usize, bool);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [x_node, w_node, b_node] = ops.parents;
+        let (x, w, h, slots, tf32) = ops.state;
+        let dz = B::relu_grad(h, grads.consume::<B>(&ops.node));
+        if let Some(node) = b_node {
+            grads.register::<B>(node.id, B::float_sum_dim(dz.clone(), 1));
+        }
+        if let Some(node) = x_node {
+            let w = w.expect("w is kept where x takes a gradient");
+            grads.register::<B>(node.id, grad_a::<B>(dz.clone(), w, [false, false], slots, tf32));
+        }
+        // (the weight's gradient last: a stable update's fence is the first layer's weight gradient, which
+        // must come after every other read of the layer)
+        if let Some(node) = w_node {
+            let x = x.expect("x is kept where w takes a gradient");
+            grads.register::<B>(node.id, grad_b::<B>(dz, x, [false, false], slots, tf32));
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -178,7 +229,7 @@ fn grad_b<B: CublasOps>(g: FloatTensor<B>, a: FloatTensor<B>, [trans_a, trans_b]
     if broadcast { B::float_sum_dim(d, 0) } else { d }
 }
 
-impl<B: CublasOps, C: CheckpointStrategy> CublasOps for Autodiff<B, C> {
+impl<B: CublasOps + crate::relu::ReluGradOps, C: CheckpointStrategy> CublasOps for Autodiff<B, C> {
     fn cublas_gemm(a: FloatTensor<Self>, b: FloatTensor<Self>, trans_a: bool, trans_b: bool, tf32: bool) -> FloatTensor<Self> {
         let (a_tracked, b_tracked) = (a.is_tracked(), b.is_tracked());
         // (the operands themselves are kept for the backward, not checkpointed: a product is compute bound,
@@ -193,12 +244,56 @@ impl<B: CublasOps, C: CheckpointStrategy> CublasOps for Autodiff<B, C> {
             OpsKind::UnTracked(prep) => prep.finish(B::cublas_gemm(a.into_primitive(), b.into_primitive(), trans_a, trans_b, tf32)),
         }
     }
+
+    fn cublas_linear_relu(x: FloatTensor<Self>, w: FloatTensor<Self>, b: FloatTensor<Self>, tf32: bool) -> FloatTensor<Self> {
+        let (x_tracked, w_tracked) = (x.is_tracked(), w.is_tracked());
+        match LinearReluBackward.prepare::<C>([x.node(), w.node(), b.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (x, w, b) = (x.into_primitive(), w.into_primitive(), b.into_primitive());
+                let slots = dims::<B>(&x)[0];
+                let h = B::cublas_linear_relu(x.clone(), w.clone(), b, tf32);
+                let state = (w_tracked.then(|| x.clone()), x_tracked.then(|| w.clone()), h.clone(), slots, tf32);
+                prep.finish(state, h)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::cublas_linear_relu(x.into_primitive(), w.into_primitive(), b.into_primitive(), tf32))
+            }
+        }
+    }
 }
 
 /// cubecl's CUDA server, as `Client::get_resource` names it (its module is private to cubecl-cuda).
 type CudaServer = <cubecl::cuda::CudaRuntime as Runtime>::Server;
 
 impl CublasOps for CubeBackend {
+    fn cublas_linear_relu(x: CubeTensor, w: CubeTensor, b: CubeTensor, tf32: bool) -> CubeTensor {
+        assert_eq!(x.dtype, w.dtype, "linear_relu: x and w of one dtype");
+        assert_eq!(b.dtype, DType::F32, "linear_relu: an f32 bias");
+        assert!(matches!(x.device, cubecl::Device::Cuda(_)), "linear_relu on a tensor off CUDA ({:?})", x.device);
+        let dtype = x.dtype;
+        let (x, lx) = operand(x);
+        let (w, lw) = operand(w);
+        let b = if b.meta.strides()[2] == 1 && !b.meta.is_tiled() { b } else { into_contiguous(b) };
+        let bias_stride = b.meta.strides()[0];
+        let out_dims = plan::output_dims([lx.slots, lx.rows, lx.cols], [lw.slots, lw.rows, lw.cols], false, false);
+        if out_dims.iter().product::<usize>() == 0 || lx.cols == 0 {
+            return CubeBackend::float_zeros(Shape::new(out_dims), &x.device, FloatDType::F32);
+        }
+        let out = empty_device_contiguous_dtype(x.client.clone(), x.device.clone(), Shape::new(out_dims), DType::F32);
+        let call = gemm_call(&lx, &lw, &out, false, false);
+        let client = out.client.clone();
+        let resource = |t: &CubeTensor| {
+            client.get_resource::<CudaServer>(t.handle.clone()).unwrap_or_else(|e| panic!("linear_relu: a buffer's address: {e}"))
+        };
+        let (rx, rw, rb, rc) = (resource(&x), resource(&w), resource(&b), resource(&out));
+        let stream = rc.resource().stream;
+        // (the call's first operand is the product's right-hand side: see `plan`)
+        lt::relu_bias(&call, rw.resource().ptr, rx.resource().ptr, rc.resource().ptr, rb.resource().ptr, bias_stride, dtype, tf32, stream)
+            .unwrap_or_else(|e| panic!("linear_relu {:?} x {:?}: {e}", [lx.slots, lx.rows, lx.cols], [lw.slots, lw.rows, lw.cols]));
+        drop((rx, rw, rb, rc));
+        out
+    }
+
     fn cublas_gemm(a: CubeTensor, b: CubeTensor, trans_a: bool, trans_b: bool, tf32: bool) -> CubeTensor {
         assert_eq!(a.dtype, b.dtype, "cublas gemm: operands of one dtype");
         assert!(matches!(a.device, cubecl::Device::Cuda(_)), "cublas gemm on a tensor off CUDA ({:?})", a.device);
@@ -237,6 +332,16 @@ impl CublasOps for CubeBackend {
         drop((ra, rb, rc));
         out
     }
+}
+
+/// The call that writes `op(a) · op(b)` into `out`, an f32 `[S, M, N]` tensor made contiguous.
+fn gemm_call(la: &Layout, lb: &Layout, out: &CubeTensor, trans_a: bool, trans_b: bool) -> plan::Gemm {
+    let [s, m, n] = plan::output_dims([la.slots, la.rows, la.cols], [lb.slots, lb.rows, lb.cols], trans_a, trans_b);
+    let st = out.meta.strides();
+    assert!(n == 1 || st[2] == 1, "a contiguous output has unit column stride: {st:?}");
+    let ld_c = if m == 1 { n } else { st[1] };
+    let stride_c = if s == 1 { m * n } else { st[0] };
+    plan::gemm(la, lb, trans_a, trans_b, ld_c, stride_c)
 }
 
 /// `t` as cuBLAS reads it, made contiguous first where it is tiled or neither row- nor column-major.

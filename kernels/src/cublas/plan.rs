@@ -49,7 +49,7 @@ impl Layout {
 
 /// One strided batched GEMM in cuBLAS's terms: `C = op_x(X) · op_y(Y)` column-major, `m × n`, inner
 /// dimension `k`, `batch` times; `X` is the product's `B` operand and `Y` its `A` (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Gemm {
     /// `CUBLAS_OP_T` for the first operand (the product's `B`).
     pub trans_x: bool,

@@ -1,0 +1,126 @@
+"""Every GPU kernel of a SAC update, cuBLAS's and graph-replayed ones included, from CUPTI (PyTorch's profiler).
+
+`qpa bench --kernels` sees cubecl's launches only: a cuBLAS GEMM and everything a CUDA graph replays are
+invisible to it. CUPTI records every kernel the process runs on the device, whichever library launched it
+and whether or not a graph did. This runs `qpa bench`'s SAC row in-process twice under the profiler, with
+`--iters A` and `--iters B`, after one unprofiled warm-up call (compilation, tuning), and divides the
+difference of the two traces by `B - A`: what one update launches and how long each kernel runs on the
+device, with the learner's set-up, the graph's recording and the bench's other rows cancelled out.
+
+    python bench/profile_update.py --runs 15 --precision tf32 --out update_kernels.md [--iters 5,25]
+"""
+
+import argparse
+import collections
+import json
+import os
+import sys
+import tempfile
+import time
+
+KERNEL_CATS = ("kernel", "gpu_memcpy", "gpu_memset")
+
+
+def bench_args(runs: int, precision: str, iters: int) -> list[str]:
+    return [
+        "qpa", "bench", "--device", "cuda", "--runs", str(runs), "--iters", str(iters), "--precision", precision,
+        "--no-reward", "--matmul", "256", "--row-cap-s", "600",
+    ]
+
+
+def traced(run, what: list[str]) -> tuple[dict, float]:
+    """Per-kernel (launches, device µs) of one `qpa bench` call, and its wall-clock seconds."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            rc = run(what)
+        wall = time.perf_counter() - t0
+        if rc:
+            sys.exit(f"profile_update: `{' '.join(what)}` exited {rc}")
+        path = os.path.join(d, "trace.json")
+        prof.export_chrome_trace(path)
+        with open(path) as f:
+            events = json.load(f)["traceEvents"]
+    per = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        if e.get("ph") == "X" and e.get("cat") in KERNEL_CATS:
+            k = per[e["name"]]
+            k[0] += 1
+            k[1] += float(e.get("dur", 0.0))
+    return dict(per), wall
+
+
+def short(name: str, width: int = 90) -> str:
+    name = name.replace("|", "\\|")
+    return name if len(name) <= width else name[: width - 1] + "…"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", type=int, default=15)
+    p.add_argument("--precision", default="tf32")
+    p.add_argument("--iters", default="5,25", help="the two --iters of the profiled calls, A,B (B > A)")
+    p.add_argument("--listed", type=int, default=30, help="kernels listed by name")
+    p.add_argument("--out", required=True)
+    p.add_argument("--csv", help="also every kernel's row here (kernel, launches, device ms per update)")
+    a = p.parse_args()
+    lo, hi = (int(x) for x in a.iters.split(","))
+    if hi <= lo:
+        sys.exit(f"profile_update: --iters {a.iters}: B must exceed A")
+    import torch  # noqa: F401  (CUPTI through PyTorch's profiler; torch's own CUDA context stays idle)
+
+    from qpa._qpa import main as qpa_main
+
+    t0 = time.perf_counter()
+    rc = qpa_main(bench_args(a.runs, a.precision, 2))
+    warm = time.perf_counter() - t0
+    if rc:
+        sys.exit(f"profile_update: the warm-up call exited {rc}")
+    small, wall_lo = traced(qpa_main, bench_args(a.runs, a.precision, lo))
+    large, wall_hi = traced(qpa_main, bench_args(a.runs, a.precision, hi))
+    n = hi - lo
+    rows = []
+    for name in set(small) | set(large):
+        c = large.get(name, [0, 0.0])[0] - small.get(name, [0, 0.0])[0]
+        t = large.get(name, [0, 0.0])[1] - small.get(name, [0, 0.0])[1]
+        if c or abs(t) > 1.0:
+            rows.append((name, c / n, t / n))
+    rows.sort(key=lambda r: -r[2])
+    total = sum(r[2] for r in rows)
+    launches = sum(r[1] for r in rows)
+    graph = os.environ.get("QPA_CUDA_GRAPH", "1") != "0"
+    fused = {"0": "as burn ops", "kernel": "one kernel after the product"}.get(os.environ.get("QPA_FUSED_RELU", "lt"), "in the product's epilogue")
+    lines = [
+        f"# Kernels of one SAC update, R = {a.runs}, {a.precision} operands, paper sizes "
+        f"({'CUDA graph' if graph else 'eager'}, bias and ReLU {fused}), from CUPTI\n",
+        f"Warm-up call {warm:.1f} s; profiled calls of {lo} and {hi} updates took {wall_lo:.1f} s and {wall_hi:.1f} s "
+        f"(the profiler's own cost included). Per update, from their difference: **{launches:.1f} launches, "
+        f"{total / 1e3:.3f} ms of device time** (kernels, copies and fills; their sum, not their union).\n",
+        "| kernel | launches per update | device ms per update | share |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, c, t in rows[: a.listed]:
+        lines.append(f"| `{short(name)}` | {c:.1f} | {t / 1e3:.3f} | {100 * t / max(total, 1e-9):.1f} % |")
+    rest = rows[a.listed :]
+    if rest:
+        lines.append(
+            f"| {len(rest)} other kernels | {sum(r[1] for r in rest):.1f} | {sum(r[2] for r in rest) / 1e3:.3f} | "
+            f"{100 * sum(r[2] for r in rest) / max(total, 1e-9):.1f} % |"
+        )
+    if a.csv:
+        import csv
+
+        with open(a.csv, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["kernel", "launches_per_update", "device_ms_per_update"])
+            w.writerows((name, f"{c:.2f}", f"{t / 1e3:.5f}") for name, c, t in rows)
+    text = "\n".join(lines) + "\n"
+    with open(a.out, "w") as f:
+        f.write(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,241 @@
+//! One hidden layer's forward, `max(x · w + b, 0)`, as one cuBLASLt call: the product with the bias and
+//! the ReLU applied in the GEMM's epilogue (`CUBLASLT_EPILOGUE_RELU_BIAS`), so the `[S, M, N]` product is
+//! written once, already activated, instead of written, read back, biased, rectified and written again.
+//!
+//! The call's operands are [`super::plan::gemm`]'s (the row-major product as cuBLAS's column-major one,
+//! operands swapped): the bias is a vector of cuBLAS's `m` = the product's `N`, added to every column of the
+//! column-major result, i.e. to every row of the row-major one, with one bias per slot
+//! (`CUBLASLT_MATMUL_DESC_BIAS_BATCH_STRIDE`). The epilogue computes `max(acc + b, 0)` in f32 (acc the f32
+//! accumulator), the same as `relu(x·w + b)` with the product rounded to f32 first, up to that one rounding.
+//! Descriptors and the heuristic's algorithm are made once per shape and kept for the thread (a captured
+//! graph keeps the call's arguments; the bias address is set on the descriptor at each call).
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::ffi::c_void;
+
+use burn::tensor::DType;
+use cudarc::cublaslt::sys as lt;
+use cudarc::driver::sys as cu;
+
+use super::plan::Gemm;
+
+/// The workspace of each thread's cuBLASLt handle (as cuBLAS's: 32 MiB).
+const WORKSPACE_BYTES: usize = 32 << 20;
+
+/// What one shape's call is made of, kept between calls.
+struct Plan {
+    desc: lt::cublasLtMatmulDesc_t,
+    a: lt::cublasLtMatrixLayout_t,
+    b: lt::cublasLtMatrixLayout_t,
+    c: lt::cublasLtMatrixLayout_t,
+    algo: lt::cublasLtMatmulAlgo_t,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct Key {
+    ctx: usize,
+    call: Gemm,
+    dtype: u8,
+    tf32: bool,
+    bias_stride: usize,
+}
+
+thread_local! {
+    /// This thread's cuBLASLt handles and workspaces, one per CUDA context (never destroyed, as cuBLAS's).
+    static HANDLES: RefCell<Vec<(usize, usize, u64)>> = const { RefCell::new(Vec::new()) };
+    static PLANS: RefCell<HashMap<Key, Plan>> = RefCell::new(HashMap::new());
+}
+
+fn check(status: lt::cublasStatus_t, what: &str) -> Result<(), String> {
+    if status == lt::cublasStatus_t::CUBLAS_STATUS_SUCCESS { Ok(()) } else { Err(format!("{what}: {status:?}")) }
+}
+
+/// Set attribute `attr` of a descriptor to `value` (any plain value: its bytes are what cuBLASLt reads).
+///
+/// # Safety
+/// `desc` is a live matmul descriptor and `T` the attribute's documented type.
+unsafe fn set_desc<T>(desc: lt::cublasLtMatmulDesc_t, attr: lt::cublasLtMatmulDescAttributes_t, value: &T) -> Result<(), String> {
+    // SAFETY: as the function's contract says; `value` lives for the call.
+    check(
+        unsafe { lt::cublasLtMatmulDescSetAttribute(desc, attr, (value as *const T).cast(), size_of::<T>()) },
+        "cublasLtMatmulDescSetAttribute",
+    )
+}
+
+/// A column-major `rows × cols` layout of `ty`, leading dimension `ld`, `batch` matrices `stride` apart.
+fn layout(
+    ty: lt::cudaDataType,
+    rows: usize,
+    cols: usize,
+    ld: usize,
+    batch: usize,
+    stride: usize,
+) -> Result<lt::cublasLtMatrixLayout_t, String> {
+    let mut l: lt::cublasLtMatrixLayout_t = std::ptr::null_mut();
+    // SAFETY: `l` receives the new layout.
+    check(unsafe { lt::cublasLtMatrixLayoutCreate(&mut l, ty, rows as u64, cols as u64, ld as i64) }, "cublasLtMatrixLayoutCreate")?;
+    let count = i32::try_from(batch).map_err(|_| format!("{batch} slots are past cuBLASLt's 32-bit batch count"))?;
+    let offset = stride as i64;
+    // SAFETY: `l` is live; the batch count is an int32 and the offset an int64, as documented.
+    unsafe {
+        check(
+            lt::cublasLtMatrixLayoutSetAttribute(
+                l,
+                lt::cublasLtMatrixLayoutAttribute_t::CUBLASLT_MATRIX_LAYOUT_BATCH_COUNT,
+                (&count as *const i32).cast(),
+                4,
+            ),
+            "cublasLtMatrixLayoutSetAttribute (batch count)",
+        )?;
+        check(
+            lt::cublasLtMatrixLayoutSetAttribute(
+                l,
+                lt::cublasLtMatrixLayoutAttribute_t::CUBLASLT_MATRIX_LAYOUT_STRIDED_BATCH_OFFSET,
+                (&offset as *const i64).cast(),
+                8,
+            ),
+            "cublasLtMatrixLayoutSetAttribute (batch offset)",
+        )?;
+    }
+    Ok(l)
+}
+
+/// The descriptors and algorithm of `call` with the bias-and-ReLU epilogue.
+fn plan(handle: lt::cublasLtHandle_t, call: &Gemm, dtype: DType, tf32: bool, bias_stride: usize) -> Result<Plan, String> {
+    use lt::cudaDataType::{CUDA_R_16BF, CUDA_R_16F, CUDA_R_32F};
+    let ty = match dtype {
+        DType::F32 => CUDA_R_32F,
+        DType::BF16 => CUDA_R_16BF,
+        DType::F16 => CUDA_R_16F,
+        other => return Err(format!("no cuBLASLt operand type for {other:?} (f32, bf16 or f16)")),
+    };
+    let compute = if tf32 && dtype == DType::F32 {
+        lt::cublasComputeType_t::CUBLAS_COMPUTE_32F_FAST_TF32
+    } else {
+        lt::cublasComputeType_t::CUBLAS_COMPUTE_32F
+    };
+    let mut desc: lt::cublasLtMatmulDesc_t = std::ptr::null_mut();
+    // SAFETY: `desc` receives the new descriptor.
+    check(unsafe { lt::cublasLtMatmulDescCreate(&mut desc, compute, CUDA_R_32F) }, "cublasLtMatmulDescCreate")?;
+    use lt::cublasLtMatmulDescAttributes_t as A;
+    let op = |t: bool| -> i32 { i32::from(t) }; // CUBLAS_OP_N = 0, CUBLAS_OP_T = 1
+    let bias_stride = bias_stride as i64;
+    // SAFETY: `desc` is live; each value has its attribute's type (cublasOperation_t and cudaDataType_t are
+    // 32-bit enums, the epilogue a 32-bit enum, the bias batch stride an int64).
+    unsafe {
+        set_desc(desc, A::CUBLASLT_MATMUL_DESC_TRANSA, &op(call.trans_x))?;
+        set_desc(desc, A::CUBLASLT_MATMUL_DESC_TRANSB, &op(call.trans_y))?;
+        set_desc(desc, A::CUBLASLT_MATMUL_DESC_EPILOGUE, &lt::cublasLtEpilogue_t::CUBLASLT_EPILOGUE_RELU_BIAS)?;
+        set_desc(desc, A::CUBLASLT_MATMUL_DESC_BIAS_DATA_TYPE, &(CUDA_R_32F as i32))?;
+        set_desc(desc, A::CUBLASLT_MATMUL_DESC_BIAS_BATCH_STRIDE, &bias_stride)?;
+    }
+    let (ra, ca) = if call.trans_x { (call.k, call.m) } else { (call.m, call.k) };
+    let (rb, cb) = if call.trans_y { (call.n, call.k) } else { (call.k, call.n) };
+    let a = layout(ty, ra, ca, call.ld_x, call.batch, call.stride_x)?;
+    let b = layout(ty, rb, cb, call.ld_y, call.batch, call.stride_y)?;
+    let c = layout(CUDA_R_32F, call.m, call.n, call.ld_c, call.batch, call.stride_c)?;
+    let mut pref: lt::cublasLtMatmulPreference_t = std::ptr::null_mut();
+    let ws = WORKSPACE_BYTES as u64;
+    let mut found: lt::cublasLtMatmulHeuristicResult_t = unsafe { std::mem::zeroed() };
+    let mut count = 0i32;
+    // SAFETY: `pref` receives the preference; every descriptor is live; `found` has room for one result.
+    unsafe {
+        check(lt::cublasLtMatmulPreferenceCreate(&mut pref), "cublasLtMatmulPreferenceCreate")?;
+        check(
+            lt::cublasLtMatmulPreferenceSetAttribute(
+                pref,
+                lt::cublasLtMatmulPreferenceAttributes_t::CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES,
+                (&ws as *const u64).cast(),
+                8,
+            ),
+            "cublasLtMatmulPreferenceSetAttribute",
+        )?;
+        let status = lt::cublasLtMatmulAlgoGetHeuristic(handle, desc, a, b, c, c, pref, 1, &mut found, &mut count);
+        lt::cublasLtMatmulPreferenceDestroy(pref);
+        check(status, "cublasLtMatmulAlgoGetHeuristic")?;
+    }
+    if count == 0 {
+        return Err(format!("cuBLASLt has no algorithm for {call:?} ({dtype:?}, bias and ReLU epilogue)"));
+    }
+    Ok(Plan { desc, a, b, c, algo: found.algo })
+}
+
+/// Enqueue `c = max(op_x(X) · op_y(Y) + bias, 0)` on `stream` (cuBLAS's column-major terms, see
+/// [`Gemm`]): `X` at `x`, `Y` at `y` (both `dtype`), the f32 result at `c`, the f32 bias of each slot at
+/// `bias + slot · bias_stride` (elements).
+#[allow(clippy::too_many_arguments)]
+pub fn relu_bias(
+    call: &Gemm,
+    x: u64,
+    y: u64,
+    c: u64,
+    bias: u64,
+    bias_stride: usize,
+    dtype: DType,
+    tf32: bool,
+    stream: cu::CUstream,
+) -> Result<(), String> {
+    let mut ctx: cu::CUcontext = std::ptr::null_mut();
+    // SAFETY: `stream` is one of cubecl's live streams, and `ctx` a place for the answer.
+    unsafe { cu::cuStreamGetCtx(stream, &mut ctx) }.result().map_err(|e| format!("cuStreamGetCtx: {e}"))?;
+    // SAFETY: `ctx` is the stream's live context; making it current on this thread changes no other thread's.
+    unsafe { cu::cuCtxSetCurrent(ctx) }.result().map_err(|e| format!("cuCtxSetCurrent: {e}"))?;
+    let (handle, workspace) = HANDLES.with_borrow_mut(|handles| -> Result<(lt::cublasLtHandle_t, u64), String> {
+        if let Some(&(_, h, w)) = handles.iter().find(|(c, _, _)| *c == ctx as usize) {
+            return Ok((h as lt::cublasLtHandle_t, w));
+        }
+        let mut h: lt::cublasLtHandle_t = std::ptr::null_mut();
+        // SAFETY: `h` receives the new handle.
+        check(unsafe { lt::cublasLtCreate(&mut h) }, "cublasLtCreate")?;
+        let mut w: cu::CUdeviceptr = 0;
+        // SAFETY: the context is current (above); `w` receives the allocation's address.
+        unsafe { cu::cuMemAlloc_v2(&mut w, WORKSPACE_BYTES) }.result().map_err(|e| format!("cuMemAlloc (cuBLASLt workspace): {e}"))?;
+        handles.push((ctx as usize, h as usize, w));
+        Ok((h, w))
+    })?;
+    let key = Key { ctx: ctx as usize, call: *call, dtype: dtype_code(dtype), tf32, bias_stride };
+    PLANS.with_borrow_mut(|plans| -> Result<(), String> {
+        if !plans.contains_key(&key) {
+            plans.insert(key, plan(handle, call, dtype, tf32, bias_stride)?);
+        }
+        let p = &plans[&key];
+        let (alpha, beta) = (1f32, 0f32);
+        // SAFETY: the descriptor is live and the bias pointer attribute a device address; `x`, `y`, `c` and
+        // `bias` are live buffers of this context held by the caller, sized for `call` (its dims come from the
+        // same tensors' shapes and strides); the workspace is this handle's own, used on one stream at a time.
+        unsafe {
+            set_desc(p.desc, lt::cublasLtMatmulDescAttributes_t::CUBLASLT_MATMUL_DESC_BIAS_POINTER, &bias)?;
+            check(
+                lt::cublasLtMatmul(
+                    handle,
+                    p.desc,
+                    (&alpha as *const f32).cast::<c_void>(),
+                    x as *const c_void,
+                    p.a,
+                    y as *const c_void,
+                    p.b,
+                    (&beta as *const f32).cast::<c_void>(),
+                    c as *const c_void,
+                    p.c,
+                    c as *mut c_void,
+                    p.c,
+                    &p.algo,
+                    workspace as *mut c_void,
+                    WORKSPACE_BYTES,
+                    stream as lt::cudaStream_t,
+                ),
+                "cublasLtMatmul",
+            )
+        }
+    })
+}
+
+fn dtype_code(d: DType) -> u8 {
+    match d {
+        DType::F32 => 0,
+        DType::BF16 => 1,
+        DType::F16 => 2,
+        _ => 255,
+    }
+}

@@ -1,0 +1,218 @@
+//! A hidden layer's bias and ReLU in one kernel, and its backward in one more: `h = max(z + b, 0)` for a
+//! product `z` `[S, M, N]` and a bias `b` `[S, 1, N]`, differentiable in both.
+//!
+//! burn writes the same as a broadcast add, then ReLU as a comparison into a byte mask and a masked fill;
+//! its backward is another comparison and masked fill. On CUDA those ran as separate launches between the
+//! cuBLAS products (a custom op ends a fusion block): in the paper-size SAC update at R = 15 on an H100 the
+//! comparisons and fills alone were 0.77 ms of 7.0 ms of device time, each reading and writing a full
+//! `[2R, 1024, 1024]` activation (`bench/results/2026-12-24-h100-update-kernels.md`). Here the forward reads
+//! `z` and `b` and writes `h`; the backward reads `h` and `∂L/∂h` and writes `∂L/∂z`, whose sum over the
+//! rows is `∂L/∂b` (burn's reduction).
+//!
+//! Both kernels zero where burn's ops zero (`<= 0`, so a NaN passes as it does there), and `z + b` is the
+//! same single f32 addition: values and gradients are bit for bit those of the generic ops.
+
+use burn::backend::autodiff::Autodiff;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::{Backend, Dispatch, backend_extension, tensor::FloatTensor};
+use burn::tensor::{DType, Shape, Tensor};
+use burn_cubecl::CubeBackend;
+use burn_cubecl::ops::numeric::empty_device_contiguous_dtype;
+use burn_cubecl::tensor::CubeTensor;
+use cubecl::{CubeDim, calculate_cube_count_elemwise};
+
+/// `max(z + b, 0)`: `z` `[S, M, N]` f32, `b` `[S, 1, N]` f32; differentiable in both where they are.
+///
+/// # Panics
+/// When the shapes disagree, or (on the device) a tensor is not f32.
+pub fn bias_relu(z: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
+    let ([s, _, n], [sb, one, nb]) = (z.dims(), b.dims());
+    assert!(sb == s && one == 1 && nb == n, "bias_relu: z {:?} and a bias [S, 1, N] {:?}", z.dims(), b.dims());
+    Tensor::from_dispatch(<Dispatch as BiasReluOps>::bias_relu(z.into_dispatch(), b.into_dispatch()))
+}
+
+#[backend_extension(Cube, Fusion, Autodiff)]
+pub trait BiasReluOps: Backend {
+    /// `max(z + b, 0)`, as [`bias_relu`] says.
+    #[fusion(dtype = DType::F32, shape = z.clone())]
+    fn bias_relu(z: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+#[backend_extension(Cube, Fusion)]
+pub trait ReluGradOps: Backend {
+    /// `∂L/∂z = 0` where `h <= 0`, else `∂L/∂h` (`h` the forward's output, one shape with `dh`).
+    #[fusion(dtype = DType::F32, shape = h.clone())]
+    fn relu_grad(h: FloatTensor<Self>, dh: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+#[derive(Debug)]
+struct BiasReluBackward;
+
+impl<B: BiasReluOps + ReluGradOps> Backward<B, 2> for BiasReluBackward {
+    /// The forward's output `h`.
+    type State = FloatTensor<B>;
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [z_node, b_node] = ops.parents;
+        let dz = B::relu_grad(ops.state, grads.consume::<B>(&ops.node));
+        if let Some(node) = b_node {
+            grads.register::<B>(node.id, B::float_sum_dim(dz.clone(), 1));
+        }
+        if let Some(node) = z_node {
+            grads.register::<B>(node.id, dz);
+        }
+    }
+}
+
+impl<B: BiasReluOps + ReluGradOps, C: CheckpointStrategy> BiasReluOps for Autodiff<B, C> {
+    fn bias_relu(z: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self> {
+        // (the output is kept for the backward's mask, not recomputed: it is what the next product reads anyway)
+        match BiasReluBackward.prepare::<C>([z.node(), b.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let h = B::bias_relu(z.into_primitive(), b.into_primitive());
+                prep.finish(h.clone(), h)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::bias_relu(z.into_primitive(), b.into_primitive())),
+        }
+    }
+}
+
+/// `t` with a unit innermost stride (any other layout is addressed through its strides), else a contiguous copy.
+fn readable(t: CubeTensor, what: &str) -> CubeTensor {
+    assert_eq!(t.dtype, DType::F32, "{what}: an f32 tensor");
+    let (shape, strides) = (t.meta.shape(), t.meta.strides());
+    let unit = shape[shape.len() - 1] == 1 || strides[strides.len() - 1] == 1;
+    if unit && !t.meta.is_tiled() { t } else { burn_cubecl::kernel::into_contiguous(t) }
+}
+
+/// Vectors of the widest size that divides the rows (`n` elements) and every outer stride of `tensors`.
+fn geometry(tensors: &[&CubeTensor], n: usize) -> (usize, usize, CubeDim, cubecl::CubeCount) {
+    let first = tensors[0];
+    let total = first.meta.shape().num_elements();
+    let fits = |v: usize| {
+        n % v == 0
+            && tensors.iter().all(|t| {
+                let st = t.meta.strides();
+                st[..st.len() - 1].iter().all(|&s| s % v == 0)
+            })
+    };
+    let client = &first.client;
+    let vector_size = client.io_optimized_vector_sizes(4).filter(|&v| fits(v)).max().unwrap_or(1);
+    let units = total / vector_size;
+    let cube_dim = CubeDim::new(client, units);
+    let cube_count = calculate_cube_count_elemwise(client, units, cube_dim);
+    (vector_size, units, cube_dim, cube_count)
+}
+
+impl BiasReluOps for CubeBackend {
+    fn bias_relu(z: CubeTensor, b: CubeTensor) -> CubeTensor {
+        let (z, b) = (readable(z, "bias_relu z"), readable(b, "bias_relu bias"));
+        let shape = z.meta.shape().clone();
+        let n = shape[2];
+        let h = empty_device_contiguous_dtype(z.client.clone(), z.device.clone(), Shape::new([shape[0], shape[1], n]), DType::F32);
+        if shape.num_elements() == 0 {
+            return h;
+        }
+        let (vector_size, units, cube_dim, cube_count) = geometry(&[&z, &b, &h], n);
+        kernel::bias_relu_kernel::launch(
+            &h.client.clone(),
+            cube_count,
+            cube_dim,
+            vector_size,
+            z.into_tensor_arg(),
+            b.into_tensor_arg(),
+            h.clone().into_tensor_arg(),
+            units,
+        );
+        h
+    }
+}
+
+impl ReluGradOps for CubeBackend {
+    fn relu_grad(h: CubeTensor, dh: CubeTensor) -> CubeTensor {
+        let (h, dh) = (readable(h, "relu_grad h"), readable(dh, "relu_grad dh"));
+        let shape = h.meta.shape().clone();
+        assert_eq!(&shape, dh.meta.shape(), "relu_grad: h and dh share one shape");
+        let n = shape[shape.len() - 1];
+        let dz = empty_device_contiguous_dtype(h.client.clone(), h.device.clone(), shape.clone(), DType::F32);
+        if shape.num_elements() == 0 {
+            return dz;
+        }
+        let (vector_size, units, cube_dim, cube_count) = geometry(&[&h, &dh, &dz], n);
+        kernel::relu_grad_kernel::launch(
+            &dz.client.clone(),
+            cube_count,
+            cube_dim,
+            vector_size,
+            h.into_tensor_arg(),
+            dh.into_tensor_arg(),
+            dz.clone().into_tensor_arg(),
+            units,
+        );
+        dz
+    }
+}
+
+mod kernel {
+    use cubecl::prelude::*;
+
+    /// Where vector `i` of the row-major order lies in `t`'s own layout (its strides, in vectors).
+    macro_rules! offset_of {
+        ($name:ident, $($reference:tt)+) => {
+            #[cube]
+            fn $name<N: Size>(t: $($reference)+ Tensor<Vector<f32, N>>, i: usize) -> usize {
+                let rank = t.rank();
+                let mut rest = i * t.vector_size();
+                let mut offset = 0;
+                for k in 0..rank {
+                    let d = rank - k - 1;
+                    let n = t.shape(d);
+                    offset += (rest % n) * t.stride(d);
+                    rest /= n;
+                }
+                offset / t.vector_size()
+            }
+        };
+    }
+    offset_of!(at, &);
+    offset_of!(at_mut, &mut);
+
+    /// `h = max(z + b, 0)`, `b` broadcast over the rows of each slot (0 where `z + b <= 0`, as burn's `relu`:
+    /// a NaN stays NaN).
+    #[cube(launch)]
+    pub fn bias_relu_kernel<N: Size>(z: &Tensor<Vector<f32, N>>, b: &Tensor<Vector<f32, N>>, h: &mut Tensor<Vector<f32, N>>, units: usize) {
+        let i = ABSOLUTE_POS;
+        if i >= units {
+            terminate!();
+        }
+        let e = i * z.vector_size();
+        let (m, n) = (z.shape(1), z.shape(2));
+        let slot = e / (m * n);
+        let col = e % n;
+        let x = z[at(z, i)] + b[(slot * b.stride(0) + col * b.stride(2)) / b.vector_size()];
+        let zero = Vector::new(0.0f32);
+        let ih = at_mut(h, i);
+        h[ih] = select_many(x.less_equal(&zero), zero, x);
+    }
+
+    /// `dz = 0` where `h <= 0`, else `dh` (burn's `relu_backward`).
+    #[cube(launch)]
+    pub fn relu_grad_kernel<N: Size>(
+        h: &Tensor<Vector<f32, N>>,
+        dh: &Tensor<Vector<f32, N>>,
+        dz: &mut Tensor<Vector<f32, N>>,
+        units: usize,
+    ) {
+        let i = ABSOLUTE_POS;
+        if i >= units {
+            terminate!();
+        }
+        let zero = Vector::new(0.0f32);
+        let y = h[at(h, i)];
+        let iz = at_mut(dz, i);
+        dz[iz] = select_many(y.less_equal(&zero), zero, dh[at(dh, i)]);
+    }
+}
