@@ -119,7 +119,7 @@ fn unit_inner_stride(t: &CubeTensor) -> bool {
 
 /// A tensor the kernels read: as it is when its innermost stride is 1 (any other layout is addressed through
 /// its strides), else a contiguous copy.
-fn readable(t: CubeTensor) -> CubeTensor {
+pub(crate) fn readable(t: CubeTensor) -> CubeTensor {
     assert_eq!(t.dtype, DType::F32, "the in-place kernels read f32 tensors");
     if unit_inner_stride(&t) && !t.meta.is_tiled() { t } else { burn_cubecl::kernel::into_contiguous(t) }
 }
@@ -128,7 +128,7 @@ fn readable(t: CubeTensor) -> CubeTensor {
 /// that divides `divides` (elements per slot, so that no vector straddles two slots), the innermost
 /// dimension (no vector straddles two rows) and every outer stride of every tensor (each vector's first
 /// element is at a multiple of its size).
-fn geometry(tensors: &[&CubeTensor], divides: usize) -> (usize, usize, CubeDim, cubecl::CubeCount) {
+pub(crate) fn geometry(tensors: &[&CubeTensor], divides: usize) -> (usize, usize, CubeDim, cubecl::CubeCount) {
     let first = tensors[0];
     let shape = first.meta.shape();
     let total = shape.num_elements();
@@ -232,25 +232,6 @@ impl InPlaceOps for CubeBackend {
 mod kernel {
     use cubecl::prelude::*;
 
-    /// `$name(t, i)`: where vector `i` of the row-major order lies in `t`'s own layout (its strides, in
-    /// vectors); the tensors of one launch share a shape, not a layout. Made for `&` and `&mut` tensors.
-    macro_rules! offset_of {
-        ($name:ident, $($reference:tt)+) => {
-            #[cube]
-            fn $name<N: Size>(t: $($reference)+ Tensor<Vector<f32, N>>, i: usize) -> usize {
-                let rank = t.rank();
-                let mut rest = i * t.vector_size();
-                let mut offset = 0;
-                for k in 0..rank {
-                    let d = rank - k - 1;
-                    let n = t.shape(d);
-                    offset += (rest % n) * t.stride(d);
-                    rest /= n;
-                }
-                offset / t.vector_size()
-            }
-        };
-    }
     offset_of!(at, &);
     offset_of!(at_mut, &mut);
 

@@ -22,7 +22,8 @@ use burn::tensor::{DType, Shape, Tensor};
 use burn_cubecl::CubeBackend;
 use burn_cubecl::ops::numeric::empty_device_contiguous_dtype;
 use burn_cubecl::tensor::CubeTensor;
-use cubecl::{CubeDim, calculate_cube_count_elemwise};
+
+use crate::inplace::{geometry, readable};
 
 /// `max(z + b, 0)`: `z` `[S, M, N]` f32, `b` `[S, 1, N]` f32; differentiable in both where they are.
 ///
@@ -80,36 +81,9 @@ impl<B: BiasReluOps + ReluGradOps, C: CheckpointStrategy> BiasReluOps for Autodi
     }
 }
 
-/// `t` with a unit innermost stride (any other layout is addressed through its strides), else a contiguous copy.
-fn readable(t: CubeTensor, what: &str) -> CubeTensor {
-    assert_eq!(t.dtype, DType::F32, "{what}: an f32 tensor");
-    let (shape, strides) = (t.meta.shape(), t.meta.strides());
-    let unit = shape[shape.len() - 1] == 1 || strides[strides.len() - 1] == 1;
-    if unit && !t.meta.is_tiled() { t } else { burn_cubecl::kernel::into_contiguous(t) }
-}
-
-/// Vectors of the widest size that divides the rows (`n` elements) and every outer stride of `tensors`.
-fn geometry(tensors: &[&CubeTensor], n: usize) -> (usize, usize, CubeDim, cubecl::CubeCount) {
-    let first = tensors[0];
-    let total = first.meta.shape().num_elements();
-    let fits = |v: usize| {
-        n % v == 0
-            && tensors.iter().all(|t| {
-                let st = t.meta.strides();
-                st[..st.len() - 1].iter().all(|&s| s % v == 0)
-            })
-    };
-    let client = &first.client;
-    let vector_size = client.io_optimized_vector_sizes(4).filter(|&v| fits(v)).max().unwrap_or(1);
-    let units = total / vector_size;
-    let cube_dim = CubeDim::new(client, units);
-    let cube_count = calculate_cube_count_elemwise(client, units, cube_dim);
-    (vector_size, units, cube_dim, cube_count)
-}
-
 impl BiasReluOps for CubeBackend {
     fn bias_relu(z: CubeTensor, b: CubeTensor) -> CubeTensor {
-        let (z, b) = (readable(z, "bias_relu z"), readable(b, "bias_relu bias"));
+        let (z, b) = (readable(z), readable(b));
         let shape = z.meta.shape().clone();
         let n = shape[2];
         let h = empty_device_contiguous_dtype(z.client.clone(), z.device.clone(), Shape::new([shape[0], shape[1], n]), DType::F32);
@@ -133,7 +107,7 @@ impl BiasReluOps for CubeBackend {
 
 impl ReluGradOps for CubeBackend {
     fn relu_grad(h: CubeTensor, dh: CubeTensor) -> CubeTensor {
-        let (h, dh) = (readable(h, "relu_grad h"), readable(dh, "relu_grad dh"));
+        let (h, dh) = (readable(h), readable(dh));
         let shape = h.meta.shape().clone();
         assert_eq!(&shape, dh.meta.shape(), "relu_grad: h and dh share one shape");
         let n = shape[shape.len() - 1];
@@ -159,24 +133,6 @@ impl ReluGradOps for CubeBackend {
 mod kernel {
     use cubecl::prelude::*;
 
-    /// Where vector `i` of the row-major order lies in `t`'s own layout (its strides, in vectors).
-    macro_rules! offset_of {
-        ($name:ident, $($reference:tt)+) => {
-            #[cube]
-            fn $name<N: Size>(t: $($reference)+ Tensor<Vector<f32, N>>, i: usize) -> usize {
-                let rank = t.rank();
-                let mut rest = i * t.vector_size();
-                let mut offset = 0;
-                for k in 0..rank {
-                    let d = rank - k - 1;
-                    let n = t.shape(d);
-                    offset += (rest % n) * t.stride(d);
-                    rest /= n;
-                }
-                offset / t.vector_size()
-            }
-        };
-    }
     offset_of!(at, &);
     offset_of!(at_mut, &mut);
 

@@ -307,11 +307,7 @@ impl CublasOps for CubeBackend {
             return CubeBackend::float_zeros(Shape::new(out_dims), &a.device, FloatDType::F32);
         }
         let out = empty_device_contiguous_dtype(a.client.clone(), a.device.clone(), Shape::new(out_dims), DType::F32);
-        let st = out.meta.strides();
-        assert!(n == 1 || st[2] == 1, "a contiguous output has unit column stride: {st:?}");
-        let ld_c = if m == 1 { n } else { st[1] };
-        let stride_c = if s == 1 { m * n } else { st[0] };
-        let call = plan::gemm(&la, &lb, trans_a, trans_b, ld_c, stride_c);
+        let call = gemm_call(&la, &lb, &out, trans_a, trans_b);
         // Each blocks until the device thread has run everything submitted before it; the output's answer
         // carries the stream those ran on (see the module docs).
         let client = out.client.clone();

@@ -113,6 +113,7 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
     let x_max = fig.curves.iter().flat_map(|c| c.points.iter().map(|p| p.x)).chain(fig.vlines.iter().copied()).fold(1.0, f64::max);
     let (y0, y1) = y_range(fig);
     let (y1, legend_at) = legend_layout(fig, x_max * 1.02, (y0, y1));
+    let legend_font = legend_font_px(fig);
     let mut chart = ChartBuilder::on(&root)
         .caption(&fig.title, ("sans-serif", 28))
         .margin(20)
@@ -179,11 +180,25 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
         .position(legend_at)
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK.mix(0.3))
-        .label_font(("sans-serif", 18))
+        .label_font(("sans-serif", legend_font))
         .draw()
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
+}
+
+/// The legend's font size: 18 px, or smaller (down to 10) where the longest label would not fit the plotting
+/// area's width at 18 (a sweep's labels name every setting that differs: their line samples, drawn left
+/// of the text, fell off the plot's left edge).
+fn legend_font_px(fig: &Figure) -> u32 {
+    let area_w = (SIZE.0 - 2 * 20 - 90) as f64;
+    // ~10 px a character at 18 px, and 64 px for the sample and margins
+    let width_at_18 = 64.0 + 10.0 * legend_longest(fig) as f64;
+    if width_at_18 <= area_w { 18 } else { ((18.0 * (area_w - 64.0) / (width_at_18 - 64.0)).floor() as u32).clamp(10, 18) }
+}
+
+fn legend_longest(fig: &Figure) -> usize {
+    fig.curves.iter().map(|c| c.label.chars().count()).chain([fig.vline_label.chars().count()]).max().unwrap_or(0)
 }
 
 /// Where the legend goes, and the top of the y range that leaves room for it: the emptiest corner (see
@@ -191,11 +206,13 @@ pub fn draw(fig: &Figure, path: &Path) -> Result<()> {
 /// legend's height and the legend sits in the room made above the curves.
 fn legend_layout(fig: &Figure, x_max: f64, (y0, y1): (f64, f64)) -> (f64, SeriesLabelPosition) {
     let entries = fig.curves.len() + usize::from(!fig.vlines.is_empty() && !fig.vline_label.is_empty());
-    let longest = fig.curves.iter().map(|c| c.label.chars().count()).chain([fig.vline_label.chars().count()]).max().unwrap_or(0);
+    let longest = legend_longest(fig);
     // the plotting area of `draw`'s layout (SIZE less margins, axis labels and caption), and plotters'
-    // legend at 18 px: ~10 px a character, a 24 px sample and margins across, ~24 px an entry down
+    // legend at 18 px: ~10 px a character, a 24 px sample and margins across, ~24 px an entry down (all
+    // scaled with a smaller font)
     let (area_w, area_h) = ((SIZE.0 - 2 * 20 - 90) as f64, (SIZE.1 - 2 * 20 - 60 - 40) as f64);
-    let size = (((64 + 10 * longest) as f64 / area_w).min(1.0), ((12 + 24 * entries) as f64 / area_h).min(0.9));
+    let f = legend_font_px(fig) as f64 / 18.0;
+    let size = (((64.0 + 10.0 * f * longest as f64) / area_w).min(1.0), ((12.0 + 24.0 * f * entries as f64) / area_h).min(0.9));
     let (covered, at) = legend_corner(fig, (0.0, x_max), (y0, y1), size);
     if covered == 0 {
         return (y1, at);
@@ -314,6 +331,19 @@ mod tests {
         // nothing moves where a corner is free
         let rising = figure(vec![(0..=10).map(|i| (i as f64 * 10.0, i as f64 * 10.0)).collect()]);
         assert_eq!(legend_layout(&rising, 100.0, (0.0, 100.0)).0, 100.0);
+    }
+
+    #[test]
+    fn a_legend_of_long_labels_shrinks_its_font_to_fit_the_plot() {
+        let mut fig = figure(vec![vec![(0.0, 0.0), (100.0, 100.0)]]);
+        fig.curves[0].label = "PEBBLE (uniform)".into();
+        assert_eq!(legend_font_px(&fig), 18);
+        // a sweep's label naming four settings: 101 characters, ~1,074 px at 18 px against an 830 px area
+        fig.curves[0].label = "QPA qpa.policy_aligned_episodes=10 query.buffer_episodes=30 run.seed_steps=1000 run.total_steps=6500".into();
+        let px = legend_font_px(&fig);
+        assert!(px < 18 && px >= 10, "{px}");
+        let area_w = (SIZE.0 - 2 * 20 - 90) as f64;
+        assert!(64.0 + 10.0 * px as f64 / 18.0 * fig.curves[0].label.chars().count() as f64 <= area_w);
     }
 
     #[test]
