@@ -5,15 +5,9 @@
 set -euo pipefail
 qpa=${1:?the qpa binary}; out=${2:?the output folder}; shift 2
 cd "$(dirname "$0")/../.."
+source results/arm.sh
 pebble=(--quiet --config configs/nav2d_paper_pebble.toml --set 'sweep.query.method=["policy_aligned"]')
 qpa_arm=(--quiet --config configs/nav2d_paper_qpa.toml)
-arm() {
-  local name=$1; shift
-  [ -f "$out/$name/done" ] && return 0
-  mkdir -p "$out/$name"
-  /usr/bin/time -f "%e s" -o "$out/$name/time.txt" "$qpa" train "${base[@]}" "$@" --out "$out/$name" > "$out/$name/log.txt" 2>&1
-  touch "$out/$name/done"
-}
 arms=("$@")
 [ ${#arms[@]} -gt 0 ] || arms=(hybrid single_model qpa_trainer query_buffer_10 pebble_policy_aligned qpa minibatches qpa_minibatches \
   ties_equal ties_skip qpa_ties_equal)

@@ -6,15 +6,9 @@
 set -euo pipefail
 qpa=${1:?the qpa binary}; out=${2:?the output folder}; shift 2
 cd "$(dirname "$0")/../.."
+source results/arm.sh
 uniform=(--quiet --config configs/nav2d_paper_pebble.toml --set 'sweep.query.method=["uniform"]')
 qpa_arm=(--quiet --config configs/nav2d_paper_qpa.toml)
-arm() {
-  local name=$1; shift
-  [ -f "$out/$name/done" ] && return 0
-  rm -rf "${out:?}/$name" && mkdir -p "$out/$name"
-  /usr/bin/time -f "%e s" -o "$out/$name/time.txt" "$qpa" train "${base[@]}" "$@" --out "$out/$name" > "$out/$name/log.txt" 2>&1
-  touch "$out/$name/done"
-}
 # 3,000 random steps before the first query instead of 1,000, the eight sessions still inside the run
 # (every 500 steps from step 3,501; 1,500 steps after the last)
 seed3000=(--set run.seed_steps=3000 --set run.total_steps=8500)
