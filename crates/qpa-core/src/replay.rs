@@ -13,6 +13,13 @@ use crate::rng::Rng;
 
 mod stored;
 
+/// Rows a minibatch has at least where [`ReplayBuffer::gather`] fills the runs on several threads.
+const PARALLEL_GATHER_ROWS: usize = 4096;
+
+/// One run's share of a minibatch being filled: obs, next_obs, act, reward, not_done and (where the buffer
+/// keeps bonuses) bonus.
+type RunRows<'a> = (&'a mut [f32], &'a mut [f32], &'a mut [f32], &'a mut [f32], &'a mut [f32], Option<&'a mut [f32]>);
+
 /// A minibatch for all runs, flattened as `[runs, batch, dim]` row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Batch {
@@ -160,30 +167,60 @@ impl ReplayBuffer {
         assert_eq!(indices.len(), self.runs);
         let batch = indices[0].len();
         let (o, a) = (self.obs_dim, self.act_dim);
+        let bonus = !self.bonus.is_empty();
+        let n = self.runs * batch;
         let mut out = Batch {
             runs: self.runs,
             batch,
-            obs: Vec::with_capacity(self.runs * batch * o),
-            act: Vec::with_capacity(self.runs * batch * a),
-            reward: Vec::with_capacity(self.runs * batch),
-            next_obs: Vec::with_capacity(self.runs * batch * o),
-            not_done: Vec::with_capacity(self.runs * batch),
-            bonus: Vec::with_capacity(if self.bonus.is_empty() { 0 } else { self.runs * batch }),
+            obs: vec![0.0; n * o],
+            act: vec![0.0; n * a],
+            reward: vec![0.0; n],
+            next_obs: vec![0.0; n * o],
+            not_done: vec![0.0; n],
+            bonus: vec![0.0; if bonus { n } else { 0 }],
         };
         for (r, idx) in indices.iter().enumerate() {
             assert_eq!(idx.len(), batch, "every run draws the same batch size");
-            for &i in idx {
-                assert!(i < self.len[r], "index {i} beyond run {r}'s {} transitions", self.len[r]);
+            if let Some(&i) = idx.iter().find(|&&i| i >= self.len[r]) {
+                panic!("index {i} beyond run {r}'s {} transitions", self.len[r]);
+            }
+        }
+        if n == 0 {
+            return out;
+        }
+        // one run's rows: its share of every output, filled from its own indices
+        let fill = |r: usize, (obs, next_obs, act, reward, not_done, mut bonus_out): RunRows| {
+            for (j, &i) in indices[r].iter().enumerate() {
                 let slot = r * self.capacity + i;
-                out.obs.extend_from_slice(&self.obs[slot * o..(slot + 1) * o]);
-                out.next_obs.extend_from_slice(&self.next_obs[slot * o..(slot + 1) * o]);
-                out.act.extend_from_slice(&self.act[slot * a..(slot + 1) * a]);
-                out.reward.push(self.reward[slot]);
-                out.not_done.push(self.not_done[slot]);
-                if !self.bonus.is_empty() {
-                    out.bonus.push(self.bonus[slot]);
+                obs[j * o..(j + 1) * o].copy_from_slice(&self.obs[slot * o..(slot + 1) * o]);
+                next_obs[j * o..(j + 1) * o].copy_from_slice(&self.next_obs[slot * o..(slot + 1) * o]);
+                act[j * a..(j + 1) * a].copy_from_slice(&self.act[slot * a..(slot + 1) * a]);
+                reward[j] = self.reward[slot];
+                not_done[j] = self.not_done[slot];
+                if let Some(b) = bonus_out.as_deref_mut() {
+                    b[j] = self.bonus[slot];
                 }
             }
+        };
+        let bonus_rows: Vec<Option<&mut [f32]>> =
+            if bonus { out.bonus.chunks_mut(batch).map(Some).collect() } else { (0..self.runs).map(|_| None).collect() };
+        let rows: Vec<RunRows> = out
+            .obs
+            .chunks_mut(batch * o)
+            .zip(out.next_obs.chunks_mut(batch * o))
+            .zip(out.act.chunks_mut(batch * a))
+            .zip(out.reward.chunks_mut(batch))
+            .zip(out.not_done.chunks_mut(batch))
+            .zip(bonus_rows)
+            .map(|(((((obs, next_obs), act), reward), not_done), bonus)| (obs, next_obs, act, reward, not_done, bonus))
+            .collect();
+        // (a paper-size minibatch of 15 runs is 15,360 rows of scattered reads from buffers of up to 10^6
+        // transitions a run: one thread a run where there are several runs and rows enough to share out)
+        if self.runs > 1 && n >= PARALLEL_GATHER_ROWS {
+            use rayon::prelude::*;
+            rows.into_par_iter().enumerate().for_each(|(r, rows)| fill(r, rows));
+        } else {
+            rows.into_iter().enumerate().for_each(|(r, rows)| fill(r, rows));
         }
         out
     }
@@ -288,6 +325,28 @@ mod tests {
         let plain = batch.reward.clone();
         batch.add_bonus(0.5);
         assert_eq!(batch.reward, vec![plain[0] + 5.0, plain[1] + 1.0]);
+    }
+
+    #[test]
+    fn a_minibatch_filled_on_several_threads_holds_each_runs_rows_in_draw_order() {
+        // 3 runs x 2,048 rows: past the rows where the runs are filled in parallel
+        let b = filled(3, 64, 50);
+        let mut rngs: Vec<Rng> = (0..3).map(|s| stream(s, Stream::Replay, 0)).collect();
+        let batch = b.sample(2048, &mut rngs);
+        assert!(3 * 2048 >= PARALLEL_GATHER_ROWS);
+        let mut again: Vec<Rng> = (0..3).map(|s| stream(s, Stream::Replay, 0)).collect();
+        for r in 0..3 {
+            let idx = b.uniform_indices(r, 2048, &mut again[r]);
+            for (j, &i) in idx.iter().enumerate() {
+                let row = r * 2048 + j;
+                let slot = r * b.capacity + i;
+                assert_eq!(batch.obs[row * 2..row * 2 + 2], b.obs[slot * 2..slot * 2 + 2]);
+                assert_eq!(batch.next_obs[row * 2..row * 2 + 2], b.next_obs[slot * 2..slot * 2 + 2]);
+                assert_eq!(batch.act[row], b.act[slot]);
+                assert_eq!((batch.reward[row], batch.not_done[row]), (b.reward[slot], b.not_done[slot]));
+            }
+        }
+        assert!(batch.bonus.is_empty());
     }
 
     #[test]
