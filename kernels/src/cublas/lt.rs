@@ -176,11 +176,7 @@ pub fn relu_bias(
     tf32: bool,
     stream: cu::CUstream,
 ) -> Result<(), String> {
-    let mut ctx: cu::CUcontext = std::ptr::null_mut();
-    // SAFETY: `stream` is one of cubecl's live streams, and `ctx` a place for the answer.
-    unsafe { cu::cuStreamGetCtx(stream, &mut ctx) }.result().map_err(|e| format!("cuStreamGetCtx: {e}"))?;
-    // SAFETY: `ctx` is the stream's live context; making it current on this thread changes no other thread's.
-    unsafe { cu::cuCtxSetCurrent(ctx) }.result().map_err(|e| format!("cuCtxSetCurrent: {e}"))?;
+    let ctx = super::make_current(stream)?;
     let (handle, workspace) = HANDLES.with_borrow_mut(|handles| -> Result<(lt::cublasLtHandle_t, u64), String> {
         if let Some(&(_, h, w)) = handles.iter().find(|(c, _, _)| *c == ctx as usize) {
             return Ok((h as lt::cublasLtHandle_t, w));

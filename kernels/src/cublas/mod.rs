@@ -415,6 +415,17 @@ fn launch(call: &plan::Gemm, x: u64, y: u64, c: u64, dtype: DType, tf32: bool, s
     })
 }
 
+/// The context of `stream` (one of cubecl's live streams), made current on this thread (a cuBLAS or cuBLASLt
+/// call runs in the current context; making it current changes no other thread's).
+pub(super) fn make_current(stream: cu::CUstream) -> Result<cu::CUcontext, String> {
+    let mut ctx: cu::CUcontext = std::ptr::null_mut();
+    // SAFETY: `stream` is live, and `ctx` a place for the answer.
+    unsafe { cu::cuStreamGetCtx(stream, &mut ctx) }.result().map_err(|e| format!("cuStreamGetCtx: {e}"))?;
+    // SAFETY: `ctx` is the stream's live context.
+    unsafe { cu::cuCtxSetCurrent(ctx) }.result().map_err(|e| format!("cuCtxSetCurrent: {e}"))?;
+    Ok(ctx)
+}
+
 /// The workspace each handle is given, in bytes: cuBLAS's recommendation for Hopper (32 MiB; the
 /// `CUBLAS_WORKSPACE_CONFIG=:4096:8` PyTorch documents for reproducible graphs).
 const WORKSPACE_BYTES: usize = 32 << 20;
@@ -433,11 +444,7 @@ thread_local! {
 /// (which `cublasSetStream` restores at every call), cuBLAS may allocate one on the stream while a CUDA
 /// graph records, and a recording holding a memory node cannot be replayed (cubecl refuses it).
 fn with_handle<R>(stream: cu::CUstream, f: impl FnOnce(cublas::cublasHandle_t) -> Result<R, String>) -> Result<R, String> {
-    let mut ctx: cu::CUcontext = std::ptr::null_mut();
-    // SAFETY: `stream` is one of cubecl's live streams, and `ctx` a place for the answer.
-    unsafe { cu::cuStreamGetCtx(stream, &mut ctx) }.result().map_err(|e| format!("cuStreamGetCtx: {e}"))?;
-    // SAFETY: `ctx` is the stream's live context; making it current on this thread changes no other thread's.
-    unsafe { cu::cuCtxSetCurrent(ctx) }.result().map_err(|e| format!("cuCtxSetCurrent: {e}"))?;
+    let ctx = make_current(stream)?;
     let (handle, workspace) = HANDLES.with_borrow_mut(|handles| -> Result<(cublas::cublasHandle_t, u64), String> {
         if let Some(&(_, h, w)) = handles.iter().find(|(c, _, _)| *c == ctx as usize) {
             return Ok((h as cublas::cublasHandle_t, w));
