@@ -29,7 +29,8 @@
 #   sac    the SAC rows alone at QPA_RUNS / QPA_PRECISION (one fresh process: ~4 min); `sac --kernels` also
 #          lists the kernels of one update at the largest R (launches, device time each, the device's idle time)
 #   profile  every kernel of one SAC update from CUPTI (cuBLAS and graph-replayed ones too): launches and device
-#          time per kernel, graph and eager (bench/profile_update.py)
+#          time per kernel, graph and eager (bench/profile_update.py); QPA_PROFILE_ITERATION=1 also one step of
+#          the iteration stage's training, and how much of the step's wall-clock the device is busy
 #   autotune  the f16 SAC row at R = 15 under cubecl's autotune levels (QPA_AUTOTUNE_LEVELS, default
 #          "minimal balanced"), a fresh process and kernel cache each (~8 min)
 #   iteration  `qpa bench --iteration` on walker_walk QPA, 15 runs on MJX: the
@@ -409,6 +410,17 @@ profile)
       --precision "$prec" --out "$OUT/update_kernels_$tag.md" --csv "$OUT/update_kernels_$tag.csv" "$@" 2>&1 \
       | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_$tag.log"
   done; done; done
+  # QPA_PROFILE_ITERATION=1: then the same for one steady step of the iteration stage's training (walker_walk
+  # QPA, 15 runs, its overrides): two trainings of 100 and 300 steady steps, at most QPA_ITERATION_S seconds
+  if [ -n "${QPA_PROFILE_ITERATION:-}" ]; then
+    for prec in ${QPA_PRECISION:-tf32}; do
+      timeout "${QPA_ITERATION_S:-420}" python bench/profile_update.py --precision "$prec" --iteration configs/walker_walk_qpa.toml \
+        --iteration-set 'sweep.query.max_feedback=[100,200,300]' --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" \
+        --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 --steps "${QPA_PROFILE_STEPS:-100,300}" \
+        --out "$OUT/step_kernels_$prec.md" --csv "$OUT/step_kernels_$prec.csv" 2>&1 \
+        | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_step_$prec.log"
+    done
+  fi
   if [ -n "${QPA_CHECK_CPU:-}" ]; then start_check "${QPA_CHECK_S:-200}"; wait "$check"; fi
   ;;
 autotune)

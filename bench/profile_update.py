@@ -8,6 +8,9 @@ difference of the two traces by `B - A`: what one update launches and how long e
 device, with the learner's set-up, the graph's recording and the bench's other rows cancelled out.
 
     python bench/profile_update.py --runs 15 --precision tf32 --out update_kernels.md [--iters 5,25]
+
+With `--iteration CONFIG` the same for a whole training step instead: two `qpa bench --iteration` trainings
+of A and B steady steps (`--steps A,B`), the difference per step, beside the step's wall-clock.
 """
 
 import argparse
@@ -26,6 +29,28 @@ def bench_args(runs: int, precision: str, iters: int) -> list[str]:
         "qpa", "bench", "--device", "cuda", "--runs", str(runs), "--iters", str(iters), "--precision", precision,
         "--no-reward", "--matmul", "256", "--row-cap-s", "600",
     ]
+
+
+def iteration_args(precision: str, steps: int, config: str, sets: list[str], out: str) -> list[str]:
+    """`qpa bench --iteration` timing `steps` steady steps of `config`'s first group (its SAC rows after it
+    at R = 1, one call each: the same in both profiled calls)."""
+    args = [
+        "qpa", "bench", "--device", "cuda", "--runs", "1", "--iters", "1", "--precision", precision, "--no-reward",
+        "--matmul", "256", "--row-cap-s", "1", "--iteration", config, "--iteration-steps", str(steps), "--out", out,
+    ]
+    for kv in sets:
+        args += ["--iteration-set", kv]
+    return args
+
+
+def iteration_step_ms(md: str) -> float:
+    """The iteration row's "per step ms (all runs)" from `qpa bench --out`'s table."""
+    with open(md) as f:
+        lines = [line for line in f if line.startswith("| ")]
+    header = [c.strip() for c in lines[0].strip("|\n").split("|")]
+    col = next(i for i, c in enumerate(header) if c.startswith("per step ms"))
+    # (the iteration's table comes first: its header, then its row; the separator starts "|-")
+    return float(lines[1].strip("|\n").split("|")[col].strip())
 
 
 def traced(run, what: list[str]) -> tuple[dict, float]:
@@ -65,13 +90,24 @@ def main() -> None:
     p.add_argument("--listed", type=int, default=30, help="kernels listed by name")
     p.add_argument("--out", required=True)
     p.add_argument("--csv", help="also every kernel's row here (kernel, launches, device ms per update)")
+    p.add_argument(
+        "--iteration",
+        metavar="CONFIG",
+        help="instead of the SAC rows: the training iteration of CONFIG's first group (qpa bench --iteration), "
+        "two profiled trainings of A and B steady steps (--steps), the device's work per step from their difference",
+    )
+    p.add_argument("--steps", default="100,300", help="with --iteration: the two --iteration-steps, A,B (B > A)")
+    p.add_argument("--iteration-set", action="append", default=[], help="with --iteration: qpa bench's --iteration-set")
     a = p.parse_args()
-    lo, hi = (int(x) for x in a.iters.split(","))
-    if hi <= lo:
-        sys.exit(f"profile_update: --iters {a.iters}: B must exceed A")
     import torch  # noqa: F401  (CUPTI through PyTorch's profiler; torch's own CUDA context stays idle)
 
     from qpa._qpa import main as qpa_main
+
+    if a.iteration:
+        return iteration(a, qpa_main)
+    lo, hi = (int(x) for x in a.iters.split(","))
+    if hi <= lo:
+        sys.exit(f"profile_update: --iters {a.iters}: B must exceed A")
 
     t0 = time.perf_counter()
     rc = qpa_main(bench_args(a.runs, a.precision, 2))
@@ -81,15 +117,7 @@ def main() -> None:
     small, wall_lo = traced(qpa_main, bench_args(a.runs, a.precision, lo))
     large, wall_hi = traced(qpa_main, bench_args(a.runs, a.precision, hi))
     n = hi - lo
-    rows = []
-    for name in set(small) | set(large):
-        c = large.get(name, [0, 0.0])[0] - small.get(name, [0, 0.0])[0]
-        t = large.get(name, [0, 0.0])[1] - small.get(name, [0, 0.0])[1]
-        if c or abs(t) > 1.0:
-            rows.append((name, c / n, t / n))
-    rows.sort(key=lambda r: -r[2])
-    total = sum(r[2] for r in rows)
-    launches = sum(r[1] for r in rows)
+    rows, total, launches = per_unit(small, large, n)
     graph = os.environ.get("QPA_CUDA_GRAPH", "1") != "0"
     fused = {"0": "as burn ops", "kernel": "one kernel after the product"}.get(os.environ.get("QPA_FUSED_RELU", "lt"), "in the product's epilogue")
     lines = [
@@ -101,6 +129,24 @@ def main() -> None:
         "| kernel | launches per update | device ms per update | share |",
         "|---|---:|---:|---:|",
     ]
+    write(a, lines, rows, total, "update")
+
+
+def per_unit(small: dict, large: dict, n: int) -> tuple[list, float, float]:
+    """Each kernel's (name, launches, device µs) per unit of work from two traces `n` units apart, most time
+    first, with their total device µs and launches."""
+    rows = []
+    for name in set(small) | set(large):
+        c = large.get(name, [0, 0.0])[0] - small.get(name, [0, 0.0])[0]
+        t = large.get(name, [0, 0.0])[1] - small.get(name, [0, 0.0])[1]
+        if c or abs(t) > 1.0:
+            rows.append((name, c / n, t / n))
+    rows.sort(key=lambda r: -r[2])
+    return rows, sum(r[2] for r in rows), sum(r[1] for r in rows)
+
+
+def write(a, lines: list[str], rows: list, total: float, unit: str) -> None:
+    """The table of `rows` after `lines` into --out (and --csv), and printed."""
     for name, c, t in rows[: a.listed]:
         lines.append(f"| `{short(name)}` | {c:.1f} | {t / 1e3:.3f} | {100 * t / max(total, 1e-9):.1f} % |")
     rest = rows[a.listed :]
@@ -114,12 +160,37 @@ def main() -> None:
 
         with open(a.csv, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["kernel", "launches_per_update", "device_ms_per_update"])
+            w.writerow(["kernel", f"launches_per_{unit}", f"device_ms_per_{unit}"])
             w.writerows((name, f"{c:.2f}", f"{t / 1e3:.5f}") for name, c, t in rows)
     text = "\n".join(lines) + "\n"
     with open(a.out, "w") as f:
         f.write(text)
     print(text)
+
+
+def iteration(a, qpa_main) -> None:
+    """--iteration: the device's work in one steady training step (all runs), and what of the step's
+    wall-clock it fills."""
+    lo, hi = (int(x) for x in a.steps.split(","))
+    if hi <= lo:
+        sys.exit(f"profile_update: --steps {a.steps}: B must exceed A")
+    with tempfile.TemporaryDirectory() as d:
+        md = [os.path.join(d, f"iteration_{s}.md") for s in (lo, hi)]
+        small, wall_lo = traced(qpa_main, iteration_args(a.precision, lo, a.iteration, a.iteration_set, md[0]))
+        large, wall_hi = traced(qpa_main, iteration_args(a.precision, hi, a.iteration, a.iteration_set, md[1]))
+        step_ms = [iteration_step_ms(m) for m in md]
+    rows, total, launches = per_unit(small, large, hi - lo)
+    lines = [
+        f"# Kernels of one steady training step of {a.iteration} (all runs), {a.precision} operands, from CUPTI\n",
+        f"Two profiled trainings of {lo} and {hi} steady steps after the same warm-up took {wall_lo:.1f} s and "
+        f"{wall_hi:.1f} s; their steps took {step_ms[0]:.2f} and {step_ms[1]:.2f} ms each (the profiler's cost "
+        f"included). Per step, from their difference: **{launches:.1f} launches, {total / 1e3:.3f} ms of device "
+        f"time**, {100 * total / 1e3 / max(step_ms[1], 1e-9):.0f} % of the longer training's step (the rest: the "
+        "device waiting for the host).\n",
+        "| kernel | launches per step | device ms per step | share |",
+        "|---|---:|---:|---:|",
+    ]
+    write(a, lines, rows, total, "step")
 
 
 if __name__ == "__main__":
