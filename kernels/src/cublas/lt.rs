@@ -39,6 +39,16 @@ struct Key {
     dtype: u8,
     tf32: bool,
     bias_stride: usize,
+    /// The alignments in bytes of `X`, `Y` and the result the algorithm may assume ([`alignment`]).
+    align: [u32; 3],
+}
+
+/// The largest alignment in bytes, up to 256, of address `p`: what an algorithm may assume of that operand.
+/// cuBLASLt's preference assumes 256 unless told otherwise, and a minibatch's inputs are views into one packed
+/// buffer whose offsets are multiples of 256 bytes for some batch sizes only (PyTorch's cuBLASLt path sets
+/// the same four preferences from its pointers).
+fn alignment(p: u64) -> u32 {
+    if p == 0 { 256 } else { (1u64 << p.trailing_zeros().min(8)) as u32 }
 }
 
 thread_local! {
@@ -102,7 +112,7 @@ fn layout(
 }
 
 /// The descriptors and algorithm of `call` with the bias-and-ReLU epilogue.
-fn plan(handle: lt::cublasLtHandle_t, call: &Gemm, dtype: DType, tf32: bool, bias_stride: usize) -> Result<Plan, String> {
+fn plan(handle: lt::cublasLtHandle_t, call: &Gemm, dtype: DType, tf32: bool, bias_stride: usize, align: [u32; 3]) -> Result<Plan, String> {
     use lt::cudaDataType::{CUDA_R_16BF, CUDA_R_16F, CUDA_R_32F};
     let ty = match dtype {
         DType::F32 => CUDA_R_32F,
@@ -151,6 +161,18 @@ fn plan(handle: lt::cublasLtHandle_t, call: &Gemm, dtype: DType, tf32: bool, bia
             ),
             "cublasLtMatmulPreferenceSetAttribute",
         )?;
+        use lt::cublasLtMatmulPreferenceAttributes_t as P;
+        for (attr, bytes) in [
+            (P::CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_A_BYTES, align[0]),
+            (P::CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_B_BYTES, align[1]),
+            (P::CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES, align[2]),
+            (P::CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES, align[2]),
+        ] {
+            check(
+                lt::cublasLtMatmulPreferenceSetAttribute(pref, attr, (&bytes as *const u32).cast(), 4),
+                "cublasLtMatmulPreferenceSetAttribute (alignment)",
+            )?;
+        }
         let status = lt::cublasLtMatmulAlgoGetHeuristic(handle, desc, a, b, c, c, pref, 1, &mut found, &mut count);
         lt::cublasLtMatmulPreferenceDestroy(pref);
         check(status, "cublasLtMatmulAlgoGetHeuristic")?;
@@ -190,10 +212,11 @@ pub fn relu_bias(
         handles.push((ctx as usize, h as usize, w));
         Ok((h, w))
     })?;
-    let key = Key { ctx: ctx as usize, call: *call, dtype: dtype_code(dtype), tf32, bias_stride };
+    let align = [alignment(x), alignment(y), alignment(c)];
+    let key = Key { ctx: ctx as usize, call: *call, dtype: dtype_code(dtype), tf32, bias_stride, align };
     PLANS.with_borrow_mut(|plans| -> Result<(), String> {
         if !plans.contains_key(&key) {
-            plans.insert(key, plan(handle, call, dtype, tf32, bias_stride)?);
+            plans.insert(key, plan(handle, call, dtype, tf32, bias_stride, align)?);
         }
         let p = &plans[&key];
         let (alpha, beta) = (1f32, 0f32);
