@@ -18,7 +18,7 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::{Backend, Dispatch, backend_extension, tensor::FloatTensor};
-use burn::tensor::{DType, Shape, Tensor};
+use burn::tensor::{DType, Tensor};
 use burn_cubecl::CubeBackend;
 use burn_cubecl::ops::numeric::empty_device_contiguous_dtype;
 use burn_cubecl::tensor::CubeTensor;
@@ -86,7 +86,7 @@ impl BiasReluOps for CubeBackend {
         let (z, b) = (readable(z), readable(b));
         let shape = z.meta.shape().clone();
         let n = shape[2];
-        let h = empty_device_contiguous_dtype(z.client.clone(), z.device.clone(), Shape::new([shape[0], shape[1], n]), DType::F32);
+        let h = empty_device_contiguous_dtype(z.client.clone(), z.device.clone(), shape.clone(), DType::F32);
         if shape.num_elements() == 0 {
             return h;
         }

@@ -18,10 +18,8 @@ use burn::tensor::DType;
 use cudarc::cublaslt::sys as lt;
 use cudarc::driver::sys as cu;
 
+use super::WORKSPACE_BYTES;
 use super::plan::Gemm;
-
-/// The workspace of each thread's cuBLASLt handle (as cuBLAS's: 32 MiB).
-const WORKSPACE_BYTES: usize = 32 << 20;
 
 /// What one shape's call is made of, kept between calls.
 struct Plan {

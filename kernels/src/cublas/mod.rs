@@ -427,7 +427,7 @@ pub(super) fn make_current(stream: cu::CUstream) -> Result<cu::CUcontext, String
 }
 
 /// The workspace each handle is given, in bytes: cuBLAS's recommendation for Hopper (32 MiB; the
-/// `CUBLAS_WORKSPACE_CONFIG=:4096:8` PyTorch documents for reproducible graphs).
+/// `CUBLAS_WORKSPACE_CONFIG=:4096:8` PyTorch documents for reproducible graphs); `lt`'s handles get the same.
 const WORKSPACE_BYTES: usize = 32 << 20;
 
 thread_local! {
