@@ -860,7 +860,7 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
         let mut step = RewardModel::new(&rcfg, d, &seeds, device);
         let mut along = RewardModel::new(&rcfg, d, &seeds, device);
         let mut control = RewardModel::new(&rcfg, d, &seeds, cpu);
-        let start_params = rel_err(&params_host(&step.mlp), &params_host(&reference.mlp));
+        let start_params = rel_err(&params_host(step.mlp()), &params_host(reference.mlp()));
         let mut rc: Vec<_> = seeds.iter().map(|&s| stream(s, Stream::Feedback, 0)).collect();
         let (mut pc, mut pc_few) = (reference.predict(&refs), reference.predict(&few));
         let start_pred = pred_err(&step.predict(&refs), &pc);
@@ -909,10 +909,10 @@ fn check_reward_against_cpu(device: &Device, cpu: &Device, minibatches: usize, t
             // (the snapshot's parameters, in the module's visiting order as `params_host` reads them: no second read)
             let p_ref: Vec<f32> = before.0.iter().flat_map(|t| t.data.iter().copied()).collect();
             let m_ref = first_moments(&before.1);
-            params.see(k, rel_err(&params_host(&step.mlp), &p_ref));
+            params.see(k, rel_err(&params_host(step.mlp()), &p_ref));
             moments.see(k, rel_err(&first_moments(&step.optimizer_state()), &m_ref));
             if k < CONTROL_MINIBATCHES {
-                control_params.see(k, rel_err(&params_host(&control.mlp), &p_ref));
+                control_params.see(k, rel_err(&params_host(control.mlp()), &p_ref));
                 control_moments.see(k, rel_err(&first_moments(&control.optimizer_state()), &m_ref));
             }
             pc_few = reference.predict(&few);

@@ -469,6 +469,78 @@ impl BatchedMlp {
         self.layers[0].weight.val().dims()[0]
     }
 }
+/// A [`BatchedMlp`]'s parameters copied to the host, for forward passes too small to be worth the device:
+/// the reward model's r̂ of one step's transitions is a few rows a slot, where the device spends its time
+/// on launches and the read-back (~2 ms a step for 15 runs on an H100) and the host needs ~0.1 ms.
+#[derive(Debug, Clone)]
+pub struct HostMlp {
+    /// Per layer: `(in, out, weight [R, in, out], bias [R, out])`.
+    layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
+    slots: usize,
+    leaky: bool,
+    tanh: bool,
+}
+
+impl HostMlp {
+    /// The parameters of `mlp` read back from its device.
+    pub fn of(mlp: &BatchedMlp) -> Self {
+        let layers = mlp
+            .layers
+            .iter()
+            .map(|l| {
+                let [_, i, o] = l.weight.val().dims();
+                (i, o, to_vec(l.weight.val()), to_vec(l.bias.val()))
+            })
+            .collect();
+        HostMlp { layers, slots: mlp.runs(), leaky: mlp.leaky, tanh: mlp.tanh }
+    }
+
+    pub fn slots(&self) -> usize {
+        self.slots
+    }
+
+    /// Multiply-adds of one row through one slot.
+    pub fn macs_per_row(&self) -> usize {
+        self.layers.iter().map(|(i, o, _, _)| i * o).sum()
+    }
+
+    /// `rows` `[n, in]` through slot `s`, as [`BatchedMlp::forward`] computes it (no activation after the
+    /// last layer): `[n, out]`.
+    pub fn forward_slot(&self, s: usize, rows: &[f32]) -> Vec<f32> {
+        assert!(s < self.slots, "slot {s} of a network of {} slots", self.slots);
+        let fan_in = self.layers[0].0;
+        assert_eq!(rows.len() % fan_in, 0, "rows of {} values where each has {fan_in}", rows.len());
+        let last = self.layers.len() - 1;
+        let mut out = Vec::new();
+        for row in rows.chunks(fan_in) {
+            let mut x = row.to_vec();
+            for (k, (i, o, w, b)) in self.layers.iter().enumerate() {
+                let (w, mut y) = (&w[s * i * o..(s + 1) * i * o], b[s * o..(s + 1) * o].to_vec());
+                for (xi, w_row) in x.iter().zip(w.chunks(*o)) {
+                    for (yj, wij) in y.iter_mut().zip(w_row) {
+                        *yj += xi * wij;
+                    }
+                }
+                if k < last {
+                    for v in &mut y {
+                        *v = if self.tanh {
+                            v.tanh()
+                        } else if self.leaky {
+                            if *v >= 0.0 { *v } else { 0.01 * *v }
+                        } else if *v < 0.0 {
+                            0.0
+                        } else {
+                            *v // (a NaN stays one, as on the device)
+                        };
+                    }
+                }
+                x = y;
+            }
+            out.extend(x);
+        }
+        out
+    }
+}
 
 /// Diagonal-Gaussian actor head: the trunk outputs `[mean, raw log std]`; the log std is squashed into
 /// `[log_std_min, log_std_max]` with tanh, as pytorch_sac's `DiagGaussianActor`.

@@ -11,9 +11,12 @@
 //! (humanoid's 10,000 labels are 352 MB a run); then, and for SURF's unlabelled pool (up to 100 times the
 //! labels), minibatches are gathered on the host.
 
+use std::sync::OnceLock;
+
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::seq::SliceRandom;
+use rayon::prelude::*;
 
 use qpa_core::config::{RewardConfig, RewardSchedule};
 use qpa_core::preference::PreferenceBuffer;
@@ -21,11 +24,16 @@ use qpa_core::rng::{Rng, Stream, stream};
 use qpa_core::segments::{Window, paired_windows};
 
 use crate::losses::{bradley_terry_ce, bradley_terry_loss};
-use crate::nets::{Activation, BatchedMlp, Init, MatmulPrecision, PrecisionScope, tensor3, to_vec};
+use crate::nets::{Activation, BatchedMlp, HostMlp, Init, MatmulPrecision, PrecisionScope, tensor3, to_vec};
 use crate::params::MaskedAdam;
 
 /// Rows per chunk when predicting over a whole replay buffer.
 const PREDICT_CHUNK: usize = 16_384;
+
+/// The most multiply-adds [`RewardModel::predict_few`] computes on the host (over all slots); larger
+/// forward passes go to the device. 15 runs of one 3 × 256 member at one row a run are 2.1 M; 2^24 is
+/// ~10 ms on one core, and the slots spread over the host's cores.
+const HOST_PREDICT_MACS: usize = 1 << 24;
 
 /// Windows over stored segments: `rounds` per pair per minibatch, each pair's two windows sharing a length
 /// in `[min_len, max_len]`. `rounds = 1, min = max = stored` is the whole segment (PEBBLE).
@@ -108,7 +116,10 @@ pub fn planned_minibatches(schedule: RewardSchedule, update: u64, pairs: u64, la
 /// weight gradient summed over a minibatch's tens of thousands of steps left f16's range. The CPU backend's f16
 /// did not reproduce it, so the cause is inferred, not shown. Sessions are a small share of a run's time.
 pub struct RewardModel {
-    pub mlp: BatchedMlp,
+    mlp: BatchedMlp,
+    /// The parameters on the host, read back at the first [`RewardModel::predict_few`] after they changed
+    /// (every assignment to `mlp` clears it).
+    host: OnceLock<HostMlp>,
     runs: usize,
     members: usize,
     dim: usize,
@@ -122,7 +133,19 @@ impl RewardModel {
         let m = cfg.ensemble;
         let mut rngs: Vec<Rng> = seeds.iter().flat_map(|&s| (0..m as u64).map(move |k| stream(s, Stream::Init, 1000 + k))).collect();
         let mlp = BatchedMlp::new(dim, cfg.hidden_dim, cfg.hidden_layers, 1, Activation::LeakyRelu, Init::TorchDefault, &mut rngs, device);
-        RewardModel { mlp, runs: seeds.len(), members: m, dim, opt: MaskedAdam::new(seeds.len() * m, cfg.lr, 0.9, 0.999, 1e-8) }
+        let opt = MaskedAdam::new(seeds.len() * m, cfg.lr, 0.9, 0.999, 1e-8);
+        RewardModel { mlp, host: OnceLock::new(), runs: seeds.len(), members: m, dim, opt }
+    }
+
+    /// The ensembles' network (`R·M` slots, slot `r·M + m` member m of run r).
+    pub fn mlp(&self) -> &BatchedMlp {
+        &self.mlp
+    }
+
+    /// Replace the network; the host's copy goes with the old one.
+    fn set_mlp(&mut self, mlp: BatchedMlp) {
+        self.mlp = mlp;
+        self.host = OnceLock::new();
     }
 
     pub fn members(&self) -> usize {
@@ -142,7 +165,7 @@ impl RewardModel {
     /// Continue from a [`RewardModel::snapshot`] of a model of the same config and runs.
     pub fn restore(&mut self, params: Vec<crate::snapshot::HostTensor>, opt: crate::snapshot::AdamState) -> crate::Result<()> {
         let device = self.mlp.layers[0].weight.val().device();
-        self.mlp = crate::snapshot::module_from_host(self.mlp.clone(), params)?;
+        self.set_mlp(crate::snapshot::module_from_host(self.mlp.clone(), params)?);
         self.opt.load_state(&self.mlp, opt, &device)
     }
 
@@ -161,7 +184,7 @@ impl RewardModel {
             let why = format!("{} saved members, this ensemble has {} (reward.ensemble)", w.shape.first().unwrap_or(&0), self.members);
             return Err(crate::LearnError::Saved { name: "reward.layers.0.weight".into(), why });
         }
-        self.mlp = crate::snapshot::set_mlp_slots(self.mlp.clone(), "reward", r * self.members, get)?;
+        self.set_mlp(crate::snapshot::set_mlp_slots(self.mlp.clone(), "reward", r * self.members, get)?);
         Ok(())
     }
 
@@ -180,6 +203,38 @@ impl RewardModel {
     /// r̂ averaged over each run's members for `rows[r]` (`[n_r, dim]`, lengths may differ).
     pub fn predict(&self, rows: &[&[f32]]) -> Vec<Vec<f32>> {
         self.predict_inner(rows, false, PREDICT_CHUNK).0
+    }
+
+    /// [`RewardModel::predict`] (and with `with_std` [`RewardModel::predict_with_std`]'s std; else empty) of a
+    /// few rows a run, such as one step's transitions: on the host's copy of the parameters where that is at
+    /// most [`HOST_PREDICT_MACS`] multiply-adds, else on the device. The host sums in another order, so the
+    /// two agree to f32 rounding (~1e-6 relative), not bit for bit.
+    pub fn predict_few(&self, rows: &[&[f32]], with_std: bool) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        assert_eq!(rows.len(), self.runs);
+        let (m, d) = (self.members, self.dim);
+        let longest = rows.iter().map(|x| x.len() / d).max().unwrap_or(0);
+        let macs: usize = self.mlp.layers.iter().map(|l| l.weight.val().dims()[1] * l.weight.val().dims()[2]).sum();
+        if longest * self.runs * m * macs > HOST_PREDICT_MACS {
+            return self.predict_inner(rows, with_std, PREDICT_CHUNK);
+        }
+        let host = self.host.get_or_init(|| HostMlp::of(&self.mlp.valid()));
+        // every slot's per-step rewards after tanh, the slots spread over the host's threads
+        let rew: Vec<Vec<f32>> =
+            (0..self.runs * m).into_par_iter().map(|s| host.forward_slot(s, rows[s / m]).into_iter().map(f32::tanh).collect()).collect();
+        let mut means = Vec::with_capacity(self.runs);
+        let mut stds = Vec::with_capacity(self.runs);
+        for (r, x) in rows.iter().enumerate() {
+            let members = &rew[r * m..(r + 1) * m];
+            let mean: Vec<f32> = (0..x.len() / d).map(|j| members.iter().map(|v| v[j]).sum::<f32>() / m as f32).collect();
+            if with_std {
+                let var = |j: usize| members.iter().map(|v| (v[j] - mean[j]).powi(2)).sum::<f32>() / m as f32;
+                stds.push((0..mean.len()).map(|j| var(j).sqrt()).collect());
+            } else {
+                stds.push(Vec::new());
+            }
+            means.push(mean);
+        }
+        (means, stds)
     }
 
     /// [`RewardModel::predict`] with at most `chunk` rows of each run in one forward pass (for comparing
@@ -281,7 +336,8 @@ impl RewardModel {
         let loss = (rew.mean_dim(1) * c).sum();
         let grads = crate::params::loss_grads(loss, &self.mlp);
         let slot_active: Vec<bool> = (0..r * m).map(|s| active[s / m]).collect();
-        self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
+        let mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
+        self.set_mlp(mlp);
     }
 
     /// P_m[σ1 ≻ σ0] of every member for each run's `n` candidate pairs `pairs[r]` (`[n, 2, len, dim]`):
@@ -389,7 +445,8 @@ impl RewardModel {
             let hit = s1.greater(s0).float().equal(y.greater_elem(0.5).float()).float() * w;
             let grads = crate::params::loss_grads(loss.clone().sum(), &self.mlp);
             let slot_active: Vec<bool> = (0..slots).map(|s| active[s / m_n]).collect();
-            self.mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
+            let mlp = self.opt.step(self.mlp.clone(), grads, &slot_active);
+            self.set_mlp(mlp);
             // one read-back a minibatch, after the step is queued: each slot's hits and loss (`[S, 2]`)
             let hit_loss = to_vec(Tensor::cat(vec![hit.sum_dim(1).detach(), loss.detach().reshape([slots, 1])], 1));
             let (hits, losses): (Vec<f32>, Vec<f32>) = hit_loss.chunks(2).map(|x| (x[0], x[1])).unzip();
@@ -709,6 +766,55 @@ mod tests {
         for (i, w) in want.iter().enumerate() {
             assert!((s0[i] - w[0]).abs() < 1e-5 && (s1[i] - w[1]).abs() < 1e-5, "window {i}: {} {} against {w:?}", s0[i], s1[i]);
         }
+    }
+
+    #[test]
+    fn a_few_rows_predicted_on_the_host_match_the_devices_prediction() {
+        let mut rng = stream(9, Stream::Feedback, 0);
+        for members in [1, 3] {
+            let model = RewardModel::new(&cfg(members), 4, &[0, 1, 2], &Device::flex());
+            // runs of 2, 1 and 0 rows
+            let rows: Vec<Vec<f32>> = [2, 1, 0].iter().map(|&n| (0..n * 4).map(|_| rng.random_range(-2.0f32..2.0)).collect()).collect();
+            let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+            let (mean, std) = model.predict_with_std(&refs);
+            let (host_mean, host_std) = model.predict_few(&refs, true);
+            let (plain, empty) = model.predict_few(&refs, false);
+            assert_eq!(host_mean, plain, "{members} members");
+            assert!(empty.iter().all(|v| v.is_empty()), "no std asked for");
+            for r in 0..3 {
+                assert_eq!(host_mean[r].len(), rows[r].len() / 4, "run {r}'s rows");
+                for (j, (a, b)) in mean[r].iter().zip(&host_mean[r]).enumerate() {
+                    assert!((a - b).abs() <= 1e-6 * (1.0 + a.abs()), "{members} members, run {r}, row {j}: mean {b} against {a}");
+                }
+                for (j, (a, b)) in std[r].iter().zip(&host_std[r]).enumerate() {
+                    assert!((a - b).abs() <= 1e-5, "{members} members, run {r}, row {j}: std {b} against {a}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_hosts_copy_of_the_reward_model_follows_its_training() {
+        let device = Device::flex().autodiff();
+        let mut model = RewardModel::new(&cfg(2), 4, &[0, 1], &device);
+        let rows: Vec<Vec<f32>> = (0..2).map(|r| (0..3 * 4).map(|i| ((i + r) as f32 * 0.41).sin()).collect()).collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+        let before = model.predict_few(&refs, false).0;
+        // a weighted step of run 0 alone (MRN's outer step), then a checkpoint restored
+        model.step_weighted(rows.concat(), vec![1.0; 6], 3, &[true, false]);
+        let after = model.predict_few(&refs, false).0;
+        let device_after = model.predict(&refs);
+        assert!(after[0].iter().zip(&before[0]).any(|(a, b)| a != b), "run 0's r̂ moved on the host too");
+        assert_eq!(after[1], before[1], "run 1 sat out");
+        for (a, b) in after[0].iter().zip(&device_after[0]) {
+            assert!((a - b).abs() <= 1e-6 * (1.0 + a.abs()), "host {a} against the device's {b} after the step");
+        }
+        let (params, opt) = model.snapshot();
+        let fresh = RewardModel::new(&cfg(2), 4, &[0, 1], &device);
+        let mut restored = RewardModel::new(&cfg(2), 4, &[0, 1], &device);
+        assert_eq!(restored.predict_few(&refs, false).0, fresh.predict_few(&refs, false).0);
+        restored.restore(params, opt).unwrap();
+        assert_eq!(restored.predict_few(&refs, false).0, after, "a restored model predicts with the restored weights");
     }
 
     #[test]

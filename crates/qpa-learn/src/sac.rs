@@ -74,6 +74,23 @@ impl UpdateMetrics {
     }
 }
 
+/// Actions queued on the device by [`Sac::act_queued`], `[R, n, act_dim]`.
+pub struct QueuedActions(Tensor<3>);
+
+impl QueuedActions {
+    /// The actions on the host (waits for the device to compute them).
+    pub fn read(self) -> Vec<f32> {
+        to_vec(self.0)
+    }
+}
+
+/// An update's inputs on their way to the device ([`Sac::prepare_update`]), for [`Sac::run_update`].
+pub struct PreparedUpdate {
+    id: u64,
+    /// The eager update's inputs; `None`: they are in the stable buffers.
+    eager: Option<Inputs>,
+}
+
 /// The SAC learner of a batch of runs.
 pub struct Sac {
     pub actor: Actor,
@@ -95,6 +112,8 @@ pub struct Sac {
     /// The stable buffers of [`UpdateWay::Stable`] (made at its first update, dropped whenever the networks
     /// or optimizer states are replaced).
     stable: Option<StableBuffers>,
+    /// How many updates [`Sac::prepare_update`] prepared: the id of the one [`Sac::run_update`] may take.
+    prepared: u64,
 }
 
 /// How one update applies its steps.
@@ -146,6 +165,7 @@ impl Sac {
             target_entropy: -(act_dim as f64),
             way: crate::stable::default_way(device),
             stable: None,
+            prepared: 0,
         };
         if !cfg.learnable_temperature {
             sac.temperature = sac.temperature.no_grad();
@@ -215,6 +235,12 @@ impl Sac {
     /// Actions for `obs` `[R, n, obs_dim]`: `tanh(μ)` when `noise` is `None` (evaluation), else a sample with
     /// the given standard-normal noise `[R, n, act_dim]`. Returns `[R, n, act_dim]`.
     pub fn act(&self, obs: Vec<f32>, n: usize, noise: Option<Vec<f32>>) -> Vec<f32> {
+        self.act_queued(obs, n, noise).read()
+    }
+
+    /// [`Sac::act`] queued on the device and not read back: the host may draw the next minibatch while the
+    /// device finishes the last update and computes the actions (which come after it, on the same stream).
+    pub fn act_queued(&self, obs: Vec<f32>, n: usize, noise: Option<Vec<f32>>) -> QueuedActions {
         let actor = self.actor.valid();
         let device = actor.trunk.layers[0].weight.val().device();
         let r = self.runs();
@@ -223,7 +249,7 @@ impl Sac {
             None => mean.tanh(),
             Some(eps) => squashed_sample(mean, log_std, tensor3(eps, [r, n, self.act_dim], &device)).action,
         };
-        to_vec(action)
+        QueuedActions(action)
     }
 
     /// log π(a | s) of given actions under the current policy (the seed's Appendix diagnostic of query
@@ -243,17 +269,47 @@ impl Sac {
     /// One SAC update of every run. `noise_next` and `noise_pi` are standard-normal `[R, batch, act_dim]`
     /// for the target's next actions and the actor's reparameterised actions.
     pub fn update(&mut self, batch: &Batch, noise_next: Vec<f32>, noise_pi: Vec<f32>) -> UpdateMetrics {
+        let prepared = self.prepare_update(batch, noise_next, noise_pi);
+        self.run_update(prepared)
+    }
+
+    /// The first half of [`Sac::update`]: the minibatch and noise packed and queued for upload, behind what
+    /// the device is still computing. [`Sac::run_update`] takes the update; no other update may be
+    /// prepared in between (the stable inputs have one buffer).
+    pub fn prepare_update(&mut self, batch: &Batch, noise_next: Vec<f32>, noise_pi: Vec<f32>) -> PreparedUpdate {
         let (r, b) = (batch.runs, batch.batch);
         assert_eq!(r, self.runs(), "batch has {r} runs, the learner {}", self.runs());
+        self.prepared += 1;
         if self.next_update_way() == UpdateWay::Stable {
             let packing = Packing { runs: r, batch: b, obs: self.obs_dim, act: self.act_dim };
-            return self.update_stable(packing.pack_inputs(batch, &noise_next, &noise_pi), packing);
+            let inputs = packing.pack_inputs(batch, &noise_next, &noise_pi);
+            if self.stable.as_ref().is_none_or(|s| s.packing != packing) {
+                // (a recording moves the state into buffers of its own itself, keeping the old ones to fall back on)
+                if !self.records_graph() {
+                    self.own_state();
+                }
+                self.stable = Some(StableBuffers::new(packing, &self.device));
+            }
+            self.stable.as_mut().expect("stable buffers were just made").write_inputs(inputs);
+            return PreparedUpdate { id: self.prepared, eager: None };
         }
         // (the eager step replaces the networks' tensors: a graph recorded over the old ones is stale)
         self.stable = None;
         phase("upload batch", &self.device);
         let x = Inputs::upload(batch, noise_next, noise_pi, self.obs_dim, self.act_dim, &self.device);
-        self.eager_step(x)
+        PreparedUpdate { id: self.prepared, eager: Some(x) }
+    }
+
+    /// The update [`Sac::prepare_update`] prepared, queued on the device.
+    pub fn run_update(&mut self, prepared: PreparedUpdate) -> UpdateMetrics {
+        assert_eq!(prepared.id, self.prepared, "sac: an update run after another was prepared (prepare one, run it, then the next)");
+        match prepared.eager {
+            Some(x) => {
+                self.stable = None;
+                self.eager_step(x)
+            }
+            None => self.update_stable(),
+        }
     }
 
     /// The eager update on `x`: the actor and the target's averaging on their own schedules.
@@ -269,16 +325,9 @@ impl Sac {
 
     /// The update on stable buffers (see [`crate::stable`]): on a CUDA device the first one records the
     /// graph, and every one replays it.
-    fn update_stable(&mut self, inputs: Vec<f32>, packing: Packing) -> UpdateMetrics {
-        if self.stable.as_ref().is_none_or(|s| s.packing != packing) {
-            // (a recording moves the state into buffers of its own itself, keeping the old ones to fall back on)
-            if !self.records_graph() {
-                self.own_state();
-            }
-            self.stable = Some(StableBuffers::new(packing, &self.device));
-        }
-        let mut st = self.stable.take().expect("stable buffers were just made");
-        st.write_inputs(inputs);
+    fn update_stable(&mut self) -> UpdateMetrics {
+        let mut st = self.stable.take().expect("sac: the stable buffers of a prepared update were dropped before it ran");
+        let packing = st.packing;
         #[cfg(feature = "cuda")]
         if self.records_graph() && st.graph.is_none() {
             if let Err(e) = self.record(&mut st) {
@@ -759,6 +808,43 @@ mod tests {
             }
             assert!(!stable.replays_graph(), "no graph off CUDA");
         }
+    }
+
+    #[test]
+    fn acting_and_updating_in_overlapped_halves_matches_one_call_each() {
+        // the training loop's order: actions queued, the next update prepared, the actions read, the
+        // update run; against act, then update, on a twin learner, each way
+        let (cfg, batch) = tiny();
+        let device = Device::flex().autodiff();
+        for way in [UpdateWay::Eager, UpdateWay::Stable] {
+            let mut whole = Sac::new(&cfg, 2, 1, &[0, 1], &device);
+            let mut halves = Sac::new(&cfg, 2, 1, &[0, 1], &device);
+            whole.set_update_way(way);
+            halves.set_update_way(way);
+            for u in 0..4 {
+                let noise = |k: f32| (0..8).map(|i| ((i as f32 + k) * 0.37 + u as f32).sin()).collect::<Vec<f32>>();
+                let obs: Vec<f32> = (0..4).map(|i| (i as f32 + u as f32).cos()).collect();
+                let eps: Vec<f32> = noise(2.0)[..2].to_vec();
+                let a = whole.act(obs.clone(), 1, Some(eps.clone()));
+                let ma = whole.update(&batch, noise(0.0), noise(1.0)).to_host();
+                let queued = halves.act_queued(obs, 1, Some(eps));
+                let prepared = halves.prepare_update(&batch, noise(0.0), noise(1.0));
+                assert_eq!(a, queued.read(), "{way:?}, update {u}: the actions");
+                let mb = halves.run_update(prepared).to_host();
+                assert_eq!(ma, mb, "{way:?}, update {u}: the metrics");
+                assert_eq!(whole.snapshot(), halves.snapshot(), "{way:?}, update {u}: the state");
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "an update run after another was prepared")]
+    fn running_an_update_prepared_before_the_latest_one_panics() {
+        let (cfg, batch) = tiny();
+        let mut sac = Sac::new(&cfg, 2, 1, &[0, 1], &Device::flex().autodiff());
+        let older = sac.prepare_update(&batch, vec![0.1; 8], vec![0.2; 8]);
+        let _newer = sac.prepare_update(&batch, vec![0.3; 8], vec![0.4; 8]);
+        sac.run_update(older);
     }
 
     #[test]

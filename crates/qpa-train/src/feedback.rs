@@ -253,8 +253,9 @@ impl Feedback {
             })
             .collect();
         let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
-        let (mean, std) = self.reward_parts(&refs);
-        (mean.concat(), std.map(|s| s.concat()))
+        // (a few rows a run: on the host's copy of r̂, with no launch and no read-back)
+        let (mean, std) = self.reward.predict_few(&refs, self.rune.is_some());
+        (mean.concat(), self.rune.as_ref().map(|_| std.concat()))
     }
 
     /// RUNE: a sampled batch's reward becomes mean + β_t · std with the β_t of environment step `step` (as

@@ -21,7 +21,7 @@ use qpa_core::query::Budget;
 use qpa_core::replay::{Batch, ReplayBuffer};
 use qpa_env::{BatchEnv, EnvSpec, StepResult};
 use qpa_learn::entropy::knn_distance;
-use qpa_learn::sac::Sac;
+use qpa_learn::sac::{PreparedUpdate, QueuedActions, Sac};
 
 use crate::checkpoint::CheckpointSpec;
 use crate::envs::make_envs;
@@ -84,6 +84,12 @@ pub fn train_group(plans: &[RunPlan], dirs: &[PathBuf], device: &Device, opts: &
 
 /// r̂ of this step's transitions `[R·E]`, and for RUNE the ensemble's std `[R·E]` (the bonus before its weight).
 type Learned = (Vec<f32>, Option<Vec<f32>>);
+
+/// A step's actions before they are read: drawn on the host, or queued on the device.
+enum Queued {
+    Host(Vec<f32>),
+    Device(QueuedActions),
+}
 
 /// A group of runs that trains as one batch: its learner, environments, replay buffer, feedback side,
 /// state and logs.
@@ -215,42 +221,50 @@ impl Group {
 
     /// One iteration of Algorithm 1 for every run: act; a feedback session if one is due; the agent's
     /// minibatches and SAC updates; the environment step; the transitions stored. B-Pref's order: the
-    /// updates see the buffer as it is (`steps` transitions a run, counted before this step), so a queued
-    /// GPU update runs while the environment steps, and the next action waits for it. Updates start once
-    /// more than `run.seed_steps` transitions are stored.
+    /// updates see the buffer as it is (`steps` transitions a run, counted before this step), and the
+    /// actions come from the policy before them. Updates start once more than `run.seed_steps` transitions
+    /// are stored.
+    ///
+    /// What the device and the host do at once: the actions are queued behind the last step's update, the
+    /// host draws and uploads the first minibatch while the device computes both, and only then reads the
+    /// actions back; the update it queues next runs while the environments step. The random streams are
+    /// drawn in the same order as one phase after the other would draw them.
     pub fn step(&mut self) -> Result<()> {
-        let actions = self.act()?;
-        let mut reward = None;
+        let queued = self.queue_act();
+        let mut updates = 0;
+        let mut first = None;
         if self.state.steps > self.cfg.run.seed_steps {
-            let mut updates = self.cfg.run.envs_per_run * self.cfg.sac.updates_per_step;
+            updates = self.cfg.run.envs_per_run * self.cfg.sac.updates_per_step;
             if self.pretraining() {
                 // PEBBLE's unsupervised pretraining, on the state entropy instead of r̂
                 self.pretrain(updates);
                 updates = 0;
             } else if self.session_due() {
                 // select, label, train r̂, relabel the replay buffer
-                let first = self.feedback_session()?;
-                if first {
+                if self.feedback_session()? {
                     // the critic reset and B-Pref's `update_after_reset` uniform updates; no regular update
                     self.reset_critic();
                     updates = 0;
                 }
             }
-            for u in 0..updates {
+            if updates > 0 {
                 let mut batch = self.agent_batch();
-                if u == 0 {
-                    // MRN's bilevel step on the first batch where due, then r̂ of this step's transitions,
-                    // before the SAC update is queued: its read-back does not wait for the update
-                    reward = self.reward_step(&mut batch, &actions);
-                }
-                self.sac_update(&batch);
+                // MRN's bilevel step on the first batch where due
+                self.reward_model_step(&mut batch);
+                first = Some(self.prepare_update(&batch));
             }
         }
+        let actions = self.read_actions(queued)?;
         // the agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat)
-        let reward = match reward {
-            Some(r) => Some(r),
-            None => self.learned_reward(&actions),
-        };
+        let reward = self.learned_reward(&actions);
+        if let Some(prepared) = first {
+            self.run_update(prepared);
+            for _ in 1..updates {
+                let batch = self.agent_batch();
+                let prepared = self.prepare_update(&batch);
+                self.run_update(prepared);
+            }
+        }
         let res = self.env_step(&actions)?;
         self.store(&actions, reward, res)
     }
@@ -389,17 +403,31 @@ impl Group {
         }
     }
 
-    /// Algorithm 1's act: uniform actions in [-1, 1] for the seed steps, then samples of the policy. A run
-    /// whose action is not finite stops (the physics steps it as zeros).
-    fn act(&mut self) -> Result<Vec<f32>> {
+    /// Algorithm 1's act, queued: uniform actions in [-1, 1] for the seed steps, else samples of the policy
+    /// on the device, read by [`Group::read_actions`].
+    fn queue_act(&mut self) -> Queued {
         let t0 = Instant::now();
         let (s, e) = (&mut self.state, self.cfg.run.envs_per_run);
         let per_run = e * self.spec.act_dim;
-        let mut actions = if s.steps < self.cfg.run.seed_steps {
-            uniform_actions(&mut s.act_rngs, per_run)
+        let queued = if s.steps < self.cfg.run.seed_steps {
+            Queued::Host(uniform_actions(&mut s.act_rngs, per_run))
         } else {
-            self.sac.act(s.obs.clone(), e, Some(normals(&mut s.act_rngs, per_run)))
+            Queued::Device(self.sac.act_queued(s.obs.clone(), e, Some(normals(&mut s.act_rngs, per_run))))
         };
+        self.timing.act += t0.elapsed().as_secs_f64();
+        queued
+    }
+
+    /// The queued actions on the host. A run whose action is not finite stops (the physics steps it as
+    /// zeros).
+    fn read_actions(&mut self, queued: Queued) -> Result<Vec<f32>> {
+        let t0 = Instant::now();
+        let mut actions = match queued {
+            Queued::Host(a) => a,
+            Queued::Device(q) => q.read(),
+        };
+        let per_run = self.cfg.run.envs_per_run * self.spec.act_dim;
+        let s = &mut self.state;
         self.logs.contain_non_finite_actions(&mut s.records, &mut actions, per_run, s.steps)?;
         self.timing.act += t0.elapsed().as_secs_f64();
         Ok(actions)
@@ -485,21 +513,19 @@ impl Group {
         batch
     }
 
-    /// The reward model's part of a step, on its first batch: MRN's bilevel reward step where due (the
-    /// batch's rewards become the updated r̂), then r̂ of this step's transitions. Nothing for SAC.
-    fn reward_step(&mut self, batch: &mut Batch, actions: &[f32]) -> Option<Learned> {
-        let f = self.feedback.as_mut()?;
-        let t0 = Instant::now();
+    /// MRN's bilevel reward step on the step's first batch where due (the batch's rewards become the
+    /// updated r̂). Nothing for the other methods.
+    fn reward_model_step(&mut self, batch: &mut Batch) {
+        let Some(f) = self.feedback.as_mut() else { return };
         let s = &mut self.state;
         if crate::mrn::due(&self.cfg, s.steps, self.cfg.run.envs_per_run as u64, self.pref_start) {
+            let t0 = Instant::now();
             crate::mrn::bilevel_update(&self.sac, f, &self.cfg, batch, &mut self.replay, &mut s.replay_rngs);
+            self.timing.reward += t0.elapsed().as_secs_f64();
         }
-        let learned = f.predict_step(&s.obs, actions);
-        self.timing.reward += t0.elapsed().as_secs_f64();
-        Some(learned)
     }
 
-    /// r̂ of this step's transitions, for a step that took no regular update. Nothing for SAC.
+    /// r̂ of this step's transitions. Nothing for SAC.
     fn learned_reward(&mut self, actions: &[f32]) -> Option<Learned> {
         let t0 = Instant::now();
         let learned = self.feedback.as_ref().map(|f| f.predict_step(&self.state.obs, actions));
@@ -509,11 +535,26 @@ impl Group {
 
     /// One SAC update on `batch` with fresh policy noise from the runs' replay streams.
     fn sac_update(&mut self, batch: &Batch) {
+        let prepared = self.prepare_update(batch);
+        self.run_update(prepared);
+    }
+
+    /// [`Group::sac_update`]'s first half: the policy noise drawn, the batch and noise on their way to the
+    /// device.
+    fn prepare_update(&mut self, batch: &Batch) -> PreparedUpdate {
         let t0 = Instant::now();
         let (a, rngs) = (self.spec.act_dim, &mut self.state.replay_rngs);
         let noise_next = normals(rngs, batch.batch * a);
         let noise_pi = normals(rngs, batch.batch * a);
-        let metrics = self.sac.update(batch, noise_next, noise_pi);
+        let prepared = self.sac.prepare_update(batch, noise_next, noise_pi);
+        self.timing.updates += t0.elapsed().as_secs_f64();
+        prepared
+    }
+
+    /// The prepared update queued on the device.
+    fn run_update(&mut self, prepared: PreparedUpdate) {
+        let t0 = Instant::now();
+        let metrics = self.sac.run_update(prepared);
         if let Some(trace) = self.loss_trace.as_mut() {
             let h = metrics.to_host();
             for (r, t) in trace.iter_mut().enumerate() {
