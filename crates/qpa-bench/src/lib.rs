@@ -1282,9 +1282,15 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
         ("sessions", after.sessions),
     ];
     let named: f64 = parts.iter().map(|(_, t)| pct(*t)).sum();
+    // (of act, the read-back; of updates, their preparation)
+    let within = |name: &str| match name {
+        "act" => format!(" (read {:.0} %)", pct(after.act_read)),
+        "updates" => format!(" (prepare {:.0} %)", pct(after.update_prepare)),
+        _ => String::new(),
+    };
     let split = parts
         .iter()
-        .map(|(name, t)| format!("{name} {:.0} %", pct(*t)))
+        .map(|(name, t)| format!("{name} {:.0} %{}", pct(*t), within(name)))
         .chain([format!("other {:.0} %", 100.0 - named)])
         .collect::<Vec<_>>()
         .join(", ");

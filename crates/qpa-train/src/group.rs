@@ -426,6 +426,7 @@ impl Group {
             Queued::Host(a) => a,
             Queued::Device(q) => q.read(),
         };
+        self.timing.act_read += t0.elapsed().as_secs_f64();
         let per_run = self.cfg.run.envs_per_run * self.spec.act_dim;
         let s = &mut self.state;
         self.logs.contain_non_finite_actions(&mut s.records, &mut actions, per_run, s.steps)?;
@@ -548,6 +549,7 @@ impl Group {
         let noise_pi = normals(rngs, batch.batch * a);
         let prepared = self.sac.prepare_update(batch, noise_next, noise_pi);
         self.timing.updates += t0.elapsed().as_secs_f64();
+        self.timing.update_prepare += t0.elapsed().as_secs_f64();
         prepared
     }
 

@@ -16,12 +16,16 @@ use crate::runs::RunLogs;
 pub struct Timing {
     pub env: f64,
     pub act: f64,
+    /// Of `act`, reading the actions back: the device finishing what was queued before them, and them.
+    pub act_read: f64,
     /// Drawing the agent's minibatches from the replay buffer (hybrid replay included).
     pub sample: f64,
     /// r̂ of each step's transitions (and MRN's bilevel step).
     pub reward: f64,
     /// Queuing the SAC updates (their noise drawn, inputs uploaded; PEBBLE's pretraining whole).
     pub updates: f64,
+    /// Of `updates`, preparing them: noise drawn, inputs packed and uploaded (the rest queues them).
+    pub update_prepare: f64,
     /// Algorithm 1's store: every transition into the replay and query buffers, episode ends logged.
     pub store: f64,
     pub sessions: f64,
@@ -42,9 +46,11 @@ impl Timing {
         Timing {
             env: self.env - earlier.env,
             act: self.act - earlier.act,
+            act_read: self.act_read - earlier.act_read,
             sample: self.sample - earlier.sample,
             reward: self.reward - earlier.reward,
             updates: self.updates - earlier.updates,
+            update_prepare: self.update_prepare - earlier.update_prepare,
             store: self.store - earlier.store,
             sessions: self.sessions - earlier.sessions,
             eval: self.eval - earlier.eval,
