@@ -146,10 +146,13 @@ keep_caches() {
 }
 # A call brings back at most 8 files from $OUT (the rest are left out by count): at the end every stage's
 # numbers and logs go into one archive, results.tar.gz, beside the kernel cache
+# (a second stage in the same call packs into results-2.tar.gz, and so on: each archive keeps its own stage's files)
 pack_results() {
   keep_caches
-  (cd "$OUT" && ls -la . > listing.txt && find . -maxdepth 1 -type f ! -name 'kernels-*.tar.xz' ! -name results.tar.gz -printf '%P\n' \
-    | tar -czf results.tar.gz -T - --remove-files)
+  local name=results.tar.gz k=1
+  while [ -e "$OUT/$name" ]; do k=$((k + 1)); name=results-$k.tar.gz; done
+  (cd "$OUT" && ls -la . > listing.txt && find . -maxdepth 1 -type f ! -name 'kernels-*.tar.xz' ! -name 'results*.tar.gz' -printf '%P\n' \
+    | tar -czf "$name" -T - --remove-files)
   ls -la "$OUT"
 }
 trap pack_results EXIT
@@ -446,13 +449,16 @@ iteration)
   # process with QPA_BENCH_S); seed steps and unsupervised pretraining shortened so the warm-up run fits
   # the call (H200, mjx: seed 1000 + unsupervised 1000 + 300 steps did not fit 535 s on a cold box; 500 + 500 +
   # 100 took 229 s on a warm one, bench/results/2026-12-13-h200-iteration.md)
-  for prec in ${QPA_PRECISION:-f32}; do
-    timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device "$dev" --runs 15 --iters 5 --precision "$prec" --no-reward \
+  # QPA_ACT_GRAPHS="1 0": each precision once with the policy's forward pass as a CUDA graph and once
+  # without (QPA_ACT_GRAPH), side by side, into iteration_<precision>_act<1|0>.md
+  for prec in ${QPA_PRECISION:-f32}; do for ag in ${QPA_ACT_GRAPHS:-default}; do
+    tag=$prec; [ "$ag" = default ] || tag=${prec}_act$ag
+    env ${QPA_ACT_GRAPHS:+QPA_ACT_GRAPH=$ag} timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device "$dev" --runs 15 --iters 5 --precision "$prec" --no-reward \
       --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
       --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 \
-      --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration_$prec.md" "$@" 2>&1 \
-      | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration_$prec.log"
-  done
+      --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration_$tag.md" "$@" 2>&1 \
+      | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration_$tag.log"
+  done; done
   ;;
 env)
   tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(quadruped_walk walker_run quadruped_run)
