@@ -16,7 +16,7 @@ use qpa_core::replay::Batch;
 use qpa_core::rng::{Rng, Stream, stream};
 
 use crate::kernel_profile::phase;
-use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_sample};
+use crate::losses::{actor_loss, alpha_loss, critic_loss, soft_td_target, squashed_action, squashed_sample};
 use crate::nets::{Activation, Actor, BatchedMlp, Critic, Init, Temperature, loss_scale, tensor3, to_vec};
 use crate::params::{
     AdamCoefficients, MaskedAdam, clip_grad_norm_per_run, own_buffers, polyak_coefficients, polyak_stable, polyak_update, unscale,
@@ -114,6 +114,10 @@ pub struct Sac {
     stable: Option<StableBuffers>,
     /// How many updates [`Sac::prepare_update`] prepared: the id of the one [`Sac::run_update`] may take.
     prepared: u64,
+    /// Whether the policy's forward pass stays out of a CUDA graph ([`Sac::act_queued`]): its recording
+    /// failed once, or [`crate::stable::ACT_GRAPH_VAR`] turned it off.
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    act_graph_refused: bool,
 }
 
 /// How one update applies its steps.
@@ -166,6 +170,7 @@ impl Sac {
             way: crate::stable::default_way(device),
             stable: None,
             prepared: 0,
+            act_graph_refused: !crate::stable::act_graph_allowed(),
         };
         if !cfg.learnable_temperature {
             sac.temperature = sac.temperature.no_grad();
@@ -235,21 +240,99 @@ impl Sac {
     /// Actions for `obs` `[R, n, obs_dim]`: `tanh(μ)` when `noise` is `None` (evaluation), else a sample with
     /// the given standard-normal noise `[R, n, act_dim]`. Returns `[R, n, act_dim]`.
     pub fn act(&self, obs: Vec<f32>, n: usize, noise: Option<Vec<f32>>) -> Vec<f32> {
-        self.act_queued(obs, n, noise).read()
-    }
-
-    /// [`Sac::act`] queued on the device and not read back: the host may draw the next minibatch while the
-    /// device finishes the last update and computes the actions (which come after it, on the same stream).
-    pub fn act_queued(&self, obs: Vec<f32>, n: usize, noise: Option<Vec<f32>>) -> QueuedActions {
         let actor = self.actor.valid();
         let device = actor.trunk.layers[0].weight.val().device();
         let r = self.runs();
-        let (mean, log_std) = actor.forward(tensor3(obs, [r, n, self.obs_dim], &device));
+        let obs = tensor3(obs, [r, n, self.obs_dim], &device);
         let action = match noise {
-            None => mean.tanh(),
-            Some(eps) => squashed_sample(mean, log_std, tensor3(eps, [r, n, self.act_dim], &device)).action,
+            None => actor.forward(obs).0.tanh(),
+            Some(eps) => self.sample_actions(obs, tensor3(eps, [r, n, self.act_dim], &device)),
         };
-        QueuedActions(action)
+        to_vec(action)
+    }
+
+    /// [`Sac::act`]'s samples for `noise` `[R, n, act_dim]`, queued on the device and not read back: the
+    /// training loop draws the next minibatch while the device finishes the last update and computes them
+    /// (they come after it, on the same stream). Where the update replays a CUDA graph, the forward pass
+    /// is one as well, recorded at the first call for `n` over the state that graph writes in place: one
+    /// dispatch instead of the forward's ~20 ops, each launched by the host through burn's fusion (in an
+    /// H100 walker step of 8.7 ms, reading the actions back took 2.2 ms where the device was done).
+    pub fn act_queued(&mut self, obs: Vec<f32>, n: usize, noise: Vec<f32>) -> QueuedActions {
+        #[cfg(feature = "cuda")]
+        if let Some(q) = self.act_replayed(&obs, n, &noise) {
+            return q;
+        }
+        let device = self.actor.trunk.layers[0].weight.val().device().inner();
+        let r = self.runs();
+        QueuedActions(self.sample_actions(tensor3(obs, [r, n, self.obs_dim], &device), tensor3(noise, [r, n, self.act_dim], &device)))
+    }
+
+    /// `tanh(μ + σ ε)` of the actor's `(μ, log σ)` at `obs`, off the autodiff graph.
+    fn sample_actions(&self, obs: Tensor<3>, eps: Tensor<3>) -> Tensor<3> {
+        let (mean, log_std) = self.actor.valid().forward(obs);
+        squashed_action(mean, log_std, eps)
+    }
+
+    /// The actions of the recorded forward pass, recorded first where it is not yet; `None` where no
+    /// update graph holds the state still, or the recording was refused (then never tried again).
+    #[cfg(feature = "cuda")]
+    fn act_replayed(&mut self, obs: &[f32], n: usize, noise: &[f32]) -> Option<QueuedActions> {
+        let st = self.stable.as_ref()?;
+        st.graph.as_ref()?;
+        if st.act.as_ref().is_none_or(|a| a.n != n) {
+            if self.act_graph_refused {
+                return None;
+            }
+            match self.record_act(obs, n, noise) {
+                Ok(a) => self.stable.as_mut()?.act = Some(a),
+                Err(e) => {
+                    eprintln!("sac: the policy's forward pass was not recorded as a CUDA graph ({e}); acting without one");
+                    self.act_graph_refused = true;
+                    return None;
+                }
+            }
+        }
+        let a = self.stable.as_mut()?.act.as_mut()?;
+        a.write_input(obs.iter().chain(noise).copied().collect());
+        a.graph.replay().unwrap_or_else(|e| panic!("sac: {e}"));
+        // (a copy: the next replay writes the graph's output buffer again)
+        Some(QueuedActions(crate::params::own_buffer(a.out.clone())))
+    }
+
+    /// Record the sampling forward pass for `n` environments a run over the actor's current buffers: warm-up
+    /// runs fill the pools and fusion's caches, one run is recorded, and its first replay must give the
+    /// actions the last warm-up gave for the same `obs` and `noise`, bit for bit.
+    #[cfg(feature = "cuda")]
+    fn record_act(&self, obs: &[f32], n: usize, noise: &[f32]) -> Result<crate::stable::ActGraph, String> {
+        const WARMUPS: usize = 3;
+        let (r, o, a) = (self.runs(), self.obs_dim, self.act_dim);
+        let device = self.device.clone();
+        let input = crate::stable::ActGraph::input_buffer(obs.iter().chain(noise).copied().collect(), &device);
+        let run = |input: &Tensor<1>| {
+            let x = input.clone().slice([0..r * n * o]).reshape([r, n, o]);
+            let eps = input.clone().slice([r * n * o..r * n * (o + a)]).reshape([r, n, a]);
+            self.sample_actions(x, eps)
+        };
+        qpa_kernels::graph::prepare(&device)?;
+        // (the last warm-up's actions are the reference: fusion's kernels are the cached ones by then)
+        let mut want = Vec::new();
+        for _ in 0..WARMUPS {
+            let out = run(&input);
+            if let Err(e) = device.sync() {
+                qpa_kernels::graph::abandon(&device);
+                return Err(format!("a warm-up run failed: {e:?}"));
+            }
+            want = to_vec(out);
+        }
+        let (graph, out) = qpa_kernels::graph::record(&device, || run(&input))?;
+        graph.replay()?;
+        let got = to_vec(crate::params::own_buffer(out.clone()));
+        if got != want {
+            let d = got.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            return Err(format!("its replay's actions differ from the ops' by up to {d:e}"));
+        }
+        eprintln!("sac: the policy's forward pass is recorded as a CUDA graph ({n} environments a run)");
+        Ok(crate::stable::ActGraph { n, input, graph, out })
     }
 
     /// log π(a | s) of given actions under the current policy (the seed's Appendix diagnostic of query
@@ -827,7 +910,7 @@ mod tests {
                 let eps: Vec<f32> = noise(2.0)[..2].to_vec();
                 let a = whole.act(obs.clone(), 1, Some(eps.clone()));
                 let ma = whole.update(&batch, noise(0.0), noise(1.0)).to_host();
-                let queued = halves.act_queued(obs, 1, Some(eps));
+                let queued = halves.act_queued(obs, 1, eps);
                 let prepared = halves.prepare_update(&batch, noise(0.0), noise(1.0));
                 assert_eq!(a, queued.read(), "{way:?}, update {u}: the actions");
                 let mb = halves.run_update(prepared).to_host();

@@ -44,6 +44,15 @@ pub fn default_way(#[allow(unused)] device: &Device) -> UpdateWay {
     UpdateWay::Eager
 }
 
+/// The environment variable that keeps the policy's forward pass out of a CUDA graph (`0`; see
+/// [`crate::sac::Sac::act_queued`]): the training step then launches its ops as they come.
+pub const ACT_GRAPH_VAR: &str = "QPA_ACT_GRAPH";
+
+/// Whether [`crate::sac::Sac::act_queued`] may record the policy's forward pass (unless [`ACT_GRAPH_VAR`] is `0`).
+pub fn act_graph_allowed() -> bool {
+    !std::env::var(ACT_GRAPH_VAR).is_ok_and(|v| v.trim() == "0")
+}
+
 static RECORDED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 static REFUSED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
@@ -201,6 +210,33 @@ pub struct StableBuffers {
     pub coef: Tensor<1>,
     #[cfg(feature = "cuda")]
     pub graph: Option<(qpa_kernels::graph::Captured, Tensor<1>)>,
+    /// The policy's sampling forward pass recorded over the state `graph` writes in place (it goes with
+    /// these buffers: whatever replaces the networks drops both).
+    #[cfg(feature = "cuda")]
+    pub act: Option<ActGraph>,
+}
+
+/// The policy's sampling forward pass as a CUDA graph for `n` environments a run: its packed input
+/// (observations `[R, n, obs]`, then noise `[R, n, act]`) and the actions `[R, n, act]` it writes.
+#[cfg(feature = "cuda")]
+pub struct ActGraph {
+    pub n: usize,
+    pub input: Tensor<1>,
+    pub graph: qpa_kernels::graph::Captured,
+    pub out: Tensor<3>,
+}
+
+#[cfg(feature = "cuda")]
+impl ActGraph {
+    /// A buffer of its own holding `packed` (observations, then noise), to record over.
+    pub fn input_buffer(packed: Vec<f32>, device: &Device) -> Tensor<1> {
+        crate::params::own_buffer(upload(packed, &device.clone().inner()))
+    }
+
+    /// Write a step's observations and noise, packed, into the input buffer.
+    pub fn write_input(&mut self, packed: Vec<f32>) {
+        self.input = crate::params::refresh(self.input.clone(), upload(packed, &self.input.device()));
+    }
 }
 
 impl StableBuffers {
@@ -212,6 +248,8 @@ impl StableBuffers {
             coef: Tensor::zeros([packing.coef_len()], &inner),
             #[cfg(feature = "cuda")]
             graph: None,
+            #[cfg(feature = "cuda")]
+            act: None,
         }
     }
 

@@ -412,7 +412,7 @@ impl Group {
         let queued = if s.steps < self.cfg.run.seed_steps {
             Queued::Host(uniform_actions(&mut s.act_rngs, per_run))
         } else {
-            Queued::Device(self.sac.act_queued(s.obs.clone(), e, Some(normals(&mut s.act_rngs, per_run))))
+            Queued::Device(self.sac.act_queued(s.obs.clone(), e, normals(&mut s.act_rngs, per_run)))
         };
         self.timing.act += t0.elapsed().as_secs_f64();
         queued
