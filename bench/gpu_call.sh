@@ -45,7 +45,8 @@
 #   train  a short walker_walk QPA sweep (3 budgets x 5 seeds = 15 runs in one batch) on MJX + Vulkan, or
 #          QPA_TRAIN_CONFIGS' groups, for QPA_TRAIN_S seconds; a sweep left in /tmp/sweep (QPA_SWEEP_DIR) by an
 #          earlier call on the warm box resumes; QPA_TRAIN_RESUME_S resumes it once more within the call;
-#          QPA_CHECK_CPU=N runs the device-vs-CPU check beside it, QPA_SAC_S the SAC rows at QPA_RUNS after it.
+#          QPA_CHECK_CPU=N runs the device-vs-CPU check beside it, QPA_SAC_S the SAC rows at QPA_RUNS after it;
+#          QPA_RESUME_DEVICE resumes on another device (cross-device resume: QPA_DEVICE=vulkan QPA_RESUME_DEVICE=cuda).
 # On the dev machine first: `bash bench/gpu_call.sh prepare build` makes every carried folder.
 set -uo pipefail
 stage=${1:?stage: compare, cublas, bench, micro, cache, reward, scan, matvec, sac, autotune, iteration, env, precision, train, or on the dev machine prepare or pack-site}
@@ -574,10 +575,12 @@ train)
   if [ -n "$check" ]; then wait "$check"; fi
   # QPA_TRAIN_RESUME_S: then, in the same call, `sweep --resume` for that many seconds in fresh processes
   # (what a second call on the warm box does, without a second call's start and idle-window risk); the first
-  # part's group logs stay in the runs archive as first-group-N.log
+  # part's group logs stay in the runs archive as first-group-N.log. QPA_RESUME_DEVICE (e.g. cuda after
+  # QPA_DEVICE=vulkan): the resumed part's networks on that device instead (a checkpoint holds host values)
   if [ "${QPA_TRAIN_RESUME_S:-0}" -gt 0 ] && [ -f "$sw"/sweep.toml ]; then
     for g in "$sw"-logs/group-*.log; do [ -f "$g" ] && mv "$g" "$sw-logs/first-$(basename "$g")"; done
-    echo "resume in the same call: $QPA_TRAIN_RESUME_S s" | stamp >> "$OUT/sweep.log"
+    dev=${QPA_RESUME_DEVICE:-$dev}
+    echo "resume in the same call on $dev: $QPA_TRAIN_RESUME_S s" | stamp >> "$OUT/sweep.log"
     train_for "$QPA_TRAIN_RESUME_S" sweep --resume "$sw"
   fi
   # QPA_SAC_S: then, with the card to itself, the f16 SAC rows at QPA_RUNS (e.g. 240,480: the largest R) for
