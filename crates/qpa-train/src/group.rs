@@ -88,7 +88,7 @@ type Learned = (Vec<f32>, Option<Vec<f32>>);
 /// A step's actions before they are read: drawn on the host, or queued on the device.
 enum Queued {
     Host(Vec<f32>),
-    Device(QueuedActions),
+    Device(Box<QueuedActions>),
 }
 
 /// A group of runs that trains as one batch: its learner, environments, replay buffer, feedback side,
@@ -412,7 +412,7 @@ impl Group {
         let queued = if s.steps < self.cfg.run.seed_steps {
             Queued::Host(uniform_actions(&mut s.act_rngs, per_run))
         } else {
-            Queued::Device(self.sac.act_queued(s.obs.clone(), e, normals(&mut s.act_rngs, per_run)))
+            Queued::Device(Box::new(self.sac.act_queued(s.obs.clone(), e, normals(&mut s.act_rngs, per_run))))
         };
         self.timing.act += t0.elapsed().as_secs_f64();
         queued
