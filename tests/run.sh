@@ -55,7 +55,8 @@ stage() {
   echo "tests: == $name" >&2
   "$@" || failed+=("$name (exit $?)")
 }
-stage pytest "$venv/bin/python" -m pytest jax_env/tests host_env/tests bench/tests
+# (--durations: the slowest tests named in every log, for the test-time budget of the README)
+stage pytest "$venv/bin/python" -m pytest --durations=12 jax_env/tests host_env/tests bench/tests
 # default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
 stage "cargo test" cargo test --locked --no-fail-fast "$@"
 # The GPU box's train stage (bench/gpu_call.sh: stop, in-call resume, the runs archive) on the CPU build that
