@@ -125,10 +125,11 @@ impl Packing {
         self.runs * self.batch * self.widths().iter().sum::<usize>()
     }
 
-    /// The batch and noise, concatenated in [`Packing::widths`]' order.
+    /// The batch and noise, concatenated in [`Packing::widths`]' order (the parts copied on the host's
+    /// threads: 4 MB an update at paper sizes and R = 15, on the training step's path).
     pub fn pack_inputs(&self, batch: &Batch, noise_next: &[f32], noise_pi: &[f32]) -> Vec<f32> {
+        use rayon::prelude::*;
         let parts: [&[f32]; 7] = [&batch.obs, &batch.act, &batch.reward, &batch.next_obs, &batch.not_done, noise_next, noise_pi];
-        let mut out = Vec::with_capacity(self.input_len());
         for (part, w) in parts.iter().zip(self.widths()) {
             assert_eq!(
                 part.len(),
@@ -138,8 +139,16 @@ impl Packing {
                 self.runs,
                 self.batch
             );
-            out.extend_from_slice(part);
         }
+        let mut out = vec![0f32; self.input_len()];
+        let mut dst: Vec<&mut [f32]> = Vec::with_capacity(parts.len());
+        let mut rest = out.as_mut_slice();
+        for part in &parts {
+            let (head, tail) = rest.split_at_mut(part.len());
+            dst.push(head);
+            rest = tail;
+        }
+        dst.into_par_iter().zip(parts).for_each(|(d, p)| d.copy_from_slice(p));
         out
     }
 
