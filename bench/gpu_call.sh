@@ -6,7 +6,7 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
-#   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|profile|autotune|iteration|env|precision|train [extra args]
+#   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|profile|autotune|iteration|env|precision|train|probe [extra args]
 # Stages (the networks on QPA_DEVICE, default cuda; vulkan is the portable path):
 #   compare  the SAC rows on cuda and vulkan beside PyTorch's in one call (QPA_REWARD=1: the reward rows too;
 #          QPA_MATMULS="pieces cublas": the cuda rows once per QPA_MATMUL way, default cublas), then latest.csv
@@ -595,6 +595,21 @@ train)
     timeout "$QPA_KERNELS_S" python -m qpa bench --device "$dev" --runs 5 --iters 10 --precision f16 --no-reward --kernels ${QPA_KERNELS_ARGS:-} \
       --matmul 1024 --row-cap-s 5 --out "$OUT/kernels.md" 2>&1 | stamp > "$OUT/kernels.log"
   fi
+  ;;
+probe)
+  # cuBLASLt's ReLU bitmask epilogues on this card (kernels/CUBLASLT_RELU_MASK.md, section 5): layout, the bias
+  # gradient's axis, what a leading dimension or batch stride that is not a multiple of 128 bits gives, a shared
+  # bias (stride 0); built with the box's nvcc against the toolkit's cuBLASLt, else the pip wheel's
+  lt=(-lcublasLt)
+  if [ ! -e /usr/local/cuda/lib64/libcublasLt.so ]; then
+    lib=$(python3 -c 'import nvidia, os; print(os.path.join(list(nvidia.__path__)[0], "cu13", "lib"))' 2>/dev/null)
+    lt=(-L"$lib" -l:libcublasLt.so.13 -Xlinker -rpath="$lib")
+  fi
+  nvcc -O2 -arch=sm_90 -o /tmp/relu_mask bench/probes/cublaslt_relu_mask.cu "${lt[@]}" > "$OUT/probe_build.log" 2>&1
+  for a in "200 256 9472 208" "128 128 4736 128" "5 128 4736 5" "200 256 9600 200" "200 200 9600 208" "200 256 9500 208" \
+    "200 256 9472 0"; do
+    timeout 60 /tmp/relu_mask $a
+  done > "$OUT/probe.txt" 2>&1
   ;;
 *) echo "unknown stage $stage" >&2; exit 2 ;;
 esac
