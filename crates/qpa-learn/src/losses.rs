@@ -18,14 +18,14 @@ pub struct SquashedSample {
     pub log_prob: Tensor<3>,
 }
 
-/// Sample `a = tanh(μ + σ ε)` with `ε ~ N(0, I)` given, and its log-density with the tanh correction
-/// (Eq. 26 of arXiv:1812.05905): `log N(u; μ, σ) − Σ log(1 − tanh²(u))`, where the correction is written
-/// `2 (log 2 − u − softplus(−2u))` for stability, as in pytorch_sac's `TanhTransform`.
 /// [`squashed_sample`]'s action alone, `tanh(μ + σ ε)`, by the same ops (the same values, bit for bit).
 pub fn squashed_action(mean: Tensor<3>, log_std: Tensor<3>, eps: Tensor<3>) -> Tensor<3> {
     (mean + log_std.exp() * eps).tanh()
 }
 
+/// Sample `a = tanh(μ + σ ε)` with `ε ~ N(0, I)` given, and its log-density with the tanh correction
+/// (Eq. 26 of arXiv:1812.05905): `log N(u; μ, σ) − Σ log(1 − tanh²(u))`, where the correction is written
+/// `2 (log 2 − u − softplus(−2u))` for stability, as in pytorch_sac's `TanhTransform`.
 pub fn squashed_sample(mean: Tensor<3>, log_std: Tensor<3>, eps: Tensor<3>) -> SquashedSample {
     let u = mean + log_std.clone().exp() * eps.clone(); // [R, B, A]
     // log N(u; μ, σ) = −ε²/2 − log σ − ½ log 2π

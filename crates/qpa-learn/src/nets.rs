@@ -495,15 +495,6 @@ impl HostMlp {
         HostMlp { layers, slots: mlp.runs(), leaky: mlp.leaky, tanh: mlp.tanh }
     }
 
-    pub fn slots(&self) -> usize {
-        self.slots
-    }
-
-    /// Multiply-adds of one row through one slot.
-    pub fn macs_per_row(&self) -> usize {
-        self.layers.iter().map(|(i, o, _, _)| i * o).sum()
-    }
-
     /// `rows` `[n, in]` through slot `s`, as [`BatchedMlp::forward`] computes it (no activation after the
     /// last layer): `[n, out]`.
     pub fn forward_slot(&self, s: usize, rows: &[f32]) -> Vec<f32> {

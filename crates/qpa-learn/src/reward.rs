@@ -208,11 +208,15 @@ impl RewardModel {
     /// [`RewardModel::predict`] (and with `with_std` [`RewardModel::predict_with_std`]'s std; else empty) of a
     /// few rows a run, such as one step's transitions: on the host's copy of the parameters where that is at
     /// most [`HOST_PREDICT_MACS`] multiply-adds, else on the device. The host sums in another order, so the
-    /// two agree to f32 rounding (~1e-6 relative), not bit for bit.
+    /// two agree to f32 rounding (~1e-6 relative) where the device's products are IEEE f32 (cuBLAS, the CPU
+    /// backend), not bit for bit; cubecl's own CUDA matmul (`QPA_MATMUL=burn`) rounds its tiles to TF32.
     pub fn predict_few(&self, rows: &[&[f32]], with_std: bool) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
         assert_eq!(rows.len(), self.runs);
         let (m, d) = (self.members, self.dim);
         let longest = rows.iter().map(|x| x.len() / d).max().unwrap_or(0);
+        if longest == 0 {
+            return (vec![Vec::new(); self.runs], vec![Vec::new(); self.runs]);
+        }
         let macs: usize = self.mlp.layers.iter().map(|l| l.weight.val().dims()[1] * l.weight.val().dims()[2]).sum();
         if longest * self.runs * m * macs > HOST_PREDICT_MACS {
             return self.predict_inner(rows, with_std, PREDICT_CHUNK);

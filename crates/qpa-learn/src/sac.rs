@@ -85,6 +85,7 @@ impl QueuedActions {
 }
 
 /// An update's inputs on their way to the device ([`Sac::prepare_update`]), for [`Sac::run_update`].
+#[must_use = "a prepared update does nothing until `Sac::run_update` runs it"]
 pub struct PreparedUpdate {
     id: u64,
     /// The eager update's inputs; `None`: they are in the stable buffers.
@@ -115,7 +116,7 @@ pub struct Sac {
     /// How many updates [`Sac::prepare_update`] prepared: the id of the one [`Sac::run_update`] may take.
     prepared: u64,
     /// Whether the policy's forward pass stays out of a CUDA graph ([`Sac::act_queued`]): its recording
-    /// failed once, or [`crate::stable::ACT_GRAPH_VAR`] turned it off.
+    /// failed once (it is not tried again for this learner), or [`crate::stable::ACT_GRAPH_VAR`] turned it off.
     #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
     act_graph_refused: bool,
 }

@@ -548,8 +548,9 @@ impl Group {
         let noise_next = normals(rngs, batch.batch * a);
         let noise_pi = normals(rngs, batch.batch * a);
         let prepared = self.sac.prepare_update(batch, noise_next, noise_pi);
-        self.timing.updates += t0.elapsed().as_secs_f64();
-        self.timing.update_prepare += t0.elapsed().as_secs_f64();
+        let took = t0.elapsed().as_secs_f64();
+        self.timing.updates += took;
+        self.timing.update_prepare += took;
         prepared
     }
 

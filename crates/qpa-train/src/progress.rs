@@ -16,7 +16,8 @@ use crate::runs::RunLogs;
 pub struct Timing {
     pub env: f64,
     pub act: f64,
-    /// Of `act`, reading the actions back: the device finishing what was queued before them, and them.
+    /// Of `act`, reading the actions back: the device finishing what was queued before them, and them
+    /// (in a step of PEBBLE's pretraining or of the critic reset, those updates too: they are queued first).
     pub act_read: f64,
     /// Drawing the agent's minibatches from the replay buffer (hybrid replay included).
     pub sample: f64,
