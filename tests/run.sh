@@ -55,8 +55,9 @@ stage() {
   echo "tests: == $name" >&2
   "$@" || failed+=("$name (exit $?)")
 }
-# (--durations: the slowest tests named in every log, for the test-time budget of the README)
-stage pytest "$venv/bin/python" -m pytest --durations=12 jax_env/tests host_env/tests bench/tests
+# (-n: the tests spread over the cores, up to 4 processes: most of their time is MJX programs compiling on one
+# core each, and 2 processes took a warm run from ~7.5 to 3.9 min on 2 cores; --durations: the slowest named)
+stage pytest "$venv/bin/python" -m pytest -n auto --maxprocesses 4 --durations=12 jax_env/tests host_env/tests bench/tests
 # default members: everything but the abi3 extension (crates/qpa-py), which is built on its own
 stage "cargo test" cargo test --locked --no-fail-fast "$@"
 # The GPU box's train stage (bench/gpu_call.sh: stop, in-call resume, the runs archive) on the CPU build that
