@@ -187,6 +187,12 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         // the training's networks at the first precision asked for
         set_matmul_precision(spec.precisions.first().copied().unwrap_or(MatmulPrecision::F32));
         iteration_row(spec, &device, &mut md)?;
+        let (recorded, refused) = qpa_learn::stable::act_recordings();
+        writeln!(
+            md,
+            "\nThe policy's forward pass as a CUDA graph in training ({}=0 turns it off): recorded {recorded}, refused {refused}\n",
+            qpa_learn::stable::ACT_GRAPH_VAR
+        )?;
         save(out, &md)?;
     }
 

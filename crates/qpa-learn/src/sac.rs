@@ -284,7 +284,9 @@ impl Sac {
             if self.act_graph_refused {
                 return None;
             }
-            match self.record_act(obs, n, noise) {
+            let recorded = self.record_act(obs, n, noise);
+            crate::stable::count_act_recording(recorded.is_ok());
+            match recorded {
                 Ok(a) => self.stable.as_mut()?.act = Some(a),
                 Err(e) => {
                     eprintln!("sac: the policy's forward pass was not recorded as a CUDA graph ({e}); acting without one");

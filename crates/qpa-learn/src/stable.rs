@@ -69,6 +69,23 @@ pub fn recordings() -> (usize, usize) {
     (RECORDED.load(Relaxed), REFUSED.load(Relaxed))
 }
 
+static ACT_RECORDED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static ACT_REFUSED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Count a recording of the policy's forward pass ([`crate::sac::Sac::act_queued`]) that succeeded or not.
+#[cfg(feature = "cuda")]
+pub(crate) fn count_act_recording(ok: bool) {
+    let c = if ok { &ACT_RECORDED } else { &ACT_REFUSED };
+    c.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The policy's forward-pass graphs this process recorded and those refused (each refusal says why on
+/// stderr; a refused learner acts without one from then on).
+pub fn act_recordings() -> (usize, usize) {
+    use std::sync::atomic::Ordering::Relaxed;
+    (ACT_RECORDED.load(Relaxed), ACT_REFUSED.load(Relaxed))
+}
+
 /// The shapes of one update's packed buffers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Packing {
