@@ -15,6 +15,8 @@
 //! Off a CUDA device the same step runs without a graph, with the generic ops: the CPU tests compare it,
 //! bit for bit, with the eager update.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+
 use burn::tensor::{Device, Tensor, TensorData};
 use qpa_core::replay::Batch;
 
@@ -53,37 +55,52 @@ pub fn act_graph_allowed() -> bool {
     !std::env::var(ACT_GRAPH_VAR).is_ok_and(|v| v.trim() == "0")
 }
 
-static RECORDED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-static REFUSED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+/// A process's graph recordings of one kind: those that succeeded and those refused.
+struct Recordings {
+    recorded: AtomicUsize,
+    refused: AtomicUsize,
+}
+
+impl Recordings {
+    const fn new() -> Self {
+        Recordings { recorded: AtomicUsize::new(0), refused: AtomicUsize::new(0) }
+    }
+
+    #[cfg(feature = "cuda")]
+    fn count(&self, ok: bool) {
+        let c = if ok { &self.recorded } else { &self.refused };
+        c.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn counts(&self) -> (usize, usize) {
+        (self.recorded.load(Ordering::Relaxed), self.refused.load(Ordering::Relaxed))
+    }
+}
+
+static UPDATE_GRAPHS: Recordings = Recordings::new();
+static ACT_GRAPHS: Recordings = Recordings::new();
 
 /// Count a recording of the update's graph that succeeded (`true`) or was refused.
 #[cfg(feature = "cuda")]
 pub(crate) fn count_recording(ok: bool) {
-    let c = if ok { &RECORDED } else { &REFUSED };
-    c.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    UPDATE_GRAPHS.count(ok);
 }
 
 /// The update graphs this process recorded and those refused (each refusal also says why on stderr).
 pub fn recordings() -> (usize, usize) {
-    use std::sync::atomic::Ordering::Relaxed;
-    (RECORDED.load(Relaxed), REFUSED.load(Relaxed))
+    UPDATE_GRAPHS.counts()
 }
-
-static ACT_RECORDED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-static ACT_REFUSED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
 /// Count a recording of the policy's forward pass ([`crate::sac::Sac::act_queued`]) that succeeded or not.
 #[cfg(feature = "cuda")]
 pub(crate) fn count_act_recording(ok: bool) {
-    let c = if ok { &ACT_RECORDED } else { &ACT_REFUSED };
-    c.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    ACT_GRAPHS.count(ok);
 }
 
 /// The policy's forward-pass graphs this process recorded and those refused (each refusal says why on
 /// stderr; a refused learner acts without one from then on).
 pub fn act_recordings() -> (usize, usize) {
-    use std::sync::atomic::Ordering::Relaxed;
-    (ACT_RECORDED.load(Relaxed), ACT_REFUSED.load(Relaxed))
+    ACT_GRAPHS.counts()
 }
 
 /// The shapes of one update's packed buffers.
