@@ -261,8 +261,7 @@ impl Group {
             self.run_update(prepared);
             for _ in 1..updates {
                 let batch = self.agent_batch();
-                let prepared = self.prepare_update(&batch);
-                self.run_update(prepared);
+                self.sac_update(&batch);
             }
         }
         let res = self.env_step(&actions)?;
