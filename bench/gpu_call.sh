@@ -6,7 +6,7 @@
 # (the caches a previous call brought back): `bash bench/gpu_call.sh prepare build` makes all but the last.
 # Carry for every stage: [".gl", ".gpubuild/qpa-gpu.tar.xz", ".gpubuild/site.tar.xz", ".gpubuild/pylib.tar.xz",
 # ".gpubuild/kernels-cubecl.tar.xz"] (49 MiB with the repo, plus what of the kernel caches fits).
-#   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|profile|autotune|iteration|env|precision|train|probe [extra args]
+#   bash bench/gpu_call.sh compare|cublas|bench|micro|cache|reward|scan|matvec|sac|profile|autotune|iteration|env|precision|train|mlp|probe [extra args]
 # Stages (the networks on QPA_DEVICE, default cuda; vulkan is the portable path):
 #   compare  the SAC rows on cuda and vulkan beside PyTorch's in one call (QPA_REWARD=1: the reward rows too;
 #          QPA_MATMULS="pieces cublas": the cuda rows once per QPA_MATMUL way, default cublas), then latest.csv
@@ -247,6 +247,8 @@ compare)
   # warm-up), bench_cuda.md for pieces (cubecl's matmul) and bench_cuda_WAY.md for the others (latest.csv's
   # device `cuda_WAY`). QPA_GRAPHS (default 1): the cuda rows with the update's CUDA graph (1, the product's
   # default; tag suffix `_graph`) and/or without it (0: QPA_CUDA_GRAPH=0, eager), each in its own process.
+  # QPA_FUSED_WAYS (default: the build's default, lt): the cuda rows once per QPA_FUSED_RELU way (e.g. "lt mlp"),
+  # each in its own process; a way other than lt adds `_relu<way>` to the tag.
   # What the CUDA backend loads (the driver, NVRTC, cuBLAS, the headers) is listed first: the error qpa prints
   # where one is missing says the same.
   cuda_install
@@ -261,15 +263,19 @@ compare)
   for d in ${QPA_DEVICES:-cuda vulkan}; do
     ways=(pieces); [ "$d" = cuda ] && ways=(${QPA_MATMULS:-cublas})
     graphs=(0); [ "$d" = cuda ] && graphs=(${QPA_GRAPHS:-1})
+    relus=(lt); [ "$d" = cuda ] && relus=(${QPA_FUSED_WAYS:-lt})
     for way in "${ways[@]}"; do
       for graph in "${graphs[@]}"; do
+       for relu in "${relus[@]}"; do
         tag=$d; [ "$way" != pieces ] && tag=${d}_$way
         [ "$graph" = 1 ] && tag=${tag}_graph
-        ( export QPA_MATMUL=$way QPA_CUDA_GRAPH=$graph
+        [ "$relu" = lt ] || tag=${tag}_relu$relu
+        ( export QPA_MATMUL=$way QPA_CUDA_GRAPH=$graph QPA_FUSED_RELU=$relu
           [ "${QPA_WARM_S:-0}" -gt 0 ] && warm_kernels "$QPA_WARM_S" "$d" "$tag"
           timeout "${QPA_COMPARE_S:-150}" python -m qpa bench --device "$d" --runs "${QPA_RUNS:-1,5,15,45}" --iters "${QPA_SAC_ITERS:-10}" \
             --precision "$(echo ${QPA_PRECISION:-f32 bf16 f16} | tr ' ' ,)" "${reward[@]}" --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
             --out "$OUT/bench_$tag.md" "$@" 2>&1 | stamp > "$OUT/bench_$tag.log" )
+       done
       done
     done
   done
@@ -406,7 +412,7 @@ profile)
   # every kernel of one SAC update at QPA_RUNS (default 15), cuBLAS's and a CUDA graph's included, from CUPTI
   # (bench/profile_update.py), at each of QPA_PRECISION (default tf32), QPA_GRAPHS (default 1: the graph; 0:
   # eager) and QPA_FUSED (default "lt kernel 0": a hidden layer's bias and ReLU in the product's cuBLASLt
-  # epilogue, as one kernel after it, as burn's ops: QPA_FUSED_RELU), one
+  # epilogue, as one kernel after it, as burn's ops; `mlp` the whole MLP as one op: QPA_FUSED_RELU), one
   # fresh process each for at most QPA_BENCH_S seconds; with QPA_CHECK_CPU=N the device-vs-CPU check after them
   for prec in ${QPA_PRECISION:-tf32}; do for g in ${QPA_GRAPHS:-1}; do for f in ${QPA_FUSED:-lt kernel 0}; do
     tag=${prec}_graph${g}_fused$f
@@ -595,6 +601,19 @@ train)
     timeout "$QPA_KERNELS_S" python -m qpa bench --device "$dev" --runs 5 --iters 10 --precision f16 --no-reward --kernels ${QPA_KERNELS_ARGS:-} \
       --matmul 1024 --row-cap-s 5 --out "$OUT/kernels.md" 2>&1 | stamp > "$OUT/kernels.log"
   fi
+  ;;
+mlp)
+  # (~2 min) the whole ReLU MLP as one op (QPA_FUSED_RELU=mlp, kernels/src/cublas/mlp.rs) and the other ways of
+  # running hidden layers against burn's ops on the card: output and every gradient at the twin critics', the
+  # actor's and a three-hidden-layer MetaWorld network's shapes (QPA_MLP_SHAPES), f32, tf32 and bf16
+  # (`--mlp-scan`), then the SAC update against the CPU backend from the same start (`--check-cpu
+  # QPA_CHECK_CPU`, default 60 updates) with the way QPA_FUSED_RELU names (default lt)
+  cuda_install
+  QPA_MATMUL=cublas timeout "${QPA_SCAN_S:-150}" python -m qpa bench --device cuda --runs 1 --iters 1 --precision f32,tf32,bf16 --matmul 256 \
+    --mlp-scan "${QPA_MLP_SHAPES:-30x1024x30x1024x2x1,15x1024x24x1024x2x12,6x512x43x256x3x1,4x100x7x200x2x3}" \
+    --out "$OUT/mlp_scan.md" 2>&1 | stamp > "$OUT/mlp_scan.log"
+  QPA_MATMUL=cublas timeout "${QPA_CHECK_S:-100}" python -m qpa bench --device cuda --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
+    --check-cpu "${QPA_CHECK_CPU:-60}" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log"
   ;;
 probe)
   # cuBLASLt's ReLU bitmask epilogues on this card (kernels/CUBLASLT_RELU_MASK.md, section 5): layout, the bias

@@ -302,6 +302,20 @@ fn bench_writes_a_table_with_every_workload() {
 }
 
 #[test]
+fn bench_mlp_scan_names_a_malformed_shape_and_says_where_its_ways_run() {
+    let bad = Command::new(qpa()).args(["bench", "--device", "cpu", "--mlp-scan", "4x100x7x200x2x3,4x100x7x0x2x3"]).output().unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--mlp-scan \"4x100x7x0x2x3\": expected SxMxIxHxLxO, six positive integers"), "{err}");
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("mlp.md");
+    let ok = Command::new(qpa()).args(["bench", "--device", "cpu", "--mlp-scan", "4x100x7x200x2x3", "--out"]).arg(&out).output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let md = std::fs::read_to_string(&out).unwrap();
+    assert!(md.contains("the fused ways need cuda with QPA_MATMUL=cublas"), "{md}");
+}
+
+#[test]
 fn bench_scans_compare_products_and_predictions_with_references() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("scan.md");

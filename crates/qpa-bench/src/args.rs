@@ -86,6 +86,11 @@ pub struct BenchArgs {
     /// cuBLAS's too).
     #[arg(long, value_delimiter = ',')]
     pub matmul_scan: Vec<String>,
+    /// Instead of the rows: ReLU MLPs SxMxIxHxLxO (slots, rows, inputs, hidden width, hidden layers, outputs;
+    /// comma-separated), their output and every gradient with each way of running the hidden layers
+    /// (QPA_FUSED_RELU's) against burn's ops on the same device, at each --precision.
+    #[arg(long, value_delimiter = ',')]
+    pub mlp_scan: Vec<String>,
     /// Markdown file to write (also printed).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -116,6 +121,7 @@ impl BenchArgs {
             iteration_steps: self.iteration_steps,
             predict_scan: self.predict_scan.clone(),
             matmul_scan: self.matmul_scan.clone(),
+            mlp_scan: self.mlp_scan.clone(),
         }
     }
 

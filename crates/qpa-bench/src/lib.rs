@@ -65,6 +65,9 @@ pub struct BenchSpec {
     /// Instead of the rows: batched matmuls `[S, M, K] · [S, K, N]` (each `SxMxKxN`) and their gradients on the
     /// device against a float64 product on the host, on sampled rows, burn's and in pieces ([`qpa_learn::nets::MatmulWay`]).
     pub matmul_scan: Vec<String>,
+    /// Instead of the rows: ReLU MLPs (each `SxMxIxHxLxO`), output and gradients with each way of running
+    /// the hidden layers ([`qpa_learn::nets::FusedRelu`]) against burn's ops on the same device.
+    pub mlp_scan: Vec<String>,
 }
 
 /// Matmul FLOPs of one SAC update of one run (forward 2·in·out per row per layer, backward twice that).
@@ -176,10 +179,15 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         writeln!(md, "{rows}")?;
         save(out, &md)?;
     }
+    if !spec.mlp_scan.is_empty() {
+        let rows = mlp_scan(&device, &spec.mlp_scan, &spec.precisions, &md, out)?;
+        writeln!(md, "{rows}")?;
+        save(out, &md)?;
+    }
     if !spec.predict_scan.is_empty() {
         writeln!(md, "{}", predict_scan(&device, &spec.predict_scan)?)?;
     }
-    if !spec.predict_scan.is_empty() || !spec.matmul_scan.is_empty() {
+    if !spec.predict_scan.is_empty() || !spec.matmul_scan.is_empty() || !spec.mlp_scan.is_empty() {
         println!("{md}");
         return save(out, &md);
     }
@@ -190,7 +198,7 @@ pub fn run(choice: DeviceChoice, spec: &BenchSpec, out: Option<&Path>) -> Result
         let (recorded, refused) = qpa_learn::stable::act_recordings();
         writeln!(
             md,
-            "\nThe policy's forward pass as a CUDA graph in training ({}=0 turns it off): recorded {recorded}, refused {refused}\n",
+            "\nThe policy's forward pass as a CUDA graph in training ({}=1 turns it on): recorded {recorded}, refused {refused}\n",
             qpa_learn::stable::ACT_GRAPH_VAR
         )?;
         save(out, &md)?;
@@ -1113,6 +1121,76 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
     }
     if cublas {
         writeln!(md, "\nAfter the rows{}", cublas_mapped())?;
+    }
+    Ok(md)
+}
+
+/// ReLU MLPs on the device with each way of running their hidden layers against burn's ops
+/// ([`qpa_learn::nets::FusedRelu::Off`]) on the same device and precision: the largest difference of the
+/// output, of the input's gradient and of the weights' and biases' (over all layers) of `Σ c ⊙ y`, each over
+/// the reference's largest magnitude.
+fn mlp_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision], head: &str, out: Option<&Path>) -> Result<String> {
+    use qpa_learn::nets::{Activation, BatchedMlp, FusedRelu, Init, fused_relu_on};
+    let mut md = String::from(
+        "ReLU MLPs against burn's ops on the same device (QPA_FUSED_RELU=0), largest difference over the reference's \
+         largest magnitude, of y and of the gradients of Σ c⊙y:\n\n| S×M×I×H×L×O | precision | way | y | ∂x | ∂w | ∂b | s |\n\
+         |---|---|---|---:|---:|---:|---:|---:|\n",
+    );
+    let parsed = shapes
+        .iter()
+        .map(|shape| {
+            shape
+                .split('x')
+                .map(|v| v.parse::<usize>())
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .ok()
+                .filter(|d| d.len() == 6 && d.iter().all(|&v| v > 0))
+                .with_context(|| format!("--mlp-scan {shape:?}: expected SxMxIxHxLxO, six positive integers"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if fused_relu_on(device) == FusedRelu::Off {
+        md.insert_str(0, "(This device runs burn's ops only: the fused ways need cuda with QPA_MATMUL=cublas.)\n\n");
+        return Ok(md);
+    }
+    let grad_device = device.clone().autodiff();
+    for (shape, dims) in shapes.iter().zip(parsed) {
+        let (sl, m, fan_in, hidden, layers, fan_out) = (dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]);
+        let mut rngs: Vec<_> = (0..sl).map(|s| stream(21 + s as u64, Stream::Init, 0)).collect();
+        let mlp = BatchedMlp::new(fan_in, hidden, layers, fan_out, Activation::Relu, Init::TorchDefault, &mut rngs, &grad_device);
+        let (hx, hc) = (random(sl * m * fan_in, 22), random(sl * m * fan_out, 23));
+        for &p in precisions {
+            set_matmul_precision(p);
+            let run = |way: FusedRelu| -> Result<(f64, [Vec<f32>; 4])> {
+                let t = Instant::now();
+                let x = Tensor::<3>::from_data(TensorData::new(hx.clone(), [sl, m, fan_in]), &grad_device).require_grad();
+                let c = Tensor::<3>::from_data(TensorData::new(hc.clone(), [sl, m, fan_out]), &grad_device);
+                let y = mlp.forward_as(x.clone(), way);
+                let grads = (y.clone() * c).sum().backward();
+                let mut gw = Vec::new();
+                let mut gb = Vec::new();
+                for l in &mlp.layers {
+                    gw.extend(to_vec(l.weight.grad(&grads).context("no gradient for a weight")?));
+                    gb.extend(to_vec(l.bias.grad(&grads).context("no gradient for a bias")?));
+                }
+                let gx = to_vec(x.grad(&grads).context("no gradient for x")?);
+                let parts = [to_vec(y.inner()), gx, gw, gb];
+                Ok((t.elapsed().as_secs_f64(), parts))
+            };
+            let (_, want) = run(FusedRelu::Off)?;
+            let err = |got: &[f32], want: &[f32]| {
+                let scale = want.iter().fold(0f64, |a, &x| a.max(x.abs() as f64)).max(f64::MIN_POSITIVE);
+                got.iter().zip(want).fold(0f64, |a, (&g, &w)| if g.is_nan() { f64::INFINITY } else { a.max((g as f64 - w as f64).abs()) })
+                    / scale
+            };
+            for way in [FusedRelu::Off, FusedRelu::Kernel, FusedRelu::Epilogue, FusedRelu::Mlp] {
+                let (secs, got) = run(way)?;
+                let e: Vec<String> = got.iter().zip(&want).map(|(g, w)| format!("{:.2e}", err(g, w))).collect();
+                let row = format!("| {shape} | {} | {way:?} | {} | {secs:.2} |", p.name(), e.join(" | "));
+                eprintln!("mlp scan: {row}");
+                writeln!(md, "{row}")?;
+                save(out, &format!("{head}{md}"))?;
+            }
+        }
     }
     Ok(md)
 }

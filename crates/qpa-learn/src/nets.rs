@@ -351,26 +351,35 @@ fn cublas_matmul(_: Tensor<3>, _: Tensor<3>, _: MatmulPrecision) -> Tensor<3> {
 }
 
 /// How a hidden ReLU layer's bias and activation run (`QPA_FUSED_RELU`, read once): on burn's CUDA device in
-/// a build with `cuda`, in the product's epilogue (`lt`, the default: one cuBLASLt call for the layer) or as
-/// one kernel after the product (`kernel`), both with one kernel for the backward (`qpa_kernels::relu`);
-/// `0`, and every other device, burn's ops. The three give the same values and gradients up to the product's
-/// own rounding.
+/// a build with `cuda`, each layer in the product's epilogue (`lt`, the default: one cuBLASLt call for the
+/// layer) or as one kernel after the product (`kernel`), both with one kernel for the backward
+/// (`qpa_kernels::relu`); the whole MLP as one op whose backward folds each hidden layer's ReLU and bias
+/// gradients into the product above it (`mlp`, for two or three hidden layers: `qpa_kernels::cublas::mlp`;
+/// other depths go as `lt`); `0`, and every other device, burn's ops. All give the same values and gradients
+/// up to the products' own rounding (and `mlp` passes the gradient at a pre-activation of exactly 0).
+///
+/// `mlp` is not the default because it is slower on Hopper: an H200's cuBLASLt runs the mask-writing and
+/// mask-reading epilogues as separate passes after the GEMM (`cublasLt::epilogue::impl::globalKernel`, 1.54 ms
+/// of an update's 5.96 ms of device time against 4.96 ms with `lt`:
+/// `bench/results/2026-12-25-h200-act-graph-and-relu-mask-probe.md`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FusedRelu {
     Off,
     Kernel,
     Epilogue,
+    Mlp,
 }
 
-/// The process's [`FusedRelu`] from `QPA_FUSED_RELU` (`lt`, `kernel`, `0`; unset: `lt`); another value panics,
-/// naming it.
+/// The process's [`FusedRelu`] from `QPA_FUSED_RELU` (`lt`, `mlp`, `kernel`, `0`; unset: `lt`); another value
+/// panics, naming it.
 pub fn fused_relu() -> FusedRelu {
     static WAY: std::sync::OnceLock<FusedRelu> = std::sync::OnceLock::new();
     *WAY.get_or_init(|| match std::env::var("QPA_FUSED_RELU").as_deref() {
         Err(_) | Ok("lt") => FusedRelu::Epilogue,
+        Ok("mlp") => FusedRelu::Mlp,
         Ok("kernel") => FusedRelu::Kernel,
         Ok("0") => FusedRelu::Off,
-        Ok(other) => panic!("QPA_FUSED_RELU={other:?}: expected lt, kernel or 0"),
+        Ok(other) => panic!("QPA_FUSED_RELU={other:?}: expected lt, mlp, kernel or 0"),
     })
 }
 
@@ -397,6 +406,20 @@ fn fused_layer(x: Tensor<3>, w: Tensor<3>, b: Tensor<3>, how: FusedRelu) -> Tens
 
 #[cfg(not(feature = "cuda"))]
 fn fused_layer(_: Tensor<3>, _: Tensor<3>, _: Tensor<3>, _: FusedRelu) -> Tensor<3> {
+    unreachable!("fused_relu_on is Off in a build without cuda")
+}
+
+/// The whole ReLU MLP `x` through `layers` as one op at the process's matmul precision
+/// ([`FusedRelu::Mlp`]), or `None` for a depth it is not written for.
+#[cfg(feature = "cuda")]
+fn fused_mlp(x: Tensor<3>, layers: &[BatchedLinear]) -> Option<Tensor<3>> {
+    let params: Vec<_> = layers.iter().map(|l| (l.weight.val(), l.bias.val())).collect();
+    let p = matmul_precision();
+    qpa_kernels::cublas::mlp::relu_mlp(x, &params, p.dtype(), p == MatmulPrecision::Tf32)
+}
+
+#[cfg(not(feature = "cuda"))]
+fn fused_mlp(_: Tensor<3>, _: &[BatchedLinear]) -> Option<Tensor<3>> {
     unreachable!("fused_relu_on is Off in a build without cuda")
 }
 
@@ -439,9 +462,23 @@ impl BatchedMlp {
     }
 
     /// `[R, B, in] -> [R, B, out]`, no activation after the last layer.
-    pub fn forward(&self, mut x: Tensor<3>) -> Tensor<3> {
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let fused = fused_relu_on(&x.device());
+        self.forward_as(x, fused)
+    }
+
+    /// [`BatchedMlp::forward`] with its hidden ReLU layers as `fused` says where the device runs that way
+    /// ([`fused_relu_on`] is not [`FusedRelu::Off`]), else burn's ops.
+    pub fn forward_as(&self, mut x: Tensor<3>, fused: FusedRelu) -> Tensor<3> {
         let last = self.layers.len() - 1;
-        let fused = if self.tanh || self.leaky { FusedRelu::Off } else { fused_relu_on(&x.device()) };
+        let on = fused_relu_on(&x.device()) != FusedRelu::Off;
+        let mut fused = if self.tanh || self.leaky || !on { FusedRelu::Off } else { fused };
+        if fused == FusedRelu::Mlp {
+            if let Some(y) = fused_mlp(x.clone(), &self.layers) {
+                return y;
+            }
+            fused = FusedRelu::Epilogue;
+        }
         for (i, layer) in self.layers.iter().enumerate() {
             x = if i < last && fused != FusedRelu::Off {
                 fused_layer(x, layer.weight.val(), layer.bias.val(), fused)

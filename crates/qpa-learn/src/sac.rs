@@ -116,7 +116,7 @@ pub struct Sac {
     /// How many updates [`Sac::prepare_update`] prepared: the id of the one [`Sac::run_update`] may take.
     prepared: u64,
     /// Whether the policy's forward pass stays out of a CUDA graph ([`Sac::act_queued`]): its recording
-    /// failed once (it is not tried again for this learner), or [`crate::stable::ACT_GRAPH_VAR`] turned it off.
+    /// failed once (it is not tried again for this learner), or [`crate::stable::ACT_GRAPH_VAR`] did not turn it on.
     #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
     act_graph_refused: bool,
 }

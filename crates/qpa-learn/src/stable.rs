@@ -46,13 +46,16 @@ pub fn default_way(#[allow(unused)] device: &Device) -> UpdateWay {
     UpdateWay::Eager
 }
 
-/// The environment variable that keeps the policy's forward pass out of a CUDA graph (`0`; see
-/// [`crate::sac::Sac::act_queued`]): the training step then launches its ops as they come.
+/// The environment variable that records the policy's forward pass as a CUDA graph (`1`; see
+/// [`crate::sac::Sac::act_queued`]); unset or anything else, the training step launches its ops as they
+/// come. Off by default: in the walker_walk QPA iteration on an H200 the step took 9.12 ms with the graph and
+/// 7.54 ms without it, one process after the other in one call
+/// (`bench/results/2026-12-25-h200-act-graph-and-relu-mask-probe.md`).
 pub const ACT_GRAPH_VAR: &str = "QPA_ACT_GRAPH";
 
-/// Whether [`crate::sac::Sac::act_queued`] may record the policy's forward pass (unless [`ACT_GRAPH_VAR`] is `0`).
+/// Whether [`crate::sac::Sac::act_queued`] may record the policy's forward pass ([`ACT_GRAPH_VAR`] is `1`).
 pub fn act_graph_allowed() -> bool {
-    !std::env::var(ACT_GRAPH_VAR).is_ok_and(|v| v.trim() == "0")
+    std::env::var(ACT_GRAPH_VAR).is_ok_and(|v| v.trim() == "1")
 }
 
 /// A process's graph recordings of one kind: those that succeeded and those refused.

@@ -56,6 +56,7 @@
 //! `CUBLAS_COMPUTE_32F_FAST_TF32` for f32 operands under `--matmul-precision tf32` (PyTorch's TF32).
 
 pub mod lt;
+pub mod mlp;
 pub mod plan;
 
 use std::cell::RefCell;
@@ -267,31 +268,7 @@ type CudaServer = <cubecl::cuda::CudaRuntime as Runtime>::Server;
 
 impl CublasOps for CubeBackend {
     fn cublas_linear_relu(x: CubeTensor, w: CubeTensor, b: CubeTensor, tf32: bool) -> CubeTensor {
-        assert_eq!(x.dtype, w.dtype, "linear_relu: x and w of one dtype");
-        assert_eq!(b.dtype, DType::F32, "linear_relu: an f32 bias");
-        assert!(matches!(x.device, cubecl::Device::Cuda(_)), "linear_relu on a tensor off CUDA ({:?})", x.device);
-        let dtype = x.dtype;
-        let (x, lx) = operand(x);
-        let (w, lw) = operand(w);
-        let b = if b.meta.strides()[2] == 1 && !b.meta.is_tiled() { b } else { into_contiguous(b) };
-        let bias_stride = b.meta.strides()[0];
-        let out_dims = plan::output_dims([lx.slots, lx.rows, lx.cols], [lw.slots, lw.rows, lw.cols], false, false);
-        if out_dims.iter().product::<usize>() == 0 || lx.cols == 0 {
-            return CubeBackend::float_zeros(Shape::new(out_dims), &x.device, FloatDType::F32);
-        }
-        let out = empty_device_contiguous_dtype(x.client.clone(), x.device.clone(), Shape::new(out_dims), DType::F32);
-        let call = gemm_call(&lx, &lw, &out, false, false);
-        let client = out.client.clone();
-        let resource = |t: &CubeTensor| {
-            client.get_resource::<CudaServer>(t.handle.clone()).unwrap_or_else(|e| panic!("linear_relu: a buffer's address: {e}"))
-        };
-        let (rx, rw, rb, rc) = (resource(&x), resource(&w), resource(&b), resource(&out));
-        let stream = rc.resource().stream;
-        // (the call's first operand is the product's right-hand side: see `plan`)
-        lt::relu_bias(&call, rw.resource().ptr, rx.resource().ptr, rc.resource().ptr, rb.resource().ptr, bias_stride, dtype, tf32, stream)
-            .unwrap_or_else(|e| panic!("linear_relu {:?} x {:?}: {e}", [lx.slots, lx.rows, lx.cols], [lw.slots, lw.rows, lw.cols]));
-        drop((rx, rw, rb, rc));
-        out
+        linear_epilogue(x, w, b, lt::Epilogue::ReluBias, tf32).0
     }
 
     fn cublas_gemm(a: CubeTensor, b: CubeTensor, trans_a: bool, trans_b: bool, tf32: bool) -> CubeTensor {
@@ -328,6 +305,44 @@ impl CublasOps for CubeBackend {
         drop((ra, rb, rc));
         out
     }
+}
+
+/// `epi(x · w + b)` in one cuBLASLt call: `x` `[S, M, K]` and `w` `[S, K, N]` of one dtype, `b` `[S, 1, N]`
+/// f32; the f32 result and, where the epilogue writes one, the ReLU mask (`[S, M, mask_ld(N) / 32]` f32 words
+/// of bits: see [`lt`]).
+fn linear_epilogue(x: CubeTensor, w: CubeTensor, b: CubeTensor, epi: lt::Epilogue, tf32: bool) -> (CubeTensor, Option<CubeTensor>) {
+    assert_eq!(x.dtype, w.dtype, "linear layer: x and w of one dtype");
+    assert_eq!(b.dtype, DType::F32, "linear layer: an f32 bias");
+    assert!(matches!(x.device, cubecl::Device::Cuda(_)), "linear layer on a tensor off CUDA ({:?})", x.device);
+    let dtype = x.dtype;
+    let (x, lx) = operand(x);
+    let (w, lw) = operand(w);
+    let b = if b.meta.strides()[2] == 1 && !b.meta.is_tiled() { b } else { into_contiguous(b) };
+    let bias_stride = b.meta.strides()[0];
+    let out_dims = plan::output_dims([lx.slots, lx.rows, lx.cols], [lw.slots, lw.rows, lw.cols], false, false);
+    let [s, m, n] = out_dims;
+    let mask_dims = [s, m, lt::mask_ld(n) / 32];
+    let mask = epi.has_mask().then(|| empty_device_contiguous_dtype(x.client.clone(), x.device.clone(), Shape::new(mask_dims), DType::F32));
+    if s * m * n == 0 || lx.cols == 0 {
+        let zeros = |d: [usize; 3]| CubeBackend::float_zeros(Shape::new(d), &x.device, FloatDType::F32);
+        return (zeros(out_dims), mask.map(|_| zeros(mask_dims)));
+    }
+    let out = empty_device_contiguous_dtype(x.client.clone(), x.device.clone(), Shape::new(out_dims), DType::F32);
+    let call = gemm_call(&lx, &lw, &out, false, false);
+    let client = out.client.clone();
+    let resource = |t: &CubeTensor| {
+        client.get_resource::<CudaServer>(t.handle.clone()).unwrap_or_else(|e| panic!("linear layer: a buffer's address: {e}"))
+    };
+    let (rx, rw, rb, rc) = (resource(&x), resource(&w), resource(&b), resource(&out));
+    let rm = mask.as_ref().map(resource);
+    let stream = rc.resource().stream;
+    let extras =
+        lt::Extras { bias: rb.resource().ptr, bias_stride, mask: rm.as_ref().map_or(0, |r| r.resource().ptr), mask_ld: lt::mask_ld(n) };
+    // (the call's first operand is the product's right-hand side: see `plan`)
+    lt::matmul(&call, rw.resource().ptr, rx.resource().ptr, rc.resource().ptr, epi, &extras, dtype, tf32, stream)
+        .unwrap_or_else(|e| panic!("linear layer {:?} x {:?} ({epi:?}): {e}", [lx.slots, lx.rows, lx.cols], [lw.slots, lw.rows, lw.cols]));
+    drop((rx, rw, rb, rc, rm));
+    (out, mask)
 }
 
 /// The call that writes `op(a) · op(b)` into `out`, an f32 `[S, M, N]` tensor made contiguous.
