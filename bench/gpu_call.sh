@@ -253,8 +253,11 @@ compare)
   # where one is missing says the same.
   cuda_install
 
+  # QPA_PIPELINED (default 1; 0 leaves them out): each SAC row also with its updates queued back to back and one
+  # read-back at the end, on both sides (`--pipelined`: latest.csv's sac_update_pipelined rows)
+  pipe=(); [ "${QPA_PIPELINED:-1}" = 1 ] && pipe=(--pipelined)
   timeout "${QPA_TORCH_S:-150}" python bench/torch_sac.py --runs $(echo "${QPA_RUNS:-1,5,15,45}" | tr , ' ') --procs 1 --iters 20 \
-    --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
+    "${pipe[@]}" --out "$OUT/torch.json" > "$OUT/torch.log" 2>&1
   if [ -n "${QPA_REWARD:-}" ]; then
     timeout "${QPA_TORCH_REWARD_S:-90}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
   fi
@@ -273,7 +276,7 @@ compare)
         ( export QPA_MATMUL=$way QPA_CUDA_GRAPH=$graph QPA_FUSED_RELU=$relu
           [ "${QPA_WARM_S:-0}" -gt 0 ] && warm_kernels "$QPA_WARM_S" "$d" "$tag"
           timeout "${QPA_COMPARE_S:-150}" python -m qpa bench --device "$d" --runs "${QPA_RUNS:-1,5,15,45}" --iters "${QPA_SAC_ITERS:-10}" \
-            --precision "$(echo ${QPA_PRECISION:-f32 bf16 f16} | tr ' ' ,)" "${reward[@]}" --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
+            --precision "$(echo ${QPA_PRECISION:-f32 bf16 f16} | tr ' ' ,)" "${reward[@]}" "${pipe[@]}" --matmul 4096 --row-cap-s "${QPA_ROW_CAP_S:-4}" \
             --out "$OUT/bench_$tag.md" "$@" 2>&1 | stamp > "$OUT/bench_$tag.log" )
        done
       done

@@ -9,7 +9,10 @@ other than the default, `QPA_MATMUL=cublas`, in `bench_<device>_<way>.md`, whose
 Rows:
 
 - `sac_update`: run-updates/s of the paper-size SAC update (obs 24, act 6, 1024x2, batch 1024) at each R and
-  operand precision, against PyTorch's batched TF32 update at the same R (`torch_tf32_batched`);
+  operand precision, against PyTorch's batched TF32 update at the same R (`torch_tf32_batched`), each side
+  reading every update's loss back before the next;
+- `sac_update_pipelined`: the same with the updates queued back to back and one read-back at the end
+  (`qpa bench --pipelined`, `bench/torch_sac.py --pipelined`), against `torch_tf32_batched_pipelined`;
 - `reward_minibatch`: run-minibatches/s, against PyTorch's batched fp32 minibatch (`torch_fp32_batched_per_step`);
 - `relabel`: M transitions/s of the whole-buffer relabel, against PyTorch's batched fp32 relabel.
 
@@ -28,6 +31,7 @@ COLUMNS = ["row", "runs", "device", "precision", "card", "ours", "unit", "baseli
 KEY = ("row", "runs", "device", "precision", "card")
 
 SAC = re.compile(r"^\| SAC update \(obs \d+, act \d+, 1024x2, batch 1024\) \| (\w+) \| (\d+) \| [^|]+\| ([\d.]+) \| (\d+) \|")
+SAC_PIPELINED = re.compile(r"^\| SAC update pipelined \(obs \d+, act \d+, 1024x2, batch 1024\) \| (\w+) \| (\d+) \| [^|]+\| ([\d.]+) \| (\d+) \|")
 REWARD = re.compile(r"^\| reward minibatch [^|]*\| (\d+) \| [^|]+\| ([\d.]+) \| (\d+) run-minibatches \|")
 RELABEL = re.compile(r"^\| relabel \d+ transitions per run \| (\d+) \| [^|]+\| ([\d.]+) \| ([\d.]+) M transitions \|")
 
@@ -65,8 +69,10 @@ def load_json(path):
 
 def call_rows(folder, commit):
     card = card_name(folder)
-    torch = {r["runs"]: r["run_updates_per_s"] for r in load_json(os.path.join(folder, "torch.json"))
-             if r.get("kind") == "batched" and r.get("tf32") and not r.get("bf16")}
+    trows = load_json(os.path.join(folder, "torch.json"))
+    torch = {r["runs"]: r["run_updates_per_s"] for r in trows if r.get("kind") == "batched" and r.get("tf32") and not r.get("bf16")}
+    tpipe = {r["runs"]: r["run_updates_per_s"] for r in trows
+             if r.get("kind") == "batched_pipelined" and r.get("tf32") and not r.get("bf16")}
     treward = load_json(os.path.join(folder, "torch_reward.json"))
     tmini = {r["runs"]: r["run_minibatches_per_s"] for r in treward if r["workload"] == "reward_minibatch" and r["kind"] == "batched_per_step"}
     trelabel = {r["runs"]: r["m_transitions_per_s"] for r in treward if r["workload"] == "relabel"}
@@ -87,6 +93,9 @@ def call_rows(folder, commit):
             if s := SAC.match(line):
                 prec, runs, per_s = s.group(1), int(s.group(2)), float(s.group(4))
                 add("sac_update", runs, device, prec, per_s, "run-updates/s", "torch_tf32_batched", torch.get(runs))
+            elif s := SAC_PIPELINED.match(line):
+                prec, runs, per_s = s.group(1), int(s.group(2)), float(s.group(4))
+                add("sac_update_pipelined", runs, device, prec, per_s, "run-updates/s", "torch_tf32_batched_pipelined", tpipe.get(runs))
             elif s := REWARD.match(line):
                 runs, per_s = int(s.group(1)), float(s.group(3))
                 add("reward_minibatch", runs, device, "f32", per_s, "run-minibatches/s", "torch_fp32_batched_per_step", tmini.get(runs))
@@ -95,6 +104,8 @@ def call_rows(folder, commit):
                 add("relabel", runs, device, "f32", per_s, "M transitions/s", "torch_fp32_batched", trelabel.get(runs))
     for runs, per_s in sorted(torch.items()):
         add("sac_update", runs, "torch", "tf32", per_s, "run-updates/s", "", None)
+    for runs, per_s in sorted(tpipe.items()):
+        add("sac_update_pipelined", runs, "torch", "tf32", per_s, "run-updates/s", "", None)
     return rows
 
 

@@ -86,10 +86,12 @@ class BatchedSac:
         return lc
 
 
-def timed(r, iters, obs, act, hidden, batch, device="cuda", bf16=False):
+def timed(r, iters, obs, act, hidden, batch, device="cuda", bf16=False, pipelined=False):
+    """Seconds per update: each update's loss read back before the next (`.item()`), or with `pipelined`
+    the updates queued back to back and the device waited for once at the end."""
     if bf16:  # bf16 operands for matmuls (autocast), fp32 parameters and optimizer: qpa's `bf16` rows
         with torch.autocast("cuda", dtype=torch.bfloat16):
-            return timed(r, iters, obs, act, hidden, batch, device)
+            return timed(r, iters, obs, act, hidden, batch, device, pipelined=pipelined)
     sac = BatchedSac(r, obs, act, hidden, device)
     g = lambda *s: torch.randn(*s, device=device)
     data = (g(r, batch, obs), torch.tanh(g(r, batch, act)), g(r, batch, 1), g(r, batch, obs), g(r, batch, act), g(r, batch, act))
@@ -98,7 +100,11 @@ def timed(r, iters, obs, act, hidden, batch, device="cuda", bf16=False):
     torch.cuda.synchronize()
     t0 = time.perf_counter()
     for _ in range(iters):
-        sac.update(*data).item()
+        loss = sac.update(*data)
+        if not pipelined:
+            loss.item()
+    if pipelined:
+        loss.item()
     return (time.perf_counter() - t0) / iters
 
 
@@ -116,6 +122,7 @@ def main():
     ap.add_argument("--act", type=int, default=6)
     ap.add_argument("--hidden", type=int, default=1024)
     ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--pipelined", action="store_true", help="also each batched row with its updates queued back to back")
     ap.add_argument("--out")
     a = ap.parse_args()
     rows = []
@@ -126,6 +133,10 @@ def main():
             t = timed(r, a.iters, a.obs, a.act, a.hidden, a.batch, bf16=bf16)
             rows.append(dict(kind="batched", tf32=tf32, bf16=bf16, runs=r, ms=t * 1e3, run_updates_per_s=r / t))
             print(json.dumps(rows[-1]), flush=True)
+            if a.pipelined:
+                t = timed(r, a.iters, a.obs, a.act, a.hidden, a.batch, bf16=bf16, pipelined=True)
+                rows.append(dict(kind="batched_pipelined", tf32=tf32, bf16=bf16, runs=r, ms=t * 1e3, run_updates_per_s=r / t))
+                print(json.dumps(rows[-1]), flush=True)
     ctx = mp.get_context("spawn")
     for p in a.procs:
         q = ctx.Queue()

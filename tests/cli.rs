@@ -263,14 +263,21 @@ fn bench_writes_a_table_with_every_workload() {
     let out = tmp.path().join("bench.md");
     let status = Command::new(qpa())
         .args(["bench", "--runs", "1,2", "--hidden", "8", "--batch", "8", "--iters", "1", "--relabel", "10", "--matmul", "16"])
-        .args(["--precision", "f32,bf16", "--check-cpu", "3", "--out"])
+        .args(["--precision", "f32,bf16", "--check-cpu", "3", "--pipelined", "--out"])
         .arg(&out)
         .output()
         .unwrap();
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let md = std::fs::read_to_string(&out).unwrap();
     assert!(md.contains("f32 matmul 16x16") && md.contains("bf16 matmul 16x16"), "{md}");
-    assert_eq!(md.matches("| SAC update").count(), 4, "R = 1, 2 at f32 and bf16 operands");
+    assert_eq!(md.matches("| SAC update (").count(), 4, "R = 1, 2 at f32 and bf16 operands");
+    // each beside its pipelined row, which times updates at a positive rate
+    let pipelined: Vec<&str> = md.lines().filter(|l| l.starts_with("| SAC update pipelined (")).collect();
+    assert_eq!(pipelined.len(), 4, "{md}");
+    for row in pipelined {
+        let rate: f64 = row.split('|').nth(6).unwrap().trim().parse().unwrap_or_else(|_| panic!("{row}"));
+        assert!(rate > 0.0, "{row}");
+    }
     // the CPU backend against itself: identical from the same start
     assert!(md.contains("of the losses **0.00e0**, of the updated parameters **0.00e0**"), "{md}");
     assert!(md.contains("per-update losses **0.00e0** (first update at ≥ 1e-4: none; update 0: 0.00e0)"), "{md}");

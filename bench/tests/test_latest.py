@@ -55,6 +55,23 @@ def test_a_call_gives_one_row_per_paper_size_measurement_with_its_same_call_base
     assert by[("sac_update", "torch", "tf32", "15")]["ours"] == "1788"
 
 
+def test_a_pipelined_row_is_its_own_row_against_the_pipelined_baseline(tmp_path):
+    folder = call_folder(tmp_path)
+    rows = json.loads((folder / "torch.json").read_text())
+    rows["rows"].append(dict(kind="batched_pipelined", tf32=True, bf16=False, runs=15, ms=7.9, run_updates_per_s=1900.0))
+    (folder / "torch.json").write_text(json.dumps(rows))
+    pipelined = "| SAC update pipelined (obs 24, act 6, 1024x2, batch 1024) | tf32 | 15 | – | 3.00 | 5000 | 200.000 | 50.0% | 2.1 |\n"
+    (folder / "bench_cuda.md").write_text(BENCH_MD + pipelined)
+    run("--commit", "abc1234", folder)
+    by = {(r["row"], r["device"], r["precision"], r["runs"]): r for r in csv.DictReader(open(folder / "latest.csv"))}
+    row = by[("sac_update_pipelined", "cuda", "tf32", "15")]
+    assert (row["ours"], row["baseline_name"], row["baseline"], row["ratio"]) == ("5000", "torch_tf32_batched_pipelined", "1900", "2.63")
+    assert by[("sac_update_pipelined", "torch", "tf32", "15")]["ours"] == "1900"
+    # the synced rows keep their own baseline
+    assert by[("sac_update", "cuda", "bf16", "15")]["baseline"] == "1788"
+    assert ("sac_update", "cuda", "tf32", "15") not in by
+
+
 def test_merging_a_call_replaces_the_rows_it_measured_again_and_keeps_the_rest(tmp_path):
     (tmp_path / "a").mkdir()
     first = call_folder(tmp_path / "a")

@@ -55,6 +55,10 @@ pub struct BenchArgs {
     /// the critic step alone).
     #[arg(long)]
     pub micro: bool,
+    /// Also time each SAC row pipelined: its updates queued back to back with one read-back at the end (as
+    /// training queues them), beside the row that reads each update's loss back before the next.
+    #[arg(long, conflicts_with = "no_sac")]
+    pub pipelined: bool,
     /// Also list the kernels of one SAC update at the largest R (paper sizes and hidden 64, batch 64):
     /// launches, device time per kernel, the device's idle time between them. GPU builds only.
     #[arg(long, conflicts_with = "no_sac")]
@@ -113,6 +117,7 @@ impl BenchArgs {
             no_reward: self.no_reward,
             no_sac: self.no_sac,
             micro: self.micro,
+            pipelined: self.pipelined,
             kernels: self.kernels,
             adam_kernel: self.adam_kernel,
             row_cap_s: self.row_cap_s,

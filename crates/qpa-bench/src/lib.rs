@@ -46,6 +46,8 @@ pub struct BenchSpec {
     /// Also time the SAC update's parts (matmuls in each layout, one layer and one Q-network forward and
     /// backward, the critic step alone) at the largest R, to see where an update's time goes.
     pub micro: bool,
+    /// Each SAC row also pipelined: updates queued back to back, one read-back at the end.
+    pub pipelined: bool,
     /// Also list the kernels of one SAC update at the largest R (paper sizes and the op-overhead floor's):
     /// launches, device time per kernel, and the device's idle time between them (GPU builds only).
     pub kernels: bool,
@@ -359,6 +361,23 @@ fn sac_rows(spec: &BenchSpec, device: &Device, peak: f64, md: &mut String, out: 
             writeln!(md, "{label} {:.2} | {:.0} | {tflops:.3} | {:.1}% | {mem} |", t * 1e3, r as f64 / t, 100.0 * tflops / peak)?;
             eprintln!("sac {} R={r} hidden={hidden} batch={bt}: first call {:.1} s, then {:.2} ms", p.name(), timed.first_s, t * 1e3);
             save(out, md)?;
+            if spec.pipelined {
+                let t = time_sac_pipelined(spec, &cfg, r, device);
+                let tflops = flops * r as f64 / t / 1e12;
+                writeln!(
+                    md,
+                    "| SAC update pipelined (obs {}, act {}, {hidden}x2, batch {bt}) | {} | {r} | – | {:.2} | {:.0} | {tflops:.3} | {:.1}% | {} |",
+                    spec.obs,
+                    spec.act,
+                    p.name(),
+                    t * 1e3,
+                    r as f64 / t,
+                    100.0 * tflops / peak,
+                    memory_gb(device)
+                )?;
+                eprintln!("sac {} R={r} hidden={hidden} batch={bt} pipelined: {:.2} ms", p.name(), t * 1e3);
+                save(out, md)?;
+            }
         }
     }
     Ok(())
@@ -523,15 +542,40 @@ fn time_sac_capped(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device)
 
 /// One SAC update of `r` runs on a fixed random batch, ending with a read-back of the critic loss.
 fn sac_update_call(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> impl FnMut() + use<> {
+    let mut queue = sac_update_queued(spec, cfg, r, device);
+    move || {
+        let _ = to_vec(queue());
+    }
+}
+
+/// One SAC update of `r` runs on a fixed random batch (the host's part: packing, upload and the queued
+/// work, as in training), its critic loss not read back.
+fn sac_update_queued(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> impl FnMut() -> Tensor<1> + use<> {
     let seeds: Vec<u64> = (0..r as u64).collect();
     let mut sac = Sac::new(cfg, spec.obs, spec.act, &seeds, device);
     let batch = random_batch(r, cfg.batch_size, spec.obs, spec.act, 3);
     let mut rng = stream(7, Stream::Act, 0);
     let noise: Vec<f32> = (0..r * cfg.batch_size * spec.act).map(|_| StandardNormal.sample(&mut rng)).collect();
-    move || {
-        let m = sac.update(&batch, noise.clone(), noise.clone());
-        let _ = to_vec(m.critic_loss);
+    move || sac.update(&batch, noise.clone(), noise.clone()).critic_loss
+}
+
+/// Seconds per SAC update queued back to back: after warm-up updates read back one by one, up to
+/// `spec.iters` updates (or `spec.row_cap_s` of queueing) with only the last one's loss read back, which
+/// waits for all of them.
+fn time_sac_pipelined(spec: &BenchSpec, cfg: &SacConfig, r: usize, device: &Device) -> f64 {
+    let mut queue = sac_update_queued(spec, cfg, r, device);
+    for _ in 0..3 {
+        let _ = to_vec(queue());
     }
+    let t0 = Instant::now();
+    let mut calls = 0;
+    let mut last = None;
+    while calls < spec.iters.max(1) && (calls == 0 || t0.elapsed().as_secs_f64() < spec.row_cap_s) {
+        last = Some(queue());
+        calls += 1;
+    }
+    let _ = to_vec(last.expect("at least one update"));
+    t0.elapsed().as_secs_f64() / calls as f64
 }
 
 /// Updates the kernel table observes, after the warm-up.
