@@ -29,6 +29,8 @@ use crate::params::MaskedAdam;
 
 /// Rows per chunk when predicting over a whole replay buffer.
 const PREDICT_CHUNK: usize = 16_384;
+/// Values of one run's part of a chunk from which the runs' parts are copied on several threads.
+const PARALLEL_COPY: usize = 1 << 16;
 
 /// The most multiply-adds [`RewardModel::predict_few`] computes on the host (over all slots); larger
 /// forward passes go to the device. 15 runs of one 3 × 256 member at one row a run are 2.1 M; 2^24 is
@@ -299,12 +301,19 @@ impl RewardModel {
         let mut at = 0;
         while at < longest {
             let c = chunk.min(longest - at);
+            // (each run's rows copied on its own thread: a relabel's chunk is ~29 MB for 15 runs, and one
+            // thread copying 31 of them kept the device waiting)
             let mut host = vec![0f32; r * c * d];
-            for (k, x) in rows.iter().enumerate() {
+            let copy = |(k, part): (usize, &mut [f32])| {
                 let hi = lens[k].min(at + c);
                 if hi > at {
-                    host[k * c * d..k * c * d + (hi - at) * d].copy_from_slice(&x[at * d..hi * d]);
+                    part[..(hi - at) * d].copy_from_slice(&rows[k][at * d..hi * d]);
                 }
+            };
+            if c * d >= PARALLEL_COPY && r > 1 {
+                host.par_chunks_mut(c * d).enumerate().for_each(copy);
+            } else if c * d > 0 {
+                host.chunks_mut(c * d).enumerate().for_each(copy);
             }
             let rew = Self::step_rewards(&mlp, self.per_slot(host, c, &device)).reshape([r, m, c]); // [R, M, c]
             let mean_t = rew.clone().mean_dim(1); // [R, 1, c]
@@ -874,6 +883,15 @@ mod tests {
         assert_eq!(mean, model.predict(&refs));
         assert_eq!(std.iter().map(|x| x.len()).collect::<Vec<_>>(), vec![7, 2]);
         assert!(std.concat().iter().all(|s| *s >= 0.0 && s.is_finite()));
+        // chunks large enough for the runs' rows to be copied on several threads give each run its own rows'
+        let rows: Vec<Vec<f32>> =
+            [PARALLEL_COPY / 4 + 5, 3].iter().map(|&n| (0..n * 4).map(|_| rng.random_range(-1.0f32..1.0)).collect()).collect();
+        let refs: Vec<&[f32]> = rows.iter().map(|x| x.as_slice()).collect();
+        let (parallel, serial) = (model.predict_in_chunks(&refs, PARALLEL_COPY / 4), model.predict_in_chunks(&refs, 1000));
+        assert_eq!(parallel.iter().map(|x| x.len()).collect::<Vec<_>>(), vec![PARALLEL_COPY / 4 + 5, 3]);
+        for k in 0..2 {
+            assert!(parallel[k].iter().zip(&serial[k]).all(|(a, b)| (a - b).abs() < 1e-6), "run {k}");
+        }
     }
 
     #[test]
