@@ -610,13 +610,18 @@ mlp)
   # running hidden layers against burn's ops on the card: output and every gradient at the twin critics', the
   # actor's and a three-hidden-layer MetaWorld network's shapes (QPA_MLP_SHAPES), f32, tf32 and bf16
   # (`--mlp-scan`), then the SAC update against the CPU backend from the same start (`--check-cpu
-  # QPA_CHECK_CPU`, default 60 updates) with the way QPA_FUSED_RELU names (default lt)
+  # QPA_CHECK_CPU`, default 60 updates) with the way QPA_FUSED_RELU names (default lt), then the reward model with
+  # QPA_FUSED_LEAKY=1 against the CPU backend and its rows at R = 15
   cuda_install
   QPA_MATMUL=cublas timeout "${QPA_SCAN_S:-150}" python -m qpa bench --device cuda --runs 1 --iters 1 --precision f32,tf32,bf16 --matmul 256 \
     --mlp-scan "${QPA_MLP_SHAPES:-30x1024x30x1024x2x1,15x1024x24x1024x2x12,6x512x43x256x3x1,4x100x7x200x2x3}" \
     --out "$OUT/mlp_scan.md" 2>&1 | stamp > "$OUT/mlp_scan.log"
   QPA_MATMUL=cublas timeout "${QPA_CHECK_S:-100}" python -m qpa bench --device cuda --runs 1 --iters 3 --precision f32 --no-sac --matmul 256 \
     --check-cpu "${QPA_CHECK_CPU:-60}" --out "$OUT/check_cpu.md" 2>&1 | stamp > "$OUT/check_cpu.log"
+  # the reward model's hidden layers with their bias and LeakyReLU in one kernel (QPA_FUSED_LEAKY=1) against the
+  # CPU backend: the check's reward-model lines, and its rows beside the ones above
+  QPA_MATMUL=cublas QPA_FUSED_LEAKY=1 timeout "${QPA_CHECK_S:-100}" python -m qpa bench --device cuda --runs 15 --iters 3 --precision f32 --no-sac \
+    --matmul 256 --check-cpu 3 --out "$OUT/check_cpu_leaky.md" 2>&1 | stamp > "$OUT/check_cpu_leaky.log"
   ;;
 probe)
   # cuBLASLt's ReLU bitmask epilogues on this card (kernels/CUBLASLT_RELU_MASK.md, section 5): layout, the bias

@@ -35,11 +35,29 @@ pub fn bias_relu(z: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
     Tensor::from_dispatch(<Dispatch as BiasReluOps>::bias_relu(z.into_dispatch(), b.into_dispatch()))
 }
 
+/// LeakyReLU of `z + b` with slope `slope` below 0 (`slope` positive): `z` `[S, M, N]` f32, `b` `[S, 1, N]`
+/// f32; differentiable in both where they are. Values are burn's `leaky_relu` of the sum bit for bit
+/// (`z + b < 0` scaled by the f32 slope); the gradient too, except where `slope · (z + b)` rounds to -0
+/// (`|z + b|` below ~1e-43), where it passes `∂L/∂h` unscaled.
+///
+/// # Panics
+/// When the shapes disagree, or (on the device) a tensor is not f32.
+pub fn bias_leaky_relu(z: Tensor<3>, b: Tensor<3>, slope: f32) -> Tensor<3> {
+    let ([s, _, n], [sb, one, nb]) = (z.dims(), b.dims());
+    assert!(sb == s && one == 1 && nb == n, "bias_leaky_relu: z {:?} and a bias [S, 1, N] {:?}", z.dims(), b.dims());
+    assert!(slope > 0.0, "bias_leaky_relu: a positive slope, not {slope}");
+    Tensor::from_dispatch(<Dispatch as BiasReluOps>::bias_leaky_relu(z.into_dispatch(), b.into_dispatch(), slope))
+}
+
 #[backend_extension(Cube, Fusion, Autodiff)]
 pub trait BiasReluOps: Backend {
     /// `max(z + b, 0)`, as [`bias_relu`] says.
     #[fusion(dtype = DType::F32, shape = z.clone())]
     fn bias_relu(z: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// LeakyReLU of `z + b`, as [`bias_leaky_relu`] says.
+    #[fusion(dtype = DType::F32, shape = z.clone())]
+    fn bias_leaky_relu(z: FloatTensor<Self>, b: FloatTensor<Self>, slope: f32) -> FloatTensor<Self>;
 }
 
 #[backend_extension(Cube, Fusion)]
@@ -47,6 +65,30 @@ pub trait ReluGradOps: Backend {
     /// `∂L/∂z = 0` where `h <= 0`, else `∂L/∂h` (`h` the forward's output, one shape with `dh`).
     #[fusion(dtype = DType::F32, shape = h.clone())]
     fn relu_grad(h: FloatTensor<Self>, dh: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// `∂L/∂z = slope · ∂L/∂h` where `h < 0`, else `∂L/∂h` (`h` a LeakyReLU's output).
+    #[fusion(dtype = DType::F32, shape = h.clone())]
+    fn leaky_relu_grad(h: FloatTensor<Self>, dh: FloatTensor<Self>, slope: f32) -> FloatTensor<Self>;
+}
+
+#[derive(Debug)]
+struct BiasLeakyReluBackward;
+
+impl<B: BiasReluOps + ReluGradOps> Backward<B, 2> for BiasLeakyReluBackward {
+    /// The forward's output `h` and the slope.
+    type State = (FloatTensor<B>, f32);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [z_node, b_node] = ops.parents;
+        let (h, slope) = ops.state;
+        let dz = B::leaky_relu_grad(h, grads.consume::<B>(&ops.node), slope);
+        if let Some(node) = b_node {
+            grads.register::<B>(node.id, B::float_sum_dim(dz.clone(), 1));
+        }
+        if let Some(node) = z_node {
+            grads.register::<B>(node.id, dz);
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -79,9 +121,23 @@ impl<B: BiasReluOps + ReluGradOps, C: CheckpointStrategy> BiasReluOps for Autodi
             OpsKind::UnTracked(prep) => prep.finish(B::bias_relu(z.into_primitive(), b.into_primitive())),
         }
     }
+
+    fn bias_leaky_relu(z: FloatTensor<Self>, b: FloatTensor<Self>, slope: f32) -> FloatTensor<Self> {
+        match BiasLeakyReluBackward.prepare::<C>([z.node(), b.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let h = B::bias_leaky_relu(z.into_primitive(), b.into_primitive(), slope);
+                prep.finish((h.clone(), slope), h)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::bias_leaky_relu(z.into_primitive(), b.into_primitive(), slope)),
+        }
+    }
 }
 
 impl BiasReluOps for CubeBackend {
+    fn bias_leaky_relu(z: CubeTensor, b: CubeTensor, slope: f32) -> CubeTensor {
+        leaky_forward(z, b, slope)
+    }
+
     fn bias_relu(z: CubeTensor, b: CubeTensor) -> CubeTensor {
         let (z, b) = (readable(z), readable(b));
         let shape = z.meta.shape().clone();
@@ -105,7 +161,60 @@ impl BiasReluOps for CubeBackend {
     }
 }
 
+/// The LeakyReLU forward's launch: `h` from `z` and `b`.
+fn leaky_forward(z: CubeTensor, b: CubeTensor, slope: f32) -> CubeTensor {
+    let (z, b) = (readable(z), readable(b));
+    let shape = z.meta.shape().clone();
+    let n = shape[2];
+    let h = empty_device_contiguous_dtype(z.client.clone(), z.device.clone(), shape.clone(), DType::F32);
+    if shape.num_elements() == 0 {
+        return h;
+    }
+    let (vector_size, units, cube_dim, cube_count) = geometry(&[&z, &b, &h], n);
+    kernel::bias_leaky_relu_kernel::launch(
+        &h.client.clone(),
+        cube_count,
+        cube_dim,
+        vector_size,
+        z.into_tensor_arg(),
+        b.into_tensor_arg(),
+        h.clone().into_tensor_arg(),
+        slope,
+        units,
+    );
+    h
+}
+
+/// The LeakyReLU backward's launch: `dz` from `h` and `dh`.
+fn leaky_backward(h: CubeTensor, dh: CubeTensor, slope: f32) -> CubeTensor {
+    let (h, dh) = (readable(h), readable(dh));
+    let shape = h.meta.shape().clone();
+    assert_eq!(&shape, dh.meta.shape(), "leaky_relu_grad: h and dh share one shape");
+    let n = shape[shape.len() - 1];
+    let dz = empty_device_contiguous_dtype(h.client.clone(), h.device.clone(), shape.clone(), DType::F32);
+    if shape.num_elements() == 0 {
+        return dz;
+    }
+    let (vector_size, units, cube_dim, cube_count) = geometry(&[&h, &dh, &dz], n);
+    kernel::leaky_relu_grad_kernel::launch(
+        &dz.client.clone(),
+        cube_count,
+        cube_dim,
+        vector_size,
+        h.into_tensor_arg(),
+        dh.into_tensor_arg(),
+        dz.clone().into_tensor_arg(),
+        slope,
+        units,
+    );
+    dz
+}
+
 impl ReluGradOps for CubeBackend {
+    fn leaky_relu_grad(h: CubeTensor, dh: CubeTensor, slope: f32) -> CubeTensor {
+        leaky_backward(h, dh, slope)
+    }
+
     fn relu_grad(h: CubeTensor, dh: CubeTensor) -> CubeTensor {
         let (h, dh) = (readable(h), readable(dh));
         let shape = h.meta.shape().clone();
@@ -152,6 +261,49 @@ mod kernel {
         let zero = Vector::new(0.0f32);
         let ih = at_mut(h, i);
         h[ih] = select_many(x.less_equal(&zero), zero, x);
+    }
+
+    /// `h = z + b`, times `slope` where it is below 0 (burn's `leaky_relu`: a NaN stays NaN).
+    #[cube(launch)]
+    pub fn bias_leaky_relu_kernel<N: Size>(
+        z: &Tensor<Vector<f32, N>>,
+        b: &Tensor<Vector<f32, N>>,
+        h: &mut Tensor<Vector<f32, N>>,
+        slope: f32,
+        units: usize,
+    ) {
+        let i = ABSOLUTE_POS;
+        if i >= units {
+            terminate!();
+        }
+        let e = i * z.vector_size();
+        let (m, n) = (z.shape(1), z.shape(2));
+        let slot = e / (m * n);
+        let col = e % n;
+        let x = z[at(z, i)] + b[(slot * b.stride(0) + col * b.stride(2)) / b.vector_size()];
+        let zero = Vector::new(0.0f32);
+        let ih = at_mut(h, i);
+        h[ih] = select_many(x.less_than(&zero), x * Vector::new(slope), x);
+    }
+
+    /// `dz = slope · dh` where `h < 0`, else `dh` (burn's gradient of `leaky_relu`).
+    #[cube(launch)]
+    pub fn leaky_relu_grad_kernel<N: Size>(
+        h: &Tensor<Vector<f32, N>>,
+        dh: &Tensor<Vector<f32, N>>,
+        dz: &mut Tensor<Vector<f32, N>>,
+        slope: f32,
+        units: usize,
+    ) {
+        let i = ABSOLUTE_POS;
+        if i >= units {
+            terminate!();
+        }
+        let zero = Vector::new(0.0f32);
+        let y = h[at(h, i)];
+        let g = dh[at(dh, i)];
+        let iz = at_mut(dz, i);
+        dz[iz] = select_many(y.less_than(&zero), g * Vector::new(slope), g);
     }
 
     /// `dz = 0` where `h <= 0`, else `dh` (burn's `relu_backward`).

@@ -423,6 +423,33 @@ fn fused_mlp(_: Tensor<3>, _: &[BatchedLinear]) -> Option<Tensor<3>> {
     unreachable!("fused_relu_on is Off in a build without cuda")
 }
 
+/// Whether a LeakyReLU MLP's hidden layers (the reward model's) add their bias and apply the activation in one
+/// kernel after the product (`qpa_kernels::relu::bias_leaky_relu`, its backward one more kernel) instead of
+/// burn's broadcast add, comparison and masked select: with `QPA_FUSED_LEAKY=1` (read once) on burn's CUDA
+/// device where cuBLAS runs the products ([`fused_relu_on`] is not [`FusedRelu::Off`]).
+pub fn fused_leaky_on(device: &Device) -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| match std::env::var("QPA_FUSED_LEAKY").as_deref() {
+        Err(_) | Ok("0") => false,
+        Ok("1") => true,
+        Ok(other) => panic!("QPA_FUSED_LEAKY={other:?}: expected 1 or 0"),
+    }) && fused_relu_on(device) != FusedRelu::Off
+}
+
+/// `leaky_relu(x · w + b, 0.01)` with the bias and activation in one kernel ([`fused_leaky_on`]).
+#[cfg(feature = "cuda")]
+fn leaky_layer(x: Tensor<3>, w: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
+    qpa_kernels::relu::bias_leaky_relu(matmul(x, w), b, LEAKY_SLOPE as f32)
+}
+
+#[cfg(not(feature = "cuda"))]
+fn leaky_layer(_: Tensor<3>, _: Tensor<3>, _: Tensor<3>) -> Tensor<3> {
+    unreachable!("fused_relu_on is Off in a build without cuda")
+}
+
+/// LeakyReLU's slope below 0 (PyTorch's default, B-Pref's reward model).
+const LEAKY_SLOPE: f64 = 0.01;
+
 /// Hidden-layer activation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
@@ -471,6 +498,12 @@ impl BatchedMlp {
     /// ([`fused_relu_on`] is not [`FusedRelu::Off`]), else burn's ops.
     pub fn forward_as(&self, mut x: Tensor<3>, fused: FusedRelu) -> Tensor<3> {
         let last = self.layers.len() - 1;
+        if self.leaky && fused_leaky_on(&x.device()) {
+            for (i, layer) in self.layers.iter().enumerate() {
+                x = if i < last { leaky_layer(x, layer.weight.val(), layer.bias.val()) } else { layer.forward(x) };
+            }
+            return x;
+        }
         let on = fused_relu_on(&x.device()) != FusedRelu::Off;
         let mut fused = if self.tanh || self.leaky || !on { FusedRelu::Off } else { fused };
         if fused == FusedRelu::Mlp {
@@ -496,7 +529,7 @@ impl BatchedMlp {
         if self.tanh {
             x.tanh()
         } else if self.leaky {
-            leaky_relu(x, 0.01)
+            leaky_relu(x, LEAKY_SLOPE)
         } else {
             relu(x)
         }
