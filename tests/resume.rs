@@ -199,7 +199,9 @@ fn a_sweep_sent_sigterm_checkpoints_where_it_is_and_its_resume_matches_an_uninte
 #[test]
 fn a_damaged_checkpoint_or_one_of_another_layout_is_refused_by_name_and_the_logs_are_kept() {
     // (every layout begins with its version number, one byte while it is below 128)
-    let damages: [(&str, fn(&mut Vec<u8>), &str); 2] =
+    // (what was done to the file, how, and the refusal's words)
+    type Damage = (&'static str, fn(&mut Vec<u8>), &'static str);
+    let damages: [Damage; 2] =
         [("cut in half", |b| b.truncate(b.len() / 2), "is damaged"), ("of layout 1", |b| b[0] = 1, "has layout version 1, this qpa reads")];
     for (what, damage, refusal) in damages {
         let tmp = tempfile::tempdir().unwrap();

@@ -237,7 +237,7 @@ impl PpoGroup {
         let (p, e) = (&self.cfg.ppo, self.cfg.run.envs_per_run);
         let ro = self.rollout.as_mut().expect("a rollout is under way");
         // gSDE keeps its exploration matrices for `sde_freq` steps; plain Gaussian noise is fresh each step
-        if !p.use_sde || ro.t % p.sde_freq == 0 {
+        if !p.use_sde || ro.t.is_multiple_of(p.sde_freq) {
             ro.noise = normals(&mut self.state.act_rngs, e * self.ppo.noise_per_env());
         }
         let (nobs, acted, clipped) = self.act()?;

@@ -341,7 +341,7 @@ mod tests {
         // a sweep's label naming four settings: 101 characters, ~1,074 px at 18 px against an 830 px area
         fig.curves[0].label = "QPA qpa.policy_aligned_episodes=10 query.buffer_episodes=30 run.seed_steps=1000 run.total_steps=6500".into();
         let px = legend_font_px(&fig);
-        assert!(px < 18 && px >= 10, "{px}");
+        assert!((10..18).contains(&px), "{px}");
         let area_w = (SIZE.0 - 2 * 20 - 90) as f64;
         assert!(64.0 + 10.0 * px as f64 / 18.0 * fig.curves[0].label.chars().count() as f64 <= area_w);
     }
