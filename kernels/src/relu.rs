@@ -72,35 +72,20 @@ pub trait ReluGradOps: Backend {
 }
 
 #[derive(Debug)]
-struct BiasLeakyReluBackward;
+struct BiasReluBackward;
 
-impl<B: BiasReluOps + ReluGradOps> Backward<B, 2> for BiasLeakyReluBackward {
-    /// The forward's output `h` and the slope.
-    type State = (FloatTensor<B>, f32);
+impl<B: BiasReluOps + ReluGradOps> Backward<B, 2> for BiasReluBackward {
+    /// The forward's output `h`, and the slope below 0 where the activation is LeakyReLU (else ReLU).
+    type State = (FloatTensor<B>, Option<f32>);
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let [z_node, b_node] = ops.parents;
         let (h, slope) = ops.state;
-        let dz = B::leaky_relu_grad(h, grads.consume::<B>(&ops.node), slope);
-        if let Some(node) = b_node {
-            grads.register::<B>(node.id, B::float_sum_dim(dz.clone(), 1));
-        }
-        if let Some(node) = z_node {
-            grads.register::<B>(node.id, dz);
-        }
-    }
-}
-
-#[derive(Debug)]
-struct BiasReluBackward;
-
-impl<B: BiasReluOps + ReluGradOps> Backward<B, 2> for BiasReluBackward {
-    /// The forward's output `h`.
-    type State = FloatTensor<B>;
-
-    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [z_node, b_node] = ops.parents;
-        let dz = B::relu_grad(ops.state, grads.consume::<B>(&ops.node));
+        let dh = grads.consume::<B>(&ops.node);
+        let dz = match slope {
+            None => B::relu_grad(h, dh),
+            Some(slope) => B::leaky_relu_grad(h, dh, slope),
+        };
         if let Some(node) = b_node {
             grads.register::<B>(node.id, B::float_sum_dim(dz.clone(), 1));
         }
@@ -116,17 +101,17 @@ impl<B: BiasReluOps + ReluGradOps, C: CheckpointStrategy> BiasReluOps for Autodi
         match BiasReluBackward.prepare::<C>([z.node(), b.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 let h = B::bias_relu(z.into_primitive(), b.into_primitive());
-                prep.finish(h.clone(), h)
+                prep.finish((h.clone(), None), h)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::bias_relu(z.into_primitive(), b.into_primitive())),
         }
     }
 
     fn bias_leaky_relu(z: FloatTensor<Self>, b: FloatTensor<Self>, slope: f32) -> FloatTensor<Self> {
-        match BiasLeakyReluBackward.prepare::<C>([z.node(), b.node()]).compute_bound().stateful() {
+        match BiasReluBackward.prepare::<C>([z.node(), b.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 let h = B::bias_leaky_relu(z.into_primitive(), b.into_primitive(), slope);
-                prep.finish((h.clone(), slope), h)
+                prep.finish((h.clone(), Some(slope)), h)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::bias_leaky_relu(z.into_primitive(), b.into_primitive(), slope)),
         }
