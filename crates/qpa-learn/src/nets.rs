@@ -498,12 +498,7 @@ impl BatchedMlp {
     /// ([`fused_relu_on`] is not [`FusedRelu::Off`]), else burn's ops.
     pub fn forward_as(&self, mut x: Tensor<3>, fused: FusedRelu) -> Tensor<3> {
         let last = self.layers.len() - 1;
-        if self.leaky && fused_leaky_on(&x.device()) {
-            for (i, layer) in self.layers.iter().enumerate() {
-                x = if i < last { leaky_layer(x, layer.weight.val(), layer.bias.val()) } else { layer.forward(x) };
-            }
-            return x;
-        }
+        let leaky_kernel = self.leaky && fused_leaky_on(&x.device());
         let on = fused_relu_on(&x.device()) != FusedRelu::Off;
         let mut fused = if self.tanh || self.leaky || !on { FusedRelu::Off } else { fused };
         if fused == FusedRelu::Mlp {
@@ -513,7 +508,9 @@ impl BatchedMlp {
             fused = FusedRelu::Epilogue;
         }
         for (i, layer) in self.layers.iter().enumerate() {
-            x = if i < last && fused != FusedRelu::Off {
+            x = if i < last && leaky_kernel {
+                leaky_layer(x, layer.weight.val(), layer.bias.val())
+            } else if i < last && fused != FusedRelu::Off {
                 fused_layer(x, layer.weight.val(), layer.bias.val(), fused)
             } else if i < last {
                 self.activation(layer.forward(x))
