@@ -1048,13 +1048,7 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
     }
     let grad_device = device.clone().autodiff();
     for shape in shapes {
-        let dims: Vec<usize> = shape
-            .split('x')
-            .map(|v| v.parse::<usize>())
-            .collect::<std::result::Result<_, _>>()
-            .ok()
-            .filter(|d: &Vec<usize>| d.len() == 4 && d.iter().all(|&v| v > 0))
-            .with_context(|| format!("--matmul-scan {shape:?}: expected SxMxKxN, four positive integers"))?;
+        let dims = shape_arg("--matmul-scan", shape, "SxMxKxN")?;
         let (sl, m, k, n) = (dims[0], dims[1], dims[2], dims[3]);
         let (ha, hb, hc) = (random(sl * m * k, 11), random(sl * k * n, 12), random(sl * m * n, 13));
         let slots: Vec<usize> = {
@@ -1169,6 +1163,22 @@ fn matmul_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision
     Ok(md)
 }
 
+/// A scan's shape argument `shape` of `flag`: as many positive integers, `x`-separated, as `pattern` (e.g.
+/// `SxMxKxN`) names; else an error naming the flag, the value and the pattern.
+fn shape_arg(flag: &str, shape: &str, pattern: &str) -> Result<Vec<usize>> {
+    let want = pattern.split('x').count();
+    let words = ["one", "two", "three", "four", "five", "six"];
+    shape
+        .split('x')
+        .map(|v| v.parse::<usize>())
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .ok()
+        .filter(|d| d.len() == want && d.iter().all(|&v| v > 0))
+        .with_context(|| {
+            format!("{flag} {shape:?}: expected {pattern}, {} positive integers", words.get(want - 1).copied().unwrap_or("several"))
+        })
+}
+
 /// ReLU MLPs on the device with each way of running their hidden layers against burn's ops
 /// ([`qpa_learn::nets::FusedRelu::Off`]) on the same device and precision: the largest difference of the
 /// output, of the input's gradient and of the weights' and biases' (over all layers) of `Σ c ⊙ y`, each over
@@ -1180,18 +1190,7 @@ fn mlp_scan(device: &Device, shapes: &[String], precisions: &[MatmulPrecision], 
          largest magnitude, of y and of the gradients of Σ c⊙y:\n\n| S×M×I×H×L×O | precision | way | y | ∂x | ∂w | ∂b | s |\n\
          |---|---|---|---:|---:|---:|---:|---:|\n",
     );
-    let parsed = shapes
-        .iter()
-        .map(|shape| {
-            shape
-                .split('x')
-                .map(|v| v.parse::<usize>())
-                .collect::<std::result::Result<Vec<_>, _>>()
-                .ok()
-                .filter(|d| d.len() == 6 && d.iter().all(|&v| v > 0))
-                .with_context(|| format!("--mlp-scan {shape:?}: expected SxMxIxHxLxO, six positive integers"))
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let parsed = shapes.iter().map(|shape| shape_arg("--mlp-scan", shape, "SxMxIxHxLxO")).collect::<Result<Vec<_>>>()?;
     if fused_relu_on(device) == FusedRelu::Off {
         md.insert_str(0, "(This device runs burn's ops only: the fused ways need cuda with QPA_MATMUL=cublas.)\n\n");
         return Ok(md);
