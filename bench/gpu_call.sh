@@ -356,11 +356,15 @@ reward)
   # the PyTorch baseline of the same two workloads first (batched bmm and the reference's loop over runs)
   timeout "${QPA_TORCH_REWARD_S:-120}" python bench/torch_reward.py --runs 1 5 15 --out "$OUT/torch_reward.json" > "$OUT/torch_reward.log" 2>&1
   # (the reward model keeps f32 operands at every precision: one pass is enough)
-  # (QPA_MATMUL_WAYS="pieces burn": each row set once per way of the f32 matmuls, side by side)
-  for prec in ${QPA_PRECISION:-f32}; do for way in ${QPA_MATMUL_WAYS:-}""; do
-    env ${way:+QPA_MATMUL=$way} timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device "$dev" --runs 1,5,15 --iters 10 --precision "$prec" --no-sac \
-      --matmul 1024 --out "$OUT/reward_$prec${way:+_$way}.md" 2>&1 | stamp > "$OUT/reward_$prec${way:+_$way}.log"
-  done; done
+  # (QPA_MATMUL_WAYS="pieces burn": each row set once per way of the f32 matmuls, side by side;
+  # QPA_REWARD_ENVS="QPA_FUSED_LEAKY=0 QPA_FUSED_LEAKY=1": once per setting, one process each, into
+  # reward_<precision>_<VAR>_<value>.md; QPA_REWARD_RUNS, default 1,5,15; QPA_REWARD_ITERS, default 10)
+  for prec in ${QPA_PRECISION:-f32}; do for way in ${QPA_MATMUL_WAYS:-}""; do for setting in ${QPA_REWARD_ENVS:-default}; do
+    tag=$prec${way:+_$way}; [ "$setting" = default ] || tag=${tag}_${setting/=/_}
+    vars=(); [ -n "$way" ] && vars+=(QPA_MATMUL="$way"); [ "$setting" = default ] || vars+=("$setting")
+    env "${vars[@]}" timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device "$dev" --runs "${QPA_REWARD_RUNS:-1,5,15}" \
+      --iters "${QPA_REWARD_ITERS:-10}" --precision "$prec" --no-sac --matmul 1024 --out "$OUT/reward_$tag.md" 2>&1 | stamp > "$OUT/reward_$tag.log"
+  done; done; done
   # QPA_CHECK_CPU=N: then, in its own process (QPA_CHECK_S, default 90 s), the device at f32 against the CPU
   # backend from the same start over N SAC updates and N/4 reward minibatches a member count (`--check-cpu`, saved before
   # the R = 1 reward rows that follow it, which the limit may cut), after the reward stage's rows so that
@@ -372,7 +376,8 @@ reward)
     start_check "${QPA_CHECK_S:-90}"
     [ -n "${QPA_CHECK_BESIDE:-}" ] || { wait "$check"; check=; }
   fi
-  sac_f16_rows "${QPA_BENCH_S:-220}" "${QPA_SAC_ITERS:-60}"
+  # (QPA_REWARD_SAC=0 leaves the f16 SAC rows out)
+  [ "${QPA_REWARD_SAC:-1}" = 1 ] && sac_f16_rows "${QPA_BENCH_S:-220}" "${QPA_SAC_ITERS:-60}"
   if [ -n "$check" ]; then wait "$check"; fi
   ;;
 scan)
@@ -417,20 +422,22 @@ profile)
   # eager) and QPA_FUSED (default "lt kernel 0": a hidden layer's bias and ReLU in the product's cuBLASLt
   # epilogue, as one kernel after it, as burn's ops; `mlp` the whole MLP as one op: QPA_FUSED_RELU), one
   # fresh process each for at most QPA_BENCH_S seconds; with QPA_CHECK_CPU=N the device-vs-CPU check after them
-  for prec in ${QPA_PRECISION:-tf32}; do for g in ${QPA_GRAPHS:-1}; do for f in ${QPA_FUSED:-lt kernel 0}; do
+  # (QPA_PROFILE_UPDATE=0 leaves the update's profile out: the iteration's alone)
+  [ "${QPA_PROFILE_UPDATE:-1}" = 1 ] && for prec in ${QPA_PRECISION:-tf32}; do for g in ${QPA_GRAPHS:-1}; do for f in ${QPA_FUSED:-lt kernel 0}; do
     tag=${prec}_graph${g}_fused$f
     QPA_CUDA_GRAPH=$g QPA_FUSED_RELU=$f timeout "${QPA_BENCH_S:-200}" python bench/profile_update.py --runs "${QPA_RUNS:-15}" \
       --precision "$prec" --out "$OUT/update_kernels_$tag.md" --csv "$OUT/update_kernels_$tag.csv" "$@" 2>&1 \
       | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_$tag.log"
   done; done; done
   # QPA_PROFILE_ITERATION=1: then the same for one steady step of the iteration stage's training (walker_walk
-  # QPA, 15 runs, its overrides): two trainings of 100 and 300 steady steps, at most QPA_ITERATION_S seconds
+  # QPA, 15 runs, its overrides): two trainings of 100 and 300 steady steps, at most QPA_ITERATION_S seconds;
+  # the longer one's last 200 ms of device work beside its host step trace in timeline_<precision>.{device,host}.csv
   if [ -n "${QPA_PROFILE_ITERATION:-}" ]; then
     for prec in ${QPA_PRECISION:-tf32}; do
       timeout "${QPA_ITERATION_S:-420}" python bench/profile_update.py --precision "$prec" --iteration configs/walker_walk_qpa.toml \
         --iteration-set 'sweep.query.max_feedback=[100,200,300]' --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" \
         --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 --steps "${QPA_PROFILE_STEPS:-100,300}" \
-        --out "$OUT/step_kernels_$prec.md" --csv "$OUT/step_kernels_$prec.csv" 2>&1 \
+        --out "$OUT/step_kernels_$prec.md" --csv "$OUT/step_kernels_$prec.csv" --timeline "$OUT/timeline_$prec" 2>&1 \
         | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_step_$prec.log"
     done
   fi
@@ -459,11 +466,13 @@ iteration)
   # process with QPA_BENCH_S); seed steps and unsupervised pretraining shortened so the warm-up run fits
   # the call (H200, mjx: seed 1000 + unsupervised 1000 + 300 steps did not fit 535 s on a cold box; 500 + 500 +
   # 100 took 229 s on a warm one, bench/results/2026-12-13-h200-iteration.md)
-  # QPA_ACT_GRAPHS="1 0": each precision once with the policy's forward pass as a CUDA graph and once
-  # without (QPA_ACT_GRAPH), side by side, into iteration_<precision>_act<1|0>.md
-  for prec in ${QPA_PRECISION:-f32}; do for ag in ${QPA_ACT_GRAPHS:-default}; do
-    tag=$prec; [ "$ag" = default ] || tag=${prec}_act$ag
-    env ${QPA_ACT_GRAPHS:+QPA_ACT_GRAPH=$ag} timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device "$dev" --runs 15 --iters 5 --precision "$prec" --no-reward \
+  # QPA_ITERATION_ENVS="QPA_ENV_OVERLAP=0 QPA_ENV_OVERLAP=1": each precision once per setting, one process each,
+  # side by side, into iteration_<precision>_<VAR>_<value>.md (e.g. QPA_ACT_GRAPH=1 QPA_ACT_GRAPH=0: the policy's
+  # forward pass as a CUDA graph or not); every process writes its step trace (QPA_STEP_TRACE) beside it
+  for prec in ${QPA_PRECISION:-f32}; do for setting in ${QPA_ITERATION_ENVS:-default}; do
+    tag=$prec; [ "$setting" = default ] || tag=${prec}_${setting/=/_}
+    vars=(QPA_STEP_TRACE="$OUT/step_trace_$tag.csv"); [ "$setting" = default ] || vars+=("$setting")
+    env "${vars[@]}" timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device "$dev" --runs 15 --iters 5 --precision "$prec" --no-reward \
       --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
       --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 \
       --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration_$tag.md" "$@" 2>&1 \

@@ -53,8 +53,9 @@ def iteration_step_ms(md: str) -> float:
     return float(lines[1].strip("|\n").split("|")[col].strip())
 
 
-def traced(run, what: list[str]) -> tuple[dict, float]:
-    """Per-kernel (launches, device µs) of one `qpa bench` call, and its wall-clock seconds."""
+def traced(run, what: list[str], timeline: str | None = None, window_ms: float = 0.0) -> tuple[dict, float]:
+    """Per-kernel (launches, device µs) of one `qpa bench` call, and its wall-clock seconds; with `timeline`,
+    the call's last `window_ms` of device work and CUDA API calls there too (`write_timeline`)."""
     from torch.profiler import ProfilerActivity, profile
 
     with tempfile.TemporaryDirectory() as d:
@@ -67,7 +68,10 @@ def traced(run, what: list[str]) -> tuple[dict, float]:
         path = os.path.join(d, "trace.json")
         prof.export_chrome_trace(path)
         with open(path) as f:
-            events = json.load(f)["traceEvents"]
+            trace = json.load(f)
+    events = trace["traceEvents"]
+    if timeline:
+        write_timeline(timeline, events, float(trace.get("baseTimeNanoseconds", 0)), window_ms)
     per = collections.defaultdict(lambda: [0, 0.0])
     for e in events:
         if e.get("ph") == "X" and e.get("cat") in KERNEL_CATS:
@@ -75,6 +79,29 @@ def traced(run, what: list[str]) -> tuple[dict, float]:
             k[0] += 1
             k[1] += float(e.get("dur", 0.0))
     return dict(per), wall
+
+
+API_CATS = ("cuda_runtime", "cuda_driver")
+
+
+def write_timeline(path: str, events: list, base_ns: float, window_ms: float) -> None:
+    """Every kernel, copy and fill of the trace's last `window_ms` on the device, and the CUDA runtime and
+    driver calls the host made in that time (where the profiler records them), one CSV row each: category,
+    name, start and end in Unix-epoch nanoseconds (the trace's `ts` over its base), stream or thread. Laid
+    beside the host's step trace (QPA_STEP_TRACE) it shows what the device waits for."""
+    import csv
+
+    rows = [e for e in events if e.get("ph") == "X" and e.get("cat") in KERNEL_CATS + API_CATS]
+    device_end = max((float(e["ts"]) + float(e.get("dur", 0.0)) for e in rows if e["cat"] in KERNEL_CATS), default=0.0)
+    start = device_end - window_ms * 1e3
+    rows = sorted((e for e in rows if float(e["ts"]) >= start), key=lambda e: float(e["ts"]))
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["cat", "name", "start_ns", "end_ns", "where"])
+        for e in rows:
+            t = base_ns + float(e["ts"]) * 1e3
+            where = e.get("args", {}).get("stream", e.get("tid", ""))
+            w.writerow([e["cat"], e["name"][:80], f"{t:.0f}", f"{t + float(e.get('dur', 0.0)) * 1e3:.0f}", where])
 
 
 def short(name: str, width: int = 90) -> str:
@@ -98,6 +125,13 @@ def main() -> None:
     )
     p.add_argument("--steps", default="100,300", help="with --iteration: the two --iteration-steps, A,B (B > A)")
     p.add_argument("--iteration-set", action="append", default=[], help="with --iteration: qpa bench's --iteration-set")
+    p.add_argument(
+        "--timeline",
+        metavar="PREFIX",
+        help="with --iteration: the longer training's last --timeline-ms of device work and CUDA calls in PREFIX.device.csv "
+        "and its host step trace (QPA_STEP_TRACE) in PREFIX.host.csv, to lay side by side",
+    )
+    p.add_argument("--timeline-ms", type=float, default=200.0)
     a = p.parse_args()
     import torch  # noqa: F401  (CUPTI through PyTorch's profiler; torch's own CUDA context stays idle)
 
@@ -177,7 +211,11 @@ def iteration(a, qpa_main) -> None:
     with tempfile.TemporaryDirectory() as d:
         md = [os.path.join(d, f"iteration_{s}.md") for s in (lo, hi)]
         small, wall_lo = traced(qpa_main, iteration_args(a.precision, lo, a.iteration, a.iteration_set, md[0]))
-        large, wall_hi = traced(qpa_main, iteration_args(a.precision, hi, a.iteration, a.iteration_set, md[1]))
+        if a.timeline:
+            os.environ["QPA_STEP_TRACE"] = a.timeline + ".host.csv"
+        timeline = a.timeline and a.timeline + ".device.csv"
+        large, wall_hi = traced(qpa_main, iteration_args(a.precision, hi, a.iteration, a.iteration_set, md[1]), timeline, a.timeline_ms)
+        os.environ.pop("QPA_STEP_TRACE", None)
         step_ms = [iteration_step_ms(m) for m in md]
     rows, total, launches = per_unit(small, large, hi - lo)
     lines = [

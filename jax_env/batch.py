@@ -51,26 +51,51 @@ class BatchEnv:
         else:
             self._impl = _Mjx(task, seeds, solver, self.episode_len, impl="jax" if backend == "mjx" else "warp")
         self.obs_dim, self.act_dim, self.nq, self.nv = self._impl.dims()
+        self._stepping = False
 
     def reset(self) -> np.ndarray:
+        self._idle("reset")
         return self._impl.reset()
 
     def step(self, actions: np.ndarray) -> tuple:
+        self.step_begin(actions)
+        return self.step_end()
+
+    def step_begin(self, actions: np.ndarray) -> None:
+        """The first half of ``step``: the environments start stepping with ``actions`` (MJX's step is
+        dispatched to the device, the cpu backend's workers are sent their slices) and the call returns, so the
+        caller can work while they step; ``step_end`` waits for the step and returns what ``step`` would."""
+        if self._stepping:
+            raise RuntimeError("step_begin: the step begun before has not been ended (step_end)")
         actions = np.asarray(actions, dtype=np.float32).reshape(self.n, self.act_dim)
-        return self._impl.step(actions)
+        self._impl.step_begin(actions)
+        self._stepping = True
+
+    def step_end(self) -> tuple:
+        if not self._stepping:
+            raise RuntimeError("step_end: no step was begun (step_begin)")
+        self._stepping = False
+        return self._impl.step_end()
+
+    def _idle(self, what: str) -> None:
+        if self._stepping:
+            raise RuntimeError(f"{what}: a step was begun and not ended (step_end first)")
 
     def get_state(self) -> bytes:
         """Every environment's state, mid-episode included, and what its later resets draw from."""
+        self._idle("get_state")
         return pickle.dumps({"task": self.task_name, "backend": self.backend, "n": self.n, "impl": self._impl.get_state()})
 
     def get_state_of(self, lo: int, hi: int) -> bytes:
         """``get_state`` of environments ``lo:hi`` alone, for ``set_state`` of a batch of ``hi - lo``."""
         if not 0 <= lo < hi <= self.n:
             raise ValueError(f"environments {lo}:{hi} of {self.n}")
+        self._idle("get_state_of")
         part = self._impl.get_state_of(lo, hi)
         return pickle.dumps({"task": self.task_name, "backend": self.backend, "n": hi - lo, "impl": part})
 
     def set_state(self, blob: bytes) -> None:
+        self._idle("set_state")
         s = pickle.loads(blob)
         mine = {"task": self.task_name, "backend": self.backend, "n": self.n}
         theirs = {k: s.get(k) for k in mine}
@@ -111,8 +136,18 @@ class _DmControl:
         return np.stack([_flat(e.reset().observation) for e in self.envs])
 
     def step(self, actions):
+        self.step_begin(actions)
+        return self.step_end()
+
+    def step_begin(self, actions):
         if self.pool is not None:
-            return self.pool.step(actions)
+            return self.pool.step_begin(actions)
+        self._actions = actions
+
+    def step_end(self):
+        if self.pool is not None:
+            return self.pool.step_end()
+        actions, self._actions = self._actions, None
         n = len(self.envs)
         next_obs, obs, reward = [], [], np.zeros(n, np.float32)
         trunc, nan = np.zeros(n, bool), np.zeros(n, bool)
@@ -229,8 +264,15 @@ class _Mjx:
         return np.asarray(self.state.obs)
 
     def step(self, actions):
+        self.step_begin(actions)
+        return self.step_end()
+
+    def step_begin(self, actions):
+        # (JAX dispatches the jitted step and returns; the device_get in step_end waits for it)
+        self.state = self._step(self.state, self.jax.numpy.asarray(actions))
+
+    def step_end(self):
         jax = self.jax
-        self.state = self._step(self.state, jax.numpy.asarray(actions))
         fetch = (self.state.obs, self.state.reward, self.state.data.qpos, self.state.data.qvel)
         if self.task.warp_sizes:
             # Warp's counts of contacts (whole batch) and constraint rows (per world), in the same transfer

@@ -141,10 +141,18 @@ class CpuPool:
         return outs
 
     def _call(self, method, args=None):
+        self._send(method, args)
+        return self._finish(method, args)
+
+    def _send(self, method, args=None):
+        """``method`` sent to every worker (with its slice of ``args``); ``_finish`` runs this process's part
+        and gathers the answers."""
         if len(self.conns) != len(self.bounds) - 1:
             raise RuntimeError("cpu backend: the worker processes were closed after an error")
         for i, c in enumerate(self.conns):
             c.send((method, None if args is None else args[i + 1]))
+
+    def _finish(self, method, args=None):
         try:
             own = getattr(self.local, method)() if args is None else getattr(self.local, method)(args[0])
         except BaseException:
@@ -159,7 +167,17 @@ class CpuPool:
         return np.concatenate(self._call("reset"))
 
     def step(self, actions):
-        parts = self._call("step", [actions[lo:hi] for lo, hi in self.bounds])
+        self.step_begin(actions)
+        return self.step_end()
+
+    def step_begin(self, actions):
+        """The workers start stepping their slices; this process steps its own in ``step_end``, then gathers."""
+        self._begun = [actions[lo:hi] for lo, hi in self.bounds]
+        self._send("step", self._begun)
+
+    def step_end(self):
+        args, self._begun = self._begun, None
+        parts = self._finish("step", args)
         return tuple(np.concatenate(col) for col in zip(*parts))
 
     def get_state(self):

@@ -1,6 +1,8 @@
 """The batch the Rust trainer drives: shapes, auto-reset at the time limit, and that the cpu (dm_control)
 and mjx backends agree on the start distribution's statistics."""
 
+import pickle
+
 import numpy as np
 
 from jax_env.batch import BatchEnv
@@ -105,8 +107,6 @@ def test_a_part_of_a_dm_control_batch_saved_alone_continues_in_a_batch_of_its_ow
 
 def test_a_part_of_an_mjx_batch_is_the_batchs_state_cut_to_those_environments():
     # (what a batch of its size restores: the restore itself is the whole-batch test's above)
-    import pickle
-
     env = BatchEnv("walker_walk", [7, 8, 9], backend="mjx", episode_len=4)
     env.reset()
     _run(env, 2, np.random.default_rng(4))
@@ -118,3 +118,28 @@ def test_a_part_of_an_mjx_batch_is_the_batchs_state_cut_to_those_environments():
     assert len(p["leaves"]) == len(w["leaves"])
     for a, b in zip(p["leaves"], w["leaves"]):
         np.testing.assert_array_equal(a, b[1:3])
+
+
+@pytest.mark.parametrize("backend,threads", [("cpu", 1), ("cpu", 2), ("mjx", 1)])
+def test_a_step_in_two_halves_is_the_step_and_nothing_else_is_asked_between_them(backend, threads):
+    # (the trainer begins the step, queues its updates and computes r̂, then ends it); episodes of 4 steps,
+    # so the 6 steps cross a reset
+    kw = dict(backend=backend, episode_len=4, threads=threads)
+    whole, halves = BatchEnv("walker_walk", [7, 8], **kw), BatchEnv("walker_walk", [7, 8], **kw)
+    np.testing.assert_array_equal(whole.reset(), halves.reset())
+    actions = np.random.default_rng(4).uniform(-1, 1, size=(6, 2, whole.act_dim)).astype(np.float32)
+    for t, a in enumerate(actions):
+        want = whole.step(a)
+        halves.step_begin(a)
+        if t == 2:
+            with pytest.raises(RuntimeError, match="step_begin: the step begun before"):
+                halves.step_begin(a)
+            for what, call in [("get_state", halves.get_state), ("reset", halves.reset), ("get_state_of", lambda: halves.get_state_of(0, 1))]:
+                with pytest.raises(RuntimeError, match=f"{what}: a step was begun and not ended"):
+                    call()
+        got = halves.step_end()
+        for i, (w, g) in enumerate(zip(want, got)):
+            np.testing.assert_array_equal(w, g, err_msg=f"step {t}, output {i}")
+    with pytest.raises(RuntimeError, match="step_end: no step was begun"):
+        halves.step_end()
+    np.testing.assert_equal(pickle.loads(halves.get_state()), pickle.loads(whole.get_state()))

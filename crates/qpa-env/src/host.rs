@@ -32,7 +32,7 @@ use std::time::{Duration, Instant};
 use qpa_core::config::EnvConfig;
 use serde_json::{Value, json};
 
-use crate::{BatchEnv, EnvError, EnvSpec, Result, StepResult};
+use crate::{BatchEnv, EnvError, EnvSpec, Result, StepResult, Stepping};
 
 /// The MetaWorld v3 tasks: our name and MetaWorld's environment name.
 pub const METAWORLD_TASKS: &[(&str, &str)] =
@@ -578,6 +578,12 @@ impl BatchEnv for HostPool {
     }
 
     fn step(&mut self, actions: &[f32]) -> Result<StepResult> {
+        let stepping = self.step_begin(actions)?;
+        self.step_end(stepping)
+    }
+
+    /// The actions into the shared buffer and every worker told to step; the call returns while they step.
+    fn step_begin(&mut self, actions: &[f32]) -> Result<Stepping> {
         let l = self.layout;
         if actions.len() != l.n * l.act {
             return Err(EnvError::ActionShape { got: actions.len(), expected: l.n * l.act, envs: l.n, act_dim: l.act });
@@ -587,7 +593,15 @@ impl BatchEnv for HostPool {
         }
         let bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_ne_bytes()).collect();
         self.shm.write_all_at(&bytes, 0).map_err(|e| EnvError::Host(format!("cannot write the shared buffer: {e}")))?;
-        self.command("step")?;
+        for w in 0..self.workers.len() {
+            self.send(w, "step")?;
+        }
+        Ok(Stepping::Running)
+    }
+
+    /// Every worker's answer, then the outputs from the shared buffer.
+    fn step_end(&mut self, _stepping: Stepping) -> Result<StepResult> {
+        self.gather("step", self.timeout)?;
         let r = self.read_outputs()?;
         self.nan_resets += r.nan_reset.iter().filter(|x| **x).count() as u64;
         Ok(r)

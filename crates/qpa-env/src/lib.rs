@@ -91,6 +91,16 @@ impl StepResult {
     }
 }
 
+/// A step [`BatchEnv::step_begin`] began, for [`BatchEnv::step_end`].
+#[must_use = "a begun step is ended with step_end"]
+#[derive(Debug)]
+pub enum Stepping {
+    /// The environments stepped at once: the step's result.
+    Done(Box<StepResult>),
+    /// The environments are stepping.
+    Running,
+}
+
 /// Many environments stepped together. Actions are in `[-1, 1]^act_dim`.
 pub trait BatchEnv {
     fn spec(&self) -> &EnvSpec;
@@ -99,6 +109,19 @@ pub trait BatchEnv {
     fn reset(&mut self) -> Vec<f32>;
     /// Step every environment once with `actions` `[envs, act_dim]`, resetting those whose episode ends.
     fn step(&mut self, actions: &[f32]) -> Result<StepResult>;
+    /// [`BatchEnv::step`] in two halves: the environments start stepping and the call returns, so the caller
+    /// can work while worker processes or a device step them; [`BatchEnv::step_end`] waits for the step.
+    /// Nothing else may be asked of the environments in between. The default steps at once.
+    fn step_begin(&mut self, actions: &[f32]) -> Result<Stepping> {
+        Ok(Stepping::Done(Box::new(self.step(actions)?)))
+    }
+    /// The step [`BatchEnv::step_begin`] began.
+    fn step_end(&mut self, stepping: Stepping) -> Result<StepResult> {
+        match stepping {
+            Stepping::Done(r) => Ok(*r),
+            Stepping::Running => unreachable!("an environment whose step_begin leaves the step running ends it in its own step_end"),
+        }
+    }
     /// Every environment's state, mid-episode included, with what its future resets draw from: after
     /// [`BatchEnv::load_state`] the same actions give the same steps (checkpoints).
     fn save_state(&mut self) -> Result<Vec<u8>> {

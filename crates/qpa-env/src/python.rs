@@ -7,7 +7,7 @@ use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
-use crate::{BatchEnv, EnvError, EnvOptions, EnvSpec, Result, StepResult};
+use crate::{BatchEnv, EnvError, EnvOptions, EnvSpec, Result, StepResult, Stepping};
 
 fn py_err(e: PyErr) -> EnvError {
     Python::attach(|py| {
@@ -108,13 +108,28 @@ impl BatchEnv for PyBatchEnv {
     }
 
     fn step(&mut self, actions: &[f32]) -> Result<StepResult> {
+        let stepping = self.step_begin(actions)?;
+        self.step_end(stepping)
+    }
+
+    /// `jax_env`'s `step_begin`: MJX's step dispatched to its device, or the cpu backend's worker processes
+    /// sent their slices; the call returns while they step.
+    fn step_begin(&mut self, actions: &[f32]) -> Result<Stepping> {
         let expected = self.n * self.spec.act_dim;
         if actions.len() != expected {
             return Err(EnvError::ActionShape { got: actions.len(), expected, envs: self.n, act_dim: self.spec.act_dim });
         }
+        Python::attach(|py| -> PyResult<()> {
+            self.obj.bind(py).call_method1("step_begin", (PyArray1::from_slice(py, actions),))?;
+            Ok(())
+        })
+        .map_err(py_err)?;
+        Ok(Stepping::Running)
+    }
+
+    fn step_end(&mut self, _stepping: Stepping) -> Result<StepResult> {
         let (out, nan, physics) = Python::attach(|py| -> PyResult<(StepResult, Vec<bool>, PhysicsState)> {
-            let a = PyArray1::from_slice(py, actions);
-            let t = self.obj.bind(py).call_method1("step", (a,))?;
+            let t = self.obj.bind(py).call_method0("step_end")?;
             let t = t.cast::<PyTuple>()?;
             let out = StepResult {
                 next_obs: f32s(t.get_item(0)?)?,

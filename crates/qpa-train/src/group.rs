@@ -19,7 +19,7 @@ use indicatif::ProgressBar;
 use qpa_core::config::{Config, InitPart, Method, RunPlan};
 use qpa_core::query::Budget;
 use qpa_core::replay::{Batch, ReplayBuffer};
-use qpa_env::{BatchEnv, EnvSpec, StepResult};
+use qpa_env::{BatchEnv, EnvSpec, StepResult, Stepping};
 use qpa_learn::entropy::knn_distance;
 use qpa_learn::sac::{PreparedUpdate, QueuedActions, Sac};
 
@@ -29,7 +29,7 @@ use crate::eval::evaluate;
 use crate::feedback::{Feedback, uses_preferences};
 use crate::noise::{normals, uniform_actions};
 use crate::options::TrainOptions;
-use crate::progress::{Timing, close, progress_bar, report};
+use crate::progress::{Part, StepTrace, Timing, close, progress_bar, report};
 use crate::qpa;
 use crate::runs::{RunLogs, RunSummary};
 use crate::saved::{self, SavedAgent};
@@ -125,6 +125,11 @@ pub struct Group {
     /// `[R]` when each run's last `train.csv` row was written (its `duration` column).
     last_row: Vec<Instant>,
     timing: Timing,
+    /// Each timed part's start and end where `QPA_STEP_TRACE` asks for them.
+    trace: Option<StepTrace>,
+    /// Whether the environments step while the updates are queued and r̂ is computed (`QPA_ENV_OVERLAP=0`:
+    /// after them, to measure what the overlap gains).
+    overlap_env: bool,
     started: Instant,
     /// The step this process started at (a resumed group's checkpoint step).
     steps_from: u64,
@@ -205,6 +210,8 @@ impl Group {
             loss_trace: opts.trace_losses.then(|| vec![vec![]; runs]),
             last_row: vec![Instant::now(); runs],
             timing: Timing::default(),
+            trace: StepTrace::from_env()?,
+            overlap_env: std::env::var("QPA_ENV_OVERLAP").map_or(true, |v| v != "0"),
             started: Instant::now(),
             steps_from: state.steps,
             cfg,
@@ -227,8 +234,9 @@ impl Group {
     ///
     /// What the device and the host do at once: the actions are queued behind the last step's update, the
     /// host draws and uploads the first minibatch while the device computes both, and only then reads the
-    /// actions back; the update it queues next runs while the environments step. The random streams are
-    /// drawn in the same order as one phase after the other would draw them.
+    /// actions back. The environments then begin their step (worker processes, or MJX on its device), and
+    /// while they step the host queues the updates, which the device runs meanwhile, and computes r̂. The
+    /// random streams are drawn in the same order as one phase after the other would draw them.
     pub fn step(&mut self) -> Result<()> {
         let queued = self.queue_act();
         let mut updates = 0;
@@ -255,8 +263,8 @@ impl Group {
             }
         }
         let actions = self.read_actions(queued)?;
-        // the agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat)
-        let reward = self.learned_reward(&actions);
+        // the environments step while the updates are queued and r̂ is computed: none of them reads the other
+        let stepping = if self.overlap_env { Some(self.env_step_begin(&actions)?) } else { None };
         if let Some(prepared) = first {
             self.run_update(prepared);
             for _ in 1..updates {
@@ -264,7 +272,13 @@ impl Group {
                 self.sac_update(&batch);
             }
         }
-        let res = self.env_step(&actions)?;
+        // the agent's reward: the truth for SAC, the current r̂ for preference methods (B-Pref's reward_hat)
+        let reward = self.learned_reward(&actions);
+        let stepping = match stepping {
+            Some(s) => s,
+            None => self.env_step_begin(&actions)?,
+        };
+        let res = self.env_step_end(stepping)?;
         self.store(&actions, reward, res)
     }
 
@@ -288,7 +302,7 @@ impl Group {
         while self.state.next_eval <= steps {
             self.state.next_eval += self.cfg.run.eval_every;
         }
-        self.timing.eval += t0.elapsed().as_secs_f64();
+        self.spent(Part::Eval, t0);
         Ok(())
     }
 
@@ -402,6 +416,15 @@ impl Group {
         }
     }
 
+    /// The time since `t0` added to `part` (and to the step trace).
+    fn spent(&mut self, part: Part, t0: Instant) {
+        let secs = t0.elapsed().as_secs_f64();
+        self.timing.add(part, secs);
+        if let Some(trace) = self.trace.as_mut() {
+            trace.record(part, t0, secs);
+        }
+    }
+
     /// Algorithm 1's act, queued: uniform actions in [-1, 1] for the seed steps, else samples of the policy
     /// on the device, read by [`Group::read_actions`].
     fn queue_act(&mut self) -> Queued {
@@ -413,7 +436,7 @@ impl Group {
         } else {
             Queued::Device(Box::new(self.sac.act_queued(s.obs.clone(), e, normals(&mut s.act_rngs, per_run))))
         };
-        self.timing.act += t0.elapsed().as_secs_f64();
+        self.spent(Part::Act, t0);
         queued
     }
 
@@ -425,11 +448,11 @@ impl Group {
             Queued::Host(a) => a,
             Queued::Device(q) => q.read(),
         };
-        self.timing.act_read += t0.elapsed().as_secs_f64();
+        self.spent(Part::ActRead, t0);
         let per_run = self.cfg.run.envs_per_run * self.spec.act_dim;
         let s = &mut self.state;
         self.logs.contain_non_finite_actions(&mut s.records, &mut actions, per_run, s.steps)?;
-        self.timing.act += t0.elapsed().as_secs_f64();
+        self.spent(Part::Act, t0);
         Ok(actions)
     }
 
@@ -450,10 +473,10 @@ impl Group {
     fn feedback_session(&mut self) -> Result<bool> {
         let t0 = Instant::now();
         let first = !self.state.first_done;
-        let s = &mut self.state;
         let f = self.feedback.as_mut().expect("a session needs the feedback side");
-        let diverged = f.session(s.steps, first, &self.sac, &mut self.replay);
-        self.timing.sessions += t0.elapsed().as_secs_f64();
+        let diverged = f.session(self.state.steps, first, &self.sac, &mut self.replay);
+        self.spent(Part::Sessions, t0);
+        let s = &mut self.state;
         self.logs.stop_runs(&mut s.records, diverged?)?;
         (s.first_done, s.last_session) = (true, s.steps);
         Ok(first)
@@ -476,7 +499,7 @@ impl Group {
                     batch.reward[r * b + j] = (dist[r * b + j] as f64 / sd) as f32;
                 }
             }
-            self.timing.updates += t0.elapsed().as_secs_f64();
+            self.spent(Part::Updates, t0);
             self.sac_update(&batch);
         }
     }
@@ -490,7 +513,7 @@ impl Group {
             if let Some(f) = &self.feedback {
                 f.weight_bonus(&mut batch, self.state.steps);
             }
-            self.timing.updates += t0.elapsed().as_secs_f64();
+            self.spent(Part::Updates, t0);
             self.sac_update(&batch);
         }
     }
@@ -509,7 +532,7 @@ impl Group {
         if let Some(f) = &self.feedback {
             f.weight_bonus(&mut batch, self.state.steps);
         }
-        self.timing.sample += t0.elapsed().as_secs_f64();
+        self.spent(Part::Sample, t0);
         batch
     }
 
@@ -521,7 +544,7 @@ impl Group {
         if crate::mrn::due(&self.cfg, s.steps, self.cfg.run.envs_per_run as u64, self.pref_start) {
             let t0 = Instant::now();
             crate::mrn::bilevel_update(&self.sac, f, &self.cfg, batch, &mut self.replay, &mut s.replay_rngs);
-            self.timing.reward += t0.elapsed().as_secs_f64();
+            self.spent(Part::Reward, t0);
         }
     }
 
@@ -529,7 +552,7 @@ impl Group {
     fn learned_reward(&mut self, actions: &[f32]) -> Option<Learned> {
         let t0 = Instant::now();
         let learned = self.feedback.as_ref().map(|f| f.predict_step(&self.state.obs, actions));
-        self.timing.reward += t0.elapsed().as_secs_f64();
+        self.spent(Part::Reward, t0);
         learned
     }
 
@@ -547,9 +570,8 @@ impl Group {
         let noise_next = normals(rngs, batch.batch * a);
         let noise_pi = normals(rngs, batch.batch * a);
         let prepared = self.sac.prepare_update(batch, noise_next, noise_pi);
-        let took = t0.elapsed().as_secs_f64();
-        self.timing.updates += took;
-        self.timing.update_prepare += took;
+        self.spent(Part::Updates, t0);
+        self.spent(Part::UpdatePrepare, t0);
         prepared
     }
 
@@ -564,15 +586,23 @@ impl Group {
             }
         }
         self.state.pending = Some(Pending::Device(metrics));
-        self.timing.updates += t0.elapsed().as_secs_f64();
+        self.spent(Part::Updates, t0);
     }
 
-    /// Algorithm 1's environment step: every run's environments take `actions`; the steps are counted.
-    fn env_step(&mut self, actions: &[f32]) -> Result<StepResult> {
+    /// Algorithm 1's environment step begun: every run's environments take `actions`.
+    fn env_step_begin(&mut self, actions: &[f32]) -> Result<Stepping> {
         let t0 = Instant::now();
-        let res = self.env.step(actions)?;
+        let stepping = self.env.step_begin(actions)?;
+        self.spent(Part::Env, t0);
+        Ok(stepping)
+    }
+
+    /// The environment step [`Group::env_step_begin`] began, waited for; the steps are counted.
+    fn env_step_end(&mut self, stepping: Stepping) -> Result<StepResult> {
+        let t0 = Instant::now();
+        let res = self.env.step_end(stepping)?;
         self.state.steps += self.cfg.run.envs_per_run as u64;
-        self.timing.env += t0.elapsed().as_secs_f64();
+        self.spent(Part::Env, t0);
         Ok(res)
     }
 
@@ -612,7 +642,7 @@ impl Group {
             }
         }
         self.state.obs = res.obs;
-        self.timing.store += t0.elapsed().as_secs_f64();
+        self.spent(Part::Store, t0);
         Ok(())
     }
 

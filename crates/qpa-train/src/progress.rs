@@ -4,7 +4,7 @@
 use std::io::IsTerminal;
 use std::time::Instant;
 
-use crate::error::Result;
+use crate::error::{Result, TrainError};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::options::TrainOptions;
@@ -36,7 +36,56 @@ pub struct Timing {
     pub steps: u64,
 }
 
+/// A part of the loop [`Timing`] adds up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Part {
+    Env,
+    Act,
+    ActRead,
+    Sample,
+    Reward,
+    Updates,
+    UpdatePrepare,
+    Store,
+    Sessions,
+    Eval,
+}
+
+impl Part {
+    fn name(self) -> &'static str {
+        match self {
+            Part::Env => "env",
+            Part::Act => "act",
+            Part::ActRead => "act_read",
+            Part::Sample => "sample",
+            Part::Reward => "reward",
+            Part::Updates => "updates",
+            Part::UpdatePrepare => "update_prepare",
+            Part::Store => "store",
+            Part::Sessions => "sessions",
+            Part::Eval => "eval",
+        }
+    }
+}
+
 impl Timing {
+    /// `secs` more of `part`.
+    pub fn add(&mut self, part: Part, secs: f64) {
+        let slot = match part {
+            Part::Env => &mut self.env,
+            Part::Act => &mut self.act,
+            Part::ActRead => &mut self.act_read,
+            Part::Sample => &mut self.sample,
+            Part::Reward => &mut self.reward,
+            Part::Updates => &mut self.updates,
+            Part::UpdatePrepare => &mut self.update_prepare,
+            Part::Store => &mut self.store,
+            Part::Sessions => &mut self.sessions,
+            Part::Eval => &mut self.eval,
+        };
+        *slot += secs;
+    }
+
     /// This timing with the loop's wall-clock since `start` and the `steps` per run it trained.
     pub fn so_far(&self, start: Instant, steps: u64) -> Timing {
         Timing { total: start.elapsed().as_secs_f64(), steps, ..self.clone() }
@@ -77,6 +126,38 @@ impl Timing {
             pct(self.sessions),
             pct(self.eval)
         )
+    }
+}
+
+/// Where the environment variable `QPA_STEP_TRACE` names a file, every timed part of the loop as a row
+/// `part,start_ns,end_ns` of that CSV, in Unix-epoch nanoseconds: the host's side of a step laid beside a
+/// device profile's timeline (`bench/profile_update.py --timeline`), to see what the device waits for.
+pub struct StepTrace {
+    out: std::io::BufWriter<std::fs::File>,
+    /// An instant and the Unix-epoch nanoseconds at it.
+    origin: (Instant, u128),
+}
+
+impl StepTrace {
+    /// The trace `QPA_STEP_TRACE` asks for, `None` where it is unset; a file that cannot be made is an error
+    /// naming it.
+    pub fn from_env() -> Result<Option<StepTrace>> {
+        let Some(path) = std::env::var_os("QPA_STEP_TRACE").filter(|p| !p.is_empty()) else { return Ok(None) };
+        let named = |e: std::io::Error| TrainError::msg(format!("QPA_STEP_TRACE: cannot write {}: {e}", path.to_string_lossy()));
+        let file = std::fs::File::create(&path).map_err(named)?;
+        let epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+        let mut out = std::io::BufWriter::new(file);
+        use std::io::Write as _;
+        writeln!(out, "part,start_ns,end_ns").map_err(named)?;
+        Ok(Some(StepTrace { out, origin: (Instant::now(), epoch) }))
+    }
+
+    /// `part` from `start`, `secs` long.
+    pub fn record(&mut self, part: Part, start: Instant, secs: f64) {
+        use std::io::Write as _;
+        let from = self.origin.1 as i128 + start.saturating_duration_since(self.origin.0).as_nanos() as i128;
+        // (a row the disk refuses is lost from the trace; the training goes on)
+        let _ = writeln!(self.out, "{},{from},{}", part.name(), from + (secs * 1e9) as i128);
     }
 }
 
