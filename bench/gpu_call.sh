@@ -436,7 +436,7 @@ profile)
     for prec in ${QPA_PRECISION:-tf32}; do
       timeout "${QPA_ITERATION_S:-420}" python bench/profile_update.py --precision "$prec" --iteration configs/walker_walk_qpa.toml \
         --iteration-set 'sweep.query.max_feedback=[100,200,300]' --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" \
-        --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 --steps "${QPA_PROFILE_STEPS:-100,300}" \
+        --iteration-set pebble.unsup_steps=${QPA_ITERATION_WARMUP:-500} --iteration-set run.seed_steps=${QPA_ITERATION_WARMUP:-500} --steps "${QPA_PROFILE_STEPS:-100,300}" \
         --out "$OUT/step_kernels_$prec.md" --csv "$OUT/step_kernels_$prec.csv" --timeline "$OUT/timeline_$prec" 2>&1 \
         | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_step_$prec.log"
     done
@@ -466,6 +466,8 @@ iteration)
   # process with QPA_BENCH_S); seed steps and unsupervised pretraining shortened so the warm-up run fits
   # the call (H200, mjx: seed 1000 + unsupervised 1000 + 300 steps did not fit 535 s on a cold box; 500 + 500 +
   # 100 took 229 s on a warm one, bench/results/2026-12-13-h200-iteration.md)
+  # QPA_ITERATION_WARMUP: the seed steps and the unsupervised pretraining's steps before the timed ones (default
+  # 500 each); extra args go to `qpa bench` (e.g. --iteration-set env.threads=8).
   # QPA_ITERATION_ENVS="QPA_ENV_OVERLAP=0 QPA_ENV_OVERLAP=1": each precision once per setting, one process each,
   # side by side, into iteration_<precision>_<VAR>_<value>.md (e.g. QPA_ACT_GRAPH=1 QPA_ACT_GRAPH=0: the policy's
   # forward pass as a CUDA graph or not); every process writes its step trace (QPA_STEP_TRACE) beside it
@@ -474,7 +476,7 @@ iteration)
     vars=(QPA_STEP_TRACE="$OUT/step_trace_$tag.csv"); [ "$setting" = default ] || vars+=("$setting")
     env "${vars[@]}" timeout "${QPA_BENCH_S:-540}" python -m qpa bench --device "$dev" --runs 15 --iters 5 --precision "$prec" --no-reward \
       --matmul 1024 --row-cap-s 3 --iteration configs/walker_walk_qpa.toml --iteration-set 'sweep.query.max_feedback=[100,200,300]' \
-      --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" --iteration-set pebble.unsup_steps=500 --iteration-set run.seed_steps=500 \
+      --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" --iteration-set pebble.unsup_steps=${QPA_ITERATION_WARMUP:-500} --iteration-set run.seed_steps=${QPA_ITERATION_WARMUP:-500} \
       --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration_$tag.md" "$@" 2>&1 \
       | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration_$tag.log"
   done; done

@@ -53,9 +53,10 @@ def iteration_step_ms(md: str) -> float:
     return float(lines[1].strip("|\n").split("|")[col].strip())
 
 
-def traced(run, what: list[str], timeline: str | None = None, window_ms: float = 0.0) -> tuple[dict, float]:
-    """Per-kernel (launches, device µs) of one `qpa bench` call, and its wall-clock seconds; with `timeline`,
-    the call's last `window_ms` of device work and CUDA API calls there too (`write_timeline`)."""
+def traced(run, what: list[str], timeline: tuple[str, str] | None = None, window_ms: float = 0.0) -> tuple[dict, float]:
+    """Per-kernel (launches, device µs) of one `qpa bench` call, and its wall-clock seconds; with `timeline`
+    (a device CSV to write, the host step trace the call wrote), the device's work and CUDA API calls of the
+    last `window_ms` of the training's steps too (`write_timeline`)."""
     from torch.profiler import ProfilerActivity, profile
 
     with tempfile.TemporaryDirectory() as d:
@@ -71,7 +72,7 @@ def traced(run, what: list[str], timeline: str | None = None, window_ms: float =
             trace = json.load(f)
     events = trace["traceEvents"]
     if timeline:
-        write_timeline(timeline, events, float(trace.get("baseTimeNanoseconds", 0)), window_ms)
+        write_timeline(timeline[0], events, float(trace.get("baseTimeNanoseconds", 0)), window_ms, last_step_end(timeline[1]))
     per = collections.defaultdict(lambda: [0, 0.0])
     for e in events:
         if e.get("ph") == "X" and e.get("cat") in KERNEL_CATS:
@@ -84,22 +85,30 @@ def traced(run, what: list[str], timeline: str | None = None, window_ms: float =
 API_CATS = ("cuda_runtime", "cuda_driver")
 
 
-def write_timeline(path: str, events: list, base_ns: float, window_ms: float) -> None:
-    """Every kernel, copy and fill of the trace's last `window_ms` on the device, and the CUDA runtime and
-    driver calls the host made in that time (where the profiler records them), one CSV row each: category,
-    name, start and end in Unix-epoch nanoseconds (the trace's `ts` over its base), stream or thread. Laid
-    beside the host's step trace (QPA_STEP_TRACE) it shows what the device waits for."""
+def last_step_end(host_csv: str) -> float:
+    """The Unix-epoch nanoseconds at which the host step trace's last `store` (a step's last part) ended."""
     import csv
 
-    rows = [e for e in events if e.get("ph") == "X" and e.get("cat") in KERNEL_CATS + API_CATS]
-    device_end = max((float(e["ts"]) + float(e.get("dur", 0.0)) for e in rows if e["cat"] in KERNEL_CATS), default=0.0)
-    start = device_end - window_ms * 1e3
-    rows = sorted((e for e in rows if float(e["ts"]) >= start), key=lambda e: float(e["ts"]))
+    with open(host_csv) as f:
+        return max(float(r["end_ns"]) for r in csv.DictReader(f) if r["part"] == "store")
+
+
+def write_timeline(path: str, events: list, base_ns: float, window_ms: float, end_ns: float) -> None:
+    """Every kernel, copy and fill on the device in the `window_ms` before `end_ns` (the training's last
+    step: the bench's later rows run after it), and the CUDA runtime and driver calls the host made in that
+    time (where the profiler records them), one CSV row each: category, name, start and end in Unix-epoch
+    nanoseconds (the trace's `ts` over its base), stream or thread. Laid beside the host's step trace
+    (QPA_STEP_TRACE) it shows what the device waits for."""
+    import csv
+
+    at = lambda e: base_ns + float(e["ts"]) * 1e3  # noqa: E731
+    start = end_ns - window_ms * 1e6
+    rows = [e for e in events if e.get("ph") == "X" and e.get("cat") in KERNEL_CATS + API_CATS and start <= at(e) <= end_ns]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["cat", "name", "start_ns", "end_ns", "where"])
-        for e in rows:
-            t = base_ns + float(e["ts"]) * 1e3
+        for e in sorted(rows, key=at):
+            t = at(e)
             where = e.get("args", {}).get("stream", e.get("tid", ""))
             w.writerow([e["cat"], e["name"][:80], f"{t:.0f}", f"{t + float(e.get('dur', 0.0)) * 1e3:.0f}", where])
 
@@ -213,7 +222,7 @@ def iteration(a, qpa_main) -> None:
         small, wall_lo = traced(qpa_main, iteration_args(a.precision, lo, a.iteration, a.iteration_set, md[0]))
         if a.timeline:
             os.environ["QPA_STEP_TRACE"] = a.timeline + ".host.csv"
-        timeline = a.timeline and a.timeline + ".device.csv"
+        timeline = (a.timeline + ".device.csv", a.timeline + ".host.csv") if a.timeline else None
         large, wall_hi = traced(qpa_main, iteration_args(a.precision, hi, a.iteration, a.iteration_set, md[1]), timeline, a.timeline_ms)
         os.environ.pop("QPA_STEP_TRACE", None)
         step_ms = [iteration_step_ms(m) for m in md]
