@@ -113,3 +113,39 @@ fn sac_trains_on_walker_through_the_cpu_backend() {
     let train = std::fs::read_to_string(dirs[0].join("train.csv")).unwrap();
     assert_eq!(train.lines().count(), 1 + 6, "six 50-step episodes");
 }
+
+#[test]
+fn the_environments_stepping_while_the_updates_are_queued_trains_as_stepping_after_them() {
+    // (`QPA_ENV_OVERLAP=1`); on one core and on two worker processes, 300 steps crossing six episode ends
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
+    for threads in [1, 2] {
+        let threads = format!("env.threads={threads}");
+        let sets = [
+            "run.seeds=[0, 1]",
+            "env.backend=\"cpu\"",
+            threads.as_str(),
+            "env.episode_len=50",
+            "run.total_steps=300",
+            "run.seed_steps=100",
+            "run.eval_every=300",
+            "run.eval_episodes=1",
+            "sac.hidden_dim=16",
+            "sac.batch_size=16",
+            "sac.replay_capacity=1000",
+        ];
+        let p = plans(&text, &sets);
+        let train = |overlap_env: bool| {
+            let tmp = tempfile::tempdir().unwrap();
+            let dirs = create_run_dirs(tmp.path(), &p).unwrap();
+            let opts = TrainOptions { overlap_env, trace_losses: true, ..Default::default() };
+            train_group(&p, &dirs, &Device::flex().autodiff(), &opts).unwrap()
+        };
+        let (after, during) = (train(false), train(true));
+        for (a, d) in after.iter().zip(&during) {
+            assert_eq!(a.loss_trace.len(), 199, "{threads}");
+            assert_eq!(a.loss_trace, d.loss_trace, "{threads}: the losses of run {}", a.seed);
+            let returns = |s: &qpa_train::RunSummary| s.evals.iter().map(|e| e.true_return).collect::<Vec<_>>();
+            assert_eq!(returns(a), returns(d), "{threads}: the evaluations of run {}", a.seed);
+        }
+    }
+}

@@ -1365,7 +1365,12 @@ fn iteration_row(spec: &BenchSpec, device: &Device, md: &mut String) -> Result<(
         &g,
         &dirs,
         device,
-        &qpa_train::TrainOptions { mark_step: Some(mark), report_every: Some(250), ..Default::default() },
+        &qpa_train::TrainOptions {
+            mark_step: Some(mark),
+            report_every: Some(250),
+            overlap_env: qpa_train::overlap_env_requested(),
+            ..Default::default()
+        },
     );
     let wall = t0.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&tmp);

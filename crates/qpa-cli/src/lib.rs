@@ -132,8 +132,14 @@ fn train_groups(
         };
         // a log file shows no progress bar: it gets a line of the loop's timing every evaluation instead
         let report_every = (progress && stderr_is_a_log()).then_some(group[0].config.run.eval_every);
-        let opts =
-            TrainOptions { progress, checkpoint: checkpoint.clone(), resume: checkpoints.is_some(), report_every, ..Default::default() };
+        let opts = TrainOptions {
+            progress,
+            checkpoint: checkpoint.clone(),
+            resume: checkpoints.is_some(),
+            report_every,
+            overlap_env: qpa_train::overlap_env_requested(),
+            ..Default::default()
+        };
         let s = match train_group(group, &dirs, device, &opts) {
             Ok(s) => s,
             Err(e) if e.stopped().is_some() => return Err(e.into()),

@@ -127,8 +127,7 @@ pub struct Group {
     timing: Timing,
     /// Each timed part's start and end where `QPA_STEP_TRACE` asks for them.
     trace: Option<StepTrace>,
-    /// Whether the environments step while the updates are queued and r̂ is computed (`QPA_ENV_OVERLAP=0`:
-    /// after them, to measure what the overlap gains).
+    /// [`TrainOptions::overlap_env`].
     overlap_env: bool,
     started: Instant,
     /// The step this process started at (a resumed group's checkpoint step).
@@ -211,7 +210,7 @@ impl Group {
             last_row: vec![Instant::now(); runs],
             timing: Timing::default(),
             trace: StepTrace::from_env()?,
-            overlap_env: std::env::var("QPA_ENV_OVERLAP").map_or(true, |v| v != "0"),
+            overlap_env: opts.overlap_env,
             started: Instant::now(),
             steps_from: state.steps,
             cfg,
@@ -234,9 +233,9 @@ impl Group {
     ///
     /// What the device and the host do at once: the actions are queued behind the last step's update, the
     /// host draws and uploads the first minibatch while the device computes both, and only then reads the
-    /// actions back. The environments then begin their step (worker processes, or MJX on its device), and
-    /// while they step the host queues the updates, which the device runs meanwhile, and computes r̂. The
-    /// random streams are drawn in the same order as one phase after the other would draw them.
+    /// actions back; the updates it queues then run while the environments step (with `QPA_ENV_OVERLAP=1`
+    /// the environments begin their step first, and the host queues the updates and computes r̂ while they
+    /// step). The random streams are drawn in the same order as one phase after the other would draw them.
     pub fn step(&mut self) -> Result<()> {
         let queued = self.queue_act();
         let mut updates = 0;
@@ -263,7 +262,8 @@ impl Group {
             }
         }
         let actions = self.read_actions(queued)?;
-        // the environments step while the updates are queued and r̂ is computed: none of them reads the other
+        // (QPA_ENV_OVERLAP=1) the environments step while the updates are queued and r̂ is computed: none of
+        // them reads the other
         let stepping = if self.overlap_env { Some(self.env_step_begin(&actions)?) } else { None };
         if let Some(prepared) = first {
             self.run_update(prepared);

@@ -34,7 +34,7 @@ use crate::error::{Context, Result};
 use burn::tensor::Device;
 use qpa_core::config::{Method, RunPlan};
 
-pub use options::TrainOptions;
+pub use options::{TrainOptions, overlap_env_requested};
 pub use progress::stderr_is_a_log;
 pub use runs::{EvalResult, RunSummary};
 

@@ -21,4 +21,14 @@ pub struct TrainOptions {
     /// Print the loop's timing so far to stderr every so many steps (a log that is not a terminal shows no
     /// progress bar: `qpa bench --iteration` reports this way, so a cut-off call still says how far it got).
     pub report_every: Option<u64>,
+    /// The environments step while the step's updates are queued and r̂ is computed, instead of after them
+    /// ([`overlap_env_requested`]: `QPA_ENV_OVERLAP=1`). Off by default: on a 16-core GPU box with dm_control
+    /// on 15 worker processes it made the walker step slower
+    /// (`bench/results/2026-12-25-h100-iteration-env-overlap-and-reward-rows.md`).
+    pub overlap_env: bool,
+}
+
+/// Whether the environment variable `QPA_ENV_OVERLAP` is `1` ([`TrainOptions::overlap_env`]).
+pub fn overlap_env_requested() -> bool {
+    std::env::var("QPA_ENV_OVERLAP").is_ok_and(|v| v == "1")
 }
