@@ -182,6 +182,7 @@ fn init_sets(dir: &std::path::Path, parts: &[String]) -> Vec<String> {
 /// Run the `qpa` command line `args` (the first item is the program name); returns the exit code.
 /// Errors print as one line, `error: <chain>`.
 pub fn run<I: IntoIterator<Item = String>>(args: I) -> i32 {
+    crate::memory::keep_freed_memory();
     let cli = match Cli::try_parse_from(args) {
         Ok(c) => c,
         Err(e) => {

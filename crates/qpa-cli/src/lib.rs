@@ -4,6 +4,7 @@
 pub mod cli;
 pub mod distribute;
 pub mod eval;
+pub mod memory;
 #[cfg(feature = "python-bridge")]
 pub mod py_policy;
 pub mod report;
