@@ -664,7 +664,7 @@ impl Critic {
     /// Both critics on `x = [obs, action]` `[R, B, obs + A]`: `(Q1, Q2)`, each `[R, B, 1]`.
     pub fn forward_x(&self, x: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
         let [r, b, _] = x.dims();
-        let q = self.twin.forward(twice(x)).reshape([r, 2, b, 1]);
+        let q = self.twin.forward(twice_pitched(x)).reshape([r, 2, b, 1]);
         (q.clone().narrow(1, 0, 1).reshape([r, b, 1]), q.narrow(1, 1, 1).reshape([r, b, 1]))
     }
 }
@@ -673,6 +673,21 @@ impl Critic {
 pub fn twice(x: Tensor<3>) -> Tensor<3> {
     let [r, b, d] = x.dims();
     x.unsqueeze_dim::<4>(1).expand([r, 2, b, d]).reshape([2 * r, b, d])
+}
+
+/// [`twice`], its rows laid out `D` rounded up to a multiple of 4 floats apart (16 bytes) and the view of
+/// their first `D` columns given: the same values, but a product reads rows of an aligned pitch. The twin
+/// critics' input is obs + action, 30 floats for the walker, and on an H100 cuBLAS ran the first layer's
+/// products on rows 120 bytes apart with `cutlass_80 … align1` kernels, 0.36 ms of the update's 4.6
+/// (`bench/results/2026-12-25-h100-iteration-env-overlap-and-reward-rows.md`).
+pub fn twice_pitched(x: Tensor<3>) -> Tensor<3> {
+    let [r, b, d] = x.dims();
+    let pad = d.next_multiple_of(4) - d;
+    if pad == 0 {
+        return twice(x);
+    }
+    let zeros = Tensor::zeros([r, b, pad], &x.device());
+    twice(Tensor::cat(vec![x, zeros], 2)).narrow(2, 0, d)
 }
 
 /// The learnable temperature, `log α` per run: `[R, 1, 1]`.
@@ -724,6 +739,25 @@ mod tests {
         assert_eq!(to_vec(got1), want1);
         assert_eq!(to_vec(got2), want2);
         assert_ne!(want1, want2);
+    }
+
+    #[test]
+    fn the_twin_input_on_an_aligned_pitch_gives_the_same_values_and_gradients() {
+        // 5 columns laid out 8 apart: the view's values, and the gradient back through it, are those of the
+        // rows as they are
+        let d = Device::flex().autodiff();
+        let hx: Vec<f32> = (0..3 * 4 * 5).map(|i| (i as f32 * 0.37).cos()).collect();
+        let hw: Vec<f32> = (0..6 * 5 * 2).map(|i| (i as f32 * 0.23).sin()).collect();
+        let run = |f: fn(Tensor<3>) -> Tensor<3>| {
+            let x: Tensor<3> = tensor3(hx.clone(), [3, 4, 5], &d).require_grad();
+            let y = f(x.clone());
+            let out = matmul(y.clone(), tensor3(hw.clone(), [6, 5, 2], &d));
+            let grads = (out.clone() * out.clone()).sum().backward();
+            (to_vec(y), to_vec(out), to_vec(x.grad(&grads).expect("x's gradient")))
+        };
+        let (pitched, plain) = (run(twice_pitched), run(twice));
+        assert_eq!(pitched, plain);
+        assert!(pitched.2.iter().any(|g| *g != 0.0));
     }
 
     #[test]
