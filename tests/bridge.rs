@@ -86,24 +86,27 @@ fn a_wrong_action_batch_is_an_error_not_a_crash() {
     assert!(e.contains("expected 6"), "{e}");
 }
 
+/// walker_walk SAC on the cpu backend, 300 steps of 50-step episodes with tiny networks, and `sets`.
+fn small_walker_sac(sets: &[&str]) -> Vec<qpa_core::config::RunPlan> {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
+    let mut all = vec![
+        "env.backend=\"cpu\"",
+        "env.episode_len=50",
+        "run.total_steps=300",
+        "run.seed_steps=100",
+        "run.eval_every=300",
+        "run.eval_episodes=1",
+        "sac.hidden_dim=16",
+        "sac.batch_size=16",
+        "sac.replay_capacity=1000",
+    ];
+    all.extend_from_slice(sets);
+    plans(&text, &all)
+}
+
 #[test]
 fn sac_trains_on_walker_through_the_cpu_backend() {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
-    let p = plans(
-        &text,
-        &[
-            "run.seeds=[0]",
-            "env.backend=\"cpu\"",
-            "env.episode_len=50",
-            "run.total_steps=300",
-            "run.seed_steps=100",
-            "run.eval_every=300",
-            "run.eval_episodes=1",
-            "sac.hidden_dim=16",
-            "sac.batch_size=16",
-            "sac.replay_capacity=1000",
-        ],
-    );
+    let p = small_walker_sac(&["run.seeds=[0]"]);
     let tmp = tempfile::tempdir().unwrap();
     let dirs = create_run_dirs(tmp.path(), &p).unwrap();
     let out = train_group(&p, &dirs, &Device::flex().autodiff(), &TrainOptions::default()).unwrap();
@@ -117,23 +120,9 @@ fn sac_trains_on_walker_through_the_cpu_backend() {
 #[test]
 fn the_environments_stepping_while_the_updates_are_queued_trains_as_stepping_after_them() {
     // (`QPA_ENV_OVERLAP=1`); on one core and on two worker processes, 300 steps crossing six episode ends
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/walker_walk_sac.toml")).unwrap();
     for threads in [1, 2] {
         let threads = format!("env.threads={threads}");
-        let sets = [
-            "run.seeds=[0, 1]",
-            "env.backend=\"cpu\"",
-            threads.as_str(),
-            "env.episode_len=50",
-            "run.total_steps=300",
-            "run.seed_steps=100",
-            "run.eval_every=300",
-            "run.eval_episodes=1",
-            "sac.hidden_dim=16",
-            "sac.batch_size=16",
-            "sac.replay_capacity=1000",
-        ];
-        let p = plans(&text, &sets);
+        let p = small_walker_sac(&["run.seeds=[0, 1]", threads.as_str()]);
         let train = |overlap_env: bool| {
             let tmp = tempfile::tempdir().unwrap();
             let dirs = create_run_dirs(tmp.path(), &p).unwrap();
