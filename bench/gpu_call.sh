@@ -441,6 +441,12 @@ profile)
         | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_step_$prec.log"
     done
   fi
+  # QPA_PROFILE_REWARD=1: then the same for one reward-model minibatch at QPA_RUNS (f32)
+  if [ -n "${QPA_PROFILE_REWARD:-}" ]; then
+    timeout "${QPA_BENCH_S:-200}" python bench/profile_update.py --reward --runs "${QPA_RUNS:-15}" \
+      --out "$OUT/reward_kernels.md" --csv "$OUT/reward_kernels.csv" 2>&1 \
+      | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_reward.log"
+  fi
   if [ -n "${QPA_CHECK_CPU:-}" ]; then start_check "${QPA_CHECK_S:-200}"; wait "$check"; fi
   ;;
 autotune)

@@ -10,7 +10,9 @@ device, with the learner's set-up, the graph's recording and the bench's other r
     python bench/profile_update.py --runs 15 --precision tf32 --out update_kernels.md [--iters 5,25]
 
 With `--iteration CONFIG` the same for a whole training step instead: two `qpa bench --iteration` trainings
-of A and B steady steps (`--steps A,B`), the difference per step, beside the step's wall-clock.
+of A and B steady steps (`--steps A,B`), the difference per step, beside the step's wall-clock. With
+`--reward` the same for one reward-model minibatch (`qpa bench --no-sac`'s row, 128 pairs of 50 steps,
+20 snippet rounds, f32): its two trainings of A and B minibatches each give 2 (B - A) minibatches apart.
 """
 
 import argparse
@@ -28,6 +30,15 @@ def bench_args(runs: int, precision: str, iters: int) -> list[str]:
     return [
         "qpa", "bench", "--device", "cuda", "--runs", str(runs), "--iters", str(iters), "--precision", precision,
         "--no-reward", "--matmul", "256", "--row-cap-s", "600",
+    ]
+
+
+def reward_args(runs: int, iters: int) -> list[str]:
+    """`qpa bench`'s reward-model rows alone at R = `runs`: `iters` minibatches twice (warm-up, then timed),
+    and a relabel of 1,000 transitions a run (the same in both profiled calls)."""
+    return [
+        "qpa", "bench", "--device", "cuda", "--runs", str(runs), "--iters", str(iters), "--precision", "f32",
+        "--no-sac", "--relabel", "1000", "--matmul", "256",
     ]
 
 
@@ -141,6 +152,7 @@ def main() -> None:
         "and its host step trace (QPA_STEP_TRACE) in PREFIX.host.csv, to lay side by side",
     )
     p.add_argument("--timeline-ms", type=float, default=200.0)
+    p.add_argument("--reward", action="store_true", help="instead of the SAC rows: one reward-model minibatch (f32) at --runs")
     a = p.parse_args()
     import torch  # noqa: F401  (CUPTI through PyTorch's profiler; torch's own CUDA context stays idle)
 
@@ -151,6 +163,8 @@ def main() -> None:
     lo, hi = (int(x) for x in a.iters.split(","))
     if hi <= lo:
         sys.exit(f"profile_update: --iters {a.iters}: B must exceed A")
+    if a.reward:
+        return reward(a, qpa_main, lo, hi)
 
     t0 = time.perf_counter()
     rc = qpa_main(bench_args(a.runs, a.precision, 2))
@@ -209,6 +223,23 @@ def write(a, lines: list[str], rows: list, total: float, unit: str) -> None:
     with open(a.out, "w") as f:
         f.write(text)
     print(text)
+
+
+def reward(a, qpa_main, lo: int, hi: int) -> None:
+    """--reward: the kernels of one reward-model minibatch at R = --runs."""
+    if qpa_main(reward_args(a.runs, 2)):
+        sys.exit("profile_update: the warm-up call failed")
+    small, wall_lo = traced(qpa_main, reward_args(a.runs, lo))
+    large, wall_hi = traced(qpa_main, reward_args(a.runs, hi))
+    rows, total, launches = per_unit(small, large, 2 * (hi - lo))
+    lines = [
+        f"# Kernels of one reward-model minibatch, R = {a.runs} (128 pairs x 50 steps, 20 snippet rounds, 3x256, f32), from CUPTI\n",
+        f"Profiled calls of 2 x {lo} and 2 x {hi} minibatches took {wall_lo:.1f} s and {wall_hi:.1f} s (the profiler's cost "
+        f"included). Per minibatch, from their difference: **{launches:.1f} launches, {total / 1e3:.3f} ms of device time**.\n",
+        "| kernel | launches per minibatch | device ms per minibatch | share |",
+        "|---|---:|---:|---:|",
+    ]
+    write(a, lines, rows, total, "minibatch")
 
 
 def iteration(a, qpa_main) -> None:

@@ -42,3 +42,34 @@ def test_the_iteration_call_names_the_config_its_overrides_and_the_steps():
     assert args[args.index("--iteration-steps") + 1] == "300"
     assert args[args.index("--iteration-set") + 1] == "run.seed_steps=500"
     assert args[args.index("--precision") + 1] == "tf32" and args[args.index("--out") + 1] == "/tmp/x.md"
+
+
+def test_the_timeline_is_the_window_before_the_host_traces_last_step(tmp_path):
+    import csv
+
+    host = tmp_path / "t.host.csv"
+    # the last step's store ends at 3 s; the final evaluation after it is no step
+    host.write_text("part,start_ns,end_ns\nact,1000000000,1100000000\nstore,1900000000,2000000000\nstore,2900000000,3000000000\neval,3000000000,9000000000\n")
+    end = profile_update.last_step_end(str(host))
+    assert end == 3e9
+    # a trace's `ts` is µs after its base (1 s here): kernels at 2.5, 2.9 and 3.5 s, a driver call at 2.95 s, a
+    # host op the timeline leaves out
+    events = [
+        {"ph": "X", "cat": "kernel", "name": "early", "ts": 1.5e6, "dur": 10.0, "args": {"stream": 7}},
+        {"ph": "X", "cat": "kernel", "name": "gemm", "ts": 1.9e6, "dur": 20.0, "args": {"stream": 7}},
+        {"ph": "X", "cat": "cuda_driver", "name": "cuLaunchKernel", "ts": 1.95e6, "dur": 5.0, "tid": 42},
+        {"ph": "X", "cat": "cpu_op", "name": "aten::mm", "ts": 1.96e6, "dur": 5.0},
+        {"ph": "X", "cat": "kernel", "name": "after", "ts": 2.5e6, "dur": 10.0, "args": {"stream": 7}},
+    ]
+    out = tmp_path / "t.device.csv"
+    profile_update.write_timeline(str(out), events, 1e9, 200.0, end)
+    rows = list(csv.DictReader(open(out)))
+    assert [r["name"] for r in rows] == ["gemm", "cuLaunchKernel"]
+    assert (rows[0]["start_ns"], rows[0]["end_ns"], rows[0]["where"]) == ("2900000000", "2900020000", "7")
+    assert rows[1]["where"] == "42"
+
+
+def test_the_reward_profile_times_the_reward_rows_alone():
+    args = profile_update.reward_args(15, 25)
+    assert "--no-sac" in args and args[args.index("--runs") + 1] == "15" and args[args.index("--iters") + 1] == "25"
+    assert args[args.index("--precision") + 1] == "f32"
