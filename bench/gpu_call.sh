@@ -145,15 +145,26 @@ keep_caches() {
   done
   du -sh /tmp/qpa-kernels /tmp/qpa-jax "$HOME/.cache/nvidia" "$OUT"/kernels-*.tar.xz > "$OUT/cache_sizes.txt" 2>&1
 }
-# A call brings back at most 8 files from $OUT (the rest are left out by count): at the end every stage's
-# numbers and logs go into one archive, results.tar.gz, beside the kernel cache
-# (a second stage in the same call packs into results-2.tar.gz, and so on: each archive keeps its own stage's files)
+# A call brings back at most 8 files from $OUT (the rest are left out by count): every stage's numbers and logs
+# go into one archive, results.tar.gz, beside the kernel cache (a second stage in the same call packs into
+# results-2.tar.gz, and so on: each archive keeps its own stage's files). While the stage runs the archive is
+# results[-N].tar, which `pack_so_far` appends each finished process's files to: a call cut by its limit before
+# the stage's end still brings back one file with everything finished so far, not loose files past the count.
+stage_tar=$OUT/results.tar
+k=1
+while [ -e "$stage_tar" ] || [ -e "$stage_tar.gz" ]; do k=$((k + 1)); stage_tar=$OUT/results-$k.tar; done
+# pack_so_far PATTERN...: $OUT's files matching the patterns (a process that has finished) into the archive now
+pack_so_far() {
+  local p f
+  for p in "$@"; do for f in "$OUT"/$p; do
+    [ -f "$f" ] && tar -C "$OUT" -rf "$stage_tar" --remove-files "${f#"$OUT"/}"
+  done; done
+}
 pack_results() {
   keep_caches
-  local name=results.tar.gz k=1
-  while [ -e "$OUT/$name" ]; do k=$((k + 1)); name=results-$k.tar.gz; done
-  (cd "$OUT" && ls -la . > listing.txt && find . -maxdepth 1 -type f ! -name 'kernels-*.tar.xz' ! -name 'results*.tar.gz' -printf '%P\n' \
-    | tar -czf "$name" -T - --remove-files)
+  (cd "$OUT" && ls -la . > listing.txt && find . -maxdepth 1 -type f ! -name 'kernels-*.tar.xz' ! -name 'results*.tar.gz' \
+    ! -name 'results*.tar' -printf '%P\n' | tar -rf "$stage_tar" -T - --remove-files)
+  gzip -f "$stage_tar"
   ls -la "$OUT"
 }
 trap pack_results EXIT
@@ -364,6 +375,7 @@ reward)
     vars=(); [ -n "$way" ] && vars+=(QPA_MATMUL="$way"); [ "$setting" = default ] || vars+=("$setting")
     env "${vars[@]}" timeout "${QPA_REWARD_S:-170}" python -m qpa bench --device "$dev" --runs "${QPA_REWARD_RUNS:-1,5,15}" \
       --iters "${QPA_REWARD_ITERS:-10}" --precision "$prec" --no-sac --matmul 1024 --out "$OUT/reward_$tag.md" 2>&1 | stamp > "$OUT/reward_$tag.log"
+    pack_so_far "reward_$tag.*"
   done; done; done
   # QPA_CHECK_CPU=N: then, in its own process (QPA_CHECK_S, default 90 s), the device at f32 against the CPU
   # backend from the same start over N SAC updates and N/4 reward minibatches a member count (`--check-cpu`, saved before
@@ -428,6 +440,7 @@ profile)
     QPA_CUDA_GRAPH=$g QPA_FUSED_RELU=$f timeout "${QPA_BENCH_S:-200}" python bench/profile_update.py --runs "${QPA_RUNS:-15}" \
       --precision "$prec" --out "$OUT/update_kernels_$tag.md" --csv "$OUT/update_kernels_$tag.csv" "$@" 2>&1 \
       | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_$tag.log"
+    pack_so_far "update_kernels_$tag.*" "profile_$tag.log"
   done; done; done
   # QPA_PROFILE_ITERATION=1: then the same for one steady step of the iteration stage's training (walker_walk
   # QPA, 15 runs, its overrides): two trainings of 100 and 300 steady steps, at most QPA_ITERATION_S seconds;
@@ -439,6 +452,7 @@ profile)
         --iteration-set pebble.unsup_steps=${QPA_ITERATION_WARMUP:-500} --iteration-set run.seed_steps=${QPA_ITERATION_WARMUP:-500} --steps "${QPA_PROFILE_STEPS:-100,300}" \
         --out "$OUT/step_kernels_$prec.md" --csv "$OUT/step_kernels_$prec.csv" --timeline "$OUT/timeline_$prec" 2>&1 \
         | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/profile_step_$prec.log"
+      pack_so_far "step_kernels_$prec.*" "timeline_$prec.*" "profile_step_$prec.log"
     done
   fi
   # QPA_PROFILE_REWARD=1: then the same for one reward-model minibatch at QPA_RUNS (f32)
@@ -485,6 +499,7 @@ iteration)
       --iteration-set "env.backend=\"${QPA_ENV_BACKEND:-auto}\"" --iteration-set pebble.unsup_steps=${QPA_ITERATION_WARMUP:-500} --iteration-set run.seed_steps=${QPA_ITERATION_WARMUP:-500} \
       --iteration-steps "${QPA_ITERATION_STEPS:-200}" --out "$OUT/iteration_$tag.md" "$@" 2>&1 \
       | grep --line-buffered -v '^Failed to import' | stamp > "$OUT/iteration_$tag.log"
+    pack_so_far "iteration_$tag.*" "step_trace_$tag.csv"
   done; done
   ;;
 env)
