@@ -143,13 +143,18 @@ impl StepTrace {
     /// naming it.
     pub fn from_env() -> Result<Option<StepTrace>> {
         let Some(path) = std::env::var_os("QPA_STEP_TRACE").filter(|p| !p.is_empty()) else { return Ok(None) };
-        let named = |e: std::io::Error| TrainError::msg(format!("QPA_STEP_TRACE: cannot write {}: {e}", path.to_string_lossy()));
-        let file = std::fs::File::create(&path).map_err(named)?;
+        StepTrace::create(std::path::Path::new(&path)).map(Some)
+    }
+
+    /// A trace into a new file at `path`, its header written.
+    pub fn create(path: &std::path::Path) -> Result<StepTrace> {
+        let named = |e: std::io::Error| TrainError::msg(format!("QPA_STEP_TRACE: cannot write {}: {e}", path.display()));
+        let file = std::fs::File::create(path).map_err(named)?;
         let epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
         let mut out = std::io::BufWriter::new(file);
         use std::io::Write as _;
         writeln!(out, "part,start_ns,end_ns").map_err(named)?;
-        Ok(Some(StepTrace { out, origin: (Instant::now(), epoch) }))
+        Ok(StepTrace { out, origin: (Instant::now(), epoch) })
     }
 
     /// `part` from `start`, `secs` long.
@@ -192,4 +197,41 @@ pub(crate) fn progress_bar(show: bool, total: u64, runs: usize) -> ProgressBar {
 /// gets timing lines in place of the progress bar, and a line per feedback session phase.
 pub fn stderr_is_a_log() -> bool {
     !std::io::stderr().is_terminal()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_step_trace_has_each_part_with_its_start_and_end_on_the_system_clock() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("trace.csv");
+        let mut trace = StepTrace::create(&path).unwrap();
+        let t0 = Instant::now();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        trace.record(Part::Env, t0, t0.elapsed().as_secs_f64());
+        let t1 = Instant::now();
+        trace.record(Part::ActRead, t1, 0.001);
+        drop(trace);
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as i128;
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], "part,start_ns,end_ns");
+        let row = |l: &str| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].to_string(), f[1].parse::<i128>().unwrap(), f[2].parse::<i128>().unwrap())
+        };
+        let ((p0, s0, e0), (p1, s1, e1)) = (row(lines[1]), row(lines[2]));
+        assert_eq!((p0.as_str(), p1.as_str()), ("env", "act_read"));
+        assert!(e0 - s0 >= 20_000_000, "the env part lasted its 20 ms: {}", e0 - s0);
+        assert!(s1 >= e0 && e1 - s1 == 1_000_000, "the second part starts after the first and lasts 1 ms");
+        assert!((now - e1).abs() < 60_000_000_000, "on the system clock: {e1} against {now}");
+    }
+
+    #[test]
+    fn a_step_trace_that_cannot_be_written_names_its_file() {
+        let e = StepTrace::create(std::path::Path::new("/nonexistent-dir/trace.csv")).err().unwrap().to_string();
+        assert!(e.contains("QPA_STEP_TRACE") && e.contains("/nonexistent-dir/trace.csv"), "{e}");
+    }
 }
