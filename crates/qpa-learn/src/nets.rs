@@ -386,7 +386,12 @@ pub fn fused_relu() -> FusedRelu {
 /// The [`FusedRelu`] a hidden ReLU layer on `device` takes: [`fused_relu`] where cuBLAS runs the products
 /// ([`MatmulWay::Cublas`] on burn's CUDA device), else [`FusedRelu::Off`].
 pub fn fused_relu_on(device: &Device) -> FusedRelu {
-    if matmul_way() == MatmulWay::Cublas && cublas_runs_on(device) { fused_relu() } else { FusedRelu::Off }
+    if cublas_products_on(device) { fused_relu() } else { FusedRelu::Off }
+}
+
+/// Whether the process's products run through cuBLAS on `device` ([`MatmulWay::Cublas`] where it runs).
+pub fn cublas_products_on(device: &Device) -> bool {
+    matmul_way() == MatmulWay::Cublas && cublas_runs_on(device)
 }
 
 /// `max(x · w + b, 0)` at the process's matmul precision as `how` says (not [`FusedRelu::Off`]).
@@ -664,7 +669,9 @@ impl Critic {
     /// Both critics on `x = [obs, action]` `[R, B, obs + A]`: `(Q1, Q2)`, each `[R, B, 1]`.
     pub fn forward_x(&self, x: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
         let [r, b, _] = x.dims();
-        let q = self.twin.forward(twice_pitched(x)).reshape([r, 2, b, 1]);
+        // (the pitch is for cuBLAS's kernels; elsewhere it would only add a copy)
+        let x = if cublas_products_on(&x.device()) { twice_pitched(x) } else { twice(x) };
+        let q = self.twin.forward(x).reshape([r, 2, b, 1]);
         (q.clone().narrow(1, 0, 1).reshape([r, b, 1]), q.narrow(1, 1, 1).reshape([r, b, 1]))
     }
 }

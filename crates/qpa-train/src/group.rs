@@ -418,10 +418,18 @@ impl Group {
 
     /// The time since `t0` added to `part` (and to the step trace).
     fn spent(&mut self, part: Part, t0: Instant) {
+        self.spent_in(&[part], t0);
+    }
+
+    /// The time since `t0`, read once, added to each of `parts` (one within another, as `update_prepare`
+    /// within `updates`).
+    fn spent_in(&mut self, parts: &[Part], t0: Instant) {
         let secs = t0.elapsed().as_secs_f64();
-        self.timing.add(part, secs);
-        if let Some(trace) = self.trace.as_mut() {
-            trace.record(part, t0, secs);
+        for &part in parts {
+            self.timing.add(part, secs);
+            if let Some(trace) = self.trace.as_mut() {
+                trace.record(part, t0, secs);
+            }
         }
     }
 
@@ -570,8 +578,7 @@ impl Group {
         let noise_next = normals(rngs, batch.batch * a);
         let noise_pi = normals(rngs, batch.batch * a);
         let prepared = self.sac.prepare_update(batch, noise_next, noise_pi);
-        self.spent(Part::Updates, t0);
-        self.spent(Part::UpdatePrepare, t0);
+        self.spent_in(&[Part::Updates, Part::UpdatePrepare], t0);
         prepared
     }
 
